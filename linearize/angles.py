@@ -1,0 +1,21 @@
+"""Angle helpers."""
+
+import numpy as np
+
+
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
+    """Wrap angles to the half-open interval (-pi, pi].
+
+    Parameters
+    ----------
+    angle : array_like or float
+        Angles in radians, any shape.
+
+    Returns
+    -------
+    Same shape as ``angle``, each value in (-pi, pi].
+    """
+    wrapped = np.pi - np.mod(np.pi - np.asarray(angle, dtype=float), 2.0 * np.pi)
+    if np.ndim(wrapped) == 0:
+        return float(wrapped)
+    return wrapped

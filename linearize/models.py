@@ -1,0 +1,107 @@
+"""Discrete-time robot models (thesis §4.2) with analytic Jacobians.
+
+Both models take a batch of states ``q`` of shape (..., nx) and inputs ``u`` of shape
+(..., nu) and return arrays with the same leading shape, so a whole horizon is linearised in
+one call.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PolarKinematics:
+    """The thesis's kinematic model, eq. 4.5.
+
+    State q = [x, y, theta] (m, m, rad); input u = [v, phi, omega]: speed (m/s), direction
+    of the velocity relative to the heading (rad), yaw rate (rad/s).
+
+    Parameters
+    ----------
+    dt : float
+        Sampling time Delta T in seconds.
+    """
+
+    dt: float
+    nx: int = 3
+    nu: int = 3
+    name: str = "polar"
+
+    def step(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Next state f(q, u), eq. 4.5; shapes (..., 3) and (..., 3) -> (..., 3)."""
+        q = np.asarray(q, dtype=float)
+        u = np.asarray(u, dtype=float)
+        heading = q[..., 2] + u[..., 1]
+        out = q.copy()
+        out[..., 0] += self.dt * u[..., 0] * np.cos(heading)
+        out[..., 1] += self.dt * u[..., 0] * np.sin(heading)
+        out[..., 2] += self.dt * u[..., 2]
+        return out
+
+    def jacobians(
+        self, q: np.ndarray, u: np.ndarray, speed_floor: float = 0.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Jacobians A = df/dq, shape (..., 3, 3), and B = df/du, shape (..., 3, 3).
+
+        Parameters
+        ----------
+        speed_floor : float
+            The model is singular at v = 0: the phi column of B and the theta column of A
+            are proportional to v and vanish. With ``speed_floor > 0`` those two columns are
+            evaluated at ``max(v, speed_floor)`` so that the linearised problem still sees
+            that turning the velocity direction moves the robot. ``0`` gives the exact
+            Jacobian.
+        """
+        q = np.asarray(q, dtype=float)
+        u = np.asarray(u, dtype=float)
+        lead = q.shape[:-1]
+        heading = q[..., 2] + u[..., 1]
+        c, s = np.cos(heading), np.sin(heading)
+        v = u[..., 0]
+        v_lin = np.maximum(v, speed_floor) if speed_floor > 0.0 else v
+        dt = self.dt
+        A = np.zeros((*lead, 3, 3))
+        A[..., 0, 0] = A[..., 1, 1] = A[..., 2, 2] = 1.0
+        A[..., 0, 2] = -dt * v_lin * s
+        A[..., 1, 2] = dt * v_lin * c
+        B = np.zeros((*lead, 3, 3))
+        B[..., 0, 0] = dt * c
+        B[..., 1, 0] = dt * s
+        B[..., 0, 1] = -dt * v_lin * s
+        B[..., 1, 1] = dt * v_lin * c
+        B[..., 2, 2] = dt
+        return A, B
+
+    def velocity(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """World-frame velocity (m/s) of shape (..., 2)."""
+        heading = np.asarray(q)[..., 2] + np.asarray(u)[..., 1]
+        v = np.asarray(u)[..., 0]
+        return np.stack([v * np.cos(heading), v * np.sin(heading)], axis=-1)
+
+
+@dataclass(frozen=True)
+class SingleIntegrator:
+    """Single integrator, eq. 4.1: q = [x, y] (m), u = [u_x, u_y] (m/s), q+ = q + dt u."""
+
+    dt: float
+    nx: int = 2
+    nu: int = 2
+    name: str = "single_integrator"
+
+    def step(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Next state, shapes (..., 2) and (..., 2) -> (..., 2)."""
+        return np.asarray(q, dtype=float) + self.dt * np.asarray(u, dtype=float)
+
+    def jacobians(
+        self, q: np.ndarray, u: np.ndarray, speed_floor: float = 0.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Constant Jacobians A = I and B = dt I, each of shape (..., 2, 2)."""
+        lead = np.asarray(q).shape[:-1]
+        A = np.broadcast_to(np.eye(2), (*lead, 2, 2)).copy()
+        B = np.broadcast_to(self.dt * np.eye(2), (*lead, 2, 2)).copy()
+        return A, B
+
+    def velocity(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """World-frame velocity (m/s) of shape (..., 2)."""
+        return np.asarray(u, dtype=float).copy()

@@ -1,0 +1,1 @@
+"""Scenarios, the closed-loop simulator, metrics, figures and the command line."""

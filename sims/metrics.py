@@ -1,0 +1,62 @@
+"""Run metrics: the keys of the ``--json`` output (documented in the README)."""
+
+import numpy as np
+
+from sims.run_log import RunLog
+
+
+def summary_stats(values_s: np.ndarray) -> dict[str, float]:
+    """Median, mean, p95 and max of times given in seconds, reported in milliseconds."""
+    v = 1e3 * np.asarray(values_s, dtype=float).ravel()
+    if v.size == 0:
+        return {
+            "median": float("nan"),
+            "mean": float("nan"),
+            "p95": float("nan"),
+            "max": float("nan"),
+        }
+    return {
+        "median": float(np.median(v)),
+        "mean": float(np.mean(v)),
+        "p95": float(np.percentile(v, 95)),
+        "max": float(np.max(v)),
+    }
+
+
+def run_metrics(log: RunLog, input_weight) -> dict:
+    """Metrics of one closed-loop run.
+
+    Parameters
+    ----------
+    input_weight : diagonal of R (nu,), for the energy sum of u' R u (thesis §5.1)
+    """
+    pos = log.states[:, :, :2]  # (T+1, M, 2)
+    steps = np.linalg.norm(np.diff(pos, axis=0), axis=2)  # (T, M)
+    path = steps.sum(axis=0)
+    R = np.asarray(input_weight, dtype=float)[: log.commands.shape[2]]
+    if log.commands.shape[2] == 2:  # single integrator: speed weight on both components
+        R = np.full(2, float(input_weight[0]))
+    energy = float(np.einsum("tmi,i,tmi->", log.commands, R, log.commands))
+    final_err = np.linalg.norm(pos[-1] - log.goals[:, :2], axis=1)
+    out = {
+        "scenario": log.name,
+        "robots": log.n_robots,
+        "steps": int(log.commands.shape[0]),
+        "reached": log.reached_step is not None,
+        "travel_time_s": float(log.times[log.reached_step])
+        if log.reached_step is not None
+        else None,
+        "path_length_m": [float(p) for p in path],
+        "mean_path_length_m": float(path.mean()),
+        "energy": energy,
+        "final_position_error_m": [float(e) for e in final_err],
+        "step_time_ms": summary_stats(log.step_time),
+        "solver_time_ms": summary_stats(log.solver_time),
+        "min_obstacle_clearance_m": None,
+        "fallbacks": int(log.fallbacks.sum()),
+    }
+    if log.obstacle_radii.size:
+        d = np.linalg.norm(pos[:, :, None, :] - log.obstacle_centres[:, None, :, :], axis=3)
+        gap = d - log.obstacle_radii[None, None, :] - log.robot_radius
+        out["min_obstacle_clearance_m"] = float(gap.min())
+    return out

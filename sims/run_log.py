@@ -1,0 +1,51 @@
+"""Everything a closed-loop run records, as arrays (the input of metrics and figures)."""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RunLog:
+    """A closed-loop simulation of M robots over T control steps.
+
+    Attributes
+    ----------
+    name : scenario name
+    dt : control period (s)
+    times : (T+1,) time of each recorded state (s)
+    states : (T+1, M, nx) true states
+    commands : (T, M, nu) applied inputs
+    plans : (T, M, N+1, nx) predicted plan of every robot at every step
+    goals : (M, nx)
+    obstacle_centres : (T+1, K, 2) obstacle centres at each recorded time (m)
+    obstacle_radii : (K,) (m)
+    robot_radius, safety_radius : r_robot and r_safety (m)
+    step_time, solver_time : (T, M) control-step wall time and OSQP time (s)
+    fallbacks : (T, M) bool, the step used the fallback
+    statuses : (T, M) status strings
+    reached_step : index into ``times`` when all robots were first within the goal
+        tolerance, or None
+    """
+
+    name: str
+    dt: float
+    times: np.ndarray
+    states: np.ndarray
+    commands: np.ndarray
+    plans: np.ndarray
+    goals: np.ndarray
+    obstacle_centres: np.ndarray
+    obstacle_radii: np.ndarray
+    robot_radius: float
+    safety_radius: float
+    step_time: np.ndarray
+    solver_time: np.ndarray
+    fallbacks: np.ndarray
+    statuses: np.ndarray
+    reached_step: int | None
+    map_bounds: tuple | None = None
+
+    @property
+    def n_robots(self) -> int:
+        return self.states.shape[1]

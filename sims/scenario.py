@@ -1,0 +1,268 @@
+"""Scenario files (TOML): robots, obstacles, map and controller settings.
+
+A scenario file looks like this (every section but ``[[robots]]`` is optional)::
+
+    name = "obstacle"
+    description = "one robot past one static obstacle"
+    duration = 40.0            # time limit (s)
+    goal_tolerance = 0.1       # reached when every robot is this close to its goal (m)
+
+    [[robots]]
+    start = [0.0, 0.0, 0.0]    # x (m), y (m), heading (rad)
+    goal = [4.0, 0.0, 0.0]
+
+    [[obstacles]]
+    position = [2.0, 0.05]     # centre at t = 0 (m)
+    radius = 0.5               # (m)
+    velocity = [0.0, 0.0]      # constant velocity (m/s)
+
+    [map]
+    x = [-2.0, 7.0]            # map bounds (m), eq. 4.8c
+    y = [-3.0, 3.0]
+
+    [controller]               # any field of ControllerConfig / MPCConfig
+    horizon = 20
+    [controller.robot]         # RobotGeometry: radius, safety_distance
+    [controller.relaxation.obstacle]   # mode = "hard" | "soft", l1_weight, l2_weight
+    [controller.solver]        # SolverConfig
+    [controller.sqp]           # SQPConfig
+
+Every value is checked on loading; an error names the field by its dotted path.
+"""
+
+import math
+import tomllib
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+
+from sqp_formation.config import (
+    ControllerConfig,
+    MPCConfig,
+    Relaxation,
+    RelaxationConfig,
+    RobotGeometry,
+    SolverConfig,
+    SQPConfig,
+)
+from sqp_formation.errors import ConfigError
+from sqp_formation.obstacles import Obstacle
+from sqp_formation.validation import positive, vector
+
+SCENARIO_DIR = Path(__file__).parent / "scenarios"
+_CONTROLLER_SECTIONS = {
+    "robot": RobotGeometry,
+    "solver": SolverConfig,
+    "sqp": SQPConfig,
+}
+_TOP_KEYS = {
+    "name",
+    "description",
+    "duration",
+    "goal_tolerance",
+    "robots",
+    "obstacles",
+    "map",
+    "controller",
+}
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """Start and goal state of one robot, each (x, y, theta) in m, m, rad."""
+
+    start: tuple[float, ...]
+    goal: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A closed-loop experiment."""
+
+    name: str
+    description: str
+    robots: tuple[RobotSpec, ...]
+    obstacles: tuple[Obstacle, ...]
+    controller: ControllerConfig
+    duration: float = 40.0
+    goal_tolerance: float = 0.1
+
+    def with_horizon(self, horizon: int) -> "Scenario":
+        """The same scenario with another prediction horizon N."""
+        try:
+            mpc = replace(self.controller.mpc, horizon=horizon)
+        except ConfigError as err:
+            raise ConfigError(f"controller.{err.field}", str(err).split(": ", 1)[1]) from None
+        return replace(self, controller=replace(self.controller, mpc=mpc))
+
+
+def builtin_names() -> list[str]:
+    """Names of the scenarios shipped with the package."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    """Load a built-in scenario by name, or a scenario file by path."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise ConfigError("scenario", f"no such scenario file: {name_or_path}")
+        text = path.read_text()
+    elif name_or_path in builtin_names():
+        text = (SCENARIO_DIR / f"{name_or_path}.toml").read_text()
+    else:
+        raise ConfigError(
+            "scenario",
+            f"unknown scenario {name_or_path!r} (built-in: {', '.join(builtin_names())})",
+        )
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError("scenario", f"not valid TOML: {err}") from None
+    return parse_scenario(data, default_name=path.stem)
+
+
+def _dataclass_from(kind, data, where: str):
+    """Build a config dataclass from a table, naming unknown keys and bad values."""
+    if not isinstance(data, dict):
+        raise ConfigError(where, f"expected a table, got {data!r}")
+    known = {f.name for f in fields(kind)}
+    for key in data:
+        if key not in known:
+            raise ConfigError(f"{where}.{key}", f"unknown key (known: {', '.join(sorted(known))})")
+    try:
+        return kind(**data)
+    except ConfigError as err:
+        raise ConfigError(f"{where}.{err.field}", str(err).split(": ", 1)[1]) from None
+
+
+def parse_controller(data: dict, map_bounds) -> ControllerConfig:
+    """Build a ControllerConfig from the ``[controller]`` table."""
+    where = "controller"
+    if not isinstance(data, dict):
+        raise ConfigError(where, f"expected a table, got {data!r}")
+    mpc_keys = {f.name for f in fields(MPCConfig)}
+    top = {"max_obstacles"}
+    parts: dict = {}
+    mpc_data = {}
+    for key, value in data.items():
+        if key in _CONTROLLER_SECTIONS:
+            parts[key] = _dataclass_from(_CONTROLLER_SECTIONS[key], value, f"{where}.{key}")
+        elif key == "relaxation":
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}.relaxation", f"expected a table, got {value!r}")
+            classes = {}
+            for cls, table in value.items():
+                if cls not in {f.name for f in fields(RelaxationConfig)}:
+                    raise ConfigError(f"{where}.relaxation.{cls}", "unknown constraint class")
+                classes[cls] = _dataclass_from(Relaxation, table, f"{where}.relaxation.{cls}")
+            parts["relaxation"] = RelaxationConfig(**classes)
+        elif key in mpc_keys and key != "map_bounds":
+            mpc_data[key] = value
+        elif key in top:
+            parts[key] = value
+        else:
+            raise ConfigError(f"{where}.{key}", "unknown key")
+    if map_bounds is not None:
+        mpc_data["map_bounds"] = map_bounds
+    parts["mpc"] = _dataclass_from(MPCConfig, mpc_data, where)
+    try:
+        return ControllerConfig(**parts)
+    except ConfigError as err:
+        raise ConfigError(f"{where}.{err.field}", str(err).split(": ", 1)[1]) from None
+
+
+def parse_scenario(data: dict, default_name: str = "scenario") -> Scenario:
+    """Validate a scenario table (as read from TOML) and build the Scenario."""
+    for key in data:
+        if key not in _TOP_KEYS:
+            raise ConfigError(key, f"unknown key (known: {', '.join(sorted(_TOP_KEYS))})")
+    name = data.get("name", default_name)
+    if not isinstance(name, str):
+        raise ConfigError("name", f"expected a string, got {name!r}")
+    description = data.get("description", "")
+    duration = positive("duration", data.get("duration", 40.0))
+    tolerance = positive("goal_tolerance", data.get("goal_tolerance", 0.1))
+
+    map_bounds = None
+    if "map" in data:
+        table = data["map"]
+        if not isinstance(table, dict) or set(table) - {"x", "y"} or len(table) != 2:
+            raise ConfigError("map", "expected a table with keys x and y, each [min, max]")
+        map_bounds = (
+            tuple(table["x"]) if isinstance(table["x"], list) else table["x"],
+            tuple(table["y"]) if isinstance(table["y"], list) else table["y"],
+        )
+    controller = parse_controller(data.get("controller", {}), map_bounds)
+    nx = 3 if controller.mpc.model == "polar" else 2
+
+    robots_data = data.get("robots")
+    if not isinstance(robots_data, list) or not robots_data:
+        raise ConfigError("robots", "need at least one [[robots]] entry with start and goal")
+    robots = []
+    for i, entry in enumerate(robots_data):
+        where = f"robots[{i}]"
+        if not isinstance(entry, dict):
+            raise ConfigError(where, "expected a table with start and goal")
+        for key in entry:
+            if key not in ("start", "goal"):
+                raise ConfigError(f"{where}.{key}", "unknown key (known: goal, start)")
+        for key in ("start", "goal"):
+            if key not in entry:
+                raise ConfigError(f"{where}.{key}", "missing")
+        robots.append(
+            RobotSpec(
+                start=vector(f"{where}.start", entry["start"], nx),
+                goal=vector(f"{where}.goal", entry["goal"], nx),
+            )
+        )
+
+    obstacles = []
+    for i, entry in enumerate(data.get("obstacles", [])):
+        where = f"obstacles[{i}]"
+        obstacles.append(_dataclass_from(Obstacle, entry, where))
+
+    _check_geometry(robots, obstacles, controller)
+    return Scenario(
+        name=name,
+        description=str(description),
+        robots=tuple(robots),
+        obstacles=tuple(obstacles),
+        controller=controller,
+        duration=duration,
+        goal_tolerance=tolerance,
+    )
+
+
+def _check_geometry(robots, obstacles, controller: ControllerConfig) -> None:
+    """Starts and goals outside static obstacles, starts apart, all inside the map."""
+    r_robot = controller.robot.radius
+    for i, robot in enumerate(robots):
+        for key in ("start", "goal"):
+            p = getattr(robot, key)
+            for j, ob in enumerate(obstacles):
+                if ob.velocity != (0.0, 0.0) and key == "goal":
+                    continue
+                gap = math.dist(p[:2], ob.position) - ob.radius - r_robot
+                if gap < 0.0:
+                    raise ConfigError(
+                        f"robots[{i}].{key}",
+                        f"inside obstacles[{j}] (centre distance {math.dist(p[:2], ob.position):.3f}"
+                        f" m < radius {ob.radius} m + robot radius {r_robot} m)",
+                    )
+            bounds = controller.mpc.map_bounds
+            if bounds is not None:
+                for axis, (lo, hi) in zip("xy", bounds, strict=True):
+                    value = p["xy".index(axis)]
+                    if not lo <= value <= hi:
+                        raise ConfigError(
+                            f"robots[{i}].{key}",
+                            f"{axis} = {value} is outside the map [{lo}, {hi}]",
+                        )
+    for i in range(len(robots)):
+        for j in range(i):
+            d = math.dist(robots[i].start[:2], robots[j].start[:2])
+            if d < 2.0 * r_robot:
+                raise ConfigError(
+                    f"robots[{i}].start",
+                    f"overlaps robots[{j}].start (distance {d:.3f} m < 2 robot radii)",
+                )

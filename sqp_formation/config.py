@@ -1,0 +1,219 @@
+"""Frozen configuration dataclasses; every value is checked once, on construction.
+
+Defaults are the thesis's Table 5.1. Errors name the field (``ConfigError``), so the
+scenario loader can prefix the section they came from.
+"""
+
+import math
+from dataclasses import dataclass, field, fields
+
+from sqp_formation.errors import ConfigError
+from sqp_formation.validation import choice, integer, positive, vector
+
+MODELS = ("polar", "single_integrator")
+MODES = ("hard", "soft")
+CONSTRAINT_CLASSES = ("obstacle", "map", "robot", "formation")
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Horizon, model and cost weights of one robot's MPC (thesis eqs. 4.5–4.9).
+
+    Weights are the diagonals for the polar model, state (x, y, theta) and input
+    (v, phi, omega). The single integrator uses the first two state weights and the speed
+    weight for both velocity components.
+
+    Attributes
+    ----------
+    dt : sampling time Delta T (s)
+    horizon : prediction horizon N (steps)
+    state_weight, terminal_weight : diagonals of Q and Q_f (eq. 4.6)
+    input_weight : diagonal of R (eq. 4.6)
+    effort_weight : diagonal of R_eff on Delta u (eq. 4.9), including Delta u_0 against
+        the last applied input
+    v_max : speed bound (m/s); omega_max : yaw-rate bound (rad/s); phi_max : bound on the
+        velocity direction relative to the heading (rad)
+    speed_floor : linearisation floor (m/s) that keeps the polar model's phi and theta
+        sensitivities alive at rest; see ``PolarKinematics.jacobians``
+    map_bounds : ((x_min, x_max), (y_min, y_max)) in m, or None for no map constraint
+    """
+
+    dt: float = 0.2
+    horizon: int = 20
+    model: str = "polar"
+    state_weight: tuple[float, float, float] = (10.0, 10.0, 0.1)
+    terminal_weight: tuple[float, float, float] = (10.0, 10.0, 0.1)
+    input_weight: tuple[float, float, float] = (0.5, 0.001, 0.05)
+    effort_weight: tuple[float, float, float] = (0.5, 20.0, 0.05)
+    v_max: float = 0.8
+    omega_max: float = 0.6
+    phi_max: float = math.pi
+    speed_floor: float = 0.08
+    map_bounds: tuple[tuple[float, float], tuple[float, float]] | None = None
+
+    def __post_init__(self):
+        positive("dt", self.dt)
+        integer("horizon", self.horizon, minimum=1)
+        choice("model", self.model, MODELS)
+        for name in ("state_weight", "terminal_weight", "input_weight", "effort_weight"):
+            object.__setattr__(self, name, vector(name, getattr(self, name), 3, nonneg=True))
+        positive("v_max", self.v_max)
+        positive("omega_max", self.omega_max)
+        positive("phi_max", self.phi_max)
+        positive("speed_floor", self.speed_floor, allow_zero=True)
+        if self.map_bounds is not None:
+            bounds = []
+            for axis, pair in zip("xy", self.map_bounds, strict=False):
+                lo, hi = vector(f"map_bounds.{axis}", pair, 2)
+                if not lo < hi:
+                    raise ConfigError(f"map_bounds.{axis}", f"need min < max, got {[lo, hi]}")
+                bounds.append((lo, hi))
+            if len(bounds) != 2:
+                raise ConfigError("map_bounds", "expected ((x_min, x_max), (y_min, y_max))")
+            object.__setattr__(self, "map_bounds", tuple(bounds))
+
+
+@dataclass(frozen=True)
+class RobotGeometry:
+    """Robot radius and safety margin (m); r_safety = radius + safety_distance."""
+
+    radius: float = 0.08
+    safety_distance: float = 0.32
+
+    def __post_init__(self):
+        positive("radius", self.radius)
+        positive("safety_distance", self.safety_distance, allow_zero=True)
+
+    @property
+    def safety_radius(self) -> float:
+        """r_safety = r_robot + d_safety (m)."""
+        return self.radius + self.safety_distance
+
+
+@dataclass(frozen=True)
+class Relaxation:
+    """How one constraint class is enforced.
+
+    ``hard``: as a constraint. ``soft``: with a slack s >= 0 per constraint row, penalised
+    by ``l1_weight * s + l2_weight * s**2``. The L1 term is an exact penalty: when the hard
+    problem is feasible and the weight exceeds the constraint's multiplier, the soft
+    problem has the same solution.
+    """
+
+    mode: str = "soft"
+    l1_weight: float = 2000.0
+    l2_weight: float = 0.0
+
+    def __post_init__(self):
+        choice("mode", self.mode, MODES)
+        positive("l1_weight", self.l1_weight, allow_zero=True)
+        positive("l2_weight", self.l2_weight, allow_zero=True)
+
+    @property
+    def soft(self) -> bool:
+        return self.mode == "soft"
+
+
+@dataclass(frozen=True)
+class RelaxationConfig:
+    """Relaxation per constraint class."""
+
+    obstacle: Relaxation = field(default_factory=Relaxation)
+    map: Relaxation = field(default_factory=Relaxation)
+    robot: Relaxation = field(default_factory=Relaxation)
+    formation: Relaxation = field(default_factory=lambda: Relaxation(l1_weight=50.0))
+
+    def __post_init__(self):
+        for f in fields(self):
+            if not isinstance(getattr(self, f.name), Relaxation):
+                raise ConfigError(f.name, "expected a Relaxation")
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """OSQP settings (1.x names) and our own acceptance check of its solution.
+
+    ``residual_tolerance`` is the largest constraint violation ||max(l - Az, Az - u, 0)||_inf
+    we accept from a solution OSQP calls solved; ``max_abs_value`` rejects finite garbage.
+    """
+
+    eps_abs: float = 1e-4
+    eps_rel: float = 1e-4
+    max_iter: int = 4000
+    polish: bool = False
+    adaptive_rho: bool = True
+    time_limit: float = 0.0
+    residual_tolerance: float = 2e-3
+    max_abs_value: float = 1e5
+
+    def __post_init__(self):
+        positive("eps_abs", self.eps_abs)
+        positive("eps_rel", self.eps_rel, allow_zero=True)
+        integer("max_iter", self.max_iter, minimum=1)
+        positive("time_limit", self.time_limit, allow_zero=True)
+        positive("residual_tolerance", self.residual_tolerance)
+        positive("max_abs_value", self.max_abs_value)
+        for name in ("polish", "adaptive_rho"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(name, f"expected true or false, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True)
+class SQPConfig:
+    """Sequential convexification.
+
+    ``mode="rti"``: one QP per control step (real-time iteration). ``mode="converged"``:
+    re-linearise around each QP solution until the largest input change is below
+    ``tolerance`` or ``max_iterations`` QPs were solved; each QP's inputs stay within
+    ``trust_region`` times the input range of the linearisation point.
+
+    In both modes the velocity direction phi stays within ``phi_trust_region`` (rad) of its
+    linearisation value: the polar model is linear in phi only near that value (a linear
+    model would let a 3 rad turn of phi move the robot 3 v dt sideways in one step).
+    """
+
+    mode: str = "rti"
+    max_iterations: int = 15
+    tolerance: float = 1e-3
+    trust_region: float = 0.5
+    phi_trust_region: float = 0.5
+
+    def __post_init__(self):
+        choice("mode", self.mode, ("rti", "converged"))
+        integer("max_iterations", self.max_iterations, minimum=1)
+        positive("tolerance", self.tolerance)
+        positive("trust_region", self.trust_region)
+        positive("phi_trust_region", self.phi_trust_region)
+
+    @property
+    def iterations(self) -> int:
+        return 1 if self.mode == "rti" else self.max_iterations
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Everything one robot's convex MPC needs; fixed at setup.
+
+    ``max_obstacles`` is the number of obstacle slots in the QP: the nearest obstacles
+    fill them each step and unused slots get infinite bounds, so the sparsity pattern
+    never changes.
+    """
+
+    mpc: MPCConfig = field(default_factory=MPCConfig)
+    robot: RobotGeometry = field(default_factory=RobotGeometry)
+    relaxation: RelaxationConfig = field(default_factory=RelaxationConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    sqp: SQPConfig = field(default_factory=SQPConfig)
+    max_obstacles: int = 4
+
+    def __post_init__(self):
+        integer("max_obstacles", self.max_obstacles, minimum=0)
+        for name, kind in (
+            ("mpc", MPCConfig),
+            ("robot", RobotGeometry),
+            ("relaxation", RelaxationConfig),
+            ("solver", SolverConfig),
+            ("sqp", SQPConfig),
+        ):
+            if not isinstance(getattr(self, name), kind):
+                raise ConfigError(name, f"expected {kind.__name__}")

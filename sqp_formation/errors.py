@@ -1,0 +1,20 @@
+"""Exceptions for misuse; a failed solve is a status, never an exception."""
+
+
+class SqpFormationError(Exception):
+    """Base class of every error this package raises on purpose."""
+
+
+class ConfigError(SqpFormationError, ValueError):
+    """A configuration or scenario value is missing, of the wrong type or out of range.
+
+    The message starts with the dotted name of the offending field.
+    """
+
+    def __init__(self, field: str, problem: str):
+        self.field = field
+        super().__init__(f"{field}: {problem}")
+
+
+class DimensionError(SqpFormationError, ValueError):
+    """An array passed to the controller has the wrong shape."""

@@ -1,0 +1,320 @@
+"""The convexified MPC as a sparse QP whose structure is fixed at setup.
+
+Decision vector z = [q_0 .. q_N, u_0 .. u_{N-1}, slacks]. OSQP's form is
+
+    minimise 1/2 z' P z + q' z   subject to   l <= A z <= u.
+
+Row blocks of A, in order: initial state (eq. 4.8a), affine dynamics (4.8b), input bounds
+(4.8d, intersected with the SQP trust region), map bounds (4.8c), one block of
+position half-planes per constraint class (obstacles, eq. 4.11a; robots, 4.12/4.13), and
+slack >= 0. Every block's entries are registered once; each step writes values only.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sqp_formation.config import ControllerConfig, Relaxation
+from sqp_formation.sparse_pattern import PatternBuilder
+
+INF = np.inf
+
+
+@dataclass(frozen=True)
+class HalfPlaneBlock:
+    """Index maps of one class of half-plane constraints n . p_k >= b, k = 1..N.
+
+    Attributes
+    ----------
+    rows : (slots, N) constraint rows
+    normal_index : (slots, N, 2) positions in A.data of the normal's x and y entries
+    slack : (slots, N) slack variable indices, or None when hard
+    """
+
+    name: str
+    slots: int
+    relaxation: Relaxation
+    rows: np.ndarray
+    normal_index: np.ndarray
+    slack: np.ndarray | None
+
+
+class MPCQuadraticProgram:
+    """Structure (fixed) and value buffers (rewritten each step) of one robot's QP.
+
+    Parameters
+    ----------
+    config : ControllerConfig
+    nx, nu : state and input dimensions of the model
+    halfplane_slots : number of slots per half-plane class, e.g. {"obstacle": 4}
+
+    Attributes
+    ----------
+    P, A : scipy CSC matrices; ``P.data`` and ``A.data`` are the value buffers
+    q, l, u : (n,), (m,), (m,) value buffers
+    states : (N+1, nx) indices of the states in z; inputs : (N, nu)
+    """
+
+    def __init__(self, config: ControllerConfig, nx: int, nu: int, halfplane_slots: dict):
+        mpc = config.mpc
+        N = mpc.horizon
+        self.config = config
+        self.horizon, self.nx, self.nu = N, nx, nu
+
+        # -- variables ---------------------------------------------------------------
+        n = 0
+
+        def take(shape) -> np.ndarray:
+            nonlocal n
+            size = int(np.prod(shape))
+            out = np.arange(n, n + size).reshape(shape)
+            n += size
+            return out
+
+        self.states = take((N + 1, nx))
+        self.inputs = take((N, nu))
+        map_rel = config.relaxation.map
+        self.has_map = mpc.map_bounds is not None
+        self.map_slack = take((N, 2)) if self.has_map and map_rel.soft else None
+        block_vars = {}
+        for name, slots in halfplane_slots.items():
+            rel = getattr(config.relaxation, name)
+            block_vars[name] = take((slots, N)) if rel.soft and slots > 0 else None
+        self.n = n
+
+        # -- rows ----------------------------------------------------------------------
+        m = 0
+
+        def rows(shape) -> np.ndarray:
+            nonlocal m
+            size = int(np.prod(shape))
+            out = np.arange(m, m + size).reshape(shape)
+            m += size
+            return out
+
+        pattern = PatternBuilder(1, 1)  # shape set below, once m is known
+        entries: list[tuple] = []
+        self.init_rows = rows((nx,))
+        entries.append(("init", self.init_rows, self.states[0]))
+        self.dyn_rows = rows((N, nx))
+        entries.append(("dyn_next", self.dyn_rows, self.states[1:]))
+        entries.append(
+            ("dyn_A", self.dyn_rows[:, :, None], self.states[:-1][:, None, :])
+        )  # (N, nx, nx)
+        entries.append(("dyn_B", self.dyn_rows[:, :, None], self.inputs[:, None, :]))
+        self.input_rows = rows((N, nu))
+        entries.append(("input", self.input_rows, self.inputs))
+        pos = self.states[1:, :2]  # (N, 2) positions of q_1..q_N
+        if self.has_map:
+            if self.map_slack is None:
+                self.map_rows = rows((N, 2))
+                entries.append(("map", self.map_rows, pos))
+            else:
+                self.map_rows = rows((2, N, 2))  # [lower, upper]
+                entries.append(("map", self.map_rows, np.broadcast_to(pos, (2, N, 2))))
+                sign = np.array([1.0, -1.0])[:, None, None]
+                entries.append(
+                    ("map_slack", self.map_rows, np.broadcast_to(self.map_slack, (2, N, 2)))
+                )
+                self._map_slack_sign = np.broadcast_to(sign, (2, N, 2)).ravel()
+        self.blocks: dict[str, HalfPlaneBlock] = {}
+        block_rows = {}
+        for name, slots in halfplane_slots.items():
+            r = rows((slots, N))
+            block_rows[name] = r
+            entries.append((f"hp_{name}", r[:, :, None], np.broadcast_to(pos, (slots, N, 2))))
+            if block_vars[name] is not None:
+                entries.append((f"hp_slack_{name}", r, block_vars[name]))
+        slack_vars = [s for s in [self.map_slack, *block_vars.values()] if s is not None]
+        all_slack = (
+            np.concatenate([s.ravel() for s in slack_vars]) if slack_vars else np.zeros(0, int)
+        )
+        self.slack_rows = rows((all_slack.size,))
+        entries.append(("slack_nonneg", self.slack_rows, all_slack))
+        self.all_slack = all_slack
+        self.m = m
+
+        pattern = PatternBuilder(m, n)
+        tokens = {key: pattern.add(r, c) for key, r, c in entries}
+        self.A, index = pattern.build()
+        self._a_index = {key: index[tok] for key, tok in tokens.items()}
+        for name, slots in halfplane_slots.items():
+            self.blocks[name] = HalfPlaneBlock(
+                name=name,
+                slots=slots,
+                relaxation=getattr(config.relaxation, name),
+                rows=block_rows[name],
+                normal_index=self._a_index[f"hp_{name}"],
+                slack=block_vars[name],
+            )
+
+        # -- constant entries of A -------------------------------------------------------
+        data = self.A.data
+        data[self._a_index["init"]] = 1.0
+        data[self._a_index["dyn_next"]] = 1.0
+        data[self._a_index["input"]] = 1.0
+        if self.has_map:
+            data[self._a_index["map"]] = 1.0
+            if self.map_slack is not None:
+                data[self._a_index["map_slack"].ravel()] = self._map_slack_sign
+        for block in self.blocks.values():
+            if block.slack is not None:
+                data[self._a_index[f"hp_slack_{block.name}"]] = 1.0
+        data[self._a_index["slack_nonneg"]] = 1.0
+
+        # -- cost (eqs. 4.6, 4.9; OSQP minimises 1/2 z'Pz + q'z, so weights double) ------
+        self._build_cost(config, block_vars)
+
+        # -- bounds ------------------------------------------------------------------------
+        self.l = np.full(m, -INF)
+        self.u = np.full(m, INF)
+        self.l[self.slack_rows] = 0.0
+        for block in self.blocks.values():
+            self.l[block.rows] = -INF
+        if self.has_map:
+            (xmin, xmax), (ymin, ymax) = mpc.map_bounds
+            lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])
+            if self.map_slack is None:
+                self.l[self.map_rows] = lo
+                self.u[self.map_rows] = hi
+            else:
+                self.l[self.map_rows[0]] = lo
+                self.u[self.map_rows[1]] = hi
+        self._build_shift_maps(block_vars, block_rows)
+
+    # ------------------------------------------------------------------------------------
+    def _build_cost(self, config: ControllerConfig, block_vars: dict) -> None:
+        mpc, N, nx, nu = config.mpc, self.horizon, self.nx, self.nu
+        pattern = PatternBuilder(self.n, self.n, upper_triangular=True)
+        X, U = self.states, self.inputs
+        t_state = pattern.add(
+            np.stack([X[:, 0], X[:, 0], X[:, 1]] + ([X[:, 2]] if nx == 3 else []), axis=1),
+            np.stack([X[:, 0], X[:, 1], X[:, 1]] + ([X[:, 2]] if nx == 3 else []), axis=1),
+        )
+        t_udiag = pattern.add(U, U)
+        t_uoff = pattern.add(U[:-1], U[1:]) if N > 1 else None
+        slack_weights = []
+        if self.map_slack is not None:
+            slack_weights.append((self.map_slack.ravel(), config.relaxation.map))
+        for name, var in block_vars.items():
+            if var is not None:
+                slack_weights.append((var.ravel(), getattr(config.relaxation, name)))
+        quad = [(v, rel) for v, rel in slack_weights if rel.l2_weight > 0]
+        t_slack = [pattern.add(v, v) for v, _ in quad]
+        self.P, index = pattern.build()
+        self.state_cost_index = index[t_state]  # (N+1, 4 or 3): xx, xy, yy[, tt]
+
+        if nx == 3:
+            w_stage, w_final = np.array(mpc.state_weight), np.array(mpc.terminal_weight)
+            r, e = np.array(mpc.input_weight), np.array(mpc.effort_weight)
+        else:  # single integrator: position weights, speed weights on both components
+            w_stage = np.array(mpc.state_weight[:2])
+            w_final = np.array(mpc.terminal_weight[:2])
+            r = np.full(2, mpc.input_weight[0])
+            e = np.full(2, mpc.effort_weight[0])
+        self.state_weights = np.vstack([np.tile(w_stage, (N, 1)), w_final])  # (N+1, nx)
+        self.effort_weight = e
+        W = self.state_weights
+        state_vals = [2 * W[:, 0], np.zeros(N + 1), 2 * W[:, 1]]
+        if nx == 3:
+            state_vals.append(2 * W[:, 2])
+        self.P.data[self.state_cost_index] = np.stack(state_vals, axis=1)
+        n_effort = np.ones(N)
+        n_effort[:-1] += 1.0  # u_n appears in du_n and du_{n+1}
+        self.P.data[index[t_udiag]] = 2 * r + 2 * e * n_effort[:, None]
+        if t_uoff is not None:
+            self.P.data[index[t_uoff]] = -2 * e
+        for tok, (_, rel) in zip(t_slack, quad, strict=True):
+            self.P.data[index[tok]] = 2 * rel.l2_weight
+        self.P_base = self.P.data.copy()
+
+        self.q = np.zeros(self.n)
+        for var, rel in slack_weights:
+            self.q[var] = rel.l1_weight
+        self.q_base = self.q.copy()
+
+    def _build_shift_maps(self, block_vars: dict, block_rows: dict) -> None:
+        """Index maps that shift a solution one stage forward (warm start)."""
+
+        def shift(perm: np.ndarray, idx: np.ndarray | None, axis: int) -> None:
+            if idx is None or idx.shape[axis] < 2:
+                return
+            head = np.take(idx, np.arange(idx.shape[axis] - 1), axis=axis)
+            tail = np.take(idx, np.arange(1, idx.shape[axis]), axis=axis)
+            perm[head.ravel()] = tail.ravel()
+
+        primal = np.arange(self.n)
+        shift(primal, self.states, 0)
+        shift(primal, self.inputs, 0)
+        shift(primal, self.map_slack, 0)
+        for var in block_vars.values():
+            shift(primal, var, 1)
+        dual = np.arange(self.m)
+        shift(dual, self.dyn_rows, 0)
+        shift(dual, self.input_rows, 0)
+        if self.has_map:
+            shift(dual, self.map_rows, self.map_rows.ndim - 2)
+        for r in block_rows.values():
+            shift(dual, r, 1)
+        # slack >= 0 rows follow the order of the slack variables
+        slack_row_of_var = np.full(self.n, -1)
+        slack_row_of_var[self.all_slack] = self.slack_rows
+        if self.all_slack.size:
+            dual[self.slack_rows] = slack_row_of_var[primal[self.all_slack]]
+        self._slack_row_of_var = slack_row_of_var
+        self.primal_shift = primal
+        self.dual_shift = dual
+
+    # -- value writers: each control step ------------------------------------------------
+    def write_initial_state(self, q0: np.ndarray) -> None:
+        """Equality q_0 = measured state (eq. 4.8a)."""
+        self.l[self.init_rows] = q0
+        self.u[self.init_rows] = q0
+
+    def write_dynamics(self, A: np.ndarray, B: np.ndarray, c: np.ndarray) -> None:
+        """Rows q_{n+1} - A_n q_n - B_n u_n = c_n; shapes (N,nx,nx), (N,nx,nu), (N,nx)."""
+        data = self.A.data
+        data[self._a_index["dyn_A"]] = -A
+        data[self._a_index["dyn_B"]] = -B
+        self.l[self.dyn_rows] = c
+        self.u[self.dyn_rows] = c
+
+    def write_input_bounds(self, lower: np.ndarray, upper: np.ndarray) -> None:
+        """Input bounds, (N, nu) each (eq. 4.8d and the trust region)."""
+        self.l[self.input_rows] = lower
+        self.u[self.input_rows] = upper
+
+    def write_halfplanes(
+        self, name: str, normal: np.ndarray, offset: np.ndarray, active: np.ndarray
+    ) -> None:
+        """Half-planes normal . p_k >= offset for slots x stages k = 1..N.
+
+        Shapes: normal (slots, N, 2), offset (slots, N), active (slots, N) bool; inactive
+        rows get an infinite lower bound and so constrain nothing.
+        """
+        block = self.blocks[name]
+        self.A.data[block.normal_index] = normal
+        self.l[block.rows] = np.where(active, offset, -INF)
+        if block.slack is not None:
+            # the slack of an unused slot is pinned to zero instead of left free
+            self.u[self._slack_row_of_var[block.slack]] = np.where(active, INF, 0.0)
+
+    def write_cost(
+        self, goal: np.ndarray, heading_targets: np.ndarray | None, last_input: np.ndarray
+    ) -> None:
+        """Linear cost terms: goal tracking (eq. 4.6) and Delta u_0 (eq. 4.9).
+
+        ``heading_targets`` (N+1,) is the goal heading unwrapped next to each stage's
+        linearisation heading, so the quadratic penalises the wrapped error.
+        """
+        q = self.q
+        q[:] = self.q_base
+        target = np.broadcast_to(goal, (self.horizon + 1, self.nx)).copy()
+        if heading_targets is not None:
+            target[:, 2] = heading_targets
+        q[self.states] = -2.0 * self.state_weights * target
+        q[self.inputs[0]] = -2.0 * self.effort_weight * last_input
+
+    def reset_hessian(self) -> None:
+        """Restore P to its constant part (before formation terms add to it)."""
+        self.P.data[:] = self.P_base

@@ -1,0 +1,54 @@
+"""Circular obstacles, static or moving at constant velocity."""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sqp_formation.errors import ConfigError
+from sqp_formation.validation import positive, vector
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A circular obstacle.
+
+    Attributes
+    ----------
+    position : (x, y) of the centre now (m)
+    radius : r_obstacle (m)
+    velocity : (vx, vy) (m/s); the controller predicts the centre over its horizon at this
+        constant velocity (the thesis froze moving obstacles at every step)
+    """
+
+    position: tuple[float, float]
+    radius: float
+    velocity: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self):
+        object.__setattr__(self, "position", vector("position", self.position, 2))
+        object.__setattr__(self, "velocity", vector("velocity", self.velocity, 2))
+        positive("radius", self.radius)
+
+    def at(self, dt: float) -> "Obstacle":
+        """The same obstacle ``dt`` seconds later."""
+        p = np.add(self.position, np.multiply(self.velocity, dt))
+        return Obstacle((float(p[0]), float(p[1])), self.radius, self.velocity)
+
+
+def obstacle_arrays(obstacles) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stack obstacles into centres (K, 2), velocities (K, 2) and radii (K,)."""
+    obstacles = list(obstacles)
+    if not obstacles:
+        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
+    for i, ob in enumerate(obstacles):
+        if not isinstance(ob, Obstacle):
+            raise ConfigError(f"obstacles[{i}]", f"expected an Obstacle, got {type(ob).__name__}")
+    centres = np.array([ob.position for ob in obstacles], dtype=float)
+    velocities = np.array([ob.velocity for ob in obstacles], dtype=float)
+    radii = np.array([ob.radius for ob in obstacles], dtype=float)
+    return centres, velocities, radii
+
+
+def predict_centres(centres: np.ndarray, velocities: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Constant-velocity prediction: (K, 2), (K, 2), (T,) seconds ahead -> (K, T, 2)."""
+    return centres[:, None, :] + velocities[:, None, :] * np.asarray(times)[None, :, None]

@@ -1,0 +1,136 @@
+"""OSQP (1.x) behind a value-only update interface, with our own acceptance check.
+
+OSQP returns a solution vector whatever its status (finite garbage on an infeasible
+problem), so a solution is used only when the status says solved *and* its constraint
+residual, recomputed here, is small. Status numbers differ between OSQP releases; they are
+compared through the named constants of ``osqp.SolverStatus`` only.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+
+from sqp_formation.config import SolverConfig
+from sqp_formation.errors import DimensionError
+from sqp_formation.mpc_qp import MPCQuadraticProgram
+from sqp_formation.status import SolveStatus
+
+_S = osqp.SolverStatus
+_STATUS = {
+    _S.OSQP_SOLVED: SolveStatus.SOLVED,
+    _S.OSQP_SOLVED_INACCURATE: SolveStatus.SOLVED_INACCURATE,
+    _S.OSQP_PRIMAL_INFEASIBLE: SolveStatus.PRIMAL_INFEASIBLE,
+    _S.OSQP_PRIMAL_INFEASIBLE_INACCURATE: SolveStatus.PRIMAL_INFEASIBLE,
+    _S.OSQP_DUAL_INFEASIBLE: SolveStatus.DUAL_INFEASIBLE,
+    _S.OSQP_DUAL_INFEASIBLE_INACCURATE: SolveStatus.DUAL_INFEASIBLE,
+    _S.OSQP_MAX_ITER_REACHED: SolveStatus.MAX_ITER,
+    _S.OSQP_TIME_LIMIT_REACHED: SolveStatus.TIME_LIMIT,
+    _S.OSQP_NON_CVX: SolveStatus.NON_CONVEX,
+    _S.OSQP_SIGINT: SolveStatus.INTERRUPTED,
+    _S.OSQP_UNSOLVED: SolveStatus.UNSOLVED,
+}
+
+
+def map_status(status_val: int) -> SolveStatus:
+    """OSQP's integer status -> SolveStatus (unknown values are UNSOLVED)."""
+    try:
+        return _STATUS[_S(status_val)]
+    except ValueError:
+        return SolveStatus.UNSOLVED
+
+
+@dataclass(frozen=True)
+class QPSolution:
+    """One solve's outcome.
+
+    Attributes
+    ----------
+    status : SolveStatus after our checks
+    x, y : primal (n,) and dual (m,) vectors (meaningful only when ``status.usable``)
+    iterations : ADMM iterations
+    solver_time : OSQP's own time for update + solve (+ polish) in seconds (info.run_time)
+    solve_time : OSQP's iteration time only (info.solve_time), seconds
+    primal_residual : ||max(l - Az, Az - u, 0)||_inf recomputed here
+    """
+
+    status: SolveStatus
+    x: np.ndarray
+    y: np.ndarray
+    iterations: int
+    solver_time: float
+    solve_time: float
+    primal_residual: float
+
+
+class OSQPBackend:
+    """Set up once from the QP's fixed structure; each ``solve`` sends values only."""
+
+    name = "osqp"
+
+    def __init__(self, qp: MPCQuadraticProgram, settings: SolverConfig):
+        self.qp = qp
+        self.settings = settings
+        self._nnz_P, self._nnz_A = qp.P.nnz, qp.A.nnz
+        self._solver = osqp.OSQP()
+        self._solver.setup(
+            P=qp.P,
+            q=qp.q,
+            A=qp.A,
+            l=qp.l,
+            u=qp.u,
+            verbose=False,
+            eps_abs=settings.eps_abs,
+            eps_rel=settings.eps_rel,
+            max_iter=settings.max_iter,
+            polishing=settings.polish,
+            adaptive_rho=settings.adaptive_rho,
+            warm_starting=True,
+            **({"time_limit": settings.time_limit} if settings.time_limit > 0 else {}),
+        )
+
+    def solve(self, warm_x: np.ndarray, warm_y: np.ndarray | None, hessian_changed: bool):
+        """Send the QP's current values, warm-start, solve and check.
+
+        Parameters
+        ----------
+        warm_x : (n,) primal warm start; warm_y : (m,) dual warm start or None (zeros)
+        hessian_changed : also send P's values (formation terms rewrite them)
+        """
+        qp = self.qp
+        if qp.A.data.shape != (self._nnz_A,) or qp.P.data.shape != (self._nnz_P,):
+            raise DimensionError("QP value buffers no longer match the pattern given to setup")
+        if hessian_changed:
+            self._solver.update(q=qp.q, l=qp.l, u=qp.u, Ax=qp.A.data, Px=qp.P.data)
+        else:
+            self._solver.update(q=qp.q, l=qp.l, u=qp.u, Ax=qp.A.data)
+        self._solver.warm_start(x=warm_x, y=np.zeros(qp.m) if warm_y is None else warm_y)
+        res = self._solver.solve(raise_error=False)
+        return check_solution(
+            qp,
+            self.settings,
+            res.x,
+            res.y,
+            map_status(res.info.status_val),
+            int(res.info.iter),
+            float(res.info.run_time),
+            float(res.info.solve_time),
+        )
+
+
+def check_solution(qp, settings, x, y, status, iterations, solver_time, solve_time):
+    """Apply our own acceptance test to a back-end's answer and build a QPSolution."""
+    x = np.asarray(x, dtype=float) if x is not None else np.full(qp.n, np.nan)
+    y = np.asarray(y, dtype=float) if y is not None else np.zeros(qp.m)
+    residual = np.inf
+    if x.shape == (qp.n,) and np.all(np.isfinite(x)):
+        Az = qp.A @ x
+        residual = float(np.max(np.maximum(qp.l - Az, Az - qp.u), initial=0.0))
+        if status.usable:
+            if np.max(np.abs(x)) > settings.max_abs_value or not np.all(np.isfinite(y)):
+                status = SolveStatus.NUMERICAL_ERROR
+            elif residual > settings.residual_tolerance:
+                status = SolveStatus.RESIDUAL_CHECK_FAILED
+    elif status.usable:
+        status = SolveStatus.NUMERICAL_ERROR
+    return QPSolution(status, x, y, iterations, solver_time, solve_time, residual)

@@ -1,0 +1,45 @@
+"""What one control step returns."""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sqp_formation.status import SolveStatus
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """Outcome of ``SQPController.step``.
+
+    Attributes
+    ----------
+    command : (nu,) input u_0 to apply now; always finite and within the input bounds
+    plan_states : (N+1, nx) predicted states q(0|k) .. q(N|k)
+    plan_inputs : (N, nu) predicted inputs u(0|k) .. u(N-1|k)
+    status : status of the last QP solved this step
+    fallback : None when the QP solution was used, else "shifted_plan" (the previous plan
+        shifted one step) or "brake" (that plan is used up: zero speed)
+    qp_iterations : ADMM iterations over all QPs of this step
+    sqp_iterations : QPs solved this step (1 in real-time-iteration mode)
+    step_time : wall time of the whole control step (s)
+    solver_time : time spent inside OSQP, update + solve (s)
+    solve_time : OSQP's iteration time only (s)
+    violations : largest violation (m) of the true (circular / box) constraints by the plan,
+        per constraint class
+    """
+
+    command: np.ndarray
+    plan_states: np.ndarray
+    plan_inputs: np.ndarray
+    status: SolveStatus
+    fallback: str | None
+    qp_iterations: int
+    sqp_iterations: int
+    step_time: float
+    solver_time: float
+    solve_time: float
+    violations: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def used_fallback(self) -> bool:
+        return self.fallback is not None

@@ -1,0 +1,27 @@
+"""Outcome of one QP solve, independent of the back-end's own numbering."""
+
+from enum import Enum
+
+
+class SolveStatus(str, Enum):
+    """What happened to one QP.
+
+    Only ``SOLVED`` and ``SOLVED_INACCURATE`` (after our own residual check) give a usable
+    solution; every other value triggers the controller's fallback.
+    """
+
+    SOLVED = "solved"
+    SOLVED_INACCURATE = "solved_inaccurate"
+    MAX_ITER = "max_iter_reached"
+    TIME_LIMIT = "time_limit_reached"
+    PRIMAL_INFEASIBLE = "primal_infeasible"
+    DUAL_INFEASIBLE = "dual_infeasible"
+    NON_CONVEX = "non_convex"
+    NUMERICAL_ERROR = "numerical_error"  # NaN/inf or finite garbage in the solution
+    RESIDUAL_CHECK_FAILED = "residual_check_failed"  # solver said solved; our check did not
+    INTERRUPTED = "interrupted"
+    UNSOLVED = "unsolved"
+
+    @property
+    def usable(self) -> bool:
+        return self in (SolveStatus.SOLVED, SolveStatus.SOLVED_INACCURATE)

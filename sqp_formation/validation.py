@@ -1,0 +1,49 @@
+"""Small checks shared by the configuration dataclasses and the scenario loader."""
+
+import math
+from collections.abc import Sequence
+
+from sqp_formation.errors import ConfigError
+
+
+def finite_number(field: str, value) -> float:
+    """Return ``value`` as a float, or raise ConfigError naming ``field``."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(field, f"expected a number, got {type(value).__name__} {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ConfigError(field, f"must be finite, got {value!r}")
+    return value
+
+
+def positive(field: str, value, allow_zero: bool = False) -> float:
+    value = finite_number(field, value)
+    if value < 0.0 or (value == 0.0 and not allow_zero):
+        bound = "non-negative" if allow_zero else "positive"
+        raise ConfigError(field, f"must be {bound}, got {value!r}")
+    return value
+
+
+def integer(field: str, value, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(field, f"expected an integer, got {type(value).__name__} {value!r}")
+    if minimum is not None and value < minimum:
+        raise ConfigError(field, f"must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def vector(field: str, value, length: int, nonneg: bool = False) -> tuple[float, ...]:
+    if isinstance(value, str) or not isinstance(value, Sequence):
+        raise ConfigError(field, f"expected a list of {length} numbers, got {value!r}")
+    if len(value) != length:
+        raise ConfigError(field, f"expected {length} numbers, got {len(value)}")
+    out = tuple(finite_number(f"{field}[{i}]", v) for i, v in enumerate(value))
+    if nonneg and any(v < 0 for v in out):
+        raise ConfigError(field, f"entries must be non-negative, got {list(out)}")
+    return out
+
+
+def choice(field: str, value, options: Sequence[str]) -> str:
+    if value not in options:
+        raise ConfigError(field, f"must be one of {', '.join(map(repr, options))}, got {value!r}")
+    return value

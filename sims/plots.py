@@ -59,7 +59,7 @@ def _axis_limits(log: RunLog) -> Limits:
     )
 
 
-def _arrow(ax: Axes, start: np.ndarray, angle: float, length: float, colour) -> None:
+def _arrow(ax: Axes, start: np.ndarray, angle: float, length: float, colour: object) -> None:
     """Draw a heading arrow of ``length`` (m) from ``start`` (2,) at ``angle`` (rad)."""
     end = start + length * np.array([math.cos(angle), math.sin(angle)])
     ax.annotate(
@@ -92,7 +92,7 @@ def _draw_snapshot(ax: Axes, log: RunLog, index: int, limits: Limits) -> None:
     n_steps = log.plans.shape[0]
     nx = log.states.shape[2]
     span = max(limits[0][1] - limits[0][0], limits[1][1] - limits[1][0])
-    arrow_length = max(0.05 * span, 2.0 * log.robot_radius)
+    arrow_length = log.safety_radius + 0.04 * span  # pokes out of the safety circle
 
     radii = np.asarray(log.obstacle_radii, dtype=float)
     for centre, radius in zip(log.obstacle_centres[index], radii, strict=True):
@@ -126,7 +126,7 @@ def _draw_snapshot(ax: Axes, log: RunLog, index: int, limits: Limits) -> None:
             zorder=4,
         )
         if nx == 3:
-            _arrow(ax, goal[:2], float(goal[2]), 0.7 * arrow_length, colour)
+            _arrow(ax, goal[:2], float(goal[2]), 0.8 * arrow_length, colour)
 
         trail = log.states[: index + 1, m, :2]
         ax.plot(trail[:, 0], trail[:, 1], color=_TRAIL_COLOUR, linewidth=1.2, zorder=3)
@@ -249,7 +249,7 @@ def plot_snapshots(
     width = limits[0][1] - limits[0][0]
     height = limits[1][1] - limits[1][0]
     panel_w = 4.5
-    panel_h = float(np.clip(panel_w * height / width, 2.5, 7.0)) + 0.6
+    panel_h = float(np.clip(panel_w * height / width, 1.5, 7.0)) + 0.9
     fig, axes = plt.subplots(
         nrows, ncols, figsize=(panel_w * ncols, panel_h * nrows + 0.6), squeeze=False
     )
@@ -331,7 +331,8 @@ def plot_distance(log: RunLog, path: str) -> None:
                 ax.axhline(0.0, color="tab:red", linestyle="-", linewidth=0.8, label="collision")
             ax.set_ylabel("distance (m)")
         ax.set_xlabel("time (s)")
-        ax.set_xlim(t[0], t[-1])
+        if t[-1] > t[0]:
+            ax.set_xlim(t[0], t[-1])
         ax.set_ylim(bottom=min(0.0, ax.get_ylim()[0]))
         ax.grid(True, linewidth=0.3, alpha=0.5)
         ax.legend(fontsize=8)
@@ -360,19 +361,21 @@ def animate(log: RunLog, path: str, fps: int = 10, max_frames: int = 150) -> Non
     limits = _axis_limits(log)
     width = limits[0][1] - limits[0][0]
     height = limits[1][1] - limits[1][0]
-    fig_w = 6.0
-    fig, ax = plt.subplots(figsize=(fig_w, float(np.clip(fig_w * height / width, 3.0, 9.0)) + 0.8))
-    handles = _legend_handles(log)
-
-    def update(index: int) -> list[Artist]:
-        ax.clear()
-        _draw_snapshot(ax, log, int(index), limits)
-        ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.8)
-        return []
-
+    axes_w = 5.5  # in, plus room on the right for the legend
+    axes_h = float(np.clip(axes_w * height / width, 2.5, 8.0))
+    fig, ax = plt.subplots(figsize=(axes_w + 2.0, axes_h + 0.9))
     try:
-        anim = FuncAnimation(fig, update, frames=frames, blit=False, repeat=False)
+        handles = _legend_handles(log)
+
+        def update(index: int) -> list[Artist]:
+            ax.clear()
+            _draw_snapshot(ax, log, int(index), limits)
+            ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=7)
+            return []
+
+        update(int(frames[0]))  # so that the layout accounts for labels and legend
         fig.tight_layout()
+        anim = FuncAnimation(fig, update, frames=frames, blit=False, repeat=False)
         anim.save(path, writer=PillowWriter(fps=fps), dpi=100)
     finally:
         plt.close(fig)

@@ -242,12 +242,12 @@ def _check_geometry(robots, obstacles, controller: ControllerConfig) -> None:
             for j, ob in enumerate(obstacles):
                 if ob.velocity != (0.0, 0.0) and key == "goal":
                     continue
-                gap = math.dist(p[:2], ob.position) - ob.radius - r_robot
-                if gap < 0.0:
+                centre_distance = math.dist(p[:2], ob.position)
+                if centre_distance < ob.radius + r_robot:
                     raise ConfigError(
                         f"robots[{i}].{key}",
-                        f"inside obstacles[{j}] (centre distance {math.dist(p[:2], ob.position):.3f}"
-                        f" m < radius {ob.radius} m + robot radius {r_robot} m)",
+                        f"inside obstacles[{j}] (centre distance {centre_distance:.3f} m < "
+                        f"radius {ob.radius} m + robot radius {r_robot} m)",
                     )
             bounds = controller.mpc.map_bounds
             if bounds is not None:

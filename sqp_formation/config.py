@@ -102,7 +102,7 @@ class Relaxation:
 
     mode: str = "soft"
     l1_weight: float = 2000.0
-    l2_weight: float = 0.0
+    l2_weight: float = 1000.0
 
     def __post_init__(self):
         choice("mode", self.mode, MODES)
@@ -121,7 +121,9 @@ class RelaxationConfig:
     obstacle: Relaxation = field(default_factory=Relaxation)
     map: Relaxation = field(default_factory=Relaxation)
     robot: Relaxation = field(default_factory=Relaxation)
-    formation: Relaxation = field(default_factory=lambda: Relaxation(l1_weight=50.0))
+    formation: Relaxation = field(
+        default_factory=lambda: Relaxation(l1_weight=50.0, l2_weight=50.0)
+    )
 
     def __post_init__(self):
         for f in fields(self):
@@ -134,16 +136,18 @@ class SolverConfig:
     """OSQP settings (1.x names) and our own acceptance check of its solution.
 
     ``residual_tolerance`` is the largest constraint violation ||max(l - Az, Az - u, 0)||_inf
-    we accept from a solution OSQP calls solved; ``max_abs_value`` rejects finite garbage.
+    we accept from a solution OSQP calls solved (rows are in m, rad or m/s, so 1e-2 is 1 cm);
+    ``max_abs_value`` rejects finite garbage. The default accuracy (1e-3) is what a 5 Hz
+    control loop needs; tighten it for offline comparisons.
     """
 
-    eps_abs: float = 1e-4
-    eps_rel: float = 1e-4
+    eps_abs: float = 1e-3
+    eps_rel: float = 1e-3
     max_iter: int = 4000
     polish: bool = False
     adaptive_rho: bool = True
     time_limit: float = 0.0
-    residual_tolerance: float = 2e-3
+    residual_tolerance: float = 1e-2
     max_abs_value: float = 1e5
 
     def __post_init__(self):

@@ -34,6 +34,7 @@ from sqp_formation.obstacles import Obstacle, obstacle_arrays, predict_centres
 from sqp_formation.osqp_backend import OSQPBackend
 from sqp_formation.results import StepResult
 from sqp_formation.status import SolveStatus
+from sqp_formation.subproblem import ConvexSubproblem, HalfPlaneTerms
 
 
 def make_model(config: ControllerConfig):
@@ -118,19 +119,18 @@ class SQPController:
         state = np.asarray(state, dtype=float)
         if state.shape != (self.nx,) or not np.all(np.isfinite(state)):
             raise DimensionError(f"state: expected {self.nx} finite numbers, got {state!r}")
-        qp, N = self.qp, self.horizon
+        qp = self.qp
         xbar, ubar = self._linearisation_point(state)
         centres, velocities, radii = obstacle_arrays(obstacles)
         predicted = predict_centres(centres, velocities, self._times)  # (K, N, 2)
         slots = self._nearest(state, centres, radii)
 
-        qp.write_initial_state(state)
         warm = self._warm_start(xbar, ubar)
         solution, iterations, sqp_iterations = None, 0, 0
         solver_time = solve_time = 0.0
         status = SolveStatus.UNSOLVED
         for _ in range(self.config.sqp.iterations):
-            self._write_linearisation(xbar, ubar, predicted[slots], radii[slots])
+            qp.write(self.linearise(state, xbar, ubar, predicted[slots], radii[slots]))
             result = self.backend.solve(warm[0], warm[1], hessian_changed=False)
             sqp_iterations += 1
             iterations += result.iterations
@@ -211,21 +211,24 @@ class SQPController:
         x[qp.inputs] = ubar
         return x, y
 
-    def _write_linearisation(self, xbar, ubar, centres, radii) -> None:
-        """Write every linearised term's values at (xbar, ubar) into the QP."""
-        qp, mpc, N = self.qp, self.config.mpc, self.horizon
-        aff = linearize_dynamics(self.model, xbar[:-1], ubar, mpc.speed_floor)
-        qp.write_dynamics(aff.A, aff.B, aff.c)
+    def linearise(self, state, xbar, ubar, centres, radii) -> ConvexSubproblem:
+        """The convex subproblem around (xbar (N+1, nx), ubar (N, nu)).
+
+        ``centres`` (S, N, 2) and ``radii`` (S,) are the obstacles given a slot, predicted
+        over the horizon.
+        """
+        mpc, N = self.config.mpc, self.horizon
+        dynamics = linearize_dynamics(self.model, xbar[:-1], ubar, mpc.speed_floor)
         heading = None
-        last = self._last_input.copy()
+        reference = self._last_input.copy()
         if self.nx == 3:
             # eq. 4.6 with the heading error wrapped to (-pi, pi]
             heading = xbar[:, 2] - wrap_angle(xbar[:, 2] - self.goal[2])
-            if last[0] < mpc.speed_floor:
-                last[1] = ubar[0, 1]
-        qp.write_cost(self.goal, heading, last)
+            if reference[0] < mpc.speed_floor:  # at rest phi is undefined (module docstring)
+                reference[1] = ubar[0, 1]
         lower = np.minimum(np.maximum(self._lo, ubar - self._trust), self._hi)
-        qp.write_input_bounds(lower, np.maximum(np.minimum(self._hi, ubar + self._trust), lower))
+        upper = np.maximum(np.minimum(self._hi, ubar + self._trust), lower)
+        halfplanes = {}
         S = self.config.max_obstacles
         if S:
             normal = np.zeros((S, N, 2))
@@ -237,7 +240,17 @@ class SQPController:
                     xbar[None, 1:, :2], centres, (radii + self._keep_out)[:, None]
                 )
                 normal[:k], offset[:k], active[:k] = hp.normal, hp.offset, True
-            qp.write_halfplanes("obstacle", normal, offset, active)
+            halfplanes["obstacle"] = HalfPlaneTerms(normal, offset, active)
+        return ConvexSubproblem(
+            state0=state,
+            dynamics=dynamics,
+            input_lower=lower,
+            input_upper=upper,
+            goal=self.goal,
+            heading_targets=heading,
+            effort_reference=reference,
+            halfplanes=halfplanes,
+        )
 
     def _nearest(self, state, centres, radii) -> np.ndarray:
         """Indices of the obstacles that get a slot: all, or the nearest ``max_obstacles``."""

@@ -92,7 +92,6 @@ class MPCQuadraticProgram:
             m += size
             return out
 
-        pattern = PatternBuilder(1, 1)  # shape set below, once m is known
         entries: list[tuple] = []
         self.init_rows = rows((nx,))
         entries.append(("init", self.init_rows, self.states[0]))
@@ -184,7 +183,7 @@ class MPCQuadraticProgram:
 
     # ------------------------------------------------------------------------------------
     def _build_cost(self, config: ControllerConfig, block_vars: dict) -> None:
-        mpc, N, nx, nu = config.mpc, self.horizon, self.nx, self.nu
+        mpc, N, nx = config.mpc, self.horizon, self.nx
         pattern = PatternBuilder(self.n, self.n, upper_triangular=True)
         X, U = self.states, self.inputs
         t_state = pattern.add(
@@ -266,6 +265,16 @@ class MPCQuadraticProgram:
         self.dual_shift = dual
 
     # -- value writers: each control step ------------------------------------------------
+    def write(self, sub) -> None:
+        """Copy a ``ConvexSubproblem`` into the value buffers (no allocation of structure)."""
+        self.write_initial_state(sub.state0)
+        d = sub.dynamics
+        self.write_dynamics(d.A, d.B, d.c)
+        self.write_input_bounds(sub.input_lower, sub.input_upper)
+        self.write_cost(sub.goal, sub.heading_targets, sub.effort_reference)
+        for name, hp in sub.halfplanes.items():
+            self.write_halfplanes(name, hp.normal, hp.offset, hp.active)
+
     def write_initial_state(self, q0: np.ndarray) -> None:
         """Equality q_0 = measured state (eq. 4.8a)."""
         self.l[self.init_rows] = q0

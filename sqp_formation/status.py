@@ -1,9 +1,9 @@
 """Outcome of one QP solve, independent of the back-end's own numbering."""
 
-from enum import Enum
+from enum import StrEnum
 
 
-class SolveStatus(str, Enum):
+class SolveStatus(StrEnum):
     """What happened to one QP.
 
     Only ``SOLVED`` and ``SOLVED_INACCURATE`` (after our own residual check) give a usable

@@ -1,0 +1,49 @@
+"""The convexified subproblem of one SQP iteration, as plain data.
+
+The controller builds it from the ``linearize`` terms; ``MPCQuadraticProgram.write``
+copies it into the QP buffers, and tests can rebuild the same problem independently
+(in cvxpy) from it.
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from linearize import AffineDynamics
+
+
+@dataclass(frozen=True)
+class HalfPlaneTerms:
+    """normal . p_k >= offset for slots x stages k = 1..N where ``active``.
+
+    Shapes: normal (S, N, 2), offset (S, N), active (S, N) bool.
+    """
+
+    normal: np.ndarray
+    offset: np.ndarray
+    active: np.ndarray
+
+
+@dataclass(frozen=True)
+class ConvexSubproblem:
+    """One QP of the sequence.
+
+    Attributes
+    ----------
+    state0 : (nx,) measured state q(0|k)
+    dynamics : affine model around the linearisation point, N stages
+    input_lower, input_upper : (N, nu) input bounds, intersected with the trust region
+    goal : (nx,) goal state; heading_targets : (N+1,) goal heading unwrapped next to each
+        stage's linearisation heading (None for the single integrator)
+    effort_reference : (nu,) the input Delta u_0 is measured against
+    halfplanes : per constraint class ("obstacle", "robot")
+    """
+
+    state0: np.ndarray
+    dynamics: AffineDynamics
+    input_lower: np.ndarray
+    input_upper: np.ndarray
+    goal: np.ndarray
+    heading_targets: np.ndarray | None
+    effort_reference: np.ndarray
+    halfplanes: dict[str, HalfPlaneTerms] = field(default_factory=dict)

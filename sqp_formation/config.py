@@ -167,7 +167,7 @@ class SQPConfig:
     """Sequential convexification.
 
     ``mode="rti"``: one QP per control step (real-time iteration). ``mode="converged"``:
-    re-linearise around each QP solution until the largest input change is below
+    re-linearise around each QP solution until the largest change of a state or input is below
     ``tolerance`` or ``max_iterations`` QPs were solved; each QP's inputs stay within
     ``trust_region`` times the input range of the linearisation point.
 

@@ -141,7 +141,7 @@ class SQPController:
                 break
             solution = result
             X, U = result.x[qp.states], result.x[qp.inputs]
-            change = float(np.max(np.abs(U - ubar)))
+            change = max(float(np.max(np.abs(U - ubar))), float(np.max(np.abs(X - xbar))))
             xbar, ubar = X, U
             warm = (result.x, result.y)
             if change < self.config.sqp.tolerance:
@@ -173,6 +173,15 @@ class SQPController:
             solve_time=solve_time,
             violations=violations,
         )
+
+    def subproblem(self, state: Sequence[float], obstacles: Sequence[Obstacle] = ()):
+        """The first convex subproblem ``step`` would solve now (for inspection and tests)."""
+        state = np.asarray(state, dtype=float)
+        xbar, ubar = self._linearisation_point(state)
+        centres, velocities, radii = obstacle_arrays(obstacles)
+        slots = self._nearest(state, centres, radii)
+        predicted = predict_centres(centres[slots], velocities[slots], self._times)
+        return self.linearise(state, xbar, ubar, predicted, radii[slots])
 
     # -- pieces of the step ----------------------------------------------------------------
     def _linearisation_point(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,191 @@
+import numpy as np
+import osqp
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sims.scenario import load_scenario
+from sims.simulator import simulate
+from sqp_formation import (
+    ControllerConfig,
+    MPCConfig,
+    Obstacle,
+    Relaxation,
+    RelaxationConfig,
+    SolverConfig,
+    SolveStatus,
+    SQPConfig,
+    SQPController,
+)
+from sqp_formation.osqp_backend import OSQPBackend, check_solution, map_status
+
+HARD = RelaxationConfig(obstacle=Relaxation("hard"), map=Relaxation("hard"))
+
+
+def run_to_goal(goal, start=(0.0, 0.0, 0.0), cfg=None, steps=150, obstacles=()):
+    cfg = cfg or ControllerConfig()
+    ctl = SQPController(cfg, goal)
+    q = np.array(start, dtype=float)
+    results = []
+    for _ in range(steps):
+        r = ctl.step(q, obstacles)
+        results.append(r)
+        q = ctl.model.step(q, r.command)
+        if np.hypot(*(q[:2] - np.asarray(goal)[:2])) < 0.05:
+            break
+    return q, results
+
+
+@pytest.mark.parametrize("goal", [(0.0, 2.0, 0.0), (-2.0, 0.0, 0.0), (0.0, -2.0, np.pi)])
+def test_start_at_rest_with_goal_beside_or_behind_reaches_it(goal):
+    q, results = run_to_goal(goal)
+    assert np.hypot(*(q[:2] - np.asarray(goal[:2]))) < 0.1
+    assert len(results) < 100  # no stall: well under 20 s
+    assert not any(r.used_fallback for r in results)
+
+
+def test_goal_behind_moves_on_the_first_step():
+    ctl = SQPController(ControllerConfig(), (-2.0, 0.0, 0.0))
+    r = ctl.step(np.zeros(3))
+    velocity = ctl.model.velocity(np.zeros(3), r.command)
+    assert velocity[0] < -0.05  # moving towards the goal behind, not stalled
+
+
+def test_warm_start_cuts_osqp_iterations_on_the_following_step():
+    cfg = ControllerConfig(solver=SolverConfig(eps_abs=1e-5, eps_rel=1e-5))
+    obstacles = [Obstacle((2.0, 0.05), 0.5)]
+    ctl = SQPController(cfg, (4.0, 0.0, 0.0))
+    q = np.zeros(3)
+    warm, cold = [], []
+    for k in range(25):
+        if k >= 3:
+            # the same QP, solved by a fresh OSQP without warm start
+            sub = ctl.subproblem(q, obstacles)
+            ctl.qp.write(sub)
+            x0 = np.zeros(ctl.qp.n)
+            cold.append(OSQPBackend(ctl.qp, cfg.solver).solve(x0, None, False).iterations)
+        r = ctl.step(q, obstacles)
+        if k >= 3:
+            warm.append(r.qp_iterations)
+        q = ctl.model.step(q, r.command)
+    assert np.median(warm) < np.median(cold)
+    assert sum(warm) < 0.8 * sum(cold)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    x=st.floats(-3, 3),
+    y=st.floats(-3, 3),
+    th=st.floats(-np.pi, np.pi),
+    gx=st.floats(-3, 3),
+    gy=st.floats(-3, 3),
+    ox=st.floats(-3, 3),
+    oy=st.floats(-3, 3),
+    hard=st.booleans(),
+)
+def test_commands_are_finite_and_within_bounds(x, y, th, gx, gy, ox, oy, hard):
+    cfg = ControllerConfig(relaxation=HARD if hard else RelaxationConfig())
+    ctl = SQPController(cfg, (gx, gy, 0.0))
+    q = np.array([x, y, th])
+    obstacles = [Obstacle((ox, oy), 0.4)]
+    for _ in range(4):
+        r = ctl.step(q, obstacles)
+        assert np.all(np.isfinite(r.command)) and np.all(np.isfinite(r.plan_states))
+        assert np.all(r.command >= ctl.u_min - 1e-12) and np.all(r.command <= ctl.u_max + 1e-12)
+        q = ctl.model.step(q, r.command)
+
+
+def test_infeasible_hard_problem_falls_back_to_braking_without_a_plan():
+    cfg = ControllerConfig(relaxation=HARD)
+    ctl = SQPController(cfg, (4.0, 0.0, 0.0))
+    # the robot is deep inside the keep-out circle: no input gets it out in one step
+    r = ctl.step(np.array([1.9, 0.0, 0.0]), [Obstacle((2.0, 0.0), 0.5)])
+    assert not r.status.usable
+    assert r.fallback == "brake"
+    assert r.command[0] == 0.0 and np.all(np.isfinite(r.command))
+
+
+def test_infeasible_hard_problem_uses_the_previous_plan_then_brakes():
+    cfg = ControllerConfig(relaxation=HARD, mpc=MPCConfig(horizon=5))
+    ctl = SQPController(cfg, (4.0, 0.0, 0.0))
+    q = np.zeros(3)
+    for _ in range(4):
+        good = ctl.step(q)
+        q = ctl.model.step(q, good.command)
+    blocked = [Obstacle((q[0] + 0.05, q[1]), 0.5)]
+    r = ctl.step(q, blocked)
+    assert r.fallback == "shifted_plan" and not r.status.usable
+    np.testing.assert_allclose(r.command, good.plan_inputs[1])
+    fallbacks = [ctl.step(q, blocked).fallback for _ in range(5)]
+    assert fallbacks[-1] == "brake"
+    assert ctl.step(q, blocked).command[0] == 0.0
+
+
+def test_warm_start_is_reset_after_a_failed_solve():
+    cfg = ControllerConfig(relaxation=HARD)
+    ctl = SQPController(cfg, (4.0, 0.0, 0.0))
+    ctl.step(np.zeros(3))
+    assert ctl._warm is not None
+    ctl.step(np.array([1.9, 0.0, 0.0]), [Obstacle((2.0, 0.0), 0.5)])
+    assert ctl._warm is None
+    r = ctl.step(np.zeros(3))  # recovers from a cold start
+    assert r.status.usable and r.fallback is None
+
+
+def test_every_osqp_status_is_mapped_and_only_solved_is_usable():
+    for status in osqp.SolverStatus:
+        mapped = map_status(status.value)
+        assert isinstance(mapped, SolveStatus)
+        assert mapped.usable == (
+            status in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+        )
+    assert map_status(12345) is SolveStatus.UNSOLVED
+
+
+def test_finite_garbage_and_residual_failures_are_rejected():
+    ctl = SQPController(ControllerConfig(), (4.0, 0.0, 0.0))
+    qp, s = ctl.qp, ControllerConfig().solver
+    ctl.qp.write(ctl.subproblem(np.zeros(3)))
+    garbage = np.full(qp.n, 2e9)
+    assert check_solution(qp, s, garbage, np.zeros(qp.m), SolveStatus.SOLVED, 10, 0, 0).status is (
+        SolveStatus.NUMERICAL_ERROR
+    )
+    wrong = np.zeros(qp.n)
+    wrong[qp.states[0]] = [1.0, 0.0, 0.0]  # violates q_0 = measured state by 1 m
+    assert check_solution(qp, s, wrong, np.zeros(qp.m), SolveStatus.SOLVED, 10, 0, 0).status is (
+        SolveStatus.RESIDUAL_CHECK_FAILED
+    )
+    nan = np.full(qp.n, np.nan)
+    assert check_solution(qp, s, nan, None, SolveStatus.SOLVED, 1, 0, 0).status is (
+        SolveStatus.NUMERICAL_ERROR
+    )
+
+
+def test_converged_mode_iterates_and_reaches_a_fixed_point():
+    cfg = ControllerConfig(
+        sqp=SQPConfig(mode="converged", max_iterations=30, tolerance=1e-4),
+        solver=SolverConfig(eps_abs=1e-6, eps_rel=1e-6),
+    )
+    ctl = SQPController(cfg, (4.0, 0.0, 0.0))
+    obstacles = [Obstacle((2.0, 0.05), 0.5)]
+    q = np.zeros(3)
+    for _ in range(6):
+        r = ctl.step(q, obstacles)
+        q = ctl.model.step(q, r.command)
+    assert r.sqp_iterations > 1
+    # at the fixed point the plan satisfies the true (nonlinear) dynamics
+    defect = ctl.model.step(r.plan_states[:-1], r.plan_inputs) - r.plan_states[1:]
+    assert np.max(np.abs(defect)) < 5e-3
+
+
+@pytest.mark.parametrize("name", ["single", "obstacle", "dynamic_obstacle"])
+def test_builtin_scenarios_reach_with_clearance_and_no_fallback(name):
+    from sims.metrics import run_metrics
+
+    scenario = load_scenario(name)
+    log = simulate(scenario)
+    m = run_metrics(log, scenario.controller.mpc.input_weight)
+    assert m["reached"]
+    assert m["fallbacks"] == 0
+    if m["min_obstacle_clearance_m"] is not None:
+        assert m["min_obstacle_clearance_m"] >= 0.31

@@ -105,3 +105,30 @@ class SingleIntegrator:
     def velocity(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
         """World-frame velocity (m/s) of shape (..., 2)."""
         return np.asarray(u, dtype=float).copy()
+
+
+@dataclass(frozen=True)
+class WorldVelocityKinematics:
+    """Eq. 4.5 in the world-velocity parametrisation: q+ = q + dt w, w = [a, b, omega].
+
+    The convex controller's internal model for the polar robot (see
+    ``linearize.parametrisation``): linear, so its Jacobians are constant.
+    """
+
+    dt: float
+    nx: int = 3
+    nu: int = 3
+    name: str = "world_velocity"
+
+    def step(self, q: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Next state, shapes (..., 3) and (..., 3) -> (..., 3)."""
+        return np.asarray(q, dtype=float) + self.dt * np.asarray(w, dtype=float)
+
+    def jacobians(
+        self, q: np.ndarray, w: np.ndarray, speed_floor: float = 0.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Constant Jacobians A = I and B = dt I, each of shape (..., 3, 3)."""
+        lead = np.asarray(q).shape[:-1]
+        A = np.broadcast_to(np.eye(3), (*lead, 3, 3)).copy()
+        B = np.broadcast_to(self.dt * np.eye(3), (*lead, 3, 3)).copy()
+        return A, B

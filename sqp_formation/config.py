@@ -4,7 +4,6 @@ Defaults are the thesis's Table 5.1. Errors name the field (``ConfigError``), so
 scenario loader can prefix the section they came from.
 """
 
-import math
 from dataclasses import dataclass, field, fields
 
 from sqp_formation.errors import ConfigError
@@ -31,10 +30,11 @@ class MPCConfig:
     input_weight : diagonal of R (eq. 4.6)
     effort_weight : diagonal of R_eff on Delta u (eq. 4.9), including Delta u_0 against
         the last applied input
-    v_max : speed bound (m/s); omega_max : yaw-rate bound (rad/s); phi_max : bound on the
-        velocity direction relative to the heading (rad)
-    speed_floor : linearisation floor (m/s) that keeps the polar model's phi and theta
-        sensitivities alive at rest; see ``PolarKinematics.jacobians``
+    v_max : speed bound (m/s); omega_max : yaw-rate bound (rad/s). The velocity direction
+        phi relative to the heading is free (a quadrotor flies in any direction).
+    speed_floor : below this linearisation speed (m/s) the velocity direction is undefined;
+        the controller then aims it at the goal and scales direction changes by this speed
+        (see ``sqp_formation.controller``)
     map_bounds : ((x_min, x_max), (y_min, y_max)) in m, or None for no map constraint
     """
 
@@ -47,7 +47,6 @@ class MPCConfig:
     effort_weight: tuple[float, float, float] = (0.5, 20.0, 0.05)
     v_max: float = 0.8
     omega_max: float = 0.6
-    phi_max: float = math.pi
     speed_floor: float = 0.08
     map_bounds: tuple[tuple[float, float], tuple[float, float]] | None = None
 
@@ -59,7 +58,6 @@ class MPCConfig:
             object.__setattr__(self, name, vector(name, getattr(self, name), 3, nonneg=True))
         positive("v_max", self.v_max)
         positive("omega_max", self.omega_max)
-        positive("phi_max", self.phi_max)
         positive("speed_floor", self.speed_floor, allow_zero=True)
         if self.map_bounds is not None:
             bounds = []
@@ -170,24 +168,18 @@ class SQPConfig:
     re-linearise around each QP solution until the largest change of a state or input is below
     ``tolerance`` or ``max_iterations`` QPs were solved; each QP's inputs stay within
     ``trust_region`` times the input range of the linearisation point.
-
-    In both modes the velocity direction phi stays within ``phi_trust_region`` (rad) of its
-    linearisation value: the polar model is linear in phi only near that value (a linear
-    model would let a 3 rad turn of phi move the robot 3 v dt sideways in one step).
     """
 
     mode: str = "rti"
     max_iterations: int = 15
     tolerance: float = 1e-3
     trust_region: float = 0.5
-    phi_trust_region: float = 0.5
 
     def __post_init__(self):
         choice("mode", self.mode, ("rti", "converged"))
         integer("max_iterations", self.max_iterations, minimum=1)
         positive("tolerance", self.tolerance)
         positive("trust_region", self.trust_region)
-        positive("phi_trust_region", self.phi_trust_region)
 
     @property
     def iterations(self) -> int:

@@ -3,21 +3,24 @@
 A control step, top to bottom (``SQPController.step``):
 
 1. the linearisation point is the previous plan shifted one step, starting at the measured
-   state (a robot at rest has its velocity direction pointed at the goal, see below);
-2. ``linearize`` turns dynamics, obstacle circles and (later) robot and formation terms into
-   affine pieces, which are written into the QP whose structure was fixed at setup;
+   state;
+2. ``linearize`` turns the nonlinear pieces — obstacle circles, the speed disk, the polar
+   input costs, and (later) robot and formation terms — into affine or quadratic pieces
+   (``linearise``), which are written into the QP whose structure was fixed at setup;
 3. OSQP is updated with values only and warm-started from the previous solution shifted;
 4. the status and our own residual check decide whether the solution is used; otherwise the
    documented fallback (previous plan shifted, then braking) gives the command;
 5. the command u_0 and the new plan are returned.
 
-Singularity at rest. The polar model (eq. 4.5) loses the phi column of its Jacobian at
-v = 0, so a QP linearised at rest cannot see that the velocity direction matters and a
-robot whose goal is beside or behind it would stall. Two measures, both only where the
-linearisation speed is below ``MPCConfig.speed_floor``: the linearisation input's phi is
-set to the bearing of the goal (so the v column points at the goal), and the phi and theta
-sensitivities are evaluated at the floor speed. At rest phi has no meaning, so the
-effort term's reference phi (Delta u_0) is taken from the linearisation point too.
+The singularity at rest. In the thesis's inputs [v, phi, omega] the model (eq. 4.5) loses
+the phi column of its Jacobian at v = 0, so a QP linearised at rest cannot see that the
+velocity direction matters and a robot whose goal is beside or behind it would stall.
+Internally the controller therefore uses the world-frame velocity w = [a, b, omega]
+(``linearize.parametrisation``), in which eq. 4.5 is linear and has no singularity. The
+thesis's costs on phi, Delta v and Delta phi become Gauss–Newton terms; where the
+linearisation speed is below ``MPCConfig.speed_floor`` the velocity direction is undefined
+and is taken as the bearing of the goal, and direction changes are scaled by the floor speed
+instead of 1/v. Commands and plans are reported in the thesis's inputs.
 """
 
 import time
@@ -25,7 +28,18 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from linearize import PolarKinematics, SingleIntegrator, circle_halfplanes, linearize_dynamics
+from linearize import (
+    PolarKinematics,
+    SingleIntegrator,
+    WorldVelocityKinematics,
+    circle_halfplanes,
+    linearize_dynamics,
+    polar_input_terms,
+    speed_polygon,
+    to_polar,
+    to_world_velocity,
+    velocity_directions,
+)
 from linearize.angles import wrap_angle
 from sqp_formation.config import ControllerConfig
 from sqp_formation.errors import DimensionError
@@ -38,20 +52,17 @@ from sqp_formation.subproblem import ConvexSubproblem, HalfPlaneTerms
 
 
 def make_model(config: ControllerConfig):
-    """The discrete model named by ``config.mpc.model``."""
+    """The true discrete model named by ``config.mpc.model``."""
     if config.mpc.model == "polar":
         return PolarKinematics(dt=config.mpc.dt)
     return SingleIntegrator(dt=config.mpc.dt)
 
 
 def input_bounds(config: ControllerConfig, nu: int) -> tuple[np.ndarray, np.ndarray]:
-    """Lower and upper input bounds (nu,) (eq. 4.8d)."""
+    """Bounds (nu,) of the model's own inputs (eq. 4.8d): [v, phi, omega] or [u_x, u_y]."""
     mpc = config.mpc
     if nu == 3:
-        return (
-            np.array([0.0, -mpc.phi_max, -mpc.omega_max]),
-            np.array([mpc.v_max, mpc.phi_max, mpc.omega_max]),
-        )
+        return np.array([0.0, -np.pi, -mpc.omega_max]), np.array([mpc.v_max, np.pi, mpc.omega_max])
     return np.full(2, -mpc.v_max), np.full(2, mpc.v_max)
 
 
@@ -63,27 +74,41 @@ class SQPController:
     config : ControllerConfig, fixed for the controller's life
     goal : (nx,) goal state q_goal
     backend : optional QP back-end factory ``f(qp, solver_config)``; OSQP by default
+
+    Attributes
+    ----------
+    model : the true model (``PolarKinematics`` or ``SingleIntegrator``)
+    u_min, u_max : (nu,) bounds of the model's inputs; every command lies within them
     """
 
     def __init__(self, config: ControllerConfig, goal: Sequence[float], backend=None):
         self.config = config
+        mpc = config.mpc
         self.model = make_model(config)
+        self.polar = mpc.model == "polar"
+        self.internal = WorldVelocityKinematics(mpc.dt) if self.polar else self.model
         self.nx, self.nu = self.model.nx, self.model.nu
-        self.horizon = config.mpc.horizon
-        self.qp = MPCQuadraticProgram(config, self.nx, self.nu, {"obstacle": config.max_obstacles})
+        self.horizon = N = mpc.horizon
+        self.qp = MPCQuadraticProgram(
+            config, self.nx, self.nu, {"obstacle": config.max_obstacles}, polar=self.polar
+        )
         self.backend = (backend or OSQPBackend)(self.qp, config.solver)
-        lo, hi = input_bounds(config, self.nu)
-        self.u_min, self.u_max = lo, hi
-        self._lo = np.tile(lo, (self.horizon, 1))
-        self._hi = np.tile(hi, (self.horizon, 1))
+        self.u_min, self.u_max = input_bounds(config, self.nu)
+        # bounds of the internal inputs: a, b within the speed disk's box, omega
+        lo = -np.full(self.nu, mpc.v_max)
+        if self.polar:
+            lo[2] = -mpc.omega_max
+        self._lo, self._hi = np.tile(lo, (N, 1)), np.tile(-lo, (N, 1))
         trust = np.full(self.nu, np.inf)
         if config.sqp.mode == "converged":
-            trust = config.sqp.trust_region * (hi - lo)
-        if self.nu == 3:
-            trust[1] = min(trust[1], config.sqp.phi_trust_region)
+            trust = config.sqp.trust_region * 2.0 * -lo
         self._trust = trust
-        self._times = config.mpc.dt * np.arange(1, self.horizon + 1)
+        self._times = mpc.dt * np.arange(1, N + 1)
         self._keep_out = config.robot.safety_radius
+        # the internal model is linear: its affine form never changes
+        self._dynamics = linearize_dynamics(
+            self.internal, np.zeros((N, self.nx)), np.zeros((N, self.nu))
+        )
         self.set_goal(goal)
         self.reset()
 
@@ -97,17 +122,17 @@ class SQPController:
 
     def reset(self) -> None:
         """Forget the plan, the warm start and the last applied input."""
-        self._plan_states: np.ndarray | None = None
-        self._plan_inputs: np.ndarray | None = None
+        self._states: np.ndarray | None = None  # (N+1, nx)
+        self._inputs: np.ndarray | None = None  # (N, nu), internal parametrisation
         self._warm: tuple[np.ndarray, np.ndarray] | None = None
-        self._last_input = np.zeros(self.nu)
+        self._last_command = np.zeros(self.nu)
 
     @property
     def plan(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """The current plan (states (N+1, nx), inputs (N, nu)), or None before a step."""
-        if self._plan_states is None:
+        """The current plan: states (N+1, nx) and the model's inputs (N, nu), or None."""
+        if self._states is None:
             return None
-        return self._plan_states, self._plan_inputs
+        return self._states, self._model_inputs(self._states, self._inputs)
 
     # -- the control step ----------------------------------------------------------------
     def step(self, state: Sequence[float], obstacles: Sequence[Obstacle] = ()) -> StepResult:
@@ -116,22 +141,20 @@ class SQPController:
         ``obstacles`` are as seen now; moving ones are predicted at constant velocity.
         """
         t_start = time.perf_counter()
-        state = np.asarray(state, dtype=float)
-        if state.shape != (self.nx,) or not np.all(np.isfinite(state)):
-            raise DimensionError(f"state: expected {self.nx} finite numbers, got {state!r}")
+        state = self._check_state(state)
         qp = self.qp
-        xbar, ubar = self._linearisation_point(state)
+        xbar, wbar = self._linearisation_point(state)
         centres, velocities, radii = obstacle_arrays(obstacles)
         predicted = predict_centres(centres, velocities, self._times)  # (K, N, 2)
         slots = self._nearest(state, centres, radii)
 
-        warm = self._warm_start(xbar, ubar)
+        warm = self._warm_start(xbar, wbar)
         solution, iterations, sqp_iterations = None, 0, 0
         solver_time = solve_time = 0.0
         status = SolveStatus.UNSOLVED
         for _ in range(self.config.sqp.iterations):
-            qp.write(self.linearise(state, xbar, ubar, predicted[slots], radii[slots]))
-            result = self.backend.solve(warm[0], warm[1], hessian_changed=False)
+            qp.write(self.linearise(state, xbar, wbar, predicted[slots], radii[slots]))
+            result = self.backend.solve(warm[0], warm[1], hessian_changed=self.polar)
             sqp_iterations += 1
             iterations += result.iterations
             solver_time += result.solver_time
@@ -140,30 +163,30 @@ class SQPController:
             if not status.usable:
                 break
             solution = result
-            X, U = result.x[qp.states], result.x[qp.inputs]
-            change = max(float(np.max(np.abs(U - ubar))), float(np.max(np.abs(X - xbar))))
-            xbar, ubar = X, U
+            X, W = result.x[qp.states], result.x[qp.inputs]
+            change = max(float(np.max(np.abs(W - wbar))), float(np.max(np.abs(X - xbar))))
+            xbar, wbar = X, W
             warm = (result.x, result.y)
             if change < self.config.sqp.tolerance:
                 break
 
         if solution is not None:
             fallback = None
-            states, inputs = xbar.copy(), ubar.copy()
+            states, inputs = xbar.copy(), self._clip_internal(wbar)
             self._warm = (solution.x, solution.y)
-            status = solution.status if status.usable else status
+            status = solution.status
         else:
             fallback, states, inputs = self._fallback_plan(state)
             self._warm = None
-        command = self._safe_command(inputs[0])
-        inputs[0] = command
-        self._plan_states, self._plan_inputs = states, inputs
-        self._last_input = command
-        violations = self._violations(states, predicted, radii)
+        self._states, self._inputs = states, inputs
+        model_inputs = self._model_inputs(states, inputs)
+        command = self._safe_command(model_inputs[0])
+        model_inputs[0] = command
+        self._last_command = command
         return StepResult(
             command=command.copy(),
             plan_states=states.copy(),
-            plan_inputs=inputs.copy(),
+            plan_inputs=model_inputs,
             status=status,
             fallback=fallback,
             qp_iterations=iterations,
@@ -171,72 +194,49 @@ class SQPController:
             step_time=time.perf_counter() - t_start,
             solver_time=solver_time,
             solve_time=solve_time,
-            violations=violations,
+            violations=self._violations(states, predicted, radii),
         )
 
     def subproblem(self, state: Sequence[float], obstacles: Sequence[Obstacle] = ()):
         """The first convex subproblem ``step`` would solve now (for inspection and tests)."""
-        state = np.asarray(state, dtype=float)
-        xbar, ubar = self._linearisation_point(state)
+        state = self._check_state(state)
+        xbar, wbar = self._linearisation_point(state)
         centres, velocities, radii = obstacle_arrays(obstacles)
         slots = self._nearest(state, centres, radii)
         predicted = predict_centres(centres[slots], velocities[slots], self._times)
-        return self.linearise(state, xbar, ubar, predicted, radii[slots])
+        return self.linearise(state, xbar, wbar, predicted, radii[slots])
 
-    # -- pieces of the step ----------------------------------------------------------------
-    def _linearisation_point(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Previous plan shifted one step and started at ``state``; hold still if none."""
-        N = self.horizon
-        if self._plan_states is None:
-            xbar = np.tile(state, (N + 1, 1))
-            ubar = np.zeros((N, self.nu))
-        else:
-            xbar = np.concatenate([self._plan_states[1:], self._plan_states[-1:]])
-            ubar = np.concatenate([self._plan_inputs[1:], self._plan_inputs[-1:]])
-            xbar[0] = state
-        if self.nx == 3 and self.config.mpc.speed_floor > 0.0:
-            slow = ubar[:, 0] < self.config.mpc.speed_floor
-            to_goal = self.goal[:2] - xbar[:-1, :2]
-            far = np.hypot(to_goal[:, 0], to_goal[:, 1]) > 1e-3
-            aim = slow & far
-            if np.any(aim):
-                bearing = np.arctan2(to_goal[:, 1], to_goal[:, 0]) - xbar[:-1, 2]
-                phi = np.clip(
-                    wrap_angle(bearing), -self.config.mpc.phi_max, self.config.mpc.phi_max
-                )
-                ubar[aim, 1] = phi[aim]
-        return xbar, ubar
-
-    def _warm_start(
-        self, xbar: np.ndarray, ubar: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray | None]:
-        qp = self.qp
-        if self._warm is None:
-            x, y = np.zeros(qp.n), None
-        else:
-            x = self._warm[0][qp.primal_shift]
-            y = self._warm[1][qp.dual_shift]
-        x[qp.states] = xbar
-        x[qp.inputs] = ubar
-        return x, y
-
-    def linearise(self, state, xbar, ubar, centres, radii) -> ConvexSubproblem:
-        """The convex subproblem around (xbar (N+1, nx), ubar (N, nu)).
+    def linearise(self, state, xbar, wbar, centres, radii) -> ConvexSubproblem:
+        """The convex subproblem around (xbar (N+1, nx), wbar (N, nu) internal inputs).
 
         ``centres`` (S, N, 2) and ``radii`` (S,) are the obstacles given a slot, predicted
         over the horizon.
         """
         mpc, N = self.config.mpc, self.horizon
-        dynamics = linearize_dynamics(self.model, xbar[:-1], ubar, mpc.speed_floor)
-        heading = None
-        reference = self._last_input.copy()
-        if self.nx == 3:
+        reference = self._last_internal_reference(state)
+        lower = np.minimum(np.maximum(self._lo, wbar - self._trust), self._hi)
+        upper = np.maximum(np.minimum(self._hi, wbar + self._trust), lower)
+        heading = normals = None
+        terms = {}
+        if self.polar:
             # eq. 4.6 with the heading error wrapped to (-pi, pi]
             heading = xbar[:, 2] - wrap_angle(xbar[:, 2] - self.goal[2])
-            if reference[0] < mpc.speed_floor:  # at rest phi is undefined (module docstring)
-                reference[1] = ubar[0, 1]
-        lower = np.minimum(np.maximum(self._lo, ubar - self._trust), self._hi)
-        upper = np.maximum(np.minimum(self._hi, ubar + self._trust), lower)
+            direction, speed_lin = velocity_directions(
+                wbar, self._rest_directions(xbar), mpc.speed_floor
+            )
+            last_v, last_phi = self._last_command[0], self._last_command[1]
+            terms = polar_input_terms(
+                wbar,
+                xbar[:-1, 2],
+                direction,
+                speed_lin,
+                last_speed=last_v,
+                last_phi=last_phi if last_v >= mpc.speed_floor else None,
+                phi_weight=mpc.input_weight[1],
+                dv_weight=mpc.effort_weight[0],
+                dphi_weight=mpc.effort_weight[1],
+            )
+            normals, bound = speed_polygon(np.arctan2(direction[:, 1], direction[:, 0]), mpc.v_max)
         halfplanes = {}
         S = self.config.max_obstacles
         if S:
@@ -252,14 +252,59 @@ class SQPController:
             halfplanes["obstacle"] = HalfPlaneTerms(normal, offset, active)
         return ConvexSubproblem(
             state0=state,
-            dynamics=dynamics,
+            dynamics=self._dynamics,
             input_lower=lower,
             input_upper=upper,
             goal=self.goal,
             heading_targets=heading,
             effort_reference=reference,
             halfplanes=halfplanes,
+            speed_normals=normals,
+            speed_bound=bound if self.polar else 0.0,
+            gauss_newton=terms,
         )
+
+    # -- pieces of the step ----------------------------------------------------------------
+    def _check_state(self, state) -> np.ndarray:
+        state = np.asarray(state, dtype=float)
+        if state.shape != (self.nx,) or not np.all(np.isfinite(state)):
+            raise DimensionError(f"state: expected {self.nx} finite numbers, got {state!r}")
+        return state
+
+    def _linearisation_point(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Previous plan shifted one step and started at ``state``; hold still if none."""
+        N = self.horizon
+        if self._states is None:
+            return np.tile(state, (N + 1, 1)), np.zeros((N, self.nu))
+        xbar = np.concatenate([self._states[1:], self._states[-1:]])
+        wbar = np.concatenate([self._inputs[1:], self._inputs[-1:]])
+        xbar[0] = state
+        return xbar, wbar
+
+    def _rest_directions(self, xbar: np.ndarray) -> np.ndarray:
+        """Unit vectors (N, 2) to the goal from each stage, the heading where at the goal."""
+        to_goal = self.goal[:2] - xbar[:-1, :2]
+        dist = np.hypot(to_goal[:, 0], to_goal[:, 1])
+        heading = np.stack([np.cos(xbar[:-1, 2]), np.sin(xbar[:-1, 2])], axis=1)
+        near = dist < 1e-3
+        return np.where(near[:, None], heading, to_goal / np.where(near, 1.0, dist)[:, None])
+
+    def _last_internal_reference(self, state: np.ndarray) -> np.ndarray:
+        """The exact part of Delta u_0's reference in the internal inputs."""
+        if self.polar:
+            return np.array([0.0, 0.0, self._last_command[2]])  # a, b: Gauss–Newton terms
+        return self._last_command
+
+    def _warm_start(self, xbar, wbar) -> tuple[np.ndarray, np.ndarray | None]:
+        qp = self.qp
+        if self._warm is None:
+            x, y = np.zeros(qp.n), None
+        else:
+            x = self._warm[0][qp.primal_shift]
+            y = self._warm[1][qp.dual_shift]
+        x[qp.states] = xbar
+        x[qp.inputs] = wbar
+        return x, y
 
     def _nearest(self, state, centres, radii) -> np.ndarray:
         """Indices of the obstacles that get a slot: all, or the nearest ``max_obstacles``."""
@@ -269,29 +314,42 @@ class SQPController:
         gap = np.hypot(*(centres - state[:2]).T) - radii
         return np.sort(np.argpartition(gap, S - 1)[:S])
 
+    def _model_inputs(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """Internal inputs (N, nu) -> the model's inputs, [v, phi, omega] for the polar robot."""
+        if not self.polar:
+            return inputs.copy()
+        return to_polar(states[:-1, 2], inputs, phi_at_rest=self._last_command[1])
+
+    def _clip_internal(self, w: np.ndarray) -> np.ndarray:
+        """Internal inputs within their bounds and the speed disk (OSQP is only accurate)."""
+        w = np.clip(w, self._lo, self._hi)
+        if self.polar:
+            speed = np.hypot(w[:, 0], w[:, 1])
+            scale = np.minimum(1.0, self.config.mpc.v_max / np.maximum(speed, 1e-12))
+            w[:, :2] *= scale[:, None]
+        return w
+
     def _fallback_plan(self, state) -> tuple[str, np.ndarray, np.ndarray]:
         """Previous plan shifted one step, its tail braking; braking when none is left."""
-        brake = np.zeros(self.nu)
-        if self.nu == 3:
-            brake[1] = self._last_input[1]
-        if self._plan_inputs is None:
-            return "brake", np.tile(state, (self.horizon + 1, 1)), np.tile(brake, (self.horizon, 1))
-        inputs = np.concatenate([self._plan_inputs[1:], brake[None]])
-        if self.nu == 3:
-            stale = inputs[0, 0] == 0.0 and np.all(inputs[:, 0] == 0.0)
+        N = self.horizon
+        if self._inputs is None:
+            inputs = np.zeros((N, self.nu))
+            kind = "brake"
         else:
-            stale = not np.any(inputs)
-        # re-predict from the measured state with the true model so the plan stays honest
-        states = np.empty((self.horizon + 1, self.nx))
+            inputs = np.concatenate([self._inputs[1:], np.zeros((1, self.nu))])
+            kind = "shifted_plan" if np.any(inputs) else "brake"
+        states = np.empty((N + 1, self.nx))  # re-predicted from the measured state
         states[0] = state
-        for n in range(self.horizon):
-            states[n + 1] = self.model.step(states[n], inputs[n])
-        return ("brake" if stale else "shifted_plan"), states, inputs
+        for n in range(N):
+            states[n + 1] = self.internal.step(states[n], inputs[n])
+        return kind, states, inputs
 
     def _safe_command(self, u: np.ndarray) -> np.ndarray:
         """Clip to the input bounds; a non-finite command becomes braking."""
         if not np.all(np.isfinite(u)):
             u = np.zeros(self.nu)
+            if self.polar:
+                u[1] = self._last_command[1]
         return np.clip(u, self.u_min, self.u_max)
 
     def _violations(self, states, predicted, radii) -> dict[str, float]:
@@ -306,3 +364,6 @@ class SQPController:
             lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])
             out["map"] = float(max(0.0, np.max(lo - pos), np.max(pos - hi)))
         return out
+
+
+__all__ = ["SQPController", "input_bounds", "make_model", "to_world_velocity"]

@@ -5,9 +5,12 @@ Decision vector z = [q_0 .. q_N, u_0 .. u_{N-1}, slacks]. OSQP's form is
     minimise 1/2 z' P z + q' z   subject to   l <= A z <= u.
 
 Row blocks of A, in order: initial state (eq. 4.8a), affine dynamics (4.8b), input bounds
-(4.8d, intersected with the SQP trust region), map bounds (4.8c), one block of
-position half-planes per constraint class (obstacles, eq. 4.11a; robots, 4.12/4.13), and
-slack >= 0. Every block's entries are registered once; each step writes values only.
+(4.8d, intersected with the SQP trust region), the speed polygon (polar robot), map bounds
+(4.8c), one block of position half-planes per constraint class (obstacles, eq. 4.11a;
+robots, 4.12/4.13), and slack >= 0. The cost has a constant part (eqs. 4.6, 4.9 where they
+are quadratic in the variables) plus Gauss–Newton groups rewritten each step (the polar
+robot's phi, Delta v and Delta phi costs). Every block's entries are registered once; each
+step writes values only.
 """
 
 from dataclasses import dataclass
@@ -47,6 +50,8 @@ class MPCQuadraticProgram:
     config : ControllerConfig
     nx, nu : state and input dimensions of the model
     halfplane_slots : number of slots per half-plane class, e.g. {"obstacle": 4}
+    polar : the inputs are the polar robot's world velocity [a, b, omega]
+        (``linearize.parametrisation``): adds the speed polygon and the Gauss–Newton costs
 
     Attributes
     ----------
@@ -55,11 +60,19 @@ class MPCQuadraticProgram:
     states : (N+1, nx) indices of the states in z; inputs : (N, nu)
     """
 
-    def __init__(self, config: ControllerConfig, nx: int, nu: int, halfplane_slots: dict):
+    def __init__(
+        self,
+        config: ControllerConfig,
+        nx: int,
+        nu: int,
+        halfplane_slots: dict,
+        polar: bool = False,
+    ):
         mpc = config.mpc
         N = mpc.horizon
         self.config = config
         self.horizon, self.nx, self.nu = N, nx, nu
+        self.polar = polar
 
         # -- variables ---------------------------------------------------------------
         n = 0
@@ -103,6 +116,11 @@ class MPCQuadraticProgram:
         entries.append(("dyn_B", self.dyn_rows[:, :, None], self.inputs[:, None, :]))
         self.input_rows = rows((N, nu))
         entries.append(("input", self.input_rows, self.inputs))
+        self.speed_rows = None
+        if polar:
+            self.speed_rows = rows((N, 4))
+            cols = np.broadcast_to(self.inputs[:, None, :2], (N, 4, 2))
+            entries.append(("speed", self.speed_rows[:, :, None], cols))
         pos = self.states[1:, :2]  # (N, 2) positions of q_1..q_N
         if self.has_map:
             if self.map_slack is None:
@@ -180,6 +198,7 @@ class MPCQuadraticProgram:
                 self.l[self.map_rows[0]] = lo
                 self.u[self.map_rows[1]] = hi
         self._build_shift_maps(block_vars, block_rows)
+        self._written_dynamics = None
 
     # ------------------------------------------------------------------------------------
     def _build_cost(self, config: ControllerConfig, block_vars: dict) -> None:
@@ -200,12 +219,46 @@ class MPCQuadraticProgram:
                 slack_weights.append((var.ravel(), getattr(config.relaxation, name)))
         quad = [(v, rel) for v, rel in slack_weights if rel.l2_weight > 0]
         t_slack = [pattern.add(v, v) for v, _ in quad]
+        self.gauss_newton_vars = self._gauss_newton_groups() if self.polar else {}
+        t_gn = {
+            name: (pattern.add(var[:, :, None], var[:, None, :]), var)
+            for name, var in self.gauss_newton_vars.items()
+        }
         self.P, index = pattern.build()
+        # one bincount per step adds every Gauss–Newton block into P and q
+        self._gn_names = list(t_gn)
+        self._gn_P_index = (
+            np.concatenate([index[tok].ravel() for tok, _ in t_gn.values()])
+            if t_gn
+            else np.zeros(0, int)
+        )
+        # a k x k block lands on the upper triangle: (i, j) and (j, i) meet in one entry
+        self._gn_P_scale = (
+            np.concatenate(
+                [
+                    np.broadcast_to(
+                        np.where(np.eye(v.shape[1], dtype=bool), 1.0, 0.5),
+                        (v.shape[0], v.shape[1], v.shape[1]),
+                    ).ravel()
+                    for _, v in t_gn.values()
+                ]
+            )
+            if t_gn
+            else np.zeros(0)
+        )
+        self._gn_q_index = (
+            np.concatenate([var.ravel() for _, var in t_gn.values()]) if t_gn else np.zeros(0, int)
+        )
         self.state_cost_index = index[t_state]  # (N+1, 4 or 3): xx, xy, yy[, tt]
 
         if nx == 3:
             w_stage, w_final = np.array(mpc.state_weight), np.array(mpc.terminal_weight)
             r, e = np.array(mpc.input_weight), np.array(mpc.effort_weight)
+            if self.polar:
+                # inputs [a, b, omega]: v^2 = a^2 + b^2 is exact; the phi, Delta v and
+                # Delta phi costs are Gauss–Newton groups; Delta omega stays exact
+                r = np.array([mpc.input_weight[0], mpc.input_weight[0], mpc.input_weight[2]])
+                e = np.array([0.0, 0.0, mpc.effort_weight[2]])
         else:  # single integrator: position weights, speed weights on both components
             w_stage = np.array(mpc.state_weight[:2])
             w_final = np.array(mpc.terminal_weight[:2])
@@ -232,6 +285,17 @@ class MPCQuadraticProgram:
             self.q[var] = rel.l1_weight
         self.q_base = self.q.copy()
 
+    def _gauss_newton_groups(self) -> dict[str, np.ndarray]:
+        """Variables of each Gauss–Newton residual (see ``linearize.polar_input_terms``)."""
+        U, X = self.inputs, self.states
+        prev = np.concatenate([[0], np.arange(self.horizon - 1)])  # row 0: Jacobian is zero
+        a_b_theta = np.column_stack([U[:, 0], U[:, 1], X[:-1, 2]])
+        return {
+            "phi": a_b_theta,
+            "dv": np.column_stack([U[:, 0], U[:, 1], U[prev, 0], U[prev, 1]]),
+            "dphi": np.column_stack([a_b_theta, a_b_theta[prev]]),
+        }
+
     def _build_shift_maps(self, block_vars: dict, block_rows: dict) -> None:
         """Index maps that shift a solution one stage forward (warm start)."""
 
@@ -251,6 +315,7 @@ class MPCQuadraticProgram:
         dual = np.arange(self.m)
         shift(dual, self.dyn_rows, 0)
         shift(dual, self.input_rows, 0)
+        shift(dual, self.speed_rows, 0)
         if self.has_map:
             shift(dual, self.map_rows, self.map_rows.ndim - 2)
         for r in block_rows.values():
@@ -268,12 +333,31 @@ class MPCQuadraticProgram:
     def write(self, sub) -> None:
         """Copy a ``ConvexSubproblem`` into the value buffers (no allocation of structure)."""
         self.write_initial_state(sub.state0)
-        d = sub.dynamics
-        self.write_dynamics(d.A, d.B, d.c)
+        if sub.dynamics is not self._written_dynamics:  # a linear model is written once
+            d = sub.dynamics
+            self.write_dynamics(d.A, d.B, d.c)
+            self._written_dynamics = sub.dynamics
         self.write_input_bounds(sub.input_lower, sub.input_upper)
         self.write_cost(sub.goal, sub.heading_targets, sub.effort_reference)
+        if self.polar:
+            self.write_speed_polygon(sub.speed_normals, sub.speed_bound)
+            self.write_gauss_newton(sub.gauss_newton)
         for name, hp in sub.halfplanes.items():
             self.write_halfplanes(name, hp.normal, hp.offset, hp.active)
+
+    def write_speed_polygon(self, normals: np.ndarray, bound: float) -> None:
+        """Rows -bound <= normal . (a_n, b_n) <= bound; normals (N, 4, 2)."""
+        self.A.data[self._a_index["speed"]] = normals
+        self.l[self.speed_rows] = -bound
+        self.u[self.speed_rows] = bound
+
+    def write_gauss_newton(self, terms: dict) -> None:
+        """P = constant part + every group's 2 w J J'; q += 2 w d J (after write_cost)."""
+        hess = np.concatenate([terms[name].hessian().ravel() for name in self._gn_names])
+        grad = np.concatenate([terms[name].gradient().ravel() for name in self._gn_names])
+        self.P.data[:] = self.P_base
+        self.P.data += np.bincount(self._gn_P_index, hess * self._gn_P_scale, minlength=self.P.nnz)
+        self.q += np.bincount(self._gn_q_index, grad, minlength=self.n)
 
     def write_initial_state(self, q0: np.ndarray) -> None:
         """Equality q_0 = measured state (eq. 4.8a)."""

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from linearize import AffineDynamics
+from linearize import AffineDynamics, GaussNewtonTerms
 
 
 @dataclass(frozen=True)
@@ -35,8 +35,10 @@ class ConvexSubproblem:
     input_lower, input_upper : (N, nu) input bounds, intersected with the trust region
     goal : (nx,) goal state; heading_targets : (N+1,) goal heading unwrapped next to each
         stage's linearisation heading (None for the single integrator)
-    effort_reference : (nu,) the input Delta u_0 is measured against
+    effort_reference : (nu,) the input Delta u_0 is measured against (its exact part)
     halfplanes : per constraint class ("obstacle", "robot")
+    speed_normals, speed_bound : the polar robot's speed polygon, (N, 4, 2) and m/s
+    gauss_newton : the polar robot's linearised phi, Delta v, Delta phi costs
     """
 
     state0: np.ndarray
@@ -47,3 +49,6 @@ class ConvexSubproblem:
     heading_targets: np.ndarray | None
     effort_reference: np.ndarray
     halfplanes: dict[str, HalfPlaneTerms] = field(default_factory=dict)
+    speed_normals: np.ndarray | None = None
+    speed_bound: float = 0.0
+    gauss_newton: dict[str, GaussNewtonTerms] = field(default_factory=dict)

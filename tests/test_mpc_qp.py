@@ -43,8 +43,11 @@ def drive(cfg: ControllerConfig, steps: int):
 def cvxpy_minimiser(cfg: ControllerConfig, sub, nx: int, nu: int):
     mpc, N = cfg.mpc, cfg.mpc.horizon
     if nx == 3:
+        # inputs [a, b, omega] (world velocity): v^2 = a^2 + b^2 exact, Delta omega exact;
+        # phi, Delta v and Delta phi enter as the subproblem's Gauss–Newton residuals
         W, Wf = np.array(mpc.state_weight), np.array(mpc.terminal_weight)
-        R, E = np.array(mpc.input_weight), np.array(mpc.effort_weight)
+        R = np.array([mpc.input_weight[0], mpc.input_weight[0], mpc.input_weight[2]])
+        E = np.array([0.0, 0.0, mpc.effort_weight[2]])
     else:
         W, Wf = np.array(mpc.state_weight[:2]), np.array(mpc.terminal_weight[:2])
         R, E = np.full(2, mpc.input_weight[0]), np.full(2, mpc.effort_weight[0])
@@ -58,8 +61,31 @@ def cvxpy_minimiser(cfg: ControllerConfig, sub, nx: int, nu: int):
     cost += cp.sum(cp.multiply(np.tile(R, (N, 1)), cp.square(U)))  # eq. 4.6, input part
     dU = cp.vstack([cp.reshape(U[0] - sub.effort_reference, (1, nu), order="C"), U[1:] - U[:-1]])
     cost += cp.sum(cp.multiply(np.tile(E, (N, 1)), cp.square(dU)))  # eq. 4.9 with du_0
+    if nx == 3:
+        a, b, th = U[:, 0], U[:, 1], X[:-1, 2]
+        a_prev = cp.hstack([0.0, a[:-1]])  # row 0's "previous" Jacobian is zero anyway
+        b_prev = cp.hstack([0.0, b[:-1]])
+        th_prev = cp.hstack([0.0, th[:-1]])
+        columns = {
+            "phi": [a, b, th],
+            "dv": [a, b, a_prev, b_prev],
+            "dphi": [a, b, th, a_prev, b_prev, th_prev],
+        }
+        for name, cols in columns.items():
+            t = sub.gauss_newton[name]
+            J = t.jacobian.copy()
+            if name != "phi":
+                J[0, len(cols) // 2 :] = 0.0
+            r = t.constant + sum(cp.multiply(J[:, i], c) for i, c in enumerate(cols))
+            cost += cp.sum(cp.multiply(t.weight, cp.square(r)))
     d = sub.dynamics
     cons = [X[0] == sub.state0, U >= sub.input_lower, U <= sub.input_upper]
+    if nx == 3:
+        for j in range(4):
+            proj = cp.multiply(sub.speed_normals[:, j, 0], U[:, 0]) + cp.multiply(
+                sub.speed_normals[:, j, 1], U[:, 1]
+            )
+            cons += [proj <= sub.speed_bound, proj >= -sub.speed_bound]
     cons += [X[n + 1] == d.A[n] @ X[n] + d.B[n] @ U[n] + d.c[n] for n in range(N)]
     (xmin, xmax), (ymin, ymax) = mpc.map_bounds
     lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])
@@ -99,7 +125,7 @@ def test_qp_minimiser_equals_independent_cvxpy_model(mode, model, steps):
     ctl, q, obs = drive(cfg, steps)
     sub = ctl.subproblem(q, obs)
     ctl.qp.write(sub)
-    result = ctl.backend.solve(np.zeros(ctl.qp.n), None, hessian_changed=False)
+    result = ctl.backend.solve(np.zeros(ctl.qp.n), None, hessian_changed=True)
     assert result.status.usable, result.status
     X_ref, U_ref = cvxpy_minimiser(cfg, sub, ctl.nx, ctl.nu)
     np.testing.assert_allclose(result.x[ctl.qp.states], X_ref, atol=1e-4)
@@ -112,7 +138,7 @@ def test_some_obstacle_constraint_is_active_in_the_compared_problem():
     ctl, q, obs = drive(cfg, 8)
     sub = ctl.subproblem(q, obs)
     ctl.qp.write(sub)
-    x = ctl.backend.solve(np.zeros(ctl.qp.n), None, hessian_changed=False).x
+    x = ctl.backend.solve(np.zeros(ctl.qp.n), None, hessian_changed=True).x
     rows = ctl.qp.blocks["obstacle"].rows
     slack = (ctl.qp.A @ x)[rows] - ctl.qp.l[rows]
     assert np.min(slack) < 1e-6
@@ -124,7 +150,9 @@ def test_in_place_update_equals_rebuild_from_scratch(mode):
     ctl, q, obs = drive(cfg, 10)
     sub = ctl.subproblem(q, obs)
     ctl.qp.write(sub)
-    fresh = MPCQuadraticProgram(cfg, ctl.nx, ctl.nu, {"obstacle": cfg.max_obstacles})
+    fresh = MPCQuadraticProgram(
+        cfg, ctl.nx, ctl.nu, {"obstacle": cfg.max_obstacles}, polar=ctl.polar
+    )
     fresh.write(sub)
     for name in ("q", "l", "u"):
         np.testing.assert_array_equal(getattr(ctl.qp, name), getattr(fresh, name))

@@ -1,0 +1,125 @@
+"""Gauss–Newton terms: a weighted squared residual, linearised at a point.
+
+A term w * r(z)^2 with r(z) ~= r_bar + J (z - z_bar) = J z + d contributes the convex
+quadratic w (J z + d)^2, i.e. Hessian 2 w J J' and gradient 2 w d J in the variables it
+touches. Its gradient equals the exact term's gradient at z_bar, and its value is exact
+there.
+
+The residuals here are those of the polar model's input costs written in the world-velocity
+parametrisation (see ``linearize.parametrisation``): phi = psi(a, b) - theta with
+psi = atan2(b, a), and v = ||(a, b)||.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from linearize.angles import wrap_angle
+
+
+@dataclass(frozen=True)
+class GaussNewtonTerms:
+    """R residuals r_i ~= J_i . z_i + d_i with weights w_i, each over k variables.
+
+    Shapes: jacobian (R, k), constant (R,), weight (R,).
+    """
+
+    jacobian: np.ndarray
+    constant: np.ndarray
+    weight: np.ndarray
+
+    def hessian(self) -> np.ndarray:
+        """(R, k, k) blocks 2 w J J'."""
+        J = self.jacobian
+        return 2.0 * self.weight[:, None, None] * J[:, :, None] * J[:, None, :]
+
+    def gradient(self) -> np.ndarray:
+        """(R, k) blocks 2 w d J."""
+        return 2.0 * (self.weight * self.constant)[:, None] * self.jacobian
+
+    def value(self, z: np.ndarray) -> np.ndarray:
+        """(R,) linearised residuals at z (R, k)."""
+        return np.einsum("rk,rk->r", self.jacobian, z) + self.constant
+
+
+def velocity_directions(w: np.ndarray, fallback: np.ndarray, speed_floor: float):
+    """Unit direction (N, 2) and linearisation speed (N,) of world velocities w (N, >=2).
+
+    Where the speed is below ``speed_floor`` the direction is undefined and ``fallback``
+    (N, 2) unit vectors are used; the speed used to scale direction changes is at least
+    ``speed_floor``.
+    """
+    speed = np.hypot(w[:, 0], w[:, 1])
+    slow = speed < max(speed_floor, 1e-9)
+    safe = np.where(slow, 1.0, speed)
+    direction = np.where(slow[:, None], fallback, w[:, :2] / safe[:, None])
+    return direction, np.maximum(speed, speed_floor)
+
+
+def polar_input_terms(
+    w_bar: np.ndarray,
+    theta_bar: np.ndarray,
+    direction: np.ndarray,
+    speed_lin: np.ndarray,
+    last_speed: float,
+    last_phi: float | None,
+    phi_weight: float,
+    dv_weight: float,
+    dphi_weight: float,
+) -> dict[str, GaussNewtonTerms]:
+    """Gauss–Newton terms of R_phi phi^2 (eq. 4.6) and R_eff on Delta v, Delta phi (4.9).
+
+    Parameters
+    ----------
+    w_bar : (N, 3) linearisation inputs [a, b, omega]; theta_bar : (N,) headings theta_n
+    direction, speed_lin : from ``velocity_directions``
+    last_speed, last_phi : the applied input before this step (Delta u_0); ``last_phi``
+        None when it is undefined (the robot was at rest), which drops Delta phi_0
+
+    Returns
+    -------
+    dict with
+    ``"phi"``: variables (a_n, b_n, theta_n), residual phi_n;
+    ``"dv"``: variables (a_n, b_n, a_{n-1}, b_{n-1}), residual v_n - v_{n-1};
+    ``"dphi"``: variables (a_n, b_n, theta_n, a_{n-1}, b_{n-1}, theta_{n-1}), residual
+    phi_n - phi_{n-1}. Row 0 of "dv" and "dphi" is against the last applied input; its
+    "previous" variables get a zero Jacobian.
+    """
+    N = w_bar.shape[0]
+    perp = np.stack([-direction[:, 1], direction[:, 0]], axis=1) / speed_lin[:, None]
+    psi = np.arctan2(direction[:, 1], direction[:, 0])
+    phi_bar = wrap_angle(psi - theta_bar)
+    # d phi / d(a, b, theta) at the linearisation point
+    J_phi = np.concatenate([perp, -np.ones((N, 1))], axis=1)  # (N, 3)
+    z_phi = np.concatenate([w_bar[:, :2], theta_bar[:, None]], axis=1)
+    terms = {
+        "phi": GaussNewtonTerms(
+            J_phi, phi_bar - np.einsum("nk,nk->n", J_phi, z_phi), np.full(N, phi_weight)
+        )
+    }
+    # v ~= ||w_bar|| + e . (w - w_bar)
+    speed_bar = np.hypot(w_bar[:, 0], w_bar[:, 1])
+    v_const = speed_bar - np.einsum("nk,nk->n", direction, w_bar[:, :2])
+    J_dv = np.zeros((N, 4))
+    J_dv[:, :2] = direction
+    J_dv[1:, 2:] = -direction[:-1]
+    d_dv = v_const.copy()
+    d_dv[1:] -= v_const[:-1]
+    d_dv[0] -= last_speed
+    terms["dv"] = GaussNewtonTerms(J_dv, d_dv, np.full(N, dv_weight))
+    # phi_n - phi_{n-1}; the constant uses the wrapped difference of the two angles
+    J_dphi = np.zeros((N, 6))
+    J_dphi[:, :3] = J_phi
+    J_dphi[1:, 3:] = -J_phi[:-1]
+    d_dphi = np.empty(N)
+    # J_n z_n - J_{n-1} z_{n-1} + (wrap(phi_n - phi_{n-1}) - (J_n zb_n - J_{n-1} zb_{n-1}))
+    jz = np.einsum("nk,nk->n", J_phi, z_phi)
+    d_dphi[1:] = wrap_angle(phi_bar[1:] - phi_bar[:-1]) - (jz[1:] - jz[:-1])
+    weights = np.full(N, dphi_weight)
+    if last_phi is None:
+        d_dphi[0] = 0.0
+        weights[0] = 0.0
+    else:
+        d_dphi[0] = wrap_angle(phi_bar[0] - last_phi) - jz[0]
+    terms["dphi"] = GaussNewtonTerms(J_dphi, d_dphi, weights)
+    return terms

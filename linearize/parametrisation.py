@@ -1,0 +1,57 @@
+"""The controller's internal input parametrisation for the polar model.
+
+The thesis's input u = [v, phi, omega] (eq. 4.3) makes the dynamics nonlinear and singular
+at v = 0. The convex controller instead uses the world-frame velocity
+w = [a, b, omega] = [v cos(theta + phi), v sin(theta + phi), omega]: with it eq. 4.5 is
+*linear*, q+ = q + dt w, at rest too. The nonlinearity moves into the costs on phi and on
+Delta v, Delta phi (eqs. 4.6, 4.9), which ``linearize.gauss_newton`` linearises, and into
+the speed bound ||(a, b)|| <= v_max, which ``speed_polygon`` makes linear.
+"""
+
+import numpy as np
+
+from linearize.angles import wrap_angle
+
+
+def to_world_velocity(heading: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Polar input (..., 3) at heading (...,) -> world velocity input w (..., 3)."""
+    u = np.asarray(u, dtype=float)
+    direction = np.asarray(heading) + u[..., 1]
+    return np.stack(
+        [u[..., 0] * np.cos(direction), u[..., 0] * np.sin(direction), u[..., 2]], axis=-1
+    )
+
+
+def to_polar(heading: np.ndarray, w: np.ndarray, phi_at_rest: np.ndarray | float = 0.0):
+    """World velocity input w (..., 3) at heading (...,) -> polar input (..., 3).
+
+    Where the speed is below 1e-9 m/s the direction phi is undefined and
+    ``phi_at_rest`` is returned instead.
+    """
+    w = np.asarray(w, dtype=float)
+    speed = np.hypot(w[..., 0], w[..., 1])
+    phi = wrap_angle(np.arctan2(w[..., 1], w[..., 0]) - np.asarray(heading))
+    phi = np.where(speed > 1e-9, phi, phi_at_rest)
+    return np.stack([speed, phi, w[..., 2]], axis=-1)
+
+
+def speed_polygon(direction: np.ndarray, v_max: float, sides: int = 8):
+    """Inner polygon of the speed disk ||(a, b)|| <= v_max, one vertex on ``direction``.
+
+    Parameters
+    ----------
+    direction : (N,) angle psi (rad) of the linearisation velocity, per stage
+    sides : even number of polygon sides
+
+    Returns
+    -------
+    normals : (N, sides/2, 2) unit normals of opposite facet pairs
+    bound : float, each pair is -bound <= normal . (a, b) <= bound
+
+    With a vertex on the linearisation direction the full speed v_max stays available
+    along it; off it the loss is at most 1 - cos(pi / sides) (7.6 % for 8 sides).
+    """
+    half = sides // 2
+    angles = np.asarray(direction)[:, None] + np.pi / sides + np.arange(half) * (2 * np.pi / sides)
+    normals = np.stack([np.cos(angles), np.sin(angles)], axis=-1)
+    return normals, v_max * np.cos(np.pi / sides)

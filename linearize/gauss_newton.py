@@ -42,17 +42,18 @@ class GaussNewtonTerms:
         return np.einsum("rk,rk->r", self.jacobian, z) + self.constant
 
 
-def velocity_directions(w: np.ndarray, fallback: np.ndarray, speed_floor: float):
+def velocity_directions(w: np.ndarray, fallback, speed_floor: float):
     """Unit direction (N, 2) and linearisation speed (N,) of world velocities w (N, >=2).
 
-    Where the speed is below ``speed_floor`` the direction is undefined and ``fallback``
-    (N, 2) unit vectors are used; the speed used to scale direction changes is at least
-    ``speed_floor``.
+    Where the speed is below ``speed_floor`` the direction is undefined and the unit
+    vectors ``fallback()`` (N, 2) are used (called only then); the speed used to scale
+    direction changes is at least ``speed_floor``.
     """
     speed = np.hypot(w[:, 0], w[:, 1])
     slow = speed < max(speed_floor, 1e-9)
-    safe = np.where(slow, 1.0, speed)
-    direction = np.where(slow[:, None], fallback, w[:, :2] / safe[:, None])
+    direction = w[:, :2] / np.maximum(speed, 1e-9)[:, None]
+    if slow.any():
+        direction[slow] = fallback()[slow]
     return direction, np.maximum(speed, speed_floor)
 
 
@@ -86,34 +87,32 @@ def polar_input_terms(
     "previous" variables get a zero Jacobian.
     """
     N = w_bar.shape[0]
-    perp = np.stack([-direction[:, 1], direction[:, 0]], axis=1) / speed_lin[:, None]
-    psi = np.arctan2(direction[:, 1], direction[:, 0])
-    phi_bar = wrap_angle(psi - theta_bar)
-    # d phi / d(a, b, theta) at the linearisation point
-    J_phi = np.concatenate([perp, -np.ones((N, 1))], axis=1)  # (N, 3)
-    z_phi = np.concatenate([w_bar[:, :2], theta_bar[:, None]], axis=1)
-    terms = {
-        "phi": GaussNewtonTerms(
-            J_phi, phi_bar - np.einsum("nk,nk->n", J_phi, z_phi), np.full(N, phi_weight)
-        )
-    }
-    # v ~= ||w_bar|| + e . (w - w_bar)
-    speed_bar = np.hypot(w_bar[:, 0], w_bar[:, 1])
-    v_const = speed_bar - np.einsum("nk,nk->n", direction, w_bar[:, :2])
+    ex, ey = direction[:, 0], direction[:, 1]
+    a, b = w_bar[:, 0], w_bar[:, 1]
+    inv = 1.0 / speed_lin
+    # d phi / d(a, b, theta) = (-e_y / v, e_x / v, -1) at the linearisation point
+    J_phi = np.empty((N, 3))
+    J_phi[:, 0] = -ey * inv
+    J_phi[:, 1] = ex * inv
+    J_phi[:, 2] = -1.0
+    phi_bar = wrap_angle(np.arctan2(ey, ex) - theta_bar)
+    jz = J_phi[:, 0] * a + J_phi[:, 1] * b - theta_bar  # J_phi . z_bar
+    terms = {"phi": GaussNewtonTerms(J_phi, phi_bar - jz, np.full(N, phi_weight))}
+    # v ~= ||w_bar|| + e . (w - w_bar) = e . w + v_const
+    v_const = np.hypot(a, b) - (ex * a + ey * b)
     J_dv = np.zeros((N, 4))
-    J_dv[:, :2] = direction
-    J_dv[1:, 2:] = -direction[:-1]
+    J_dv[:, 0], J_dv[:, 1] = ex, ey
+    J_dv[1:, 2], J_dv[1:, 3] = -ex[:-1], -ey[:-1]
     d_dv = v_const.copy()
     d_dv[1:] -= v_const[:-1]
     d_dv[0] -= last_speed
     terms["dv"] = GaussNewtonTerms(J_dv, d_dv, np.full(N, dv_weight))
-    # phi_n - phi_{n-1}; the constant uses the wrapped difference of the two angles
+    # phi_n - phi_{n-1} ~= J_n z_n - J_{n-1} z_{n-1}
+    #                      + wrap(phi_bar_n - phi_bar_{n-1}) - (J_n zb_n - J_{n-1} zb_{n-1})
     J_dphi = np.zeros((N, 6))
     J_dphi[:, :3] = J_phi
     J_dphi[1:, 3:] = -J_phi[:-1]
     d_dphi = np.empty(N)
-    # J_n z_n - J_{n-1} z_{n-1} + (wrap(phi_n - phi_{n-1}) - (J_n zb_n - J_{n-1} zb_{n-1}))
-    jz = np.einsum("nk,nk->n", J_phi, z_phi)
     d_dphi[1:] = wrap_angle(phi_bar[1:] - phi_bar[:-1]) - (jz[1:] - jz[:-1])
     weights = np.full(N, dphi_weight)
     if last_phi is None:

@@ -42,15 +42,15 @@ def circle_halfplanes(
     -------
     HalfPlanes with the broadcast leading shape.
     """
-    diff = np.asarray(points, dtype=float) - np.asarray(centres, dtype=float)
-    dist = np.linalg.norm(diff, axis=-1)
+    centres = np.asarray(centres, dtype=float)
+    diff = np.asarray(points, dtype=float) - centres
+    dist = np.hypot(diff[..., 0], diff[..., 1])
     degenerate = dist < 1e-9
-    safe = np.where(degenerate, 1.0, dist)
-    normal = diff / safe[..., None]
-    if np.any(degenerate):
+    normal = diff / np.maximum(dist, 1e-9)[..., None]
+    if degenerate.any():
         fb = np.array([1.0, 0.0]) if fallback_direction is None else fallback_direction
         fb = np.broadcast_to(np.asarray(fb, dtype=float), normal.shape)
         fb = fb / np.maximum(np.linalg.norm(fb, axis=-1, keepdims=True), 1e-12)
         normal = np.where(degenerate[..., None], fb, normal)
-    offset = np.einsum("...i,...i->...", normal, np.broadcast_to(centres, normal.shape)) + radius
+    offset = normal[..., 0] * centres[..., 0] + normal[..., 1] * centres[..., 1] + radius
     return HalfPlanes(normal=normal, offset=offset)

@@ -40,7 +40,8 @@ def speed_polygon(direction: np.ndarray, v_max: float, sides: int = 8):
 
     Parameters
     ----------
-    direction : (N,) angle psi (rad) of the linearisation velocity, per stage
+    direction : (N,) angle psi (rad) of the linearisation velocity per stage, or (N, 2)
+        unit vectors
     sides : even number of polygon sides
 
     Returns
@@ -51,7 +52,13 @@ def speed_polygon(direction: np.ndarray, v_max: float, sides: int = 8):
     With a vertex on the linearisation direction the full speed v_max stays available
     along it; off it the loss is at most 1 - cos(pi / sides) (7.6 % for 8 sides).
     """
-    half = sides // 2
-    angles = np.asarray(direction)[:, None] + np.pi / sides + np.arange(half) * (2 * np.pi / sides)
-    normals = np.stack([np.cos(angles), np.sin(angles)], axis=-1)
+    direction = np.asarray(direction, dtype=float)
+    if direction.ndim == 1:  # angles -> unit vectors
+        direction = np.stack([np.cos(direction), np.sin(direction)], axis=-1)
+    # facet normals: the direction rotated by pi/sides + j 2 pi/sides, j < sides/2
+    angles = np.pi / sides + np.arange(sides // 2) * (2 * np.pi / sides)
+    c, s = np.cos(angles), np.sin(angles)
+    normals = np.empty((direction.shape[0], sides // 2, 2))
+    normals[..., 0] = direction[:, :1] * c - direction[:, 1:] * s
+    normals[..., 1] = direction[:, :1] * s + direction[:, 1:] * c
     return normals, v_max * np.cos(np.pi / sides)

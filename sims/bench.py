@@ -38,10 +38,16 @@ def machine() -> dict:
     """Where the numbers came from."""
     import os
 
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
     return {
         "python": platform.python_version(),
         "machine": platform.machine(),
-        "processor": platform.processor() or platform.machine(),
+        "processor": cpu,
         "cpus": os.cpu_count(),
         "system": platform.system(),
     }

@@ -222,7 +222,7 @@ class SQPController:
             # eq. 4.6 with the heading error wrapped to (-pi, pi]
             heading = xbar[:, 2] - wrap_angle(xbar[:, 2] - self.goal[2])
             direction, speed_lin = velocity_directions(
-                wbar, self._rest_directions(xbar), mpc.speed_floor
+                wbar, lambda: self._rest_directions(xbar), mpc.speed_floor
             )
             last_v, last_phi = self._last_command[0], self._last_command[1]
             terms = polar_input_terms(
@@ -236,7 +236,7 @@ class SQPController:
                 dv_weight=mpc.effort_weight[0],
                 dphi_weight=mpc.effort_weight[1],
             )
-            normals, bound = speed_polygon(np.arctan2(direction[:, 1], direction[:, 0]), mpc.v_max)
+            normals, bound = speed_polygon(direction, mpc.v_max)
         halfplanes = {}
         S = self.config.max_obstacles
         if S:

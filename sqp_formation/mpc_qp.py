@@ -20,6 +20,14 @@ import numpy as np
 from sqp_formation.config import ControllerConfig, Relaxation
 from sqp_formation.sparse_pattern import PatternBuilder
 
+try:  # scipy's compiled CSC mat-vec; the public ``A @ z`` adds ~10 us of checks per call
+    from scipy.sparse._sparsetools import csc_matvec
+except ImportError:  # pragma: no cover - private module moved
+
+    def csc_matvec(m, n, indptr, indices, data, z, out):
+        out += np.bincount(indices, data * np.repeat(z, np.diff(indptr)), minlength=m)
+
+
 INF = np.inf
 
 
@@ -199,6 +207,7 @@ class MPCQuadraticProgram:
                 self.u[self.map_rows[1]] = hi
         self._build_shift_maps(block_vars, block_rows)
         self._written_dynamics = None
+        self._target = np.zeros((N + 1, nx))
 
     # ------------------------------------------------------------------------------------
     def _build_cost(self, config: ControllerConfig, block_vars: dict) -> None:
@@ -246,6 +255,12 @@ class MPCQuadraticProgram:
             if t_gn
             else np.zeros(0)
         )
+        self._gn_slices, h0, g0 = {}, 0, 0
+        for name, (_, var) in t_gn.items():
+            r, k = var.shape
+            self._gn_slices[name] = (slice(h0, h0 + r * k * k), slice(g0, g0 + r * k))
+            h0, g0 = h0 + r * k * k, g0 + r * k
+        self._gn_hess, self._gn_grad = np.zeros(h0), np.zeros(g0)
         self._gn_q_index = (
             np.concatenate([var.ravel() for _, var in t_gn.values()]) if t_gn else np.zeros(0, int)
         )
@@ -353,10 +368,16 @@ class MPCQuadraticProgram:
 
     def write_gauss_newton(self, terms: dict) -> None:
         """P = constant part + every group's 2 w J J'; q += 2 w d J (after write_cost)."""
-        hess = np.concatenate([terms[name].hessian().ravel() for name in self._gn_names])
-        grad = np.concatenate([terms[name].gradient().ravel() for name in self._gn_names])
-        self.P.data[:] = self.P_base
-        self.P.data += np.bincount(self._gn_P_index, hess * self._gn_P_scale, minlength=self.P.nnz)
+        hess, grad = self._gn_hess, self._gn_grad
+        for name, (h, g) in self._gn_slices.items():
+            t = terms[name]
+            J, w2 = t.jacobian, 2.0 * t.weight
+            hess[h].reshape(J.shape[0], J.shape[1], J.shape[1])[:] = (
+                w2[:, None, None] * J[:, :, None]
+            ) * J[:, None, :]
+            grad[g].reshape(J.shape)[:] = (w2 * t.constant)[:, None] * J
+        hess *= self._gn_P_scale
+        np.add(self.P_base, np.bincount(self._gn_P_index, hess, self.P.nnz), out=self.P.data)
         self.q += np.bincount(self._gn_q_index, grad, minlength=self.n)
 
     def write_initial_state(self, q0: np.ndarray) -> None:
@@ -402,11 +423,18 @@ class MPCQuadraticProgram:
         """
         q = self.q
         q[:] = self.q_base
-        target = np.broadcast_to(goal, (self.horizon + 1, self.nx)).copy()
+        target = self._target
+        target[:] = goal
         if heading_targets is not None:
             target[:, 2] = heading_targets
         q[self.states] = -2.0 * self.state_weights * target
         q[self.inputs[0]] = -2.0 * self.effort_weight * last_input
+
+    def matvec(self, z: np.ndarray) -> np.ndarray:
+        """A z (m,) with the current values, without scipy's per-call overhead."""
+        out = np.zeros(self.m)
+        csc_matvec(self.m, self.n, self.A.indptr, self.A.indices, self.A.data, z, out)
+        return out
 
     def reset_hessian(self) -> None:
         """Restore P to its constant part (before formation terms add to it)."""

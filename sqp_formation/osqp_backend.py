@@ -123,11 +123,12 @@ def check_solution(qp, settings, x, y, status, iterations, solver_time, solve_ti
     x = np.asarray(x, dtype=float) if x is not None else np.full(qp.n, np.nan)
     y = np.asarray(y, dtype=float) if y is not None else np.zeros(qp.m)
     residual = np.inf
-    if x.shape == (qp.n,) and np.all(np.isfinite(x)):
-        Az = qp.A @ x
+    size = float(np.max(np.abs(x))) if x.shape == (qp.n,) else np.nan  # NaN propagates
+    if np.isfinite(size):
+        Az = qp.matvec(x)
         residual = float(np.max(np.maximum(qp.l - Az, Az - qp.u), initial=0.0))
         if status.usable:
-            if np.max(np.abs(x)) > settings.max_abs_value or not np.all(np.isfinite(y)):
+            if size > settings.max_abs_value or not np.isfinite(np.max(np.abs(y))):
                 status = SolveStatus.NUMERICAL_ERROR
             elif residual > settings.residual_tolerance:
                 status = SolveStatus.RESIDUAL_CHECK_FAILED

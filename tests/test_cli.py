@@ -1,0 +1,121 @@
+"""The command line, run as a user would: a subprocess of the installed console script."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+EXE = shutil.which("sqp-formation") or str(Path(sys.executable).with_name("sqp-formation"))
+
+
+def cli(*args, cwd=None):
+    return subprocess.run([EXE, *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def write(tmp_path, text, name="s.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+GOOD = """
+[[robots]]
+start = [0.0, 0.0, 0.0]
+goal = [1.0, 0.0, 0.0]
+"""
+
+
+@pytest.mark.parametrize(
+    ("text", "extra", "field"),
+    [
+        ("[[robots]]\nstart = [0.0, 0.0, 0.0]\n", [], "robots[0].goal"),
+        (
+            GOOD + "[[obstacles]]\nposition = [3.0, 0.0]\nradius = 'wide'\n",
+            [],
+            "obstacles[0].radius",
+        ),
+        (
+            GOOD + "[[obstacles]]\nposition = [nan, 0.0]\nradius = 0.3\n",
+            [],
+            "obstacles[0].position[0]",
+        ),
+        (GOOD + "[[obstacles]]\nposition = [3.0, 0.0]\nradius = -0.3\n", [], "obstacles[0].radius"),
+        (GOOD + "[[obstacles]]\nposition = [1.0, 0.1]\nradius = 0.3\n", [], "robots[0].goal"),
+        (GOOD, ["--horizon", "0"], "controller.horizon"),
+        (GOOD + "[controller]\nhorizon = 0\n", [], "controller.horizon"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2_naming_the_field(tmp_path, text, extra, field):
+    out = cli("run", write(tmp_path, text), *extra)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1, out.stderr
+    assert field in lines[0]
+    assert "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize("args", [["run", "no_such_scenario"], ["bench", "no_such_scenario"]])
+def test_unknown_scenario_name(args):
+    out = cli(*args)
+    assert out.returncode == 2
+    assert len(out.stderr.strip().splitlines()) == 1
+    assert "unknown scenario" in out.stderr and "obstacle" in out.stderr
+
+
+def test_bad_option_is_one_line_exit_2():
+    out = cli("run", "obstacle", "--horizon", "ten")
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_missing_file_is_one_line_exit_2(tmp_path):
+    out = cli("run", str(tmp_path / "absent.toml"))
+    assert out.returncode == 2 and "absent.toml" in out.stderr
+
+
+def test_run_writes_json_plot_and_gif(tmp_path):
+    out = cli(
+        "run",
+        "obstacle",
+        "--json",
+        "m.json",
+        "--plot",
+        "p.png",
+        "--animate",
+        "a.gif",
+        "--distance-plot",
+        "d.png",
+        cwd=tmp_path,
+    )
+    assert out.returncode == 0, out.stderr
+    m = json.loads((tmp_path / "m.json").read_text())
+    for key in (
+        "reached",
+        "travel_time_s",
+        "path_length_m",
+        "energy",
+        "step_time_ms",
+        "solver_time_ms",
+        "min_obstacle_clearance_m",
+        "fallbacks",
+    ):
+        assert key in m
+    for key in ("median", "mean", "p95", "max"):
+        assert m["step_time_ms"][key] > 0 and m["solver_time_ms"][key] > 0
+    assert m["reached"] and m["fallbacks"] == 0 and m["min_obstacle_clearance_m"] >= 0.31
+    for name in ("p.png", "a.gif", "d.png"):
+        assert (tmp_path / name).stat().st_size > 1000
+
+
+def test_bench_prints_both_horizons_and_writes_json(tmp_path):
+    out = cli("bench", "single", "--repeats", "1", "--json", "b.json", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    data = json.loads((tmp_path / "b.json").read_text())
+    assert [r["horizon"] for r in data["results"]] == [20, 40]
+    for row in data["results"]:
+        assert {"median", "p95"} <= set(row["step_time_ms"]) and {"median", "p95"} <= set(
+            row["solver_time_ms"]
+        )
+    assert "ratio" in out.stdout

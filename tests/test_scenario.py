@@ -1,0 +1,124 @@
+"""Scenario files: every bad value is named by its dotted field path."""
+
+import math
+
+import pytest
+
+from sims.scenario import builtin_names, load_scenario, parse_scenario
+from sqp_formation import ConfigError
+
+
+def base() -> dict:
+    return {
+        "name": "t",
+        "robots": [{"start": [0.0, 0.0, 0.0], "goal": [4.0, 0.0, 0.0]}],
+        "obstacles": [{"position": [2.0, 0.05], "radius": 0.5}],
+    }
+
+
+def with_(path, value):
+    data = base()
+    target = data
+    *head, last = path
+    for key in head:
+        target = target[key]
+    if value is DELETE:
+        del target[last]
+    else:
+        target[last] = value
+    return data
+
+
+DELETE = object()
+
+CASES = [
+    (with_(["robots", 0, "goal"], DELETE), r"^robots\[0\]\.goal: missing"),
+    (with_(["robots"], []), r"^robots: need at least one"),
+    (with_(["robots", 0, "start"], [0.0, 0.0]), r"^robots\[0\]\.start: expected 3 numbers"),
+    (with_(["robots", 0, "start"], "origin"), r"^robots\[0\]\.start: expected a list"),
+    (with_(["obstacles", 0, "radius"], "big"), r"^obstacles\[0\]\.radius: expected a number"),
+    (with_(["obstacles", 0, "radius"], -0.5), r"^obstacles\[0\]\.radius: must be positive"),
+    (with_(["obstacles", 0, "radius"], 0.0), r"^obstacles\[0\]\.radius: must be positive"),
+    (
+        with_(["obstacles", 0, "position"], [math.nan, 0.0]),
+        r"^obstacles\[0\]\.position\[0\]: must be finite",
+    ),
+    (with_(["robots", 0, "goal"], [2.1, 0.0, 0.0]), r"^robots\[0\]\.goal: inside obstacles\[0\]"),
+    (with_(["robots", 0, "start"], [1.9, 0.0, 0.0]), r"^robots\[0\]\.start: inside obstacles\[0\]"),
+    (with_(["controller"], {"horizon": 0}), r"^controller\.horizon: must be >= 1"),
+    (with_(["controller"], {"horizon": 2.5}), r"^controller\.horizon: expected an integer"),
+    (with_(["controller"], {"dt": math.inf}), r"^controller\.dt: must be finite"),
+    (with_(["controller"], {"horizn": 20}), r"^controller\.horizn: unknown key"),
+    (
+        with_(["controller"], {"robot": {"radius": -1}}),
+        r"^controller\.robot\.radius: must be positive",
+    ),
+    (
+        with_(["controller"], {"relaxation": {"obstacle": {"mode": "squishy"}}}),
+        r"^controller\.relaxation\.obstacle\.mode: must be one of",
+    ),
+    (
+        with_(["controller"], {"relaxation": {"wall": {}}}),
+        r"^controller\.relaxation\.wall: unknown",
+    ),
+    (with_(["duration"], -1.0), r"^duration: must be positive"),
+    (with_(["colour"], "red"), r"^colour: unknown key"),
+    (
+        with_(["map"], {"x": [3.0, -3.0], "y": [-3.0, 3.0]}),
+        r"^controller\.map_bounds\.x: need min < max",
+    ),
+    (
+        with_(["map"], {"x": [-1.0, 1.0], "y": [-3.0, 3.0]}),
+        r"^robots\[0\]\.goal: x = 4.0 is outside the map",
+    ),
+]
+
+
+@pytest.mark.parametrize(("data", "pattern"), CASES)
+def test_bad_scenario_values_name_the_field(data, pattern):
+    with pytest.raises(ConfigError, match=pattern) as info:
+        parse_scenario(data)
+    assert "\n" not in str(info.value)
+
+
+def test_overlapping_starts_are_rejected():
+    data = base()
+    data["robots"].append({"start": [0.1, 0.0, 0.0], "goal": [0.0, 2.0, 0.0]})
+    with pytest.raises(ConfigError, match=r"^robots\[1\]\.start: overlaps robots\[0\]"):
+        parse_scenario(data)
+
+
+def test_unknown_scenario_name_lists_the_builtins():
+    with pytest.raises(ConfigError, match=r"unknown scenario 'nope'.*obstacle"):
+        load_scenario("nope")
+
+
+def test_invalid_toml_is_a_config_error(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text("robots = [[[")
+    with pytest.raises(ConfigError, match=r"^scenario: not valid TOML"):
+        load_scenario(str(path))
+
+
+def test_builtins_load_with_the_issue_geometry():
+    assert {"single", "obstacle", "dynamic_obstacle"} <= set(builtin_names())
+    single = load_scenario("single")
+    assert single.robots[0].start == (0.0, 0.0, 0.0)
+    assert single.robots[0].goal == pytest.approx((3.0, 2.0, math.pi / 2))
+    ob = load_scenario("obstacle")
+    assert ob.robots[0].goal == (4.0, 0.0, 0.0)
+    assert ob.obstacles[0].position == (2.0, 0.05) and ob.obstacles[0].radius == 0.5
+    dyn = load_scenario("dynamic_obstacle")
+    assert dyn.obstacles[0].velocity == (-0.4, 0.0) and dyn.obstacles[0].radius == 0.3
+    assert dyn.robots[0].goal == (5.0, 0.0, 0.0)
+
+
+def test_defaults_are_the_thesis_table_5_1():
+    c = load_scenario("obstacle").controller
+    assert c.mpc.dt == 0.2 and c.mpc.horizon == 20
+    assert c.mpc.state_weight == (10, 10, 0.1) == c.mpc.terminal_weight
+    assert c.mpc.input_weight == (0.5, 0.001, 0.05)
+    assert c.mpc.effort_weight == (0.5, 20, 0.05)
+    assert (c.mpc.v_max, c.mpc.omega_max) == (0.8, 0.6)
+    assert (c.robot.radius, c.robot.safety_distance) == (0.08, 0.32)
+    assert c.robot.safety_radius == pytest.approx(0.40)

@@ -7,7 +7,7 @@ returns arrays, vectorised over the prediction horizon.
 from linearize.angles import wrap_angle
 from linearize.dynamics import AffineDynamics, linearize_dynamics
 from linearize.gauss_newton import GaussNewtonTerms, polar_input_terms, velocity_directions
-from linearize.halfplanes import HalfPlanes, circle_halfplanes
+from linearize.halfplanes import HalfPlanes, buffered_halfplanes, circle_halfplanes
 from linearize.models import PolarKinematics, SingleIntegrator, WorldVelocityKinematics
 from linearize.parametrisation import speed_polygon, to_polar, to_world_velocity
 
@@ -18,6 +18,7 @@ __all__ = [
     "PolarKinematics",
     "SingleIntegrator",
     "WorldVelocityKinematics",
+    "buffered_halfplanes",
     "circle_halfplanes",
     "linearize_dynamics",
     "polar_input_terms",

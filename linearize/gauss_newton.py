@@ -42,18 +42,20 @@ class GaussNewtonTerms:
         return np.einsum("rk,rk->r", self.jacobian, z) + self.constant
 
 
-def velocity_directions(w: np.ndarray, fallback, speed_floor: float):
+def velocity_directions(w: np.ndarray, initial: np.ndarray, speed_floor: float):
     """Unit direction (N, 2) and linearisation speed (N,) of world velocities w (N, >=2).
 
-    Where the speed is below ``speed_floor`` the direction is undefined and the unit
-    vectors ``fallback()`` (N, 2) are used (called only then); the speed used to scale
-    direction changes is at least ``speed_floor``.
+    Below ``speed_floor`` the direction of motion is undefined; there the direction of
+    the previous stage is kept (``initial``, a unit 2-vector, before stage 0), as a
+    robot that slows down keeps its phi. The speed used to scale direction changes is at
+    least ``speed_floor``.
     """
     speed = np.hypot(w[:, 0], w[:, 1])
-    slow = speed < max(speed_floor, 1e-9)
+    fast = speed >= max(speed_floor, 1e-9)
     direction = w[:, :2] / np.maximum(speed, 1e-9)[:, None]
-    if slow.any():
-        direction[slow] = fallback()[slow]
+    if not fast.all():
+        source = np.maximum.accumulate(np.where(fast, np.arange(fast.size), -1))
+        direction = np.where((source >= 0)[:, None], direction[np.maximum(source, 0)], initial)
     return direction, np.maximum(speed, speed_floor)
 
 

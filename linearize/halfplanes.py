@@ -54,3 +54,61 @@ def circle_halfplanes(
         normal = np.where(degenerate[..., None], fb, normal)
     offset = normal[..., 0] * centres[..., 0] + normal[..., 1] * centres[..., 1] + radius
     return HalfPlanes(normal=normal, offset=offset)
+
+
+def buffered_halfplanes(
+    mine: np.ndarray,
+    theirs: np.ndarray,
+    keep_out: float,
+    tie_break: np.ndarray,
+    propagate: bool = False,
+    mine_first: np.ndarray | None = None,
+) -> HalfPlanes:
+    """My half of the buffered split between two shared plans (reciprocal avoidance).
+
+    Both robots of a pair call this with the same two shared plans, swapped. Each gets a
+    half-plane a . p >= b on its side of one common separating line, keep_out (r_safety)
+    away from it, so when both satisfy theirs they are at least 2 keep_out apart. The
+    partner's normal and offset are exact negatives of mine (IEEE subtraction, addition
+    and negation are exactly antisymmetric), so the guarantee survives rounding.
+
+    The line is the perpendicular bisector of the two plans' positions, a = (mine - theirs)
+    normalised. Where the plans already conflict (closer than 2 keep_out: they would have
+    to cross) the direction between them says little, so with ``propagate`` the normal
+    of the last earlier step without conflict is kept, and with ``mine_first`` the line
+    moves from the mid-point to keep_out from the robot that goes first, which keeps its
+    plan while the other yields.
+
+    Parameters
+    ----------
+    mine, theirs : (K, N, 2) the two robots' shared positions at the same N times (m)
+    keep_out : r_safety (m)
+    tie_break : (K, N, 2) unit normals used where the two positions coincide; the
+        partner must pass the negated vector
+    propagate : keep the last conflict-free normal along the horizon (axis 1)
+    mine_first : (K,) bool, I go first in a conflict with neighbour k (the partner must
+        pass the negation); None keeps the mid-point
+    """
+    mine = np.asarray(mine, dtype=float)
+    theirs = np.asarray(theirs, dtype=float)
+    diff = mine - theirs
+    dist = np.hypot(diff[..., 0], diff[..., 1])
+    normal = diff / np.maximum(dist, 1e-12)[..., None]
+    same = dist < 1e-12
+    if same.any():
+        normal = np.where(same[..., None], np.broadcast_to(tie_break, normal.shape), normal)
+    anchor = 0.5 * (mine + theirs)
+    if propagate:
+        ok = dist >= CONFLICT * keep_out
+        ok[..., 0] = True
+        last = np.maximum.accumulate(np.where(ok, np.arange(ok.shape[-1]), 0), axis=-1)
+        normal = np.take_along_axis(normal, last[..., None], axis=-2)
+        if mine_first is not None:
+            first = np.asarray(mine_first, dtype=bool)[:, None, None]
+            lead = np.where(first, mine - keep_out * normal, theirs + keep_out * normal)
+            anchor = np.where(~ok[..., None], lead, anchor)
+    offset = normal[..., 0] * anchor[..., 0] + normal[..., 1] * anchor[..., 1] + keep_out
+    return HalfPlanes(normal=normal, offset=offset)
+
+
+CONFLICT = 1.5

@@ -55,8 +55,34 @@ def run_metrics(log: RunLog, input_weight) -> dict:
         "min_obstacle_clearance_m": None,
         "fallbacks": int(log.fallbacks.sum()),
     }
+    out.update(separation_metrics(log))
+    out["shared_packages"] = int(log.shared_packages)
+    out["message_bytes"] = int(log.message_bytes)
+    out["deadlock"] = log.reached_step is None
+    out["noise"] = int(log.noise_level)
+    out["seed"] = int(log.seed)
     if log.obstacle_radii.size:
         d = np.linalg.norm(pos[:, :, None, :] - log.obstacle_centres[:, None, :, :], axis=3)
         gap = d - log.obstacle_radii[None, None, :] - log.robot_radius
         out["min_obstacle_clearance_m"] = float(gap.min())
     return out
+
+
+def separation_metrics(log: RunLog, margin: float = 0.01) -> dict:
+    """Inter-robot distances of a run.
+
+    ``safety_intrusions`` counts robot-steps whose nearest neighbour is closer than
+    2 r_safety - ``margin``; ``collisions`` those closer than 2 r_robot (bodies touching).
+    """
+    pos = log.states[:, :, :2]
+    M = pos.shape[1]
+    if M < 2:
+        return {"min_separation_m": None, "safety_intrusions": 0, "collisions": 0}
+    d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=3)  # (T+1, M, M)
+    d[:, np.arange(M), np.arange(M)] = np.inf
+    nearest = d.min(axis=2)  # (T+1, M)
+    return {
+        "min_separation_m": float(nearest.min()),
+        "safety_intrusions": int(np.sum(nearest < 2 * log.safety_radius - margin)),
+        "collisions": int(np.sum(nearest < 2 * log.robot_radius)),
+    }

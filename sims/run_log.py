@@ -26,6 +26,10 @@ class RunLog:
     statuses : (T, M) status strings
     reached_step : index into ``times`` when all robots were first within the goal
         tolerance, or None
+    map_bounds : ((x_min, x_max), (y_min, y_max)) or None
+    shared_indices : prediction indices each robot shares (its sharing policy)
+    shared_packages, message_bytes : size of one message, in states and in bytes
+    noise_level, seed : the process noise of the run (``sims.noise``)
     """
 
     name: str
@@ -45,6 +49,11 @@ class RunLog:
     statuses: np.ndarray
     reached_step: int | None
     map_bounds: tuple | None = None
+    shared_indices: np.ndarray | None = None
+    shared_packages: int = 0
+    message_bytes: int = 0
+    noise_level: int = 0
+    seed: int = 0
 
     @property
     def n_robots(self) -> int:

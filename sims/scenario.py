@@ -36,6 +36,7 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 from sqp_formation.config import (
+    AvoidanceConfig,
     ControllerConfig,
     MPCConfig,
     Relaxation,
@@ -50,6 +51,7 @@ from sqp_formation.validation import positive, vector
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 _CONTROLLER_SECTIONS = {
+    "avoidance": AvoidanceConfig,
     "robot": RobotGeometry,
     "solver": SolverConfig,
     "sqp": SQPConfig,

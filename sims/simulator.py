@@ -4,6 +4,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from sims.noise import ProcessNoise
 from sims.run_log import RunLog
 from sims.scenario import Scenario
 from sqp_formation.controller import SQPController, make_model
@@ -19,16 +20,20 @@ def simulate(
     scenario: Scenario,
     controller_factory: Callable | None = None,
     stop_when_reached: bool = True,
+    noise: ProcessNoise | None = None,
 ) -> RunLog:
     """Run ``scenario`` in closed loop until all robots reach their goals or time is up.
 
-    Each robot's controller sees the measured state and the obstacles as they are now;
-    its command is applied to the true model (eq. 4.5) for one period.
+    Synchronous and distributed (thesis Algorithm 1): at step k every robot reads the
+    messages its neighbours sent at k-1, solves its own problem with the obstacles as they
+    are now, and shares its new plan; then every command is applied to the true model
+    (eq. 4.5) for one period, plus the process noise.
 
     Parameters
     ----------
-    controller_factory : ``f(config, goal) -> controller`` with a ``step(state,
-        obstacles)`` method; ``SQPController`` by default
+    controller_factory : ``f(config, goal, robot_id) -> controller`` with a
+        ``step(state, obstacles, messages, k)`` method; ``SQPController`` by default
+    noise : process noise (``sims.noise``); none by default
     """
     cfg = scenario.controller
     factory = controller_factory or SQPController
@@ -36,7 +41,8 @@ def simulate(
     dt, N = cfg.mpc.dt, cfg.mpc.horizon
     M = len(scenario.robots)
     goals = np.array([r.goal for r in scenario.robots], dtype=float)
-    controllers = [factory(cfg, goal) for goal in goals]
+    controllers = [factory(cfg, goal, i) for i, goal in enumerate(goals)]
+    noise = noise or ProcessNoise(0, 0)
     steps = int(np.ceil(scenario.duration / dt - 1e-9))
     states = np.zeros((steps + 1, M, model.nx))
     states[0] = [r.start for r in scenario.robots]
@@ -48,6 +54,8 @@ def simulate(
     statuses = np.empty((steps, M), dtype=object)
     centres0, velocities, radii = obstacle_arrays(scenario.obstacles)
     reached_step = None
+    messages: list = []  # sent at the previous step
+    packages = message_bytes = 0
     k = 0
     for k in range(steps):
         if _all_reached(states[k], goals, scenario.goal_tolerance):
@@ -55,15 +63,20 @@ def simulate(
             if stop_when_reached:
                 break
         seen = obstacles_at(scenario.obstacles, k * dt)
+        sent = []
         for i, ctl in enumerate(controllers):
-            res = ctl.step(states[k, i], seen)
+            res = ctl.step(states[k, i], seen, messages, k)
+            if res.message is not None:
+                sent.append(res.message)
+                packages, message_bytes = res.message.packages, res.message.nbytes
             commands[k, i] = res.command
             plans[k, i] = res.plan_states
             step_time[k, i] = res.step_time
             solver_time[k, i] = res.solver_time
             fallbacks[k, i] = res.used_fallback
             statuses[k, i] = res.status.value
-        states[k + 1] = model.step(states[k], commands[k])
+        states[k + 1] = model.step(states[k], commands[k]) + noise.displacement(dt, M, model.nx)
+        messages = sent
     else:
         k = steps
         if _all_reached(states[k], goals, scenario.goal_tolerance):
@@ -89,6 +102,11 @@ def simulate(
         statuses=statuses[:T],
         reached_step=reached_step,
         map_bounds=cfg.mpc.map_bounds,
+        shared_indices=cfg.avoidance.policy.indices(N),
+        shared_packages=packages,
+        message_bytes=message_bytes,
+        noise_level=noise.level,
+        seed=noise.seed,
     )
 
 

@@ -7,6 +7,7 @@ scenario loader can prefix the section they came from.
 from dataclasses import dataclass, field, fields
 
 from sqp_formation.errors import ConfigError
+from sqp_formation.messages import SharingPolicy
 from sqp_formation.validation import choice, integer, positive, vector
 
 MODELS = ("polar", "single_integrator")
@@ -33,7 +34,7 @@ class MPCConfig:
     v_max : speed bound (m/s); omega_max : yaw-rate bound (rad/s). The velocity direction
         phi relative to the heading is free (a quadrotor flies in any direction).
     speed_floor : below this linearisation speed (m/s) the velocity direction is undefined;
-        the controller then aims it at the goal and scales direction changes by this speed
+        the controller then keeps the previous one and scales direction changes by this speed
         (see ``sqp_formation.controller``)
     map_bounds : ((x_min, x_max), (y_min, y_max)) in m, or None for no map constraint
     """
@@ -186,6 +187,54 @@ class SQPConfig:
         return 1 if self.mode == "rti" else self.max_iterations
 
 
+AVOIDANCE_MODES = ("buffered", "one_sided", "priority", "off")
+
+
+@dataclass(frozen=True)
+class AvoidanceConfig:
+    """Reciprocal avoidance from what neighbours share (thesis §4.5–4.6).
+
+    Attributes
+    ----------
+    sharing, rate, stride : what this robot shares each step (``SharingPolicy``):
+        ``"position"``, ``"full"``, ``"exponential"`` (rate R) or ``"uniform"`` (stride s)
+    mode : ``"buffered"``: both robots of a pair take the same separating line, the
+        perpendicular bisector of their two shared plans, and each keeps r_safety from it;
+        ``"one_sided"``: my plan keeps 2 r_safety from the neighbour's plan, the half-plane
+        oriented from my linearisation point; ``"priority"``: one-sided against neighbours
+        with a lower id only (they do not yield to me); ``"off"``: no robot constraints
+    interpolate : fill the predicted steps between a neighbour's samples by linear
+        interpolation (otherwise only steps that were sent are constrained, as in the thesis)
+    communication_radius : neighbours farther than this (m) are not constrained
+    max_neighbours : neighbour slots in the QP; the nearest neighbours fill them
+    """
+
+    sharing: str = "exponential"
+    rate: int = 2
+    stride: int = 3
+    mode: str = "buffered"
+    interpolate: bool = True
+    communication_radius: float = 4.0
+    max_neighbours: int = 4
+
+    def __post_init__(self):
+        SharingPolicy(self.sharing, self.rate, self.stride)
+        choice("mode", self.mode, AVOIDANCE_MODES)
+        if not isinstance(self.interpolate, bool):
+            raise ConfigError("interpolate", f"expected true or false, got {self.interpolate!r}")
+        positive("communication_radius", self.communication_radius)
+        integer("max_neighbours", self.max_neighbours, minimum=0)
+
+    @property
+    def policy(self) -> SharingPolicy:
+        return SharingPolicy(self.sharing, self.rate, self.stride)
+
+    @property
+    def slots(self) -> int:
+        """Neighbour slots in the QP (0 when avoidance is off)."""
+        return 0 if self.mode == "off" else self.max_neighbours
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     """Everything one robot's convex MPC needs; fixed at setup.
@@ -200,11 +249,13 @@ class ControllerConfig:
     relaxation: RelaxationConfig = field(default_factory=RelaxationConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
     sqp: SQPConfig = field(default_factory=SQPConfig)
+    avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
     max_obstacles: int = 4
 
     def __post_init__(self):
         integer("max_obstacles", self.max_obstacles, minimum=0)
         for name, kind in (
+            ("avoidance", AvoidanceConfig),
             ("mpc", MPCConfig),
             ("robot", RobotGeometry),
             ("relaxation", RelaxationConfig),

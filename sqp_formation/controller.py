@@ -18,9 +18,10 @@ velocity direction matters and a robot whose goal is beside or behind it would s
 Internally the controller therefore uses the world-frame velocity w = [a, b, omega]
 (``linearize.parametrisation``), in which eq. 4.5 is linear and has no singularity. The
 thesis's costs on phi, Delta v and Delta phi become Gauss–Newton terms; where the
-linearisation speed is below ``MPCConfig.speed_floor`` the velocity direction is undefined
-and is taken as the bearing of the goal, and direction changes are scaled by the floor speed
-instead of 1/v. Commands and plans are reported in the thesis's inputs.
+linearisation speed is below ``MPCConfig.speed_floor`` the direction of motion is undefined
+and the previous one is kept (a robot that stops keeps its phi; at rest phi = the last
+command's), and direction changes are scaled by the floor speed instead of 1/v. Commands
+and plans are reported in the thesis's inputs.
 """
 
 import time
@@ -43,7 +44,9 @@ from linearize import (
 from linearize.angles import wrap_angle
 from sqp_formation.config import ControllerConfig
 from sqp_formation.errors import DimensionError
+from sqp_formation.messages import PlanMessage, make_message
 from sqp_formation.mpc_qp import MPCQuadraticProgram
+from sqp_formation.neighbours import AlignedNeighbours, robot_halfplanes, select_and_align
 from sqp_formation.obstacles import Obstacle, obstacle_arrays, predict_centres
 from sqp_formation.osqp_backend import OSQPBackend
 from sqp_formation.results import StepResult
@@ -73,6 +76,7 @@ class SQPController:
     ----------
     config : ControllerConfig, fixed for the controller's life
     goal : (nx,) goal state q_goal
+    robot_id : this robot's id in the messages it sends
     backend : optional QP back-end factory ``f(qp, solver_config)``; OSQP by default
 
     Attributes
@@ -81,8 +85,11 @@ class SQPController:
     u_min, u_max : (nu,) bounds of the model's inputs; every command lies within them
     """
 
-    def __init__(self, config: ControllerConfig, goal: Sequence[float], backend=None):
+    def __init__(
+        self, config: ControllerConfig, goal: Sequence[float], robot_id: int = 0, backend=None
+    ):
         self.config = config
+        self.robot_id = int(robot_id)
         mpc = config.mpc
         self.model = make_model(config)
         self.polar = mpc.model == "polar"
@@ -90,7 +97,11 @@ class SQPController:
         self.nx, self.nu = self.model.nx, self.model.nu
         self.horizon = N = mpc.horizon
         self.qp = MPCQuadraticProgram(
-            config, self.nx, self.nu, {"obstacle": config.max_obstacles}, polar=self.polar
+            config,
+            self.nx,
+            self.nu,
+            {"obstacle": config.max_obstacles, "robot": config.avoidance.slots},
+            polar=self.polar,
         )
         self.backend = (backend or OSQPBackend)(self.qp, config.solver)
         self.u_min, self.u_max = input_bounds(config, self.nu)
@@ -126,6 +137,8 @@ class SQPController:
         self._inputs: np.ndarray | None = None  # (N, nu), internal parametrisation
         self._warm: tuple[np.ndarray, np.ndarray] | None = None
         self._last_command = np.zeros(self.nu)
+        self._sent: PlanMessage | None = None
+        self._k = 0
 
     @property
     def plan(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -135,25 +148,39 @@ class SQPController:
         return self._states, self._model_inputs(self._states, self._inputs)
 
     # -- the control step ----------------------------------------------------------------
-    def step(self, state: Sequence[float], obstacles: Sequence[Obstacle] = ()) -> StepResult:
-        """Compute the command for the measured ``state`` (nx,).
+    def step(
+        self,
+        state: Sequence[float],
+        obstacles: Sequence[Obstacle] = (),
+        messages: Sequence[PlanMessage] = (),
+        k: int | None = None,
+    ) -> StepResult:
+        """Compute the command for the measured ``state`` (nx,) at control step ``k``.
 
         ``obstacles`` are as seen now; moving ones are predicted at constant velocity.
+        ``messages`` are the neighbours' plans as received (sent at earlier steps; my own
+        is ignored). ``k`` defaults to one more than the previous call's.
         """
         t_start = time.perf_counter()
         state = self._check_state(state)
+        k = self._k if k is None else int(k)
         qp = self.qp
         xbar, wbar = self._linearisation_point(state)
         centres, velocities, radii = obstacle_arrays(obstacles)
         predicted = predict_centres(centres, velocities, self._times)  # (K, N, 2)
         slots = self._nearest(state, centres, radii)
+        neighbours = select_and_align(
+            self.config.avoidance, self.robot_id, state, self._sent, messages, k, self.horizon
+        )
 
         warm = self._warm_start(xbar, wbar)
         solution, iterations, sqp_iterations = None, 0, 0
         solver_time = solve_time = 0.0
         status = SolveStatus.UNSOLVED
-        for _ in range(self.config.sqp.iterations):
-            qp.write(self.linearise(state, xbar, wbar, predicted[slots], radii[slots]))
+        recovered = False
+        budget = self.config.sqp.iterations
+        while sqp_iterations < budget:
+            qp.write(self.linearise(state, xbar, wbar, predicted[slots], radii[slots], neighbours))
             result = self.backend.solve(warm[0], warm[1], hessian_changed=self.polar)
             sqp_iterations += 1
             iterations += result.iterations
@@ -161,6 +188,14 @@ class SQPController:
             solve_time += result.solve_time
             status = result.status
             if not status.usable:
+                if solution is None and not recovered and self._states is not None:
+                    # recovery: the shifted plan may sit where its own linearisation is
+                    # infeasible (e.g. inside a gap another robot claims); linearise once
+                    # more around holding still at the measured state, from a cold start
+                    recovered, budget = True, budget + 1
+                    xbar, wbar = self._linearisation_point(state, hold=True)
+                    warm = self._warm_start(xbar, wbar, cold=True)
+                    continue
                 break
             solution = result
             X, W = result.x[qp.states], result.x[qp.inputs]
@@ -183,6 +218,19 @@ class SQPController:
         command = self._safe_command(model_inputs[0])
         model_inputs[0] = command
         self._last_command = command
+        mpc = self.config.mpc
+        self._sent = make_message(
+            self.config.avoidance.policy, self.robot_id, k, k * mpc.dt, states, self.horizon
+        )
+        self._k = k + 1
+        violations = self._violations(states, predicted, radii)
+        if neighbours.count:
+            gap = 2 * self._keep_out - np.linalg.norm(
+                states[None, 1:, :2] - neighbours.positions, axis=-1
+            )
+            violations["robot"] = float(max(0.0, np.max(gap, where=neighbours.valid, initial=0.0)))
+        else:
+            violations["robot"] = 0.0
         return StepResult(
             command=command.copy(),
             plan_states=states.copy(),
@@ -194,23 +242,38 @@ class SQPController:
             step_time=time.perf_counter() - t_start,
             solver_time=solver_time,
             solve_time=solve_time,
-            violations=self._violations(states, predicted, radii),
+            violations=violations,
+            recovered=recovered and solution is not None,
+            message=self._sent,
+            neighbours=neighbours.count,
         )
 
-    def subproblem(self, state: Sequence[float], obstacles: Sequence[Obstacle] = ()):
+    def subproblem(
+        self,
+        state: Sequence[float],
+        obstacles: Sequence[Obstacle] = (),
+        messages: Sequence[PlanMessage] = (),
+        k: int | None = None,
+    ) -> ConvexSubproblem:
         """The first convex subproblem ``step`` would solve now (for inspection and tests)."""
         state = self._check_state(state)
+        k = self._k if k is None else int(k)
         xbar, wbar = self._linearisation_point(state)
         centres, velocities, radii = obstacle_arrays(obstacles)
         slots = self._nearest(state, centres, radii)
         predicted = predict_centres(centres[slots], velocities[slots], self._times)
-        return self.linearise(state, xbar, wbar, predicted, radii[slots])
+        neighbours = select_and_align(
+            self.config.avoidance, self.robot_id, state, self._sent, messages, k, self.horizon
+        )
+        return self.linearise(state, xbar, wbar, predicted, radii[slots], neighbours)
 
-    def linearise(self, state, xbar, wbar, centres, radii) -> ConvexSubproblem:
+    def linearise(
+        self, state, xbar, wbar, centres, radii, neighbours: AlignedNeighbours | None = None
+    ) -> ConvexSubproblem:
         """The convex subproblem around (xbar (N+1, nx), wbar (N, nu) internal inputs).
 
         ``centres`` (S, N, 2) and ``radii`` (S,) are the obstacles given a slot, predicted
-        over the horizon.
+        over the horizon; ``neighbours`` the aligned plans of the neighbours given a slot.
         """
         mpc, N = self.config.mpc, self.horizon
         reference = self._last_internal_reference(state)
@@ -221,8 +284,9 @@ class SQPController:
         if self.polar:
             # eq. 4.6 with the heading error wrapped to (-pi, pi]
             heading = xbar[:, 2] - wrap_angle(xbar[:, 2] - self.goal[2])
+            psi0 = state[2] + self._last_command[1]  # the last applied direction of motion
             direction, speed_lin = velocity_directions(
-                wbar, lambda: self._rest_directions(xbar), mpc.speed_floor
+                wbar, np.array([np.cos(psi0), np.sin(psi0)]), mpc.speed_floor
             )
             last_v, last_phi = self._last_command[0], self._last_command[1]
             terms = polar_input_terms(
@@ -250,6 +314,20 @@ class SQPController:
                 )
                 normal[:k], offset[:k], active[:k] = hp.normal, hp.offset, True
             halfplanes["obstacle"] = HalfPlaneTerms(normal, offset, active)
+        slots = self.config.avoidance.slots
+        if slots and neighbours is not None:
+            halfplanes["robot"] = robot_halfplanes(
+                self.config.avoidance,
+                self.robot_id,
+                neighbours,
+                xbar[1:, :2],
+                self._keep_out,
+                slots,
+            )
+        elif slots:
+            halfplanes["robot"] = HalfPlaneTerms(
+                np.zeros((slots, N, 2)), np.zeros((slots, N)), np.zeros((slots, N), dtype=bool)
+            )
         return ConvexSubproblem(
             state0=state,
             dynamics=self._dynamics,
@@ -271,23 +349,17 @@ class SQPController:
             raise DimensionError(f"state: expected {self.nx} finite numbers, got {state!r}")
         return state
 
-    def _linearisation_point(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _linearisation_point(
+        self, state: np.ndarray, hold: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Previous plan shifted one step and started at ``state``; hold still if none."""
         N = self.horizon
-        if self._states is None:
+        if self._states is None or hold:
             return np.tile(state, (N + 1, 1)), np.zeros((N, self.nu))
         xbar = np.concatenate([self._states[1:], self._states[-1:]])
         wbar = np.concatenate([self._inputs[1:], self._inputs[-1:]])
         xbar[0] = state
         return xbar, wbar
-
-    def _rest_directions(self, xbar: np.ndarray) -> np.ndarray:
-        """Unit vectors (N, 2) to the goal from each stage, the heading where at the goal."""
-        to_goal = self.goal[:2] - xbar[:-1, :2]
-        dist = np.hypot(to_goal[:, 0], to_goal[:, 1])
-        heading = np.stack([np.cos(xbar[:-1, 2]), np.sin(xbar[:-1, 2])], axis=1)
-        near = dist < 1e-3
-        return np.where(near[:, None], heading, to_goal / np.where(near, 1.0, dist)[:, None])
 
     def _last_internal_reference(self, state: np.ndarray) -> np.ndarray:
         """The exact part of Delta u_0's reference in the internal inputs."""
@@ -295,9 +367,9 @@ class SQPController:
             return np.array([0.0, 0.0, self._last_command[2]])  # a, b: Gauss–Newton terms
         return self._last_command
 
-    def _warm_start(self, xbar, wbar) -> tuple[np.ndarray, np.ndarray | None]:
+    def _warm_start(self, xbar, wbar, cold: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
         qp = self.qp
-        if self._warm is None:
+        if self._warm is None or cold:
             x, y = np.zeros(qp.n), None
         else:
             x = self._warm[0][qp.primal_shift]

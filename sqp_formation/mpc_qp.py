@@ -81,6 +81,7 @@ class MPCQuadraticProgram:
         self.config = config
         self.horizon, self.nx, self.nu = N, nx, nu
         self.polar = polar
+        self.halfplane_slots = dict(halfplane_slots)
 
         # -- variables ---------------------------------------------------------------
         n = 0

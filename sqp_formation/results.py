@@ -25,7 +25,11 @@ class StepResult:
     solver_time : time spent inside OSQP, update + solve (s)
     solve_time : OSQP's iteration time only (s)
     violations : largest violation (m) of the true (circular / box) constraints by the plan,
-        per constraint class
+        per constraint class ("obstacle", "map", "robot")
+    recovered : the QP around the shifted plan failed and the one linearised around holding
+        still at the measured state gave the solution
+    message : the ``PlanMessage`` this robot shares after the step
+    neighbours : neighbours constrained this step
     """
 
     command: np.ndarray
@@ -39,6 +43,9 @@ class StepResult:
     solver_time: float
     solve_time: float
     violations: dict[str, float] = field(default_factory=dict)
+    recovered: bool = False
+    message: object = None
+    neighbours: int = 0
 
     @property
     def used_fallback(self) -> bool:

@@ -1,0 +1,343 @@
+"""What robots tell each other: sharing policies, plan messages and their alignment.
+
+Each control step k a robot sends its neighbours part of its predicted state sequence
+q(n|k), n = 0..N (thesis §4.5–4.6): only its current state (``position``, eq. 4.12), the
+whole prediction (``full``, §4.6.1), an exponentially sampled one at n = 0, 1, R, R^2, ...
+< N (``exponential``, §4.6.2) or a uniformly sampled one at n = 0, s, 2s, ... < N
+(``uniform``, §5.1.1). One state is one "shared data package".
+
+Wire format
+-----------
+``PlanMessage.to_bytes`` writes, little-endian and without padding:
+
+==========  ==================  =====================  ===================================
+offset      field               type                   meaning
+==========  ==================  =====================  ===================================
+0           magic               4 bytes                ``b"SQPM"``
+4           version             u8                     format version, 1
+5           nx                  u8                     state dimension, >= 1
+6           sender              u16                    sending robot's id
+8           step                u32                    control step k the plan was made at
+12          time                f64                    time of that step (s)
+20          count               u16                    number of samples K, >= 1
+22          indices             count x u16            prediction indices n, increasing
+22 + 2K     states              count x nx x f64       q(n|k), row-major (K, nx)
+==========  ==================  =====================  ===================================
+
+The total is ``22 + 2 K + 8 K nx`` bytes (``HEADER_SIZE`` = 22). States are float64 on
+purpose: two robots that compute a shared quantity from both plans must see bit-identical
+numbers. ``PlanMessage.from_bytes`` rejects anything else with a one-line ``ValueError``.
+"""
+
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+from sqp_formation.errors import DimensionError, SqpFormationError
+from sqp_formation.validation import choice, finite_number, integer
+
+SHARING_KINDS = ("position", "full", "exponential", "uniform")
+
+MAGIC = b"SQPM"
+FORMAT_VERSION = 1
+HEADER = struct.Struct("<4sBBHIdH")  # magic, version, nx, sender, step, time, count
+HEADER_SIZE = HEADER.size  # 22 bytes
+
+HEADING_COLUMN = 2
+"""Column of the heading theta (rad) in 3-dimensional states (polar model: x, y, theta)."""
+
+_MAX_U8, _MAX_U16, _MAX_U32 = 2**8 - 1, 2**16 - 1, 2**32 - 1
+
+
+@dataclass(frozen=True)
+class SharingPolicy:
+    """Which predicted states a robot shares each step (thesis §4.5–4.6, §5.1.1).
+
+    Attributes
+    ----------
+    kind : ``"position"`` (q(0|k) only), ``"full"`` (q(0|k) .. q(N|k)), ``"exponential"``
+        (n = 0, 1, R, R^2, ... < N) or ``"uniform"`` (n = 0, s, 2s, ... < N)
+    rate : exponential sampling rate R >= 2 (used by ``exponential`` only)
+    stride : uniform sampling stride s >= 1 in steps (used by ``uniform`` only)
+
+    ``rate`` and ``stride`` are checked whatever the kind.
+    """
+
+    kind: str = "exponential"
+    rate: int = 2
+    stride: int = 3
+
+    def __post_init__(self):
+        choice("sharing", self.kind, SHARING_KINDS)
+        integer("rate", self.rate, minimum=2)
+        integer("stride", self.stride, minimum=1)
+
+    def indices(self, horizon: int) -> np.ndarray:
+        """Prediction indices n to share for a horizon of N steps.
+
+        Parameters
+        ----------
+        horizon : prediction horizon N (steps), >= 1
+
+        Returns
+        -------
+        (K,) int64, strictly increasing, starting at 0. K is the number of shared data
+        packages: 1 for ``position``, N + 1 for ``full``, 1 + (number of powers
+        R^a < N) for ``exponential`` (6 at R = 2, N = 20; 7 at N = 40 and 60; 8 at
+        N = 70) and ceil(N / s) for ``uniform``. The sampled kinds never include n = N.
+        """
+        N = integer("horizon", horizon, minimum=1)
+        if N > _MAX_U16:
+            raise DimensionError(f"horizon: at most {_MAX_U16} steps fit a message, got {N}")
+        if self.kind == "position":
+            return np.zeros(1, dtype=np.int64)
+        if self.kind == "full":
+            return np.arange(N + 1, dtype=np.int64)
+        if self.kind == "uniform":
+            return np.arange(0, N, self.stride, dtype=np.int64)
+        powers = [0]
+        power = 1
+        while power < N:  # "the largest possible power of R less than N"
+            powers.append(power)
+            power *= self.rate
+        return np.array(powers, dtype=np.int64)
+
+
+@dataclass(frozen=True, eq=False)
+class PlanMessage:
+    """Part of one robot's predicted state sequence, as sent to its neighbours.
+
+    Attributes
+    ----------
+    sender : id of the sending robot, 0 .. 65535
+    step : control step k at which the plan was made, 0 .. 2**32 - 1
+    time : time of step k (s); informational, ``align`` works on steps
+    indices : (K,) int64 prediction indices n, strictly increasing, 0 .. 65535
+    states : (K, nx) float64 predicted states q(n|k) for each index, finite
+
+    Both arrays are read-only copies. Two messages are equal when every field is equal,
+    the states bit for bit.
+    """
+
+    sender: int
+    step: int
+    time: float
+    indices: np.ndarray
+    states: np.ndarray
+
+    def __post_init__(self):
+        integer("sender", self.sender, minimum=0)
+        if self.sender > _MAX_U16:
+            raise DimensionError(f"sender: must be <= {_MAX_U16}, got {self.sender}")
+        integer("step", self.step, minimum=0)
+        if self.step > _MAX_U32:
+            raise DimensionError(f"step: must be <= {_MAX_U32}, got {self.step}")
+        object.__setattr__(self, "time", finite_number("time", self.time))
+
+        indices = np.asarray(self.indices)
+        if indices.ndim != 1 or not 1 <= indices.size <= _MAX_U16:
+            raise DimensionError(
+                f"indices: expected a 1-D array of 1 to {_MAX_U16} entries, "
+                f"got shape {indices.shape}"
+            )
+        if indices.dtype.kind not in "iu":
+            raise DimensionError(f"indices: expected integers, got dtype {indices.dtype}")
+        indices = indices.astype(np.int64)
+        if indices[0] < 0 or indices[-1] > _MAX_U16 or np.any(np.diff(indices) <= 0):
+            raise DimensionError(
+                f"indices: need strictly increasing values in 0..{_MAX_U16}, got {indices.tolist()}"
+            )
+        states = np.asarray(self.states)
+        if states.dtype.kind not in "iuf":
+            raise DimensionError(f"states: expected numbers, got dtype {states.dtype}")
+        states = states.astype(np.float64)
+        if states.ndim != 2 or states.shape[0] != indices.size or not 1 <= states.shape[1]:
+            raise DimensionError(f"states: expected shape ({indices.size}, nx), got {states.shape}")
+        if states.shape[1] > _MAX_U8:
+            raise DimensionError(f"states: nx must be <= {_MAX_U8}, got {states.shape[1]}")
+        if not np.all(np.isfinite(states)):
+            raise DimensionError("states: must be finite")
+        indices.setflags(write=False)
+        states.setflags(write=False)
+        object.__setattr__(self, "indices", indices)
+        object.__setattr__(self, "states", states)
+
+    def __eq__(self, other):
+        if not isinstance(other, PlanMessage):
+            return NotImplemented
+        return (
+            self.sender == other.sender
+            and self.step == other.step
+            and self.time == other.time
+            and np.array_equal(self.indices, other.indices)
+            and self.states.shape == other.states.shape
+            and self.states.tobytes() == other.states.tobytes()
+        )
+
+    __hash__ = None
+
+    @property
+    def nx(self) -> int:
+        """State dimension."""
+        return self.states.shape[1]
+
+    @property
+    def packages(self) -> int:
+        """Number of shared data packages (states) K, as counted in thesis §5.1.1."""
+        return self.indices.size
+
+    @property
+    def nbytes(self) -> int:
+        """Size of ``to_bytes()``: 22 + 2 K + 8 K nx bytes."""
+        return HEADER_SIZE + self.packages * (2 + 8 * self.nx)
+
+    def to_bytes(self) -> bytes:
+        """Encode in the wire format of the module docstring."""
+        header = HEADER.pack(
+            MAGIC, FORMAT_VERSION, self.nx, self.sender, self.step, self.time, self.packages
+        )
+        return b"".join(
+            (header, self.indices.astype("<u2").tobytes(), self.states.astype("<f8").tobytes())
+        )
+
+    @classmethod
+    def from_bytes(cls, data: bytes | bytearray | memoryview) -> "PlanMessage":
+        """Decode the wire format of the module docstring.
+
+        Raises
+        ------
+        ValueError
+            On a short or over-long buffer, a wrong magic or version, or contents a
+            ``PlanMessage`` cannot hold (zero count or nx, unsorted indices, non-finite
+            states). The message is one line starting with ``"PlanMessage: "``.
+        """
+        data = bytes(data)
+        if len(data) < HEADER_SIZE:
+            raise ValueError(
+                f"PlanMessage: truncated, the header needs {HEADER_SIZE} bytes, got {len(data)}"
+            )
+        magic, version, nx, sender, step, time, count = HEADER.unpack_from(data)
+        if magic != MAGIC:
+            raise ValueError(f"PlanMessage: bad magic {magic!r}, expected {MAGIC!r}")
+        if version != FORMAT_VERSION:
+            raise ValueError(
+                f"PlanMessage: unsupported version {version}, expected {FORMAT_VERSION}"
+            )
+        if nx == 0 or count == 0:
+            raise ValueError(f"PlanMessage: need nx >= 1 and count >= 1, got {nx} and {count}")
+        expected = HEADER_SIZE + count * (2 + 8 * nx)
+        if len(data) != expected:
+            problem = "truncated" if len(data) < expected else "trailing bytes"
+            raise ValueError(
+                f"PlanMessage: {problem}, count {count} and nx {nx} need {expected} bytes, "
+                f"got {len(data)}"
+            )
+        indices = np.frombuffer(data, dtype="<u2", count=count, offset=HEADER_SIZE)
+        states = np.frombuffer(
+            data, dtype="<f8", count=count * nx, offset=HEADER_SIZE + 2 * count
+        ).reshape(count, nx)
+        try:
+            return cls(sender, step, time, indices.astype(np.int64), states)
+        except SqpFormationError as error:
+            raise ValueError(f"PlanMessage: invalid contents, {error}") from None
+
+
+def make_message(
+    policy: SharingPolicy,
+    sender: int,
+    step: int,
+    time: float,
+    plan_states: np.ndarray,
+    horizon: int,
+) -> PlanMessage:
+    """Sample a plan for sending.
+
+    Parameters
+    ----------
+    policy : which indices to share
+    sender : sending robot's id
+    step : control step k of the plan
+    time : time of step k (s)
+    plan_states : (N+1, nx) predicted states q(0|k) .. q(N|k)
+    horizon : prediction horizon N (steps)
+
+    Returns
+    -------
+    PlanMessage with ``indices = policy.indices(N)`` and the matching rows (copied).
+    """
+    indices = policy.indices(horizon)
+    plan_states = np.asarray(plan_states, dtype=np.float64)
+    if plan_states.ndim != 2 or plan_states.shape[0] != horizon + 1:
+        raise DimensionError(
+            f"plan_states: expected shape ({horizon + 1}, nx), got {plan_states.shape}"
+        )
+    return PlanMessage(sender, step, time, indices, plan_states[indices])
+
+
+def align(
+    message: PlanMessage, receiver_step: int, horizon: int, interpolate: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """The sender's states at the receiver's prediction times k + n, n = 0..N.
+
+    A sample with index i made at step s describes time s + i, which is the receiver's
+    index n = i + s - k.
+
+    - A message holding only q(0|s) (``position`` sharing) is the sender's current
+      position for every predicted step (thesis eq. 4.12): constant, all valid, however
+      old it is.
+    - ``interpolate=False`` ("skip", the thesis): row n is valid only when a sample lands
+      exactly on it.
+    - ``interpolate=True``: rows strictly between two samples are linearly interpolated
+      and valid; the heading (column ``HEADING_COLUMN`` when nx = 3) is interpolated along
+      the shorter turn (``np.unwrap``) and expressed on the branch of the earlier sample.
+      Rows before the first sample hold the first sample, rows after the last hold the
+      last; these held rows are not valid.
+
+    Invalid rows are always filled with the nearest sample in time (the earlier one on a
+    tie), never NaN. Rows on a sample are that sample bit for bit, in both modes.
+
+    Parameters
+    ----------
+    message : received plan
+    receiver_step : the receiver's control step k
+    horizon : the receiver's prediction horizon N (steps)
+    interpolate : fill the rows between samples
+
+    Returns
+    -------
+    states : (N+1, nx) float64, a new array
+    valid : (N+1,) bool, rows backed by a sample or by interpolation between two
+    """
+    k = integer("receiver_step", receiver_step, minimum=0)
+    N = integer("horizon", horizon, minimum=1)
+    samples, count = message.states, message.packages
+    n = np.arange(N + 1)
+    if count == 1 and message.indices[0] == 0:
+        return np.repeat(samples, N + 1, axis=0), np.ones(N + 1, dtype=bool)
+
+    t = message.indices + (message.step - k)  # receiver index of each sample, increasing
+    after = np.searchsorted(t, n, side="left")  # first sample at or after n
+    later = np.minimum(after, count - 1)
+    earlier = np.maximum(after - 1, 0)
+    exact = t[later] == n
+    use_later = (after == 0) | ((after < count) & (t[later] - n < n - t[earlier]))
+    nearest = np.where(use_later, later, earlier)
+    states = samples[nearest]
+    if not interpolate or count == 1:
+        return states, exact
+
+    between = (n > t[0]) & (n < t[-1]) & ~exact
+    left = np.clip(np.searchsorted(t, n, side="right") - 1, 0, count - 2)[between]
+    weight = ((n[between] - t[left]) / (t[left + 1] - t[left]))[:, None]
+    values = samples
+    if samples.shape[1] == 3:
+        heading = samples[:, HEADING_COLUMN]
+        values = samples.copy()
+        values[:, HEADING_COLUMN] = np.unwrap(heading)
+        branch = heading - values[:, HEADING_COLUMN]  # multiples of 2 pi
+    interpolated = values[left] * (1.0 - weight) + values[left + 1] * weight
+    if samples.shape[1] == 3:
+        interpolated[:, HEADING_COLUMN] += branch[left]
+    states[between] = interpolated
+    return states, exact | between

@@ -27,6 +27,7 @@ def bench_scenario(scenario: Scenario, repeats: int = 5) -> dict:
     return {
         "scenario": scenario.name,
         "horizon": scenario.controller.mpc.horizon,
+        "robots": len(scenario.robots),
         "samples": int(step_s.size),
         "step_time_ms": st,
         "solver_time_ms": so,

@@ -9,14 +9,37 @@ import json
 import sys
 from pathlib import Path
 
-from sims.metrics import run_metrics
+from sims.metrics import run_metrics, summarise_runs
 from sims.scenario import builtin_names, load_scenario
-from sqp_formation.errors import SqpFormationError
+from sqp_formation.errors import ConfigError, SqpFormationError
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit status 2
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected integers separated by commas, got {text!r}"
+        ) from None
+    return values
+
+
+def _scenario_options(p: argparse.ArgumentParser, names: str) -> None:
+    p.add_argument("scenario", help=f"built-in name ({names}) or a scenario .toml file")
+    p.add_argument("--horizon", type=int, help="prediction horizon N (steps)")
+    p.add_argument("--sharing", help="position, full, exponential or uniform")
+    p.add_argument("--rate", type=int, help="exponential sharing rate R")
+    p.add_argument("--stride", type=int, help="uniform sharing stride s")
+    p.add_argument("--avoidance", help="robot avoidance: buffered, one_sided, priority or off")
+    p.add_argument("--no-avoidance", action="store_true", help="switch robot avoidance off")
+    p.add_argument(
+        "--alignment", choices=["skip", "interpolate"], help="steps a neighbour did not send"
+    )
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -25,19 +48,22 @@ def _parser() -> argparse.ArgumentParser:
     names = ", ".join(builtin_names())
 
     run = sub.add_parser("run", help="simulate a scenario in closed loop")
-    run.add_argument("scenario", help=f"built-in name ({names}) or a scenario .toml file")
-    run.add_argument("--horizon", type=int, help="prediction horizon N (steps)")
+    _scenario_options(run, names)
+    run.add_argument("--robots", type=int, help="robot count of the circle scenario")
+    run.add_argument("--noise", type=int, default=0, help="process noise level 0, 1 or 2")
+    run.add_argument("--seed", type=int, default=0, help="noise seed (first of --seeds)")
+    run.add_argument("--seeds", type=int, default=1, help="Monte Carlo runs, seeds seed..")
     run.add_argument("--plot", type=Path, help="write snapshot panels to this PNG")
     run.add_argument("--distance-plot", type=Path, help="write distances over time to this PNG")
     run.add_argument("--animate", type=Path, help="write an animated GIF")
     run.add_argument("--json", type=Path, help="write the metrics as JSON")
 
     bench = sub.add_parser("bench", help="time the control step on a scenario")
-    bench.add_argument("scenario", help=f"built-in name ({names}) or a scenario .toml file")
+    _scenario_options(bench, names)
     bench.add_argument(
-        "--horizon", type=int, action="append", help="horizon(s) N; default 20 and 40"
+        "--robots", type=_int_list, help="robot counts of the circle scenario, e.g. 8,16,32"
     )
-    bench.add_argument("--repeats", type=int, default=5, help="closed-loop runs per horizon")
+    bench.add_argument("--repeats", type=int, default=5, help="closed-loop runs per setting")
     bench.add_argument("--json", type=Path, help="write the results as JSON")
     return p
 
@@ -56,69 +82,123 @@ def main(argv=None) -> int:
         return 2
 
 
-def _load(args):
-    scenario = load_scenario(args.scenario)
-    return scenario
+def _load(args, robots=None, horizon=None):
+    scenario = load_scenario(args.scenario, robots=robots)
+    mode = "off" if args.no_avoidance else args.avoidance
+    interpolate = None if args.alignment is None else args.alignment == "interpolate"
+    return scenario.with_overrides(
+        horizon=args.horizon if horizon is None else horizon,
+        sharing=args.sharing,
+        rate=args.rate,
+        stride=args.stride,
+        mode=mode,
+        interpolate=interpolate,
+    )
 
 
 def _run(args) -> int:
-    scenario = _load(args)
-    if args.horizon is not None:
-        scenario = scenario.with_horizon(args.horizon)
+    from sims.noise import ProcessNoise
     from sims.simulator import simulate
 
-    log = simulate(scenario)
-    metrics = run_metrics(log, scenario.controller.mpc.input_weight)
-    _print_run(metrics)
+    if args.seeds < 1:
+        raise ConfigError("seeds", f"must be >= 1, got {args.seeds}")
+    scenario = _load(args, robots=args.robots)
+    noises = [ProcessNoise(args.noise, args.seed + i) for i in range(args.seeds)]
+    runs, first_log = [], None
+    logs = []
+    for noise in noises:
+        log = simulate(scenario, noise=noise)
+        metrics = run_metrics(log, scenario.controller.mpc.input_weight)
+        runs.append(metrics)
+        logs.append(log)
+        first_log = first_log or log
+        _print_run(metrics, seeded=args.seeds > 1)
+    if args.seeds > 1:
+        summary = summarise_runs(runs)
+        _print_summary(summary)
+        output = {"runs": runs, "summary": summary}
+    else:
+        output = runs[0]
     if args.json:
-        args.json.write_text(json.dumps(metrics, indent=2) + "\n")
+        args.json.write_text(json.dumps(output, indent=2) + "\n")
     if args.plot or args.animate or args.distance_plot:
         from sims import plots
 
         if args.plot:
-            plots.plot_snapshots(log, str(args.plot))
+            plots.plot_snapshots(first_log, str(args.plot))
         if args.distance_plot:
-            plots.plot_distance(log, str(args.distance_plot))
+            if len(logs) > 1:
+                plots.plot_distance_band(logs, str(args.distance_plot))
+            else:
+                plots.plot_distance(first_log, str(args.distance_plot))
         if args.animate:
-            plots.animate(log, str(args.animate))
+            plots.animate(first_log, str(args.animate))
     return 0
 
 
-def _print_run(m: dict) -> None:
-    tt = f"{m['travel_time_s']:.1f} s" if m["travel_time_s"] is not None else "not reached"
-    clearance = m["min_obstacle_clearance_m"]
+def _fmt(value, unit="", digits=3):
+    return "n/a" if value is None else f"{value:.{digits}f}{unit}"
+
+
+def _print_run(m: dict, seeded: bool = False) -> None:
+    tt = _fmt(m["travel_time_s"], " s", 1) if m["reached"] else "not reached"
+    head = f"{m['scenario']}" + (f" seed {m['seed']}" if seeded else "")
     print(
-        f"{m['scenario']}: reached={m['reached']} travel time {tt}, "
-        f"mean path {m['mean_path_length_m']:.3f} m, energy {m['energy']:.2f}"
+        f"{head}: reached={m['reached']} travel time {tt}, mean path "
+        f"{m['mean_path_length_m']:.3f} m, energy {m['energy']:.2f}, fallbacks {m['fallbacks']}"
     )
-    print(
+    line = (
         f"  control step {m['step_time_ms']['median']:.3f} ms median "
-        f"({m['step_time_ms']['p95']:.3f} p95), OSQP {m['solver_time_ms']['median']:.3f} ms "
-        f"median, fallbacks {m['fallbacks']}"
-        + (f", min obstacle clearance {clearance:.3f} m" if clearance is not None else "")
+        f"({m['step_time_ms']['p95']:.3f} p95), OSQP {m['solver_time_ms']['median']:.3f} ms median"
+    )
+    if m["min_obstacle_clearance_m"] is not None:
+        line += f", min obstacle clearance {m['min_obstacle_clearance_m']:.3f} m"
+    print(line)
+    if m["robots"] > 1:
+        print(
+            f"  min separation {_fmt(m['min_separation_m'], ' m')}, safety intrusions "
+            f"{m['safety_intrusions']}, collisions {m['collisions']}, shared "
+            f"{m['shared_packages']} packages = {m['message_bytes']} bytes per message"
+        )
+
+
+def _print_summary(s: dict) -> None:
+    print(
+        f"summary over {s['runs']} runs: reached {s['reached']}/{s['runs']}, collisions "
+        f"{s['collisions']}, safety intrusions {s['safety_intrusions']}, fallbacks "
+        f"{s['fallbacks']}, mean path {_fmt(s['mean_path_length_m']['mean'], ' m')} "
+        f"(sd {_fmt(s['mean_path_length_m']['sd'])}), travel time "
+        f"{_fmt(s['travel_time_s']['mean'], ' s', 2)}, min separation "
+        f"{_fmt(s['min_separation_m'])} m"
     )
 
 
 def _bench(args) -> int:
     from sims.bench import bench_scenario, machine
 
-    scenario = _load(args)
-    horizons = args.horizon or [20, 40]
     if args.repeats < 1:
-        print("sqp-formation: error: --repeats: must be >= 1", file=sys.stderr)
-        return 2
+        raise ConfigError("repeats", f"must be >= 1, got {args.repeats}")
+    settings = []
+    if args.robots:
+        for m in args.robots:
+            settings.append(_load(args, robots=m, horizon=args.horizon or 20))
+    else:
+        base = _load(args)
+        for n in [args.horizon] if args.horizon else [20, 40]:
+            settings.append(base.with_overrides(horizon=n))
     rows = []
     print(
-        f"{'scenario':<18}{'N':>4}{'step med':>10}{'step p95':>10}{'osqp med':>10}"
-        f"{'osqp p95':>10}{'ratio':>7}   (ms, ratio = step/osqp medians)"
+        f"{'scenario':<18}{'M':>4}{'N':>4}{'step med':>10}{'step p95':>10}{'osqp med':>10}"
+        f"{'osqp p95':>10}{'ratio':>7}   (ms per robot-step, ratio = step/osqp medians)"
     )
-    for n in horizons:
-        row = bench_scenario(scenario.with_horizon(n), repeats=args.repeats)
+    for scenario in settings:
+        row = bench_scenario(scenario, repeats=args.repeats)
         rows.append(row)
         st, so = row["step_time_ms"], row["solver_time_ms"]
         print(
-            f"{row['scenario']:<18}{n:>4}{st['median']:>10.3f}{st['p95']:>10.3f}"
-            f"{so['median']:>10.3f}{so['p95']:>10.3f}{row['overhead_ratio_median']:>7.2f}"
+            f"{row['scenario']:<18}{row['robots']:>4}{row['horizon']:>4}{st['median']:>10.3f}"
+            f"{st['p95']:>10.3f}{so['median']:>10.3f}{so['p95']:>10.3f}"
+            f"{row['overhead_ratio_median']:>7.2f}"
         )
     if args.json:
         args.json.write_text(json.dumps({"machine": machine(), "results": rows}, indent=2) + "\n")

@@ -86,3 +86,33 @@ def separation_metrics(log: RunLog, margin: float = 0.01) -> dict:
         "safety_intrusions": int(np.sum(nearest < 2 * log.safety_radius - margin)),
         "collisions": int(np.sum(nearest < 2 * log.robot_radius)),
     }
+
+
+def summarise_runs(runs: list[dict]) -> dict:
+    """Aggregate the metrics of Monte Carlo runs (same scenario, different seeds)."""
+
+    def stats(key):
+        values = [r[key] for r in runs if r[key] is not None]
+        if not values:
+            return {"mean": None, "sd": None, "min": None, "max": None}
+        v = np.asarray(values, dtype=float)
+        return {
+            "mean": float(v.mean()),
+            "sd": float(v.std()),
+            "min": float(v.min()),
+            "max": float(v.max()),
+        }
+
+    seps = [r["min_separation_m"] for r in runs if r["min_separation_m"] is not None]
+    return {
+        "runs": len(runs),
+        "reached": sum(bool(r["reached"]) for r in runs),
+        "collisions": sum(r["collisions"] for r in runs),
+        "safety_intrusions": sum(r["safety_intrusions"] for r in runs),
+        "fallbacks": sum(r["fallbacks"] for r in runs),
+        "deadlocks": sum(bool(r["deadlock"]) for r in runs),
+        "mean_path_length_m": stats("mean_path_length_m"),
+        "travel_time_s": stats("travel_time_s"),
+        "energy": stats("energy"),
+        "min_separation_m": min(seps) if seps else None,
+    }

@@ -143,6 +143,19 @@ def _draw_snapshot(ax: Axes, log: RunLog, index: int, limits: Limits) -> None:
                 color=_PLAN_COLOUR,
                 zorder=4,
             )
+            if _shows_sharing(log):
+                shared = plan[log.shared_indices]
+                ax.plot(
+                    shared[:, 0],
+                    shared[:, 1],
+                    linestyle="none",
+                    marker="o",
+                    markersize=6,
+                    markerfacecolor="none",
+                    markeredgecolor=colour,
+                    markeredgewidth=1.1,
+                    zorder=4,
+                )
 
         state = log.states[index, m]
         p = (float(state[0]), float(state[1]))
@@ -181,6 +194,11 @@ def _draw_snapshot(ax: Axes, log: RunLog, index: int, limits: Limits) -> None:
     ax.grid(True, linewidth=0.3, alpha=0.5)
 
 
+def _shows_sharing(log: RunLog) -> bool:
+    """Mark the shared samples (thesis Figs. 4.7, 4.8) when several robots share plans."""
+    return log.n_robots > 1 and log.shared_indices is not None
+
+
 def _legend_handles(log: RunLog) -> list[Artist]:
     """Proxy artists explaining the elements drawn by :func:`_draw_snapshot`."""
     colour = _robot_colour(0)
@@ -200,6 +218,18 @@ def _legend_handles(log: RunLog) -> list[Artist]:
             label="goal",
         ),
     ]
+    if _shows_sharing(log):
+        handles.append(
+            Line2D(
+                [],
+                [],
+                marker="o",
+                markerfacecolor="none",
+                markeredgecolor=colour,
+                linestyle="none",
+                label="shared sample",
+            )
+        )
     if np.asarray(log.obstacle_radii).size:
         handles += [
             Patch(facecolor=_OBSTACLE_FILL, edgecolor="0.35", label="obstacle"),
@@ -379,3 +409,36 @@ def animate(log: RunLog, path: str, fps: int = 10, max_frames: int = 150) -> Non
         anim.save(path, writer=PillowWriter(fps=fps), dpi=100)
     finally:
         plt.close(fig)
+
+
+def plot_distance_band(logs: Sequence[RunLog], path: str) -> None:
+    """Nearest-neighbour distance over time across Monte Carlo runs: mean and min–max band.
+
+    Parameters
+    ----------
+    logs : runs of one scenario with different seeds (M >= 2); shorter runs are padded
+        with their final distance
+    """
+    series = []
+    for log in logs:
+        pos = log.states[:, :, :2]
+        d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=3)
+        M = pos.shape[1]
+        d[:, np.arange(M), np.arange(M)] = np.inf
+        series.append(d.min(axis=(1, 2)))
+    T = max(len(v) for v in series)
+    values = np.array([np.pad(v, (0, T - len(v)), mode="edge") for v in series])
+    t = logs[0].dt * np.arange(T)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.fill_between(t, values.min(axis=0), values.max(axis=0), alpha=0.3, label="min–max over runs")
+    ax.plot(t, values.mean(axis=0), label="mean")
+    ax.axhline(2 * logs[0].safety_radius, color="tab:orange", linestyle="--", label="2 r_safety")
+    ax.axhline(2 * logs[0].robot_radius, color="tab:red", linestyle=":", label="collision")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("closest pair distance (m)")
+    ax.set_title(f"{logs[0].name}: {len(logs)} runs, noise level {logs[0].noise_level}")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

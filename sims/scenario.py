@@ -35,6 +35,8 @@ import tomllib
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
+import numpy as np
+
 from sqp_formation.config import (
     AvoidanceConfig,
     ControllerConfig,
@@ -90,20 +92,83 @@ class Scenario:
 
     def with_horizon(self, horizon: int) -> "Scenario":
         """The same scenario with another prediction horizon N."""
+        return self.with_overrides(horizon=horizon)
+
+    def with_overrides(self, horizon=None, **avoidance) -> "Scenario":
+        """The same scenario with another horizon and/or ``AvoidanceConfig`` fields.
+
+        ``None`` values are left as they are; errors name the field as
+        ``controller.<field>`` or ``controller.avoidance.<field>``.
+        """
+        c = self.controller
         try:
-            mpc = replace(self.controller.mpc, horizon=horizon)
+            if horizon is not None:
+                c = replace(c, mpc=replace(c.mpc, horizon=horizon))
         except ConfigError as err:
             raise ConfigError(f"controller.{err.field}", str(err).split(": ", 1)[1]) from None
-        return replace(self, controller=replace(self.controller, mpc=mpc))
+        changes = {k: v for k, v in avoidance.items() if v is not None}
+        try:
+            if changes:
+                c = replace(c, avoidance=replace(c.avoidance, **changes))
+        except ConfigError as err:
+            raise ConfigError(
+                f"controller.avoidance.{err.field}", str(err).split(": ", 1)[1]
+            ) from None
+        return replace(self, controller=c)
 
 
 def builtin_names() -> list[str]:
-    """Names of the scenarios shipped with the package."""
-    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+    """Names of the scenarios shipped with the package (files and generated ones)."""
+    return sorted([p.stem for p in SCENARIO_DIR.glob("*.toml")] + list(GENERATED))
 
 
-def load_scenario(name_or_path: str) -> Scenario:
-    """Load a built-in scenario by name, or a scenario file by path."""
+def circle_scenario(robots: int = 8, seed: int = 0) -> Scenario:
+    """M robots on a circle of radius max(3.5, 0.45 M) swap to the antipode.
+
+    Starts are perturbed by 0.03 m in a seeded random direction to break the symmetry;
+    every robot faces its goal.
+    """
+    from sqp_formation.validation import integer
+
+    M = integer("robots", robots, minimum=1)
+    radius = max(3.5, 0.45 * M)
+    angles = 2 * math.pi * np.arange(M) / M
+    rng = np.random.default_rng(seed)
+    jitter = rng.uniform(0, 2 * math.pi, M)
+    specs = []
+    for a, j in zip(angles, jitter, strict=True):
+        heading = float(np.arctan2(-math.sin(a), -math.cos(a)))
+        start = (
+            radius * math.cos(a) + 0.03 * math.cos(j),
+            radius * math.sin(a) + 0.03 * math.sin(j),
+        )
+        goal = (-radius * math.cos(a), -radius * math.sin(a))
+        specs.append(RobotSpec((*start, heading), (*goal, heading)))
+    controller = ControllerConfig()
+    _check_geometry(specs, [], controller)
+    return Scenario(
+        name="circle",
+        description=f"{M} robots swap to the antipode on a circle of radius {radius:.2f} m",
+        robots=tuple(specs),
+        obstacles=(),
+        controller=controller,
+        duration=2 * radius / 0.4 + 20.0,
+    )
+
+
+GENERATED = {"circle": circle_scenario}
+
+
+def load_scenario(name_or_path: str, robots: int | None = None) -> Scenario:
+    """Load a built-in scenario by name, or a scenario file by path.
+
+    ``robots`` is the robot count of a generated scenario (``circle``); other scenarios
+    reject it.
+    """
+    if name_or_path in GENERATED:
+        return GENERATED[name_or_path](8 if robots is None else robots)
+    if robots is not None:
+        raise ConfigError("robots", f"only {', '.join(GENERATED)} takes a robot count")
     path = Path(name_or_path)
     if path.suffix == ".toml" or path.exists():
         if not path.is_file():

@@ -46,7 +46,7 @@ from sqp_formation.config import ControllerConfig
 from sqp_formation.errors import DimensionError
 from sqp_formation.messages import PlanMessage, make_message
 from sqp_formation.mpc_qp import MPCQuadraticProgram
-from sqp_formation.neighbours import AlignedNeighbours, robot_halfplanes, select_and_align
+from sqp_formation.neighbours import NeighbourPlans, gather_neighbours, robot_halfplanes
 from sqp_formation.obstacles import Obstacle, obstacle_arrays, predict_centres
 from sqp_formation.osqp_backend import OSQPBackend
 from sqp_formation.results import StepResult
@@ -138,6 +138,7 @@ class SQPController:
         self._warm: tuple[np.ndarray, np.ndarray] | None = None
         self._last_command = np.zeros(self.nu)
         self._sent: PlanMessage | None = None
+        self._last_robot_terms: HalfPlaneTerms | None = None
         self._k = 0
 
     @property
@@ -169,7 +170,7 @@ class SQPController:
         centres, velocities, radii = obstacle_arrays(obstacles)
         predicted = predict_centres(centres, velocities, self._times)  # (K, N, 2)
         slots = self._nearest(state, centres, radii)
-        neighbours = select_and_align(
+        neighbours = gather_neighbours(
             self.config.avoidance, self.robot_id, state, self._sent, messages, k, self.horizon
         )
 
@@ -224,13 +225,7 @@ class SQPController:
         )
         self._k = k + 1
         violations = self._violations(states, predicted, radii)
-        if neighbours.count:
-            gap = 2 * self._keep_out - np.linalg.norm(
-                states[None, 1:, :2] - neighbours.positions, axis=-1
-            )
-            violations["robot"] = float(max(0.0, np.max(gap, where=neighbours.valid, initial=0.0)))
-        else:
-            violations["robot"] = 0.0
+        violations["robot"] = self._robot_violation(states)
         return StepResult(
             command=command.copy(),
             plan_states=states.copy(),
@@ -262,13 +257,13 @@ class SQPController:
         centres, velocities, radii = obstacle_arrays(obstacles)
         slots = self._nearest(state, centres, radii)
         predicted = predict_centres(centres[slots], velocities[slots], self._times)
-        neighbours = select_and_align(
+        neighbours = gather_neighbours(
             self.config.avoidance, self.robot_id, state, self._sent, messages, k, self.horizon
         )
         return self.linearise(state, xbar, wbar, predicted, radii[slots], neighbours)
 
     def linearise(
-        self, state, xbar, wbar, centres, radii, neighbours: AlignedNeighbours | None = None
+        self, state, xbar, wbar, centres, radii, neighbours: NeighbourPlans | None = None
     ) -> ConvexSubproblem:
         """The convex subproblem around (xbar (N+1, nx), wbar (N, nu) internal inputs).
 
@@ -324,6 +319,7 @@ class SQPController:
                 self._keep_out,
                 slots,
             )
+            self._last_robot_terms = halfplanes["robot"]
         elif slots:
             halfplanes["robot"] = HalfPlaneTerms(
                 np.zeros((slots, N, 2)), np.zeros((slots, N)), np.zeros((slots, N), dtype=bool)
@@ -423,6 +419,17 @@ class SQPController:
             if self.polar:
                 u[1] = self._last_command[1]
         return np.clip(u, self.u_min, self.u_max)
+
+    def _robot_violation(self, states) -> float:
+        """Largest violation (m) of the robot half-planes of the last QP by the plan."""
+        terms = self._last_robot_terms
+        if terms is None or not terms.active.any():
+            return 0.0
+        pos = states[None, 1:, :2]
+        short = terms.offset - np.einsum(
+            "snk,snk->sn", terms.normal, np.broadcast_to(pos, terms.normal.shape)
+        )
+        return float(max(0.0, np.max(short, where=terms.active, initial=0.0)))
 
     def _violations(self, states, predicted, radii) -> dict[str, float]:
         """Largest violation (m) of the true constraints by the plan, per class."""

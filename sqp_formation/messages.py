@@ -311,33 +311,72 @@ def align(
     """
     k = integer("receiver_step", receiver_step, minimum=0)
     N = integer("horizon", horizon, minimum=1)
-    samples, count = message.states, message.packages
-    n = np.arange(N + 1)
-    if count == 1 and message.indices[0] == 0:
-        return np.repeat(samples, N + 1, axis=0), np.ones(N + 1, dtype=bool)
+    states, valid = _align_samples(
+        message.indices, message.step, message.states[None], k, N, interpolate
+    )
+    return states[0], valid[0]
 
-    t = message.indices + (message.step - k)  # receiver index of each sample, increasing
+
+def align_many(
+    messages, receiver_step: int, horizon: int, interpolate: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """``align`` for many messages at once: states (C, N+1, nx), valid (C, N+1).
+
+    Messages sharing their step and indices (the usual case: one policy, all sent at
+    k-1) are aligned in one vectorised pass. All must have the same nx.
+    """
+    k = integer("receiver_step", receiver_step, minimum=0)
+    N = integer("horizon", horizon, minimum=1)
+    messages = list(messages)
+    if not messages:
+        return np.zeros((0, N + 1, 2)), np.zeros((0, N + 1), dtype=bool)
+    nx = messages[0].nx
+    states = np.empty((len(messages), N + 1, nx))
+    valid = np.empty((len(messages), N + 1), dtype=bool)
+    groups: dict = {}
+    for c, m in enumerate(messages):
+        groups.setdefault((m.step, m.indices.tobytes()), []).append(c)
+    for rows in groups.values():
+        first = messages[rows[0]]
+        samples = np.stack([messages[c].states for c in rows])
+        states[rows], valid[rows] = _align_samples(
+            first.indices, first.step, samples, k, N, interpolate
+        )
+    return states, valid
+
+
+def _align_samples(indices, sent_step, samples, k, N, interpolate):
+    """Vectorised core of ``align``: samples (C, K, nx) sharing indices and step."""
+    count = indices.size
+    C = samples.shape[0]
+    n = np.arange(N + 1)
+    if count == 1 and indices[0] == 0:
+        return np.repeat(samples, N + 1, axis=1), np.ones((C, N + 1), dtype=bool)
+
+    t = indices + (sent_step - k)  # receiver index of each sample, increasing
     after = np.searchsorted(t, n, side="left")  # first sample at or after n
     later = np.minimum(after, count - 1)
     earlier = np.maximum(after - 1, 0)
     exact = t[later] == n
     use_later = (after == 0) | ((after < count) & (t[later] - n < n - t[earlier]))
     nearest = np.where(use_later, later, earlier)
-    states = samples[nearest]
+    states = samples[:, nearest]
+    valid = np.broadcast_to(exact, (C, N + 1)).copy()
     if not interpolate or count == 1:
-        return states, exact
+        return states, valid
 
     between = (n > t[0]) & (n < t[-1]) & ~exact
     left = np.clip(np.searchsorted(t, n, side="right") - 1, 0, count - 2)[between]
-    weight = ((n[between] - t[left]) / (t[left + 1] - t[left]))[:, None]
+    weight = ((n[between] - t[left]) / (t[left + 1] - t[left]))[None, :, None]
     values = samples
-    if samples.shape[1] == 3:
-        heading = samples[:, HEADING_COLUMN]
+    if samples.shape[2] == 3:
+        heading = samples[:, :, HEADING_COLUMN]
         values = samples.copy()
-        values[:, HEADING_COLUMN] = np.unwrap(heading)
-        branch = heading - values[:, HEADING_COLUMN]  # multiples of 2 pi
-    interpolated = values[left] * (1.0 - weight) + values[left + 1] * weight
-    if samples.shape[1] == 3:
-        interpolated[:, HEADING_COLUMN] += branch[left]
-    states[between] = interpolated
-    return states, exact | between
+        values[:, :, HEADING_COLUMN] = np.unwrap(heading, axis=1)
+        branch = heading - values[:, :, HEADING_COLUMN]  # multiples of 2 pi
+    interpolated = values[:, left] * (1.0 - weight) + values[:, left + 1] * weight
+    if samples.shape[2] == 3:
+        interpolated[:, :, HEADING_COLUMN] += branch[:, left]
+    states[:, between] = interpolated
+    valid[:, between] = True
+    return states, valid

@@ -1,11 +1,19 @@
 """Neighbours' messages -> aligned plans -> robot half-planes (thesis eqs. 4.12, 4.13).
 
-Per control step: the messages received (sent at k-1) are culled to those within the
-communication radius, the nearest ``max_neighbours`` get a slot, and each is aligned to my
-prediction times (``messages.align``). The half-planes then follow the avoidance mode:
+Per control step: the messages received (sent at k-1) from robots within the
+communication radius are aligned to my prediction times (``messages.align_many``), a
+half-plane is computed against every one of them at every predicted step, and at each
+step the ``max_neighbours`` most pressing ones (the nearest plans at that step) fill the
+QP's neighbour slots. Choosing per step rather than per robot keeps every close encounter
+constrained even in a crowd, where a fixed set of robots would miss one coming head-on.
+
+The half-planes follow the avoidance mode:
 
 - ``buffered``: from my *shared* plan and the neighbour's, both aligned the same way, the
-  same separating line for both robots (``linearize.buffered_halfplanes``);
+  same separating line for both robots (``linearize.buffered_halfplanes``), which keeps
+  the pair 2 r_safety apart whenever both satisfy their constraints. Where the two plans
+  already conflict the last conflict-free direction is kept and the robot with the lower
+  id goes first;
 - ``one_sided``: my predicted position keeps 2 r_safety from the neighbour's, the
   half-plane tangent to that circle facing my linearisation point (as for an obstacle);
 - ``priority``: one-sided, but only against neighbours with a lower id: they go first and
@@ -19,20 +27,20 @@ import numpy as np
 from linearize import buffered_halfplanes, circle_halfplanes
 from sqp_formation.config import AvoidanceConfig
 from sqp_formation.messages import PlanMessage, align
+from sqp_formation.messages import align_many as _align_many
 from sqp_formation.subproblem import HalfPlaneTerms
 
 
 @dataclass(frozen=True)
-class AlignedNeighbours:
-    """The neighbours given a slot this step.
+class NeighbourPlans:
+    """The neighbours within the communication radius this step.
 
     Attributes
     ----------
-    ids : (K,) sender ids
-    positions : (K, N, 2) their positions at my prediction times k+1..k+N (m)
-    valid : (K, N) which of those are backed by what they sent
-    mine : (N, 2) my own shared plan at the same times, or None (one-sided, or nothing
-        sent yet)
+    ids : (C,) sender ids
+    positions : (C, N, 2) their positions at my prediction times k+1..k+N (m)
+    valid : (C, N) which of those are backed by what they sent
+    mine : (N, 2) my own shared plan at the same times (buffered mode), or None
     mine_valid : (N,) bool or None
     """
 
@@ -47,7 +55,7 @@ class AlignedNeighbours:
         return int(self.ids.size)
 
 
-def select_and_align(
+def gather_neighbours(
     config: AvoidanceConfig,
     my_id: int,
     my_position: np.ndarray,
@@ -55,40 +63,35 @@ def select_and_align(
     messages,
     step: int,
     horizon: int,
-) -> AlignedNeighbours:
-    """Cull, rank and align the received messages (see module docstring)."""
+) -> NeighbourPlans:
+    """Cull the received messages to the communication radius and align them."""
     N = horizon
     others = [m for m in messages if m.sender != my_id]
-    if config.slots == 0 or not others:
-        return AlignedNeighbours(
-            np.zeros(0, int), np.zeros((0, N, 2)), np.zeros((0, N), bool), None, None
-        )
-    last_seen = np.array([m.states[0, :2] for m in others])
-    dist = np.hypot(*(last_seen - my_position[:2]).T)
-    near = np.flatnonzero(dist <= config.communication_radius)
-    near = near[np.argsort(dist[near], kind="stable")][: config.slots]
-    ids = np.array([others[i].sender for i in near], dtype=int)
-    positions = np.zeros((near.size, N, 2))
-    valid = np.zeros((near.size, N), dtype=bool)
-    for row, i in enumerate(near):
-        states, ok = align(others[i], step, N, config.interpolate)
-        positions[row], valid[row] = states[1:, :2], ok[1:]
     mine = mine_valid = None
     if config.mode == "buffered" and my_message is not None:
         states, ok = align(my_message, step, N, config.interpolate)
         mine, mine_valid = states[1:, :2], ok[1:]
-    return AlignedNeighbours(ids, positions, valid, mine, mine_valid)
+    if config.slots == 0 or not others:
+        return NeighbourPlans(
+            np.zeros(0, int), np.zeros((0, N, 2)), np.zeros((0, N), bool), mine, mine_valid
+        )
+    last_seen = np.array([m.states[0, :2] for m in others])
+    dist = np.hypot(*(last_seen - my_position[:2]).T)
+    near = [others[i] for i in np.flatnonzero(dist <= config.communication_radius)]
+    states, valid = _align_many(near, step, N, config.interpolate)
+    ids = np.array([m.sender for m in near], dtype=int)
+    return NeighbourPlans(ids, states[:, 1:, :2], valid[:, 1:], mine, mine_valid)
 
 
 def robot_halfplanes(
     config: AvoidanceConfig,
     my_id: int,
-    neighbours: AlignedNeighbours,
+    plans: NeighbourPlans,
     linearisation_positions: np.ndarray,
     safety_radius: float,
     slots: int,
 ) -> HalfPlaneTerms:
-    """Half-planes for the neighbour slots, (slots, N, ...) with unused slots inactive.
+    """Half-planes for the neighbour slots, (slots, N, ...); unused entries inactive.
 
     Parameters
     ----------
@@ -96,31 +99,32 @@ def robot_halfplanes(
     safety_radius : r_safety (m); robot centres are kept 2 r_safety apart
     """
     N = linearisation_positions.shape[0]
+    C = plans.count
     normal = np.zeros((slots, N, 2))
     offset = np.zeros((slots, N))
     active = np.zeros((slots, N), dtype=bool)
-    K = neighbours.count
-    if K == 0:
+    if C == 0 or slots == 0:
         return HalfPlaneTerms(normal, offset, active)
-    if config.mode == "buffered" and neighbours.mine is not None:
-        sign = np.where(my_id < neighbours.ids, 1.0, -1.0)  # opposite for the partner
-        tie = np.zeros((K, N, 2))
-        tie[..., 0] = sign[:, None]
+    if config.mode == "buffered" and plans.mine is not None:
+        mine = np.broadcast_to(plans.mine, plans.positions.shape)
+        tie = np.zeros((C, N, 2))
+        tie[..., 0] = np.where(my_id < plans.ids, 1.0, -1.0)[:, None]  # partner: opposite
         hp = buffered_halfplanes(
-            np.broadcast_to(neighbours.mine, neighbours.positions.shape),
-            neighbours.positions,
-            safety_radius,
-            tie,
-            propagate=True,
-            mine_first=my_id < neighbours.ids,
+            mine, plans.positions, safety_radius, tie, propagate=True, mine_first=my_id < plans.ids
         )
-        mask = neighbours.valid & neighbours.mine_valid[None]
+        mask = plans.valid & plans.mine_valid[None]
+        gap = np.hypot(*(mine - plans.positions).transpose(2, 0, 1))
     else:  # one-sided (and the buffered mode's first step, before I have shared a plan)
-        hp = circle_halfplanes(
-            linearisation_positions[None], neighbours.positions, 2.0 * safety_radius
-        )
-        mask = neighbours.valid
+        hp = circle_halfplanes(linearisation_positions[None], plans.positions, 2.0 * safety_radius)
+        mask = plans.valid
         if config.mode == "priority":  # only robots with a lower id bind me
-            mask = mask & (neighbours.ids < my_id)[:, None]
-    normal[:K], offset[:K], active[:K] = hp.normal, hp.offset, mask
+            mask = mask & (plans.ids < my_id)[:, None]
+        gap = np.hypot(*(linearisation_positions[None] - plans.positions).transpose(2, 0, 1))
+    # at every step the nearest `slots` neighbours (among the constraining ones) get a slot
+    gap = np.where(mask, gap, np.inf)
+    k = min(slots, C)
+    order = np.argsort(gap, axis=0, kind="stable")[:k]  # (k, N)
+    normal[:k] = np.take_along_axis(hp.normal, order[..., None], axis=0)
+    offset[:k] = np.take_along_axis(hp.offset, order, axis=0)
+    active[:k] = np.take_along_axis(mask, order, axis=0)
     return HalfPlaneTerms(normal, offset, active)

@@ -4,6 +4,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+CONFLICT = 1.5
+"""Two shared plans closer than CONFLICT * r_safety at a step are in conflict (crossing).
+
+Below 2 r_safety but above this the bisector still separates them sensibly; the margin
+keeps solver tolerance (plans a few mm inside 2 r_safety) from counting as a conflict."""
+
 
 @dataclass(frozen=True)
 class HalfPlanes:
@@ -63,6 +69,7 @@ def buffered_halfplanes(
     tie_break: np.ndarray,
     propagate: bool = False,
     mine_first: np.ndarray | None = None,
+    bias: float = 0.0,
 ) -> HalfPlanes:
     """My half of the buffered split between two shared plans (reciprocal avoidance).
 
@@ -83,11 +90,13 @@ def buffered_halfplanes(
     ----------
     mine, theirs : (K, N, 2) the two robots' shared positions at the same N times (m)
     keep_out : r_safety (m)
-    tie_break : (K, N, 2) unit normals used where the two positions coincide; the
-        partner must pass the negated vector
+    tie_break : (K, N, 2) or broadcastable, unit normals used where the two positions
+        coincide; the partner must pass the negated vector
     propagate : keep the last conflict-free normal along the horizon (axis 1)
     mine_first : (K,) bool, I go first in a conflict with neighbour k (the partner must
         pass the negation); None keeps the mid-point
+    bias : rotate the separating line by this angle (rad, counter-clockwise, the same for
+        both robots): each robot of a pair is nudged to pass the other on its right
     """
     mine = np.asarray(mine, dtype=float)
     theirs = np.asarray(theirs, dtype=float)
@@ -101,14 +110,21 @@ def buffered_halfplanes(
     if propagate:
         ok = dist >= CONFLICT * keep_out
         ok[..., 0] = True
+    if propagate and not ok.all():
         last = np.maximum.accumulate(np.where(ok, np.arange(ok.shape[-1]), 0), axis=-1)
-        normal = np.take_along_axis(normal, last[..., None], axis=-2)
+        kept = np.take_along_axis(normal, last[..., None], axis=-2)
+        # a conflict is a crossing: close, and on the other side of the last clear normal
+        crossing = ~ok & (np.einsum("...i,...i->...", normal, kept) < 0.0)
+        normal = np.where(crossing[..., None], kept, normal)
         if mine_first is not None:
             first = np.asarray(mine_first, dtype=bool)[:, None, None]
             lead = np.where(first, mine - keep_out * normal, theirs + keep_out * normal)
-            anchor = np.where(~ok[..., None], lead, anchor)
+            anchor = np.where(crossing[..., None], lead, anchor)
+    if bias:
+        c, s = np.cos(bias), np.sin(bias)  # the same rotation for both: still antisymmetric
+        normal = np.stack(
+            [c * normal[..., 0] - s * normal[..., 1], s * normal[..., 0] + c * normal[..., 1]],
+            axis=-1,
+        )
     offset = normal[..., 0] * anchor[..., 0] + normal[..., 1] * anchor[..., 1] + keep_out
     return HalfPlanes(normal=normal, offset=offset)
-
-
-CONFLICT = 1.5

@@ -4,11 +4,12 @@ Defaults are the thesis's Table 5.1. Errors name the field (``ConfigError``), so
 scenario loader can prefix the section they came from.
 """
 
+import math
 from dataclasses import dataclass, field, fields
 
 from sqp_formation.errors import ConfigError
 from sqp_formation.messages import SharingPolicy
-from sqp_formation.validation import choice, integer, positive, vector
+from sqp_formation.validation import choice, finite_number, integer, positive, vector
 
 MODELS = ("polar", "single_integrator")
 MODES = ("hard", "soft")
@@ -206,7 +207,10 @@ class AvoidanceConfig:
     interpolate : fill the predicted steps between a neighbour's samples by linear
         interpolation (otherwise only steps that were sent are constrained, as in the thesis)
     communication_radius : neighbours farther than this (m) are not constrained
-    max_neighbours : neighbour slots in the QP; the nearest neighbours fill them
+    max_neighbours : neighbour slots in the QP; at each predicted step the nearest
+        neighbours fill them
+    right_hand_bias : buffered mode: rotate each pair's separating line by this angle (rad)
+        so both pass on their right; breaks the symmetric standoffs of swaps early
     """
 
     sharing: str = "exponential"
@@ -216,6 +220,7 @@ class AvoidanceConfig:
     interpolate: bool = True
     communication_radius: float = 4.0
     max_neighbours: int = 4
+    right_hand_bias: float = 0.2
 
     def __post_init__(self):
         SharingPolicy(self.sharing, self.rate, self.stride)
@@ -224,6 +229,11 @@ class AvoidanceConfig:
             raise ConfigError("interpolate", f"expected true or false, got {self.interpolate!r}")
         positive("communication_radius", self.communication_radius)
         integer("max_neighbours", self.max_neighbours, minimum=0)
+        finite_number("right_hand_bias", self.right_hand_bias)
+        if abs(self.right_hand_bias) >= math.pi / 2:
+            raise ConfigError(
+                "right_hand_bias", f"must be within (-pi/2, pi/2), got {self.right_hand_bias}"
+            )
 
     @property
     def policy(self) -> SharingPolicy:

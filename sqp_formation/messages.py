@@ -31,6 +31,7 @@ numbers. ``PlanMessage.from_bytes`` rejects anything else with a one-line ``Valu
 
 import struct
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -318,19 +319,20 @@ def align(
 
 
 def align_many(
-    messages, receiver_step: int, horizon: int, interpolate: bool
+    messages, receiver_step: int, horizon: int, interpolate: bool, columns: int | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """``align`` for many messages at once: states (C, N+1, nx), valid (C, N+1).
 
     Messages sharing their step and indices (the usual case: one policy, all sent at
-    k-1) are aligned in one vectorised pass. All must have the same nx.
+    k-1) are aligned in one vectorised pass. All must have the same nx. ``columns=2``
+    aligns the positions only (no heading handling).
     """
     k = integer("receiver_step", receiver_step, minimum=0)
     N = integer("horizon", horizon, minimum=1)
     messages = list(messages)
     if not messages:
         return np.zeros((0, N + 1, 2)), np.zeros((0, N + 1), dtype=bool)
-    nx = messages[0].nx
+    nx = messages[0].nx if columns is None else columns
     states = np.empty((len(messages), N + 1, nx))
     valid = np.empty((len(messages), N + 1), dtype=bool)
     groups: dict = {}
@@ -338,36 +340,48 @@ def align_many(
         groups.setdefault((m.step, m.indices.tobytes()), []).append(c)
     for rows in groups.values():
         first = messages[rows[0]]
-        samples = np.stack([messages[c].states for c in rows])
+        samples = np.stack([messages[c].states[:, :nx] for c in rows])
         states[rows], valid[rows] = _align_samples(
             first.indices, first.step, samples, k, N, interpolate
         )
     return states, valid
 
 
-def _align_samples(indices, sent_step, samples, k, N, interpolate):
-    """Vectorised core of ``align``: samples (C, K, nx) sharing indices and step."""
-    count = indices.size
-    C = samples.shape[0]
+@lru_cache(maxsize=256)
+def _alignment_plan(indices: bytes, shift: int, N: int, interpolate: bool):
+    """Index and weight arrays of ``_align_samples`` (they depend on no state values)."""
+    idx = np.frombuffer(indices, dtype=np.int64)
+    count = idx.size
     n = np.arange(N + 1)
-    if count == 1 and indices[0] == 0:
-        return np.repeat(samples, N + 1, axis=1), np.ones((C, N + 1), dtype=bool)
-
-    t = indices + (sent_step - k)  # receiver index of each sample, increasing
+    t = idx + shift  # receiver index of each sample, increasing
     after = np.searchsorted(t, n, side="left")  # first sample at or after n
     later = np.minimum(after, count - 1)
     earlier = np.maximum(after - 1, 0)
     exact = t[later] == n
     use_later = (after == 0) | ((after < count) & (t[later] - n < n - t[earlier]))
     nearest = np.where(use_later, later, earlier)
-    states = samples[:, nearest]
-    valid = np.broadcast_to(exact, (C, N + 1)).copy()
-    if not interpolate or count == 1:
-        return states, valid
+    between = np.zeros(N + 1, dtype=bool)
+    left = np.zeros(0, dtype=int)
+    weight = np.zeros((1, 0, 1))
+    if interpolate and count > 1:
+        between = (n > t[0]) & (n < t[-1]) & ~exact
+        left = np.clip(np.searchsorted(t, n, side="right") - 1, 0, count - 2)[between]
+        weight = ((n[between] - t[left]) / (t[left + 1] - t[left]))[None, :, None]
+    return nearest, exact | between, between, left, weight
 
-    between = (n > t[0]) & (n < t[-1]) & ~exact
-    left = np.clip(np.searchsorted(t, n, side="right") - 1, 0, count - 2)[between]
-    weight = ((n[between] - t[left]) / (t[left + 1] - t[left]))[None, :, None]
+
+def _align_samples(indices, sent_step, samples, k, N, interpolate):
+    """Vectorised core of ``align``: samples (C, K, nx) sharing indices and step."""
+    C = samples.shape[0]
+    if indices.size == 1 and indices[0] == 0:
+        return np.repeat(samples, N + 1, axis=1), np.ones((C, N + 1), dtype=bool)
+    nearest, valid, between, left, weight = _alignment_plan(
+        np.asarray(indices, dtype=np.int64).tobytes(), int(sent_step - k), N, bool(interpolate)
+    )
+    states = samples[:, nearest]
+    valid = np.broadcast_to(valid, (C, N + 1)).copy()
+    if left.size == 0:
+        return states, valid
     values = samples
     if samples.shape[2] == 3:
         heading = samples[:, :, HEADING_COLUMN]
@@ -378,5 +392,4 @@ def _align_samples(indices, sent_step, samples, k, N, interpolate):
     if samples.shape[2] == 3:
         interpolated[:, :, HEADING_COLUMN] += branch[:, left]
     states[:, between] = interpolated
-    valid[:, between] = True
     return states, valid

@@ -26,7 +26,7 @@ import numpy as np
 
 from linearize import buffered_halfplanes, circle_halfplanes
 from sqp_formation.config import AvoidanceConfig
-from sqp_formation.messages import PlanMessage, align
+from sqp_formation.messages import PlanMessage
 from sqp_formation.messages import align_many as _align_many
 from sqp_formation.subproblem import HalfPlaneTerms
 
@@ -66,21 +66,28 @@ def gather_neighbours(
 ) -> NeighbourPlans:
     """Cull the received messages to the communication radius and align them."""
     N = horizon
-    others = [m for m in messages if m.sender != my_id]
-    mine = mine_valid = None
-    if config.mode == "buffered" and my_message is not None:
-        states, ok = align(my_message, step, N, config.interpolate)
-        mine, mine_valid = states[1:, :2], ok[1:]
-    if config.slots == 0 or not others:
+    r2 = config.communication_radius**2
+    x, y = float(my_position[0]), float(my_position[1])
+    near = []
+    if config.slots:
+        for m in messages:
+            if m.sender != my_id:
+                dx, dy = m.states[0, 0] - x, m.states[0, 1] - y
+                if dx * dx + dy * dy <= r2:
+                    near.append(m)
+    with_mine = config.mode == "buffered" and my_message is not None
+    batch = [*near, my_message] if with_mine else near
+    if not batch:
         return NeighbourPlans(
-            np.zeros(0, int), np.zeros((0, N, 2)), np.zeros((0, N), bool), mine, mine_valid
+            np.zeros(0, int), np.zeros((0, N, 2)), np.zeros((0, N), bool), None, None
         )
-    last_seen = np.array([m.states[0, :2] for m in others])
-    dist = np.hypot(*(last_seen - my_position[:2]).T)
-    near = [others[i] for i in np.flatnonzero(dist <= config.communication_radius)]
-    states, valid = _align_many(near, step, N, config.interpolate)
+    states, valid = _align_many(batch, step, N, config.interpolate, columns=2)
+    mine = mine_valid = None
+    if with_mine:
+        mine, mine_valid = states[-1, 1:], valid[-1, 1:]
+        states, valid = states[:-1], valid[:-1]
     ids = np.array([m.sender for m in near], dtype=int)
-    return NeighbourPlans(ids, states[:, 1:, :2], valid[:, 1:], mine, mine_valid)
+    return NeighbourPlans(ids, states[:, 1:], valid[:, 1:], mine, mine_valid)
 
 
 def robot_halfplanes(
@@ -107,24 +114,33 @@ def robot_halfplanes(
         return HalfPlaneTerms(normal, offset, active)
     if config.mode == "buffered" and plans.mine is not None:
         mine = np.broadcast_to(plans.mine, plans.positions.shape)
-        tie = np.zeros((C, N, 2))
-        tie[..., 0] = np.where(my_id < plans.ids, 1.0, -1.0)[:, None]  # partner: opposite
+        tie = np.zeros((C, 1, 2))
+        tie[:, 0, 0] = np.where(my_id < plans.ids, 1.0, -1.0)  # the partner gets the opposite
         hp = buffered_halfplanes(
-            mine, plans.positions, safety_radius, tie, propagate=True, mine_first=my_id < plans.ids
+            mine,
+            plans.positions,
+            safety_radius,
+            tie,
+            propagate=True,
+            mine_first=my_id < plans.ids,
+            bias=config.right_hand_bias,
         )
         mask = plans.valid & plans.mine_valid[None]
-        gap = np.hypot(*(mine - plans.positions).transpose(2, 0, 1))
+        gap = None if C <= slots else np.hypot(*(mine - plans.positions).transpose(2, 0, 1))
     else:  # one-sided (and the buffered mode's first step, before I have shared a plan)
         hp = circle_halfplanes(linearisation_positions[None], plans.positions, 2.0 * safety_radius)
         mask = plans.valid
         if config.mode == "priority":  # only robots with a lower id bind me
             mask = mask & (plans.ids < my_id)[:, None]
-        gap = np.hypot(*(linearisation_positions[None] - plans.positions).transpose(2, 0, 1))
+        diff = linearisation_positions[None] - plans.positions
+        gap = None if C <= slots else np.hypot(diff[..., 0], diff[..., 1])
+    if C <= slots:
+        normal[:C], offset[:C], active[:C] = hp.normal, hp.offset, mask
+        return HalfPlaneTerms(normal, offset, active)
     # at every step the nearest `slots` neighbours (among the constraining ones) get a slot
     gap = np.where(mask, gap, np.inf)
-    k = min(slots, C)
-    order = np.argsort(gap, axis=0, kind="stable")[:k]  # (k, N)
-    normal[:k] = np.take_along_axis(hp.normal, order[..., None], axis=0)
-    offset[:k] = np.take_along_axis(hp.offset, order, axis=0)
-    active[:k] = np.take_along_axis(mask, order, axis=0)
+    order = np.argsort(gap, axis=0, kind="stable")[:slots]  # (slots, N)
+    normal[:] = np.take_along_axis(hp.normal, order[..., None], axis=0)
+    offset[:] = np.take_along_axis(hp.offset, order, axis=0)
+    active[:] = np.take_along_axis(mask, order, axis=0)
     return HalfPlaneTerms(normal, offset, active)

@@ -40,6 +40,7 @@ import numpy as np
 from sqp_formation.config import (
     AvoidanceConfig,
     ControllerConfig,
+    FormationConfig,
     MPCConfig,
     Relaxation,
     RelaxationConfig,
@@ -54,6 +55,7 @@ from sqp_formation.validation import positive, vector
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 _CONTROLLER_SECTIONS = {
     "avoidance": AvoidanceConfig,
+    "formation": FormationConfig,
     "robot": RobotGeometry,
     "solver": SolverConfig,
     "sqp": SQPConfig,

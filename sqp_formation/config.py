@@ -246,6 +246,33 @@ class AvoidanceConfig:
 
 
 @dataclass(frozen=True)
+class FormationConfig:
+    """Formation cost of one robot (thesis eq. 4.14), convexified by Gauss–Newton.
+
+    Attributes
+    ----------
+    weight : S0 on (||q_i - q_j|| - d_ij)^2 per neighbour and predicted step
+    heading_weight : S1 on the wrapped (theta_i - theta_j)^2 (polar robot)
+    band : optional band |d_ij - d_bar_ij| <= band (m) as constraints, hard or soft per
+        ``relaxation.formation``; None for the cost alone
+    max_neighbours : formation-neighbour slots in the QP (the graph degree it can hold);
+        0 disables formation terms
+    """
+
+    weight: float = 20.0
+    heading_weight: float = 0.5
+    band: float | None = None
+    max_neighbours: int = 0
+
+    def __post_init__(self):
+        positive("weight", self.weight, allow_zero=True)
+        positive("heading_weight", self.heading_weight, allow_zero=True)
+        if self.band is not None:
+            positive("band", self.band)
+        integer("max_neighbours", self.max_neighbours, minimum=0)
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     """Everything one robot's convex MPC needs; fixed at setup.
 
@@ -260,12 +287,14 @@ class ControllerConfig:
     solver: SolverConfig = field(default_factory=SolverConfig)
     sqp: SQPConfig = field(default_factory=SQPConfig)
     avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
+    formation: FormationConfig = field(default_factory=FormationConfig)
     max_obstacles: int = 4
 
     def __post_init__(self):
         integer("max_obstacles", self.max_obstacles, minimum=0)
         for name, kind in (
             ("avoidance", AvoidanceConfig),
+            ("formation", FormationConfig),
             ("mpc", MPCConfig),
             ("robot", RobotGeometry),
             ("relaxation", RelaxationConfig),

@@ -42,9 +42,10 @@ from linearize import (
     velocity_directions,
 )
 from linearize.angles import wrap_angle
+from linearize.formation import distance_terms, heading_terms
 from sqp_formation.config import ControllerConfig
-from sqp_formation.errors import DimensionError
-from sqp_formation.messages import PlanMessage, make_message
+from sqp_formation.errors import ConfigError, DimensionError
+from sqp_formation.messages import PlanMessage, align_many, make_message
 from sqp_formation.mpc_qp import MPCQuadraticProgram
 from sqp_formation.neighbours import NeighbourPlans, gather_neighbours, robot_halfplanes
 from sqp_formation.obstacles import Obstacle, obstacle_arrays, predict_centres
@@ -102,6 +103,8 @@ class SQPController:
             self.nu,
             {"obstacle": config.max_obstacles, "robot": config.avoidance.slots},
             polar=self.polar,
+            formation_slots=config.formation.max_neighbours,
+            formation_band=config.formation.band is not None,
         )
         self.backend = (backend or OSQPBackend)(self.qp, config.solver)
         self.u_min, self.u_max = input_bounds(config, self.nu)
@@ -140,6 +143,26 @@ class SQPController:
         self._sent: PlanMessage | None = None
         self._last_robot_terms: HalfPlaneTerms | None = None
         self._k = 0
+        self._formation: dict[int, float] = {}
+
+    def set_formation(self, neighbours: dict[int, float]) -> None:
+        """Formation neighbours: sender id -> desired distance d_ij (m); {} for none.
+
+        Formation neighbours are always communicated with and avoided, whatever the
+        communication radius.
+        """
+        F = self.config.formation.max_neighbours
+        if len(neighbours) > F:
+            raise ConfigError(
+                "formation.max_neighbours",
+                f"{len(neighbours)} formation neighbours but only {F} slots",
+            )
+        for j, d in neighbours.items():
+            if int(j) == self.robot_id:
+                raise ConfigError("formation", f"robot {j} cannot be its own neighbour")
+            if not (np.isfinite(d) and d > 0):
+                raise ConfigError("formation", f"desired distance to robot {j} must be positive")
+        self._formation = {int(j): float(d) for j, d in neighbours.items()}
 
     @property
     def plan(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -171,8 +194,16 @@ class SQPController:
         predicted = predict_centres(centres, velocities, self._times)  # (K, N, 2)
         slots = self._nearest(state, centres, radii)
         neighbours = gather_neighbours(
-            self.config.avoidance, self.robot_id, state, self._sent, messages, k, self.horizon
+            self.config.avoidance,
+            self.robot_id,
+            state,
+            self._sent,
+            messages,
+            k,
+            self.horizon,
+            always=self._formation,
         )
+        formation = self._formation_plans(messages, k)
 
         warm = self._warm_start(xbar, wbar)
         solution, iterations, sqp_iterations = None, 0, 0
@@ -181,8 +212,11 @@ class SQPController:
         recovered = False
         budget = self.config.sqp.iterations
         while sqp_iterations < budget:
-            qp.write(self.linearise(state, xbar, wbar, predicted[slots], radii[slots], neighbours))
-            result = self.backend.solve(warm[0], warm[1], hessian_changed=self.polar)
+            sub = self.linearise(
+                state, xbar, wbar, predicted[slots], radii[slots], neighbours, formation
+            )
+            qp.write(sub)
+            result = self.backend.solve(warm[0], warm[1], hessian_changed=qp.has_gauss_newton)
             sqp_iterations += 1
             iterations += result.iterations
             solver_time += result.solver_time
@@ -258,12 +292,27 @@ class SQPController:
         slots = self._nearest(state, centres, radii)
         predicted = predict_centres(centres[slots], velocities[slots], self._times)
         neighbours = gather_neighbours(
-            self.config.avoidance, self.robot_id, state, self._sent, messages, k, self.horizon
+            self.config.avoidance,
+            self.robot_id,
+            state,
+            self._sent,
+            messages,
+            k,
+            self.horizon,
+            always=self._formation,
         )
-        return self.linearise(state, xbar, wbar, predicted, radii[slots], neighbours)
+        formation = self._formation_plans(messages, k)
+        return self.linearise(state, xbar, wbar, predicted, radii[slots], neighbours, formation)
 
     def linearise(
-        self, state, xbar, wbar, centres, radii, neighbours: NeighbourPlans | None = None
+        self,
+        state,
+        xbar,
+        wbar,
+        centres,
+        radii,
+        neighbours: NeighbourPlans | None = None,
+        formation=None,
     ) -> ConvexSubproblem:
         """The convex subproblem around (xbar (N+1, nx), wbar (N, nu) internal inputs).
 
@@ -324,6 +373,9 @@ class SQPController:
             halfplanes["robot"] = HalfPlaneTerms(
                 np.zeros((slots, N, 2)), np.zeros((slots, N)), np.zeros((slots, N), dtype=bool)
             )
+        band = None
+        if formation is not None:
+            band = self._formation_terms(xbar, formation, terms)
         return ConvexSubproblem(
             state0=state,
             dynamics=self._dynamics,
@@ -336,7 +388,52 @@ class SQPController:
             speed_normals=normals,
             speed_bound=bound if self.polar else 0.0,
             gauss_newton=terms,
+            formation_band=band,
         )
+
+    # -- formation (eq. 4.14) ----------------------------------------------------------
+    def _formation_plans(self, messages, k):
+        """Aligned plans of my formation neighbours: (desired (F,), states (F, N, nx),
+        valid (F, N)), or None without formation neighbours or messages from them."""
+        if not self._formation:
+            return None
+        by_sender = {m.sender: m for m in messages if m.sender in self._formation}
+        if not by_sender:
+            return None
+        ids = sorted(by_sender)
+        states, valid = align_many(
+            [by_sender[j] for j in ids], k, self.horizon, self.config.avoidance.interpolate
+        )
+        desired = np.array([self._formation[j] for j in ids])
+        return desired, states[:, 1:], valid[:, 1:]
+
+    def _formation_terms(self, xbar, formation, terms: dict):
+        """Add the formation Gauss–Newton terms to ``terms``; return the band rows."""
+        cfg, N = self.config.formation, self.horizon
+        F = cfg.max_neighbours
+        desired, states, valid = formation
+        C = desired.size
+        mine = np.broadcast_to(xbar[1:, :2], (F, N, 2)).reshape(-1, 2)
+        theirs = np.zeros((F, N, 2))
+        theirs[:C] = states[..., :2]
+        theirs[C:] = xbar[None, 1:, :2] + 1.0  # unused slots: any point, weight 0
+        weight = np.zeros((F, N))
+        weight[:C] = cfg.weight * valid
+        d = np.zeros((F, N))
+        d[:C] = desired[:, None]
+        dist = distance_terms(mine, theirs.reshape(-1, 2), d.ravel(), weight.ravel())
+        terms["form_dist"] = dist
+        if self.nx == 3:
+            head = np.zeros((F, N))
+            head[:C] = states[..., 2]
+            hweight = np.zeros((F, N))
+            hweight[:C] = cfg.heading_weight * valid
+            mine_head = np.broadcast_to(xbar[1:, 2], (F, N)).ravel()
+            terms["form_head"] = heading_terms(mine_head, head.ravel(), hweight.ravel())
+        if cfg.band is None:
+            return None
+        eps = np.where(weight > 0, cfg.band, np.inf)
+        return dist.jacobian.reshape(F, N, 2), dist.constant.reshape(F, N), eps
 
     # -- pieces of the step ----------------------------------------------------------------
     def _check_state(self, state) -> np.ndarray:

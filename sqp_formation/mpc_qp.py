@@ -60,6 +60,9 @@ class MPCQuadraticProgram:
     halfplane_slots : number of slots per half-plane class, e.g. {"obstacle": 4}
     polar : the inputs are the polar robot's world velocity [a, b, omega]
         (``linearize.parametrisation``): adds the speed polygon and the Gauss–Newton costs
+    formation_slots : formation-neighbour slots: Gauss–Newton distance (and, polar,
+        heading) terms at every predicted step (eq. 4.14)
+    formation_band : add the band |d_ij - d_bar_ij| <= epsilon as constraint rows
 
     Attributes
     ----------
@@ -75,6 +78,8 @@ class MPCQuadraticProgram:
         nu: int,
         halfplane_slots: dict,
         polar: bool = False,
+        formation_slots: int = 0,
+        formation_band: bool = False,
     ):
         mpc = config.mpc
         N = mpc.horizon
@@ -102,6 +107,10 @@ class MPCQuadraticProgram:
         for name, slots in halfplane_slots.items():
             rel = getattr(config.relaxation, name)
             block_vars[name] = take((slots, N)) if rel.soft and slots > 0 else None
+        F = int(formation_slots)
+        self.formation_slots = F
+        rel_form = config.relaxation.formation
+        self.band_slack = take((F, N)) if formation_band and F and rel_form.soft else None
         self.n = n
 
         # -- rows ----------------------------------------------------------------------
@@ -151,7 +160,18 @@ class MPCQuadraticProgram:
             entries.append((f"hp_{name}", r[:, :, None], np.broadcast_to(pos, (slots, N, 2))))
             if block_vars[name] is not None:
                 entries.append((f"hp_slack_{name}", r, block_vars[name]))
-        slack_vars = [s for s in [self.map_slack, *block_vars.values()] if s is not None]
+        self.band_rows = None
+        if formation_band and F:
+            self.band_rows = rows((2, F, N))  # [lower, upper]
+            cols = np.broadcast_to(pos[None, None], (2, F, N, 2))
+            entries.append(("band", self.band_rows[..., None], cols))
+            if self.band_slack is not None:
+                entries.append(
+                    ("band_slack", self.band_rows, np.broadcast_to(self.band_slack, (2, F, N)))
+                )
+        slack_vars = [
+            s for s in [self.map_slack, *block_vars.values(), self.band_slack] if s is not None
+        ]
         all_slack = (
             np.concatenate([s.ravel() for s in slack_vars]) if slack_vars else np.zeros(0, int)
         )
@@ -187,6 +207,9 @@ class MPCQuadraticProgram:
             if block.slack is not None:
                 data[self._a_index[f"hp_slack_{block.name}"]] = 1.0
         data[self._a_index["slack_nonneg"]] = 1.0
+        if self.band_slack is not None:
+            sign = np.array([1.0, -1.0])[:, None, None]
+            data[self._a_index["band_slack"]] = np.broadcast_to(sign, self.band_rows.shape)
 
         # -- cost (eqs. 4.6, 4.9; OSQP minimises 1/2 z'Pz + q'z, so weights double) ------
         self._build_cost(config, block_vars)
@@ -224,12 +247,20 @@ class MPCQuadraticProgram:
         slack_weights = []
         if self.map_slack is not None:
             slack_weights.append((self.map_slack.ravel(), config.relaxation.map))
+        if self.band_slack is not None:
+            slack_weights.append((self.band_slack.ravel(), config.relaxation.formation))
         for name, var in block_vars.items():
             if var is not None:
                 slack_weights.append((var.ravel(), getattr(config.relaxation, name)))
         quad = [(v, rel) for v, rel in slack_weights if rel.l2_weight > 0]
         t_slack = [pattern.add(v, v) for v, _ in quad]
         self.gauss_newton_vars = self._gauss_newton_groups() if self.polar else {}
+        if self.formation_slots:
+            pos = np.broadcast_to(X[None, 1:, :2], (self.formation_slots, N, 2))
+            self.gauss_newton_vars["form_dist"] = pos.reshape(-1, 2)
+            if nx == 3:
+                head = np.broadcast_to(X[None, 1:, 2:3], (self.formation_slots, N, 1))
+                self.gauss_newton_vars["form_head"] = head.reshape(-1, 1)
         t_gn = {
             name: (pattern.add(var[:, :, None], var[:, None, :]), var)
             for name, var in self.gauss_newton_vars.items()
@@ -326,12 +357,14 @@ class MPCQuadraticProgram:
         shift(primal, self.states, 0)
         shift(primal, self.inputs, 0)
         shift(primal, self.map_slack, 0)
+        shift(primal, self.band_slack, 1)
         for var in block_vars.values():
             shift(primal, var, 1)
         dual = np.arange(self.m)
         shift(dual, self.dyn_rows, 0)
         shift(dual, self.input_rows, 0)
         shift(dual, self.speed_rows, 0)
+        shift(dual, self.band_rows, 2)
         if self.has_map:
             shift(dual, self.map_rows, self.map_rows.ndim - 2)
         for r in block_rows.values():
@@ -357,9 +390,31 @@ class MPCQuadraticProgram:
         self.write_cost(sub.goal, sub.heading_targets, sub.effort_reference)
         if self.polar:
             self.write_speed_polygon(sub.speed_normals, sub.speed_bound)
+        if self.has_gauss_newton:
             self.write_gauss_newton(sub.gauss_newton)
+        if self.band_rows is not None:
+            self.write_band(sub.formation_band)
         for name, hp in sub.halfplanes.items():
             self.write_halfplanes(name, hp.normal, hp.offset, hp.active)
+
+    @property
+    def has_gauss_newton(self) -> bool:
+        """Whether P changes every step (Gauss–Newton groups present)."""
+        return bool(self._gn_names)
+
+    def write_band(self, band) -> None:
+        """Rows -eps <= J . p_k + d <= eps of the formation band; ``band`` is
+        (J (F, N, 2), d (F, N), eps (F, N) with inf for unused rows) or None (all unused)."""
+        F, N = self.formation_slots, self.horizon
+        if band is None:
+            J, d, eps = np.zeros((F, N, 2)), np.zeros((F, N)), np.full((F, N), INF)
+        else:
+            J, d, eps = band
+        self.A.data[self._a_index["band"]] = np.broadcast_to(J[None], (2, F, N, 2))
+        self.l[self.band_rows[0]] = -eps - d
+        self.u[self.band_rows[1]] = eps - d
+        if self.band_slack is not None:
+            self.u[self._slack_row_of_var[self.band_slack]] = np.where(np.isfinite(eps), INF, 0.0)
 
     def write_speed_polygon(self, normals: np.ndarray, bound: float) -> None:
         """Rows -bound <= normal . (a_n, b_n) <= bound; normals (N, 4, 2)."""
@@ -371,7 +426,11 @@ class MPCQuadraticProgram:
         """P = constant part + every group's 2 w J J'; q += 2 w d J (after write_cost)."""
         hess, grad = self._gn_hess, self._gn_grad
         for name, (h, g) in self._gn_slices.items():
-            t = terms[name]
+            t = terms.get(name)
+            if t is None:  # no such terms this step (e.g. no formation neighbour)
+                hess[h] = 0.0
+                grad[g] = 0.0
+                continue
             J, w2 = t.jacobian, 2.0 * t.weight
             hess[h].reshape(J.shape[0], J.shape[1], J.shape[1])[:] = (
                 w2[:, None, None] * J[:, :, None]

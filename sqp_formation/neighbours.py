@@ -63,8 +63,12 @@ def gather_neighbours(
     messages,
     step: int,
     horizon: int,
+    always=(),
 ) -> NeighbourPlans:
-    """Cull the received messages to the communication radius and align them."""
+    """Cull the received messages to the communication radius and align them.
+
+    Senders in ``always`` (formation neighbours) are kept whatever their distance.
+    """
     N = horizon
     r2 = config.communication_radius**2
     x, y = float(my_position[0]), float(my_position[1])
@@ -73,7 +77,7 @@ def gather_neighbours(
         for m in messages:
             if m.sender != my_id:
                 dx, dy = m.states[0, 0] - x, m.states[0, 1] - y
-                if dx * dx + dy * dy <= r2:
+                if dx * dx + dy * dy <= r2 or m.sender in always:
                     near.append(m)
     with_mine = config.mode == "buffered" and my_message is not None
     batch = [*near, my_message] if with_mine else near

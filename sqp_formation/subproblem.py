@@ -38,7 +38,9 @@ class ConvexSubproblem:
     effort_reference : (nu,) the input Delta u_0 is measured against (its exact part)
     halfplanes : per constraint class ("obstacle", "robot")
     speed_normals, speed_bound : the polar robot's speed polygon, (N, 4, 2) and m/s
-    gauss_newton : the polar robot's linearised phi, Delta v, Delta phi costs
+    gauss_newton : linearised costs: the polar robot's phi, Delta v, Delta phi
+        ("phi", "dv", "dphi") and the formation terms ("form_dist", "form_head")
+    formation_band : (J (F, N, 2), d (F, N), eps (F, N)) of the band rows, or None
     """
 
     state0: np.ndarray
@@ -52,3 +54,4 @@ class ConvexSubproblem:
     speed_normals: np.ndarray | None = None
     speed_bound: float = 0.0
     gauss_newton: dict[str, GaussNewtonTerms] = field(default_factory=dict)
+    formation_band: tuple | None = None

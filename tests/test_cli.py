@@ -119,3 +119,62 @@ def test_bench_prints_both_horizons_and_writes_json(tmp_path):
             row["solver_time_ms"]
         )
     assert "ratio" in out.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "field"),
+    [
+        (["run", "circle", "--robots", "0"], "robots"),
+        (["run", "swap2", "--robots", "3"], "robots"),
+        (["run", "swap2", "--sharing", "gossip"], "controller.avoidance.sharing"),
+        (["run", "swap2", "--sharing", "exponential", "--rate", "1"], "controller.avoidance.rate"),
+        (["run", "swap2", "--avoidance", "polite"], "controller.avoidance.mode"),
+        (["run", "swap2", "--noise", "3"], "noise"),
+        (["run", "swap2", "--seeds", "0"], "seeds"),
+    ],
+)
+def test_bad_multi_robot_options(args, field):
+    out = cli(*args)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and field in lines[0] and "Traceback" not in out.stderr
+
+
+def test_overlapping_starts_and_start_in_obstacle_from_a_file(tmp_path):
+    overlap = GOOD + "[[robots]]\nstart = [0.05, 0.0, 0.0]\ngoal = [0.0, 2.0, 0.0]\n"
+    out = cli("run", write(tmp_path, overlap))
+    assert out.returncode == 2 and "robots[1].start: overlaps robots[0]" in out.stderr
+    inside = GOOD + "[[obstacles]]\nposition = [0.1, 0.0]\nradius = 0.3\n"
+    out = cli("run", write(tmp_path, inside, "b.toml"))
+    assert out.returncode == 2 and "robots[0].start: inside obstacles[0]" in out.stderr
+
+
+def test_monte_carlo_run_writes_a_summary(tmp_path):
+    out = cli(
+        "run",
+        "swap2",
+        "--noise",
+        "1",
+        "--seeds",
+        "2",
+        "--json",
+        "m.json",
+        "--distance-plot",
+        "d.png",
+        cwd=tmp_path,
+    )
+    assert out.returncode == 0, out.stderr
+    data = json.loads((tmp_path / "m.json").read_text())
+    assert len(data["runs"]) == 2 and data["summary"]["runs"] == 2
+    assert [r["seed"] for r in data["runs"]] == [0, 1]
+    for key in (
+        "collisions",
+        "safety_intrusions",
+        "min_separation_m",
+        "shared_packages",
+        "message_bytes",
+        "deadlock",
+        "mean_path_length_m",
+    ):
+        assert key in data["runs"][0]
+    assert (tmp_path / "d.png").stat().st_size > 1000

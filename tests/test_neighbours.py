@@ -1,0 +1,153 @@
+"""Reciprocal avoidance: the buffered split and the distributed closed loop."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from linearize import buffered_halfplanes
+from sims.metrics import run_metrics
+from sims.scenario import load_scenario
+from sims.simulator import simulate
+from sqp_formation import (
+    ControllerConfig,
+    Relaxation,
+    RelaxationConfig,
+    SolverConfig,
+    SQPController,
+)
+
+coord = st.floats(-3, 3, allow_nan=False)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(st.tuples(coord, coord, coord, coord), min_size=1, max_size=20),
+    st.floats(-0.5, 0.5),
+    st.booleans(),
+)
+def test_buffered_split_is_exactly_antisymmetric(points, bias, first):
+    a = np.array([[p[0], p[1]] for p in points])[None]
+    b = np.array([[p[2], p[3]] for p in points])[None]
+    tie = np.array([[[1.0, 0.0]]])
+    mine = buffered_halfplanes(a, b, 0.4, tie, True, np.array([first]), bias)
+    theirs = buffered_halfplanes(b, a, 0.4, -tie, True, np.array([not first]), bias)
+    np.testing.assert_array_equal(mine.normal, -theirs.normal)
+    # the two half-planes share one line: offsets differ by exactly 2 keep_out
+    np.testing.assert_allclose(mine.offset + theirs.offset, 0.8, atol=1e-12)
+    # any pair of points satisfying both is 2 keep_out apart
+    n = mine.normal
+    p_a = a + 0.0
+    p_b = b + 0.0
+    ok = (np.einsum("knd,knd->kn", n, p_a) >= mine.offset) & (
+        np.einsum("knd,knd->kn", -n, p_b) >= theirs.offset
+    )
+    assert np.all(np.linalg.norm(p_a - p_b, axis=-1)[ok] >= 0.8 - 1e-9)
+
+
+HARD_TIGHT = ControllerConfig(
+    relaxation=RelaxationConfig(robot=Relaxation("hard")),
+    solver=SolverConfig(eps_abs=1e-6, eps_rel=1e-6, max_iter=20000, residual_tolerance=1e-4),
+)
+
+
+small = st.floats(-0.5, 0.5, allow_nan=False)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    st.tuples(coord, coord, st.floats(-np.pi, np.pi)),
+    st.tuples(coord, coord, st.floats(-np.pi, np.pi)),
+    st.tuples(small, small),
+    st.tuples(small, small),
+)
+def test_buffered_pair_solving_together_stays_apart(start_a, start_b, off_a, off_b):
+    """Two robots that swap places (so they must interact), from random placements."""
+    a, b = np.array(start_a), np.array(start_b)
+    if np.hypot(*(a[:2] - b[:2])) < 1.5:
+        return  # start well outside each other's safety circle
+    goal_a = (b[0] + off_a[0], b[1] + off_a[1], 0.0)
+    goal_b = (a[0] + off_b[0], a[1] + off_b[1], 0.0)
+    ctl_a = SQPController(HARD_TIGHT, goal_a, robot_id=0)
+    ctl_b = SQPController(HARD_TIGHT, goal_b, robot_id=1)
+    messages = []
+    checked = 0
+    for k in range(25):
+        ra = ctl_a.step(a, (), messages, k)
+        rb = ctl_b.step(b, (), messages, k)
+        messages = [ra.message, rb.message]
+        if ra.used_fallback or rb.used_fallback or k == 0:
+            a, b = ctl_a.model.step(a, ra.command), ctl_b.model.step(b, rb.command)
+            continue
+        both = ctl_a._last_robot_terms.active[0] & ctl_b._last_robot_terms.active[0]
+        gap = np.linalg.norm(ra.plan_states[1:, :2] - rb.plan_states[1:, :2], axis=1)
+        assert np.all(gap[both] >= 0.8 - 1e-3), (k, gap[both].min())
+        checked += int(both.sum())
+        a, b = ctl_a.model.step(a, ra.command), ctl_b.model.step(b, rb.command)
+    assert checked > 0  # the pair was constrained at some steps
+
+
+@pytest.mark.parametrize("name", ["swap2", "swap4", "narrow_passage"])
+@pytest.mark.parametrize("sharing", ["full", "exponential"])
+def test_scenarios_reach_without_collisions_or_intrusions(name, sharing):
+    scenario = load_scenario(name).with_overrides(sharing=sharing)
+    m = run_metrics(simulate(scenario), scenario.controller.mpc.input_weight)
+    assert m["reached"], m
+    assert m["collisions"] == 0 and m["safety_intrusions"] == 0
+    assert m["fallbacks"] == 0
+
+
+def test_swap4_exponential_beats_the_thesis_path_and_time():
+    scenario = load_scenario("swap4").with_overrides(sharing="exponential", rate=2, horizon=20)
+    m = run_metrics(simulate(scenario), scenario.controller.mpc.input_weight)
+    assert m["mean_path_length_m"] <= 7.4 and m["travel_time_s"] <= 12.0
+
+
+def test_the_collision_checker_sees_collisions_without_avoidance():
+    scenario = load_scenario("swap4").with_overrides(mode="off")
+    m = run_metrics(simulate(scenario), scenario.controller.mpc.input_weight)
+    assert m["collisions"] > 0 and m["min_separation_m"] < 0.16
+
+
+@pytest.mark.parametrize(
+    ("sharing", "horizon", "packages"),
+    [
+        ("exponential", 20, 6),
+        ("exponential", 40, 7),
+        ("exponential", 70, 8),
+        ("full", 20, 21),
+        ("position", 20, 1),
+    ],
+)
+def test_message_sizes_in_a_run(sharing, horizon, packages):
+    scenario = load_scenario("swap2").with_overrides(sharing=sharing, horizon=horizon)
+    from dataclasses import replace
+
+    log = simulate(replace(scenario, duration=0.6))
+    assert log.shared_packages == packages
+    assert log.message_bytes == 22 + 2 * packages + 8 * packages * 3
+
+
+def test_noise_runs_are_seeded_and_reproducible():
+    from sims.noise import ProcessNoise
+
+    scenario = load_scenario("swap2")
+    a = simulate(scenario, noise=ProcessNoise(1, 7))
+    b = simulate(scenario, noise=ProcessNoise(1, 7))
+    c = simulate(scenario, noise=ProcessNoise(1, 8))
+    np.testing.assert_array_equal(a.states, b.states)
+    assert not np.array_equal(a.states, c.states)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["swap2", "swap4", "narrow_passage"])
+@pytest.mark.parametrize("sharing", ["full", "exponential"])
+@pytest.mark.parametrize("level", [1, 2])
+def test_noisy_monte_carlo_has_no_collisions(name, sharing, level):
+    from sims.noise import ProcessNoise
+
+    scenario = load_scenario(name).with_overrides(sharing=sharing)
+    for seed in range(20):
+        log = simulate(scenario, noise=ProcessNoise(level, seed))
+        m = run_metrics(log, scenario.controller.mpc.input_weight)
+        assert m["collisions"] == 0, (seed, m["min_separation_m"])

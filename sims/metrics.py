@@ -56,6 +56,7 @@ def run_metrics(log: RunLog, input_weight) -> dict:
         "fallbacks": int(log.fallbacks.sum()),
     }
     out.update(separation_metrics(log))
+    out.update(formation_metrics(log))
     out["shared_packages"] = int(log.shared_packages)
     out["message_bytes"] = int(log.message_bytes)
     out["deadlock"] = log.reached_step is None
@@ -80,6 +81,9 @@ def separation_metrics(log: RunLog, margin: float = 0.01) -> dict:
         return {"min_separation_m": None, "safety_intrusions": 0, "collisions": 0}
     d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=3)  # (T+1, M, M)
     d[:, np.arange(M), np.arange(M)] = np.inf
+    if log.active is not None:  # a removed robot has left the scene
+        gone = ~log.active
+        d[gone[:, :, None] | gone[:, None, :]] = np.inf
     nearest = d.min(axis=2)  # (T+1, M)
     return {
         "min_separation_m": float(nearest.min()),
@@ -116,3 +120,66 @@ def summarise_runs(runs: list[dict]) -> dict:
         "energy": stats("energy"),
         "min_separation_m": min(seps) if seps else None,
     }
+
+
+FORMED_TOLERANCE = 0.05  # relative edge error for "formed"
+FORMED_HOLD_S = 2.0  # ... held this long
+
+
+def edge_errors(log: RunLog) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per recorded time, the edges of the formation in force and their errors.
+
+    Returns
+    -------
+    lengths : (T+1, E_max) actual edge lengths (m), NaN where there is no edge
+    desired : (T+1, E_max) desired lengths (m), NaN likewise
+    phase : (T+1,) index of the formation phase in force
+    """
+    T1 = log.times.size
+    E = max((p.edges.shape[0] for p in log.formation), default=0)
+    lengths = np.full((T1, E), np.nan)
+    desired = np.full((T1, E), np.nan)
+    phase = np.zeros(T1, dtype=int)
+    starts = np.array([p.start for p in log.formation])
+    for t in range(T1):
+        f = int(np.searchsorted(starts, log.times[t] + 1e-9, side="right") - 1)
+        phase[t] = f
+        edges = log.formation[f].edges
+        if edges.size:
+            a, b = log.states[t, edges[:, 0], :2], log.states[t, edges[:, 1], :2]
+            lengths[t, : len(edges)] = np.linalg.norm(a - b, axis=1)
+            desired[t, : len(edges)] = log.formation[f].lengths
+    return lengths, desired, phase
+
+
+def formation_metrics(log: RunLog) -> dict:
+    """Formation errors |d_ij - d_bar_ij| (keys documented in the README)."""
+    if not log.formation:
+        return {}
+    lengths, desired, phase = edge_errors(log)
+    err = np.abs(lengths - desired)
+    rel = err / desired
+    worst_rel = np.nanmax(np.where(np.isnan(rel), -np.inf, rel), axis=1)  # (T+1,)
+    within = worst_rel <= FORMED_TOLERANCE
+    hold = int(round(FORMED_HOLD_S / log.dt))
+    formed = None
+    run = 0
+    for t in range(within.size):
+        run = run + 1 if within[t] else 0
+        if run > hold:
+            formed = t - hold
+            break
+    out = {
+        "formation_edges": int(log.formation[-1].edges.shape[0]),
+        "time_to_form_s": None if formed is None else float(log.times[formed]),
+        "formation_rms_error_m": None,
+        "formation_max_error_m": None,
+        "final_formation_max_error_m": float(np.nanmax(err[-1])) if err.shape[1] else 0.0,
+        "final_formation_max_rel_error": float(np.nanmax(rel[-1])) if err.shape[1] else 0.0,
+    }
+    if formed is not None:
+        e = err[formed:]
+        e = e[~np.isnan(e)]
+        out["formation_rms_error_m"] = float(np.sqrt(np.mean(e**2)))
+        out["formation_max_error_m"] = float(e.max())
+    return out

@@ -6,6 +6,15 @@ import numpy as np
 
 
 @dataclass(frozen=True)
+class FormationPhase:
+    """The formation graph from ``start`` (s) on: edges (E, 2) robot ids, lengths (E,) m."""
+
+    start: float
+    edges: np.ndarray
+    lengths: np.ndarray
+
+
+@dataclass(frozen=True)
 class RunLog:
     """A closed-loop simulation of M robots over T control steps.
 
@@ -30,6 +39,10 @@ class RunLog:
     shared_indices : prediction indices each robot shares (its sharing policy)
     shared_packages, message_bytes : size of one message, in states and in bytes
     noise_level, seed : the process noise of the run (``sims.noise``)
+    active : (T+1, M) bool, robots still in the run (a removed robot leaves)
+    formation : the formation graph's phases (a new one at every event)
+    step_time, solver_time are flattened over the robot-steps that ran (removed robots
+    do not run)
     """
 
     name: str
@@ -54,6 +67,8 @@ class RunLog:
     message_bytes: int = 0
     noise_level: int = 0
     seed: int = 0
+    active: np.ndarray | None = None
+    formation: tuple[FormationPhase, ...] = ()
 
     @property
     def n_robots(self) -> int:

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sims.formation_spec import FormationEvent, FormationSpec, parse_events, parse_formation
 from sqp_formation.config import (
     AvoidanceConfig,
     ControllerConfig,
@@ -61,6 +62,8 @@ _CONTROLLER_SECTIONS = {
     "sqp": SQPConfig,
 }
 _TOP_KEYS = {
+    "formation",
+    "events",
     "name",
     "description",
     "duration",
@@ -91,6 +94,8 @@ class Scenario:
     controller: ControllerConfig
     duration: float = 40.0
     goal_tolerance: float = 0.1
+    formation: FormationSpec | None = None
+    events: tuple[FormationEvent, ...] = ()
 
     def with_horizon(self, horizon: int) -> "Scenario":
         """The same scenario with another prediction horizon N."""
@@ -158,7 +163,34 @@ def circle_scenario(robots: int = 8, seed: int = 0) -> Scenario:
     )
 
 
-GENERATED = {"circle": circle_scenario}
+def pentagon_scenario(seed: int = 0, dropout: bool = False) -> Scenario:
+    """Five robots from seeded random starts in [-5, -2] x [-1.5, 1.5] (at least 0.9 m
+    apart) form a regular pentagon with 1.5 m edges centred at (4, 0) (thesis Fig. 5.6);
+    with ``dropout`` robot 2 leaves at t = 6 s and the other four close up."""
+    rng = np.random.default_rng(seed)
+    starts: list[np.ndarray] = []
+    while len(starts) < 5:
+        p = rng.uniform([-5.0, -1.5], [-2.0, 1.5])
+        if all(np.hypot(*(p - q)) >= 0.9 for q in starts):
+            starts.append(p)
+    table = {
+        "name": "dropout" if dropout else "pentagon",
+        "description": "pentagon formation from random starts"
+        + (", robot 2 leaves at t = 6 s" if dropout else ""),
+        "duration": 60.0,
+        "robots": [{"start": [float(p[0]), float(p[1]), 0.0]} for p in starts],
+        "formation": {"shape": "pentagon", "scale": 1.5, "goal": [4.0, 0.0], "orientation": 0.0},
+    }
+    if dropout:
+        table["events"] = [{"time": 6.0, "kind": "remove", "robot": 2}]
+    return parse_scenario(table)
+
+
+GENERATED = {
+    "circle": circle_scenario,
+    "pentagon": lambda robots=None: pentagon_scenario(0),
+    "dropout": lambda robots=None: pentagon_scenario(0, dropout=True),
+}
 
 
 def load_scenario(name_or_path: str, robots: int | None = None) -> Scenario:
@@ -167,10 +199,12 @@ def load_scenario(name_or_path: str, robots: int | None = None) -> Scenario:
     ``robots`` is the robot count of a generated scenario (``circle``); other scenarios
     reject it.
     """
-    if name_or_path in GENERATED:
-        return GENERATED[name_or_path](8 if robots is None else robots)
+    if name_or_path == "circle":
+        return circle_scenario(8 if robots is None else robots)
     if robots is not None:
-        raise ConfigError("robots", f"only {', '.join(GENERATED)} takes a robot count")
+        raise ConfigError("robots", "only circle takes a robot count")
+    if name_or_path in GENERATED:
+        return GENERATED[name_or_path]()
     path = Path(name_or_path)
     if path.suffix == ".toml" or path.exists():
         if not path.is_file():
@@ -267,6 +301,12 @@ def parse_scenario(data: dict, default_name: str = "scenario") -> Scenario:
     robots_data = data.get("robots")
     if not isinstance(robots_data, list) or not robots_data:
         raise ConfigError("robots", "need at least one [[robots]] entry with start and goal")
+    formation = None
+    if "formation" in data:
+        formation = parse_formation(data["formation"], len(robots_data))
+    events = parse_events(data.get("events", []), len(robots_data))
+    if events and formation is None:
+        raise ConfigError("events", "events need a [formation]")
     robots = []
     for i, entry in enumerate(robots_data):
         where = f"robots[{i}]"
@@ -275,15 +315,14 @@ def parse_scenario(data: dict, default_name: str = "scenario") -> Scenario:
         for key in entry:
             if key not in ("start", "goal"):
                 raise ConfigError(f"{where}.{key}", "unknown key (known: goal, start)")
+        group_goal = formation is not None and formation.goal is not None
         for key in ("start", "goal"):
-            if key not in entry:
+            if key not in entry and not (key == "goal" and group_goal):
                 raise ConfigError(f"{where}.{key}", "missing")
-        robots.append(
-            RobotSpec(
-                start=vector(f"{where}.start", entry["start"], nx),
-                goal=vector(f"{where}.goal", entry["goal"], nx),
-            )
-        )
+        start = vector(f"{where}.start", entry["start"], nx)
+        # with a formation goal the slot goals are planned at run time
+        goal = vector(f"{where}.goal", entry["goal"], nx) if "goal" in entry else start
+        robots.append(RobotSpec(start=start, goal=goal))
 
     obstacles = []
     for i, entry in enumerate(data.get("obstacles", [])):
@@ -291,6 +330,9 @@ def parse_scenario(data: dict, default_name: str = "scenario") -> Scenario:
         obstacles.append(_dataclass_from(Obstacle, entry, where))
 
     _check_geometry(robots, obstacles, controller)
+    if formation is not None and controller.formation.max_neighbours == 0:
+        form = replace(controller.formation, max_neighbours=min(len(robots) - 1, 6))
+        controller = replace(controller, formation=form)
     return Scenario(
         name=name,
         description=str(description),
@@ -299,6 +341,8 @@ def parse_scenario(data: dict, default_name: str = "scenario") -> Scenario:
         controller=controller,
         duration=duration,
         goal_tolerance=tolerance,
+        formation=formation,
+        events=events,
     )
 
 

@@ -4,8 +4,9 @@ from collections.abc import Callable
 
 import numpy as np
 
+from sims.formation_spec import FormationPlan, plan_formation
 from sims.noise import ProcessNoise
-from sims.run_log import RunLog
+from sims.run_log import FormationPhase, RunLog
 from sims.scenario import Scenario
 from sqp_formation.controller import SQPController, make_model
 from sqp_formation.obstacles import Obstacle, obstacle_arrays
@@ -27,7 +28,11 @@ def simulate(
     Synchronous and distributed (thesis Algorithm 1): at step k every robot reads the
     messages its neighbours sent at k-1, solves its own problem with the obstacles as they
     are now, and shares its new plan; then every command is applied to the true model
-    (eq. 4.5) for one period, plus the process noise.
+    (eq. 4.5) for one period, plus the process noise. A formation (``scenario.formation``)
+    gives the robots slot goals and formation neighbours at the start and at each event;
+    a removed robot stops (and stops sharing) and is out of the run from then on. A run
+    has reached when every robot is within the goal tolerance and, with a formation,
+    every edge is within 5 % of its length.
 
     Parameters
     ----------
@@ -48,42 +53,68 @@ def simulate(
     states[0] = [r.start for r in scenario.robots]
     commands = np.zeros((steps, M, model.nu))
     plans = np.zeros((steps, M, N + 1, model.nx))
-    step_time = np.zeros((steps, M))
-    solver_time = np.zeros((steps, M))
+    plans[:] = states[0][None, :, None, :]
+    step_time = np.full((steps, M), np.nan)
+    solver_time = np.full((steps, M), np.nan)
     fallbacks = np.zeros((steps, M), dtype=bool)
-    statuses = np.empty((steps, M), dtype=object)
+    statuses = np.full((steps, M), "", dtype=object)
+    active = np.ones((steps + 1, M), dtype=bool)
     centres0, velocities, radii = obstacle_arrays(scenario.obstacles)
+    phases: list[FormationPhase] = []
+    events = list(scenario.events)
+    if scenario.formation is not None:
+        plan = plan_formation(scenario.formation, states[0, :, :2], np.arange(M))
+        goals = _apply_formation(plan, controllers, goals, scenario)
+        phases.append(FormationPhase(0.0, plan.edges, plan.lengths))
     reached_step = None
     messages: list = []  # sent at the previous step
     packages = message_bytes = 0
     k = 0
     for k in range(steps):
-        if _all_reached(states[k], goals, scenario.goal_tolerance):
+        now = k * dt
+        while events and events[0].time <= now + 1e-9:
+            goals = _apply_event(events.pop(0), scenario, controllers, states[k], active[k], goals)
+            active[k:] = active[k]
+            plan_edges, plan_lengths = _current_graph(controllers, active[k])
+            phases.append(FormationPhase(now, plan_edges, plan_lengths))
+        if (
+            _all_reached(states[k], goals, active[k], scenario.goal_tolerance)
+            and _in_shape(states[k], phases)
+            and not events
+        ):
             reached_step = k
             if stop_when_reached:
                 break
-        seen = obstacles_at(scenario.obstacles, k * dt)
+        seen = obstacles_at(scenario.obstacles, now)
         sent = []
         for i, ctl in enumerate(controllers):
+            if not active[k, i]:
+                continue
             res = ctl.step(states[k, i], seen, messages, k)
-            if res.message is not None:
-                sent.append(res.message)
-                packages, message_bytes = res.message.packages, res.message.nbytes
             commands[k, i] = res.command
             plans[k, i] = res.plan_states
             step_time[k, i] = res.step_time
             solver_time[k, i] = res.solver_time
             fallbacks[k, i] = res.used_fallback
             statuses[k, i] = res.status.value
-        states[k + 1] = model.step(states[k], commands[k]) + noise.displacement(dt, M, model.nx)
+            if res.message is not None:
+                sent.append(res.message)
+                packages, message_bytes = res.message.packages, res.message.nbytes
+        moved = model.step(states[k], commands[k]) + noise.displacement(dt, M, model.nx)
+        states[k + 1] = np.where(active[k][:, None], moved, states[k])
         messages = sent
     else:
         k = steps
-        if _all_reached(states[k], goals, scenario.goal_tolerance):
+        if (
+            _all_reached(states[k], goals, active[k], scenario.goal_tolerance)
+            and _in_shape(states[k], phases)
+            and not events
+        ):
             reached_step = k
     T = k  # steps taken
     times = dt * np.arange(T + 1)
     centres = centres0[None] + velocities[None] * times[:, None, None]
+    ran = ~np.isnan(step_time[:T])
     return RunLog(
         name=scenario.name,
         dt=dt,
@@ -96,8 +127,8 @@ def simulate(
         obstacle_radii=radii,
         robot_radius=cfg.robot.radius,
         safety_radius=cfg.robot.safety_radius,
-        step_time=step_time[:T],
-        solver_time=solver_time[:T],
+        step_time=step_time[:T][ran],
+        solver_time=solver_time[:T][ran],
         fallbacks=fallbacks[:T],
         statuses=statuses[:T],
         reached_step=reached_step,
@@ -107,9 +138,67 @@ def simulate(
         message_bytes=message_bytes,
         noise_level=noise.level,
         seed=noise.seed,
+        active=active[: T + 1],
+        formation=tuple(phases),
     )
 
 
-def _all_reached(states: np.ndarray, goals: np.ndarray, tolerance: float) -> bool:
+def _apply_formation(plan: FormationPlan, controllers, goals, scenario) -> np.ndarray:
+    """Give the planned robots their slot goals and formation neighbours."""
+    goals = goals.copy()
+    spec = scenario.formation
+    heading = spec.orientation if spec.orientation is not None else None
+    for row, i in enumerate(plan.robots):
+        if plan.goals is not None:
+            goals[i, :2] = plan.goals[row]
+            if goals.shape[1] == 3 and heading is not None:
+                goals[i, 2] = heading
+            controllers[i].set_goal(goals[i])
+        neighbours = {}
+        for (a, b), d in zip(plan.edges, plan.lengths, strict=True):
+            if a == i:
+                neighbours[int(b)] = float(d)
+            elif b == i:
+                neighbours[int(a)] = float(d)
+        controllers[i].set_formation(neighbours)
+    return goals
+
+
+def _apply_event(event, scenario, controllers, states, active, goals) -> np.ndarray:
+    """Carry out a reshape or remove event; ``active`` (M,) is updated in place."""
+    if event.kind == "remove":
+        active[event.robot] = False
+        controllers[event.robot].set_formation({})
+        shape = scale = None
+    else:
+        shape, scale = event.shape, event.scale
+    ids = np.flatnonzero(active)
+    plan = plan_formation(scenario.formation, states[ids, :2], ids, shape=shape, scale=scale)
+    return _apply_formation(plan, controllers, goals, scenario)
+
+
+def _current_graph(controllers, active) -> tuple[np.ndarray, np.ndarray]:
+    """The formation graph as the controllers now hold it: edges (E, 2), lengths (E,)."""
+    edges, lengths = [], []
+    for i, ctl in enumerate(controllers):
+        if not active[i]:
+            continue
+        for j, d in ctl._formation.items():
+            if i < j and active[j]:
+                edges.append((i, j))
+                lengths.append(d)
+    return np.array(edges, dtype=int).reshape(-1, 2), np.array(lengths, dtype=float)
+
+
+def _in_shape(states: np.ndarray, phases, tolerance: float = 0.05) -> bool:
+    """Every edge of the formation in force within ``tolerance`` of its length (relative)."""
+    if not phases or not phases[-1].edges.size:
+        return True
+    e = phases[-1].edges
+    d = np.linalg.norm(states[e[:, 0], :2] - states[e[:, 1], :2], axis=1)
+    return bool(np.all(np.abs(d - phases[-1].lengths) <= tolerance * phases[-1].lengths))
+
+
+def _all_reached(states: np.ndarray, goals: np.ndarray, active, tolerance: float) -> bool:
     err = np.linalg.norm(states[:, :2] - goals[:, :2], axis=1)
-    return bool(np.all(err < tolerance))
+    return bool(np.all(err[active] < tolerance))

@@ -259,7 +259,7 @@ class FormationConfig:
         0 disables formation terms
     """
 
-    weight: float = 20.0
+    weight: float = 3000.0
     heading_weight: float = 0.5
     band: float | None = None
     max_neighbours: int = 0

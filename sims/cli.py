@@ -56,6 +56,14 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--plot", type=Path, help="write snapshot panels to this PNG")
     run.add_argument("--distance-plot", type=Path, help="write distances over time to this PNG")
     run.add_argument("--animate", type=Path, help="write an animated GIF")
+    run.add_argument(
+        "--formation-plot",
+        type=Path,
+        help="edge lengths over time (with --seeds: mean and min-max band) to this PNG",
+    )
+    run.add_argument(
+        "--graph-plot", type=Path, help="the formation graph with Voronoi cells to this PNG"
+    )
     run.add_argument("--json", type=Path, help="write the metrics as JSON")
 
     bench = sub.add_parser("bench", help="time the control step on a scenario")
@@ -121,6 +129,26 @@ def _run(args) -> int:
         output = runs[0]
     if args.json:
         args.json.write_text(json.dumps(output, indent=2) + "\n")
+    if first_log.formation:
+        from sims import formation_plots
+
+        if args.formation_plot:
+            if len(logs) > 1:
+                formation_plots.plot_edge_length_band(logs, str(args.formation_plot))
+            else:
+                formation_plots.plot_edge_lengths(first_log, str(args.formation_plot))
+        if args.graph_plot:
+            formation_plots.plot_graph_generation(
+                first_log.goals[:, :2],
+                first_log.formation[0].edges,
+                str(args.graph_plot),
+                title=f"{first_log.name}: Delaunay formation graph and Voronoi cells at the goal",
+            )
+        if args.plot:
+            formation_plots.plot_formation_snapshots(first_log, str(args.plot))
+            args.plot = None
+    elif args.formation_plot or args.graph_plot:
+        raise ConfigError("formation", f"scenario {first_log.name!r} has no formation")
     if args.plot or args.animate or args.distance_plot:
         from sims import plots
 
@@ -154,6 +182,15 @@ def _print_run(m: dict, seeded: bool = False) -> None:
     if m["min_obstacle_clearance_m"] is not None:
         line += f", min obstacle clearance {m['min_obstacle_clearance_m']:.3f} m"
     print(line)
+    if m.get("formation_edges") is not None:
+        print(
+            f"  formation: {m['formation_edges']} edges, formed at "
+            f"{_fmt(m['time_to_form_s'], ' s', 1)}, rms error "
+            f"{_fmt(m['formation_rms_error_m'], ' m')}"
+            f" (max {_fmt(m['formation_max_error_m'], ' m')}) after forming, final max error "
+            f"{_fmt(m['final_formation_max_error_m'], ' m')} "
+            f"({100 * m['final_formation_max_rel_error']:.1f} %)"
+        )
     if m["robots"] > 1:
         print(
             f"  min separation {_fmt(m['min_separation_m'], ' m')}, safety intrusions "

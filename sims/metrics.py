@@ -156,12 +156,12 @@ def formation_metrics(log: RunLog) -> dict:
     """Formation errors |d_ij - d_bar_ij| (keys documented in the README)."""
     if not log.formation:
         return {}
-    lengths, desired, phase = edge_errors(log)
+    lengths, desired, _ = edge_errors(log)
     err = np.abs(lengths - desired)
     rel = err / desired
     worst_rel = np.nanmax(np.where(np.isnan(rel), -np.inf, rel), axis=1)  # (T+1,)
     within = worst_rel <= FORMED_TOLERANCE
-    hold = int(round(FORMED_HOLD_S / log.dt))
+    hold = round(FORMED_HOLD_S / log.dt)
     formed = None
     run = 0
     for t in range(within.size):

@@ -89,6 +89,7 @@ def simulate(
         sent = []
         for i, ctl in enumerate(controllers):
             if not active[k, i]:
+                plans[k, i] = states[k, i]  # a removed robot holds where it left
                 continue
             res = ctl.step(states[k, i], seen, messages, k)
             commands[k, i] = res.command

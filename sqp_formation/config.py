@@ -253,6 +253,10 @@ class FormationConfig:
     ----------
     weight : S0 on (||q_i - q_j|| - d_ij)^2 per neighbour and predicted step
     heading_weight : S1 on the wrapped (theta_i - theta_j)^2 (polar robot)
+    damping : weight (per m^2 and step) on my predicted positions' change from the shifted
+        previous plan while I have formation neighbours. The neighbours' plans are one step
+        old, so a stiff formation cost alone makes the robots chase each other's stale
+        plans and oscillate; this proximal term damps that (a proximal Jacobi step)
     band : optional band |d_ij - d_bar_ij| <= band (m) as constraints, hard or soft per
         ``relaxation.formation``; None for the cost alone
     max_neighbours : formation-neighbour slots in the QP (the graph degree it can hold);
@@ -261,12 +265,14 @@ class FormationConfig:
 
     weight: float = 3000.0
     heading_weight: float = 0.5
+    damping: float = 300.0
     band: float | None = None
     max_neighbours: int = 0
 
     def __post_init__(self):
         positive("weight", self.weight, allow_zero=True)
         positive("heading_weight", self.heading_weight, allow_zero=True)
+        positive("damping", self.damping, allow_zero=True)
         if self.band is not None:
             positive("band", self.band)
         integer("max_neighbours", self.max_neighbours, minimum=0)

@@ -30,6 +30,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from linearize import (
+    GaussNewtonTerms,
     PolarKinematics,
     SingleIntegrator,
     WorldVelocityKinematics,
@@ -430,6 +431,11 @@ class SQPController:
             hweight[:C] = cfg.heading_weight * valid
             mine_head = np.broadcast_to(xbar[1:, 2], (F, N)).ravel()
             terms["form_head"] = heading_terms(mine_head, head.ravel(), hweight.ravel())
+        if cfg.damping > 0 and C:
+            p = xbar[1:, :2].reshape(-1)
+            terms["form_damp"] = GaussNewtonTerms(
+                np.ones((p.size, 1)), -p, np.full(p.size, cfg.damping)
+            )
         if cfg.band is None:
             return None
         eps = np.where(weight > 0, cfg.band, np.inf)

@@ -261,6 +261,7 @@ class MPCQuadraticProgram:
             if nx == 3:
                 head = np.broadcast_to(X[None, 1:, 2:3], (self.formation_slots, N, 1))
                 self.gauss_newton_vars["form_head"] = head.reshape(-1, 1)
+            self.gauss_newton_vars["form_damp"] = X[1:, :2].reshape(-1, 1)
         t_gn = {
             name: (pattern.add(var[:, :, None], var[:, None, :]), var)
             for name, var in self.gauss_newton_vars.items()

@@ -19,3 +19,8 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
     if np.ndim(wrapped) == 0:
         return float(wrapped)
     return wrapped
+
+
+def wrap_array(angle: np.ndarray) -> np.ndarray:
+    """``wrap_angle`` for an ndarray, without the scalar handling (hot paths)."""
+    return np.pi - np.mod(np.pi - angle, 2.0 * np.pi)

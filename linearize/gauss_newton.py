@@ -11,10 +11,11 @@ psi = atan2(b, a), and v = ||(a, b)||.
 """
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
-from linearize.angles import wrap_angle
+from linearize.angles import wrap_array, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -97,9 +98,9 @@ def polar_input_terms(
     J_phi[:, 0] = -ey * inv
     J_phi[:, 1] = ex * inv
     J_phi[:, 2] = -1.0
-    phi_bar = wrap_angle(np.arctan2(ey, ex) - theta_bar)
+    phi_bar = wrap_array(np.arctan2(ey, ex) - theta_bar)
     jz = J_phi[:, 0] * a + J_phi[:, 1] * b - theta_bar  # J_phi . z_bar
-    terms = {"phi": GaussNewtonTerms(J_phi, phi_bar - jz, np.full(N, phi_weight))}
+    terms = {"phi": GaussNewtonTerms(J_phi, phi_bar - jz, _constant(N, phi_weight))}
     # v ~= ||w_bar|| + e . (w - w_bar) = e . w + v_const
     v_const = np.hypot(a, b) - (ex * a + ey * b)
     J_dv = np.zeros((N, 4))
@@ -108,19 +109,28 @@ def polar_input_terms(
     d_dv = v_const.copy()
     d_dv[1:] -= v_const[:-1]
     d_dv[0] -= last_speed
-    terms["dv"] = GaussNewtonTerms(J_dv, d_dv, np.full(N, dv_weight))
+    terms["dv"] = GaussNewtonTerms(J_dv, d_dv, _constant(N, dv_weight))
     # phi_n - phi_{n-1} ~= J_n z_n - J_{n-1} z_{n-1}
     #                      + wrap(phi_bar_n - phi_bar_{n-1}) - (J_n zb_n - J_{n-1} zb_{n-1})
     J_dphi = np.zeros((N, 6))
     J_dphi[:, :3] = J_phi
     J_dphi[1:, 3:] = -J_phi[:-1]
     d_dphi = np.empty(N)
-    d_dphi[1:] = wrap_angle(phi_bar[1:] - phi_bar[:-1]) - (jz[1:] - jz[:-1])
-    weights = np.full(N, dphi_weight)
+    d_dphi[1:] = wrap_array(phi_bar[1:] - phi_bar[:-1]) - (jz[1:] - jz[:-1])
+    weights = _constant(N, dphi_weight)
     if last_phi is None:
+        weights = weights.copy()
         d_dphi[0] = 0.0
         weights[0] = 0.0
     else:
         d_dphi[0] = wrap_angle(phi_bar[0] - last_phi) - jz[0]
     terms["dphi"] = GaussNewtonTerms(J_dphi, d_dphi, weights)
     return terms
+
+
+@lru_cache(maxsize=128)
+def _constant(n: int, value: float) -> np.ndarray:
+    """A read-only (n,) array of ``value`` (weights repeat every step)."""
+    out = np.full(n, value)
+    out.setflags(write=False)
+    return out

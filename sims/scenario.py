@@ -330,6 +330,10 @@ def parse_scenario(data: dict, default_name: str = "scenario") -> Scenario:
         obstacles.append(_dataclass_from(Obstacle, entry, where))
 
     _check_geometry(robots, obstacles, controller)
+    avoidance_table = data.get("controller", {}).get("avoidance", {})
+    if len(robots) == 1 and "max_neighbours" not in avoidance_table:
+        # a lone robot has no neighbour: no robot slots in its QP
+        controller = replace(controller, avoidance=replace(controller.avoidance, max_neighbours=0))
     if formation is not None and controller.formation.max_neighbours == 0:
         form = replace(controller.formation, max_neighbours=min(len(robots) - 1, 6))
         controller = replace(controller, formation=form)

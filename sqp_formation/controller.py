@@ -118,6 +118,7 @@ class SQPController:
         if config.sqp.mode == "converged":
             trust = config.sqp.trust_region * 2.0 * -lo
         self._trust = trust
+        self._bounded_steps = bool(np.isfinite(trust).any())
         self._times = mpc.dt * np.arange(1, N + 1)
         self._keep_out = config.robot.safety_radius
         # the internal model is linear: its affine form never changes
@@ -234,7 +235,8 @@ class SQPController:
                     continue
                 break
             solution = result
-            X, W = result.x[qp.states], result.x[qp.inputs]
+            X = result.x[qp.state_slice].reshape(-1, self.nx)
+            W = result.x[qp.input_slice].reshape(-1, self.nu)
             change = max(float(np.max(np.abs(W - wbar))), float(np.max(np.abs(X - xbar))))
             xbar, wbar = X, W
             warm = (result.x, result.y)
@@ -322,8 +324,11 @@ class SQPController:
         """
         mpc, N = self.config.mpc, self.horizon
         reference = self._last_internal_reference(state)
-        lower = np.minimum(np.maximum(self._lo, wbar - self._trust), self._hi)
-        upper = np.maximum(np.minimum(self._hi, wbar + self._trust), lower)
+        if self._bounded_steps:
+            lower = np.minimum(np.maximum(self._lo, wbar - self._trust), self._hi)
+            upper = np.maximum(np.minimum(self._hi, wbar + self._trust), lower)
+        else:  # real-time iteration: the plain bounds, the same arrays every step
+            lower, upper = self._lo, self._hi
         heading = normals = None
         terms = {}
         if self.polar:
@@ -473,8 +478,8 @@ class SQPController:
         else:
             x = self._warm[0][qp.primal_shift]
             y = self._warm[1][qp.dual_shift]
-        x[qp.states] = xbar
-        x[qp.inputs] = wbar
+        x[qp.state_slice] = xbar.ravel()
+        x[qp.input_slice] = wbar.ravel()
         return x, y
 
     def _nearest(self, state, centres, radii) -> np.ndarray:
@@ -539,8 +544,9 @@ class SQPController:
         out = {"obstacle": 0.0, "map": 0.0}
         pos = states[1:, :2]
         if radii.size:
-            dist = np.linalg.norm(pos[None] - predicted, axis=-1)
-            out["obstacle"] = float(max(0.0, np.max(radii[:, None] + self._keep_out - dist)))
+            diff = pos[None] - predicted
+            dist = np.hypot(diff[..., 0], diff[..., 1])
+            out["obstacle"] = max(0.0, float((radii[:, None] + self._keep_out - dist).max()))
         if self.config.mpc.map_bounds is not None:
             (xmin, xmax), (ymin, ymax) = self.config.mpc.map_bounds
             lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])

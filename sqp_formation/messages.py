@@ -267,13 +267,39 @@ def make_message(
     -------
     PlanMessage with ``indices = policy.indices(N)`` and the matching rows (copied).
     """
-    indices = policy.indices(horizon)
+    indices = _policy_indices(policy, horizon)
     plan_states = np.asarray(plan_states, dtype=np.float64)
     if plan_states.ndim != 2 or plan_states.shape[0] != horizon + 1:
         raise DimensionError(
             f"plan_states: expected shape ({horizon + 1}, nx), got {plan_states.shape}"
         )
-    return PlanMessage(sender, step, time, indices, plan_states[indices])
+    states = plan_states[indices]
+    if not np.all(np.isfinite(states)) or not 0 <= step <= _MAX_U32 or not 0 <= sender <= _MAX_U16:
+        return PlanMessage(sender, step, time, indices, states)  # raises the precise error
+    # the hot path: indices come from a validated policy, the states were just checked
+    message = object.__new__(PlanMessage)
+    states.setflags(write=False)
+    for name, value in (
+        ("sender", int(sender)),
+        ("step", int(step)),
+        ("time", float(time)),
+        ("indices", indices),
+        ("states", states),
+    ):
+        object.__setattr__(message, name, value)
+    return message
+
+
+@lru_cache(maxsize=64)
+def _cached_indices(kind: str, rate: int, stride: int, horizon: int) -> np.ndarray:
+    indices = SharingPolicy(kind, rate, stride).indices(horizon).astype(np.int64)
+    indices.setflags(write=False)
+    return indices
+
+
+def _policy_indices(policy: SharingPolicy, horizon: int) -> np.ndarray:
+    """``policy.indices(horizon)``, computed once per policy and horizon (read-only)."""
+    return _cached_indices(policy.kind, policy.rate, policy.stride, int(horizon))
 
 
 def align(

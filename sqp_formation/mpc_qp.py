@@ -16,19 +16,26 @@ step writes values only.
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from sqp_formation.config import ControllerConfig, Relaxation
 from sqp_formation.sparse_pattern import PatternBuilder
 
-try:  # scipy's compiled CSC mat-vec; the public ``A @ z`` adds ~10 us of checks per call
-    from scipy.sparse._sparsetools import csc_matvec
+try:  # scipy's compiled mat-vecs; the public ``A @ z`` adds ~10 us of checks per call
+    from scipy.sparse._sparsetools import csc_matvec, csr_matvec
 except ImportError:  # pragma: no cover - private module moved
 
     def csc_matvec(m, n, indptr, indices, data, z, out):
         out += np.bincount(indices, data * np.repeat(z, np.diff(indptr)), minlength=m)
 
+    def csr_matvec(m, n, indptr, indices, data, z, out):
+        rows = np.repeat(np.arange(m), np.diff(indptr))
+        out += np.bincount(rows, data * z[indices], minlength=m)
 
-INF = np.inf
+
+INF = 1e30
+"""Infinite bound, OSQP's own (OSQP_INFTY): every bound is written already within +-INF,
+so the values go to the solver as they are."""
 
 
 @dataclass(frozen=True)
@@ -100,6 +107,9 @@ class MPCQuadraticProgram:
 
         self.states = take((N + 1, nx))
         self.inputs = take((N, nu))
+        # both blocks are contiguous: slices view them without fancy indexing
+        self.state_slice = slice(0, (N + 1) * nx)
+        self.input_slice = slice((N + 1) * nx, (N + 1) * nx + N * nu)
         map_rel = config.relaxation.map
         self.has_map = mpc.map_bounds is not None
         self.map_slack = take((N, 2)) if self.has_map and map_rel.soft else None
@@ -231,6 +241,7 @@ class MPCQuadraticProgram:
                 self.u[self.map_rows[1]] = hi
         self._build_shift_maps(block_vars, block_rows)
         self._written_dynamics = None
+        self._written_bounds = None
         self._target = np.zeros((N + 1, nx))
 
     # ------------------------------------------------------------------------------------
@@ -297,6 +308,13 @@ class MPCQuadraticProgram:
         self._gn_q_index = (
             np.concatenate([var.ravel() for _, var in t_gn.values()]) if t_gn else np.zeros(0, int)
         )
+        nnz = self.P.nnz
+        self._gn_P_scatter = sp.csr_matrix(
+            (self._gn_P_scale, (self._gn_P_index, np.arange(h0))), shape=(nnz, h0)
+        )
+        self._gn_q_scatter = sp.csr_matrix(
+            (np.ones(g0), (self._gn_q_index, np.arange(g0))), shape=(self.n, g0)
+        )
         self.state_cost_index = index[t_state]  # (N+1, 4 or 3): xx, xy, yy[, tt]
 
         if nx == 3:
@@ -313,6 +331,7 @@ class MPCQuadraticProgram:
             r = np.full(2, mpc.input_weight[0])
             e = np.full(2, mpc.effort_weight[0])
         self.state_weights = np.vstack([np.tile(w_stage, (N, 1)), w_final])  # (N+1, nx)
+        self._minus_2w = -2.0 * self.state_weights
         self.effort_weight = e
         W = self.state_weights
         state_vals = [2 * W[:, 0], np.zeros(N + 1), 2 * W[:, 1]]
@@ -387,7 +406,9 @@ class MPCQuadraticProgram:
             d = sub.dynamics
             self.write_dynamics(d.A, d.B, d.c)
             self._written_dynamics = sub.dynamics
-        self.write_input_bounds(sub.input_lower, sub.input_upper)
+        if sub.input_lower is not self._written_bounds:  # RTI: the same arrays every step
+            self.write_input_bounds(sub.input_lower, sub.input_upper)
+            self._written_bounds = sub.input_lower
         self.write_cost(sub.goal, sub.heading_targets, sub.effort_reference)
         if self.polar:
             self.write_speed_polygon(sub.speed_normals, sub.speed_bound)
@@ -411,11 +432,12 @@ class MPCQuadraticProgram:
             J, d, eps = np.zeros((F, N, 2)), np.zeros((F, N)), np.full((F, N), INF)
         else:
             J, d, eps = band
+            eps = np.minimum(eps, INF)
         self.A.data[self._a_index["band"]] = np.broadcast_to(J[None], (2, F, N, 2))
-        self.l[self.band_rows[0]] = -eps - d
-        self.u[self.band_rows[1]] = eps - d
+        self.l[self.band_rows[0]] = np.maximum(-eps - d, -INF)
+        self.u[self.band_rows[1]] = np.minimum(eps - d, INF)
         if self.band_slack is not None:
-            self.u[self._slack_row_of_var[self.band_slack]] = np.where(np.isfinite(eps), INF, 0.0)
+            self.u[self._slack_row_of_var[self.band_slack]] = np.where(eps < INF, INF, 0.0)
 
     def write_speed_polygon(self, normals: np.ndarray, bound: float) -> None:
         """Rows -bound <= normal . (a_n, b_n) <= bound; normals (N, 4, 2)."""
@@ -433,13 +455,16 @@ class MPCQuadraticProgram:
                 grad[g] = 0.0
                 continue
             J, w2 = t.jacobian, 2.0 * t.weight
-            hess[h].reshape(J.shape[0], J.shape[1], J.shape[1])[:] = (
-                w2[:, None, None] * J[:, :, None]
-            ) * J[:, None, :]
-            grad[g].reshape(J.shape)[:] = (w2 * t.constant)[:, None] * J
-        hess *= self._gn_P_scale
-        np.add(self.P_base, np.bincount(self._gn_P_index, hess, self.P.nnz), out=self.P.data)
-        self.q += np.bincount(self._gn_q_index, grad, minlength=self.n)
+            wJ = w2[:, None] * J
+            np.multiply(wJ[:, :, None], J[:, None, :], out=hess[h].reshape(J.shape + J.shape[1:]))
+            np.multiply(t.constant[:, None], wJ, out=grad[g].reshape(J.shape))
+        # scatter every block entry into P's values and q (sparse mat-vecs fixed at setup)
+        P = self.P.data
+        P[:] = self.P_base
+        S = self._gn_P_scatter
+        csr_matvec(S.shape[0], S.shape[1], S.indptr, S.indices, S.data, hess, P)
+        S = self._gn_q_scatter
+        csr_matvec(S.shape[0], S.shape[1], S.indptr, S.indices, S.data, grad, self.q)
 
     def write_initial_state(self, q0: np.ndarray) -> None:
         """Equality q_0 = measured state (eq. 4.8a)."""
@@ -488,8 +513,9 @@ class MPCQuadraticProgram:
         target[:] = goal
         if heading_targets is not None:
             target[:, 2] = heading_targets
-        q[self.states] = -2.0 * self.state_weights * target
-        q[self.inputs[0]] = -2.0 * self.effort_weight * last_input
+        np.multiply(self._minus_2w, target, out=q[self.state_slice].reshape(target.shape))
+        u0 = self.input_slice.start
+        q[u0 : u0 + self.nu] = -2.0 * self.effort_weight * last_input
 
     def matvec(self, z: np.ndarray) -> np.ndarray:
         """A z (m,) with the current values, without scipy's per-call overhead."""

@@ -79,7 +79,7 @@ def gather_neighbours(
                 dx, dy = m.states[0, 0] - x, m.states[0, 1] - y
                 if dx * dx + dy * dy <= r2 or m.sender in always:
                     near.append(m)
-    with_mine = config.mode == "buffered" and my_message is not None
+    with_mine = config.mode == "buffered" and my_message is not None and bool(near)
     batch = [*near, my_message] if with_mine else near
     if not batch:
         return NeighbourPlans(

@@ -6,6 +6,7 @@ residual, recomputed here, is small. Status numbers differ between OSQP releases
 compared through the named constants of ``osqp.SolverStatus`` only.
 """
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,7 +14,7 @@ import osqp
 
 from sqp_formation.config import SolverConfig
 from sqp_formation.errors import DimensionError
-from sqp_formation.mpc_qp import MPCQuadraticProgram
+from sqp_formation.mpc_qp import INF, MPCQuadraticProgram
 from sqp_formation.status import SolveStatus
 
 _S = osqp.SolverStatus
@@ -49,8 +50,10 @@ class QPSolution:
     status : SolveStatus after our checks
     x, y : primal (n,) and dual (m,) vectors (meaningful only when ``status.usable``)
     iterations : ADMM iterations
-    solver_time : OSQP's own time for update + solve (+ polish) in seconds (info.run_time)
-    solve_time : OSQP's iteration time only (info.solve_time), seconds
+    solver_time : wall time inside the solver library's calls (value update with its
+        numeric refactorisation, warm start, solve), seconds
+    solve_time : the solver's self-reported time (OSQP's info.run_time: update + solve),
+        seconds; a little below ``solver_time``, as it leaves out its own bookkeeping
     primal_residual : ||max(l - Az, Az - u, 0)||_inf recomputed here
     """
 
@@ -72,6 +75,7 @@ class OSQPBackend:
         self.qp = qp
         self.settings = settings
         self._nnz_P, self._nnz_A = qp.P.nnz, qp.A.nnz
+        self._zeros_m = np.zeros(qp.m)
         self._solver = osqp.OSQP()
         self._solver.setup(
             P=qp.P,
@@ -88,6 +92,12 @@ class OSQPBackend:
             warm_starting=True,
             **({"time_limit": settings.time_limit} if settings.time_limit > 0 else {}),
         )
+        # the compiled solver behind osqp.OSQP (osqp-python 1.x); None -> public API only
+        ext = getattr(self._solver, "_solver", None)
+        needed = ("update_data_vec", "update_data_mat", "warm_start", "solve", "info")
+        self._ext = ext if ext is not None and all(hasattr(ext, a) for a in needed) else None
+        if float(self._solver.constant("OSQP_INFTY")) != INF:
+            self._ext = None  # bounds would need clipping: use the public interface
 
     def solve(self, warm_x: np.ndarray, warm_y: np.ndarray | None, hessian_changed: bool):
         """Send the QP's current values, warm-start, solve and check.
@@ -100,21 +110,40 @@ class OSQPBackend:
         qp = self.qp
         if qp.A.data.shape != (self._nnz_A,) or qp.P.data.shape != (self._nnz_P,):
             raise DimensionError("QP value buffers no longer match the pattern given to setup")
-        if hessian_changed:
-            self._solver.update(q=qp.q, l=qp.l, u=qp.u, Ax=qp.A.data, Px=qp.P.data)
+        warm_y = self._zeros_m if warm_y is None else warm_y
+        ext = self._ext
+        if ext is None:  # the public interface (slower: copies and a derivative cache)
+            t0 = time.perf_counter()
+            if hessian_changed:
+                self._solver.update(q=qp.q, l=qp.l, u=qp.u, Ax=qp.A.data, Px=qp.P.data)
+            else:
+                self._solver.update(q=qp.q, l=qp.l, u=qp.u, Ax=qp.A.data)
+            self._solver.warm_start(x=warm_x, y=warm_y)
+            res = self._solver.solve(raise_error=False)
+            wall = time.perf_counter() - t0
+            x, y, info = res.x, res.y, res.info
         else:
-            self._solver.update(q=qp.q, l=qp.l, u=qp.u, Ax=qp.A.data)
-        self._solver.warm_start(x=warm_x, y=np.zeros(qp.m) if warm_y is None else warm_y)
-        res = self._solver.solve(raise_error=False)
+            # the same calls the public ``update``/``solve`` make, without their copies; the
+            # QP's bounds are already within +-OSQP_INFTY (``mpc_qp.INF``)
+            t0 = time.perf_counter()
+            ext.update_data_vec(q=qp.q, l=qp.l, u=qp.u)
+            ext.update_data_mat(
+                P_x=qp.P.data if hessian_changed else None, P_i=None, A_x=qp.A.data, A_i=None
+            )
+            ext.warm_start(warm_x, warm_y)
+            ext.solve()
+            wall = time.perf_counter() - t0
+            info = ext.info
+            x, y = ext.solution.x, ext.solution.y
         return check_solution(
             qp,
             self.settings,
-            res.x,
-            res.y,
-            map_status(res.info.status_val),
-            int(res.info.iter),
-            float(res.info.run_time),
-            float(res.info.solve_time),
+            x,
+            y,
+            map_status(info.status_val),
+            int(info.iter),
+            wall,
+            float(info.run_time),
         )
 
 
@@ -123,12 +152,15 @@ def check_solution(qp, settings, x, y, status, iterations, solver_time, solve_ti
     x = np.asarray(x, dtype=float) if x is not None else np.full(qp.n, np.nan)
     y = np.asarray(y, dtype=float) if y is not None else np.zeros(qp.m)
     residual = np.inf
-    size = float(np.max(np.abs(x))) if x.shape == (qp.n,) else np.nan  # NaN propagates
+    # NaN propagates through max/min; the largest magnitude catches finite garbage
+    size = max(float(x.max()), -float(x.min())) if x.shape == (qp.n,) else np.nan
     if np.isfinite(size):
         Az = qp.matvec(x)
-        residual = float(np.max(np.maximum(qp.l - Az, Az - qp.u), initial=0.0))
+        short = qp.l - Az
+        np.maximum(short, Az - qp.u, out=short)
+        residual = max(0.0, float(short.max()))
         if status.usable:
-            if size > settings.max_abs_value or not np.isfinite(np.max(np.abs(y))):
+            if size > settings.max_abs_value or not np.isfinite(float(y.sum())):
                 status = SolveStatus.NUMERICAL_ERROR
             elif residual > settings.residual_tolerance:
                 status = SolveStatus.RESIDUAL_CHECK_FAILED

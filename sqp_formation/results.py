@@ -22,8 +22,9 @@ class StepResult:
     qp_iterations : ADMM iterations over all QPs of this step
     sqp_iterations : QPs solved this step (1 in real-time-iteration mode)
     step_time : wall time of the whole control step (s)
-    solver_time : time spent inside OSQP, update + solve (s)
-    solve_time : OSQP's iteration time only (s)
+    solver_time : wall time inside the QP solver's calls: value update (with OSQP's
+        numeric refactorisation), warm start and solve (s)
+    solve_time : the solver's self-reported time, OSQP's info.run_time (s)
     violations : largest violation (m) of the true (circular / box) constraints by the plan,
         per constraint class ("obstacle", "map", "robot")
     recovered : the QP around the shifted plan failed and the one linearised around holding

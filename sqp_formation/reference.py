@@ -1,0 +1,1037 @@
+"""Nonlinear reference controller: the per-robot MPC solved as the original non-convex NLP.
+
+``SQPController`` convexifies one robot's optimal control problem (thesis eq. 4.10 with the
+costs 4.6, 4.9 and 4.14) and solves a QP per step. ``ReferenceController`` solves the *same*
+problem without convexification, with ``scipy.optimize.minimize(method="SLSQP")`` and
+analytic derivatives, so that the convex controller can be compared with the problem it
+approximates: at a fixed point of the convexification (``SQPConfig(mode="converged")``) the
+two must agree, and the true cost and the true constraint violations of either plan can be
+evaluated with the pure functions ``nonlinear_cost`` and ``constraint_violation``. It has
+the interface of ``SQPController`` (constructor, ``step``, ``set_goal``, ``reset``,
+``set_formation``, ``plan``), so ``sims.simulator.simulate(...,
+controller_factory=ReferenceController)`` runs it in closed loop. No CasADi is needed.
+
+The problem at control step k (polar model; the single integrator is the same with
+q = (x, y), u = (u_x, u_y) and no angles)
+-----------------------------------------------------------------------------------------
+Variables: the predicted states q_1..q_N (q_0 is the measured state and is eliminated,
+eq. 4.8a), the thesis's inputs u_n = (v_n, phi_n, omega_n), n = 0..N-1 (eq. 4.3), and one
+slack s >= 0 per soft constraint row.
+
+Dynamics (eq. 4.5, 4.8b), equality constraints: q_{n+1} = f(q_n, u_n), with f
+``PolarKinematics.step`` exactly.
+
+Input bounds (eq. 4.8d): 0 <= v_n <= v_max (the speed bound is exact, where the QP uses an
+inscribed polygon), |omega_n| <= omega_max, phi_n free (a quadrotor flies in any
+direction; the convex controller allows any direction too). Single integrator: the box
+|u_x|, |u_y| <= v_max, as in the QP.
+
+Cost, term by term the cost the convex controller's QP has at its fixed point:
+
+- navigation (eq. 4.6): sum_{n=0}^{N-1} (q_n - g)' Q (q_n - g) + (q_N - g)' Q_f (q_N - g),
+  the heading error wrapped to (-pi, pi], plus sum_{n=0}^{N-1} u_n' R u_n with
+  R = diag(input_weight) on (v, phi, omega), phi wrapped;
+- effort (eq. 4.9, extended to n = 0 as the controller does): sum_{n=0}^{N-1}
+  (u_n - u_{n-1})' R_eff (u_n - u_{n-1}), u_{-1} the last applied command, the phi
+  difference wrapped; the Delta phi_0 term is dropped when the last applied speed is below
+  ``MPCConfig.speed_floor`` (phi is undefined at rest), as in the controller;
+- formation (eq. 4.14), with neighbours from ``set_formation`` whose messages arrived:
+  sum_j sum_{n=1}^{N} [S0 (||p_n - p_j(n)|| - d_ij)^2 + S1 wrap(theta_n - theta_j(n))^2]
+  over the steps where the neighbour's aligned plan is valid (aligned exactly as the
+  convex controller does, ``align_many`` with ``AvoidanceConfig.interpolate``). The
+  controller's proximal damping term vanishes at its fixed point and is not part of the
+  problem;
+- slacks: l1_weight s + l2_weight s^2 per soft row (``RelaxationConfig``), the same exact
+  penalty as the QP's.
+
+Inequality constraints, for the predicted positions p_1..p_N, each class hard or soft
+(with its own slack, g(z) + s >= 0) as ``config.relaxation`` says:
+
+- obstacles (eq. 4.11a): ||p_n - c_n|| >= r_obstacle + r_safety, the centre c_n predicted
+  at constant velocity (``predict_centres``), for the nearest ``max_obstacles`` obstacles
+  (the ones the QP gives a slot);
+- map (eq. 4.8c): the box ``MPCConfig.map_bounds`` (hard: variable bounds; soft: one slack
+  per position coordinate and step, shared by the lower and the upper row, as in the QP);
+- robots, by ``AvoidanceConfig.mode``: ``"buffered"``: the half-planes of
+  ``sqp_formation.neighbours.robot_halfplanes`` with the arguments the convex controller
+  passes (they are linear already, so both controllers face identical robot
+  constraints); ``"one_sided"``: the true circles ||p_n - p_j(n)|| >= 2 r_safety for the
+  valid aligned samples (eq. 4.13; eq. 4.12 with position sharing), the same neighbour
+  per step as the QP's slots; ``"priority"``: those circles for lower ids only; ``"off"``:
+  none;
+- formation band (``FormationConfig.band``, optional): | ||p_n - p_j(n)|| - d_ij | <= band.
+
+Solving
+-------
+Every function is vectorised over the horizon, with dense analytic gradients and
+Jacobians (fine for N <= 70). The initial guess is the previous solution shifted one step
+and started at the measured state (the convex controller's linearisation point); on the
+first step the robot holds still at the measured state. At v = 0 the model loses its phi
+column (eq. 4.5 is singular at rest), and holding still with a direction orthogonal to
+the descent direction is a KKT point SLSQP would stop at; so where the initial guess's
+speed is below ``speed_floor``, its phi points along the steepest descent of the cost-to-go
+(the direction the convex controller's QP would choose freely). SLSQP runs with
+``maxiter`` (300) and ``ftol`` (1e-9). Its exit mode maps to a ``SolveStatus``: 0 ->
+SOLVED, 9 -> MAX_ITER, 4 ("inequality constraints incompatible") -> PRIMAL_INFEASIBLE,
+anything else or a non-finite result -> NUMERICAL_ERROR; a solution whose largest
+violation of the NLP's constraints (dynamics, rows with their slacks, bounds) exceeds
+``SolverConfig.residual_tolerance`` is RESIDUAL_CHECK_FAILED. As in the convex controller,
+a failure with a previous plan is retried once from holding still ("recovered"); if that
+fails too, the fallback is the controller's: the previous plan shifted one step with a
+braking tail, re-predicted from the measured state in the world-velocity inputs, or
+braking when none is left. ``solver="ipopt"`` uses ``cyipopt.minimize_ipopt`` instead of
+SLSQP when cyipopt is installed (optional, not a dependency).
+"""
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from scipy.optimize import minimize
+
+from linearize import WorldVelocityKinematics, to_polar, to_world_velocity
+from linearize.angles import wrap_angle
+from sqp_formation.config import ControllerConfig
+from sqp_formation.controller import input_bounds, make_model
+from sqp_formation.errors import ConfigError, DimensionError
+from sqp_formation.messages import PlanMessage, align_many, make_message
+from sqp_formation.neighbours import NeighbourPlans, gather_neighbours, robot_halfplanes
+from sqp_formation.obstacles import Obstacle, obstacle_arrays, predict_centres
+from sqp_formation.results import StepResult
+from sqp_formation.status import SolveStatus
+from sqp_formation.subproblem import HalfPlaneTerms
+
+SOLVERS = ("slsqp", "ipopt")
+
+_SLSQP_STATUS = {
+    0: SolveStatus.SOLVED,
+    4: SolveStatus.PRIMAL_INFEASIBLE,  # inequality constraints incompatible
+    9: SolveStatus.MAX_ITER,
+}
+_IPOPT_STATUS = {
+    0: SolveStatus.SOLVED,
+    1: SolveStatus.SOLVED_INACCURATE,  # solved to acceptable level
+    2: SolveStatus.PRIMAL_INFEASIBLE,  # converged to a point of local infeasibility
+    -1: SolveStatus.MAX_ITER,
+    -4: SolveStatus.TIME_LIMIT,
+    -5: SolveStatus.TIME_LIMIT,
+}
+
+
+# -- problem data ------------------------------------------------------------------------
+class FormationTargets(NamedTuple):
+    """The formation neighbours' aligned plans at my prediction times k+1..k+N.
+
+    The same triple ``SQPController`` builds for its formation terms, so either can be
+    passed where one is expected.
+
+    Attributes
+    ----------
+    desired : (F,) desired distances d_ij (m)
+    states : (F, N, nx) the neighbours' predicted states at k+1..k+N (m, m, rad)
+    valid : (F, N) bool, which of them are backed by what the neighbours sent
+    """
+
+    desired: np.ndarray
+    states: np.ndarray
+    valid: np.ndarray
+
+
+@dataclass(frozen=True)
+class RobotCircles:
+    """True robot keep-out constraints ||p_n - centre|| >= radius where ``active``.
+
+    Attributes
+    ----------
+    centres : (C, N, 2) the neighbours' aligned positions at k+1..k+N (m)
+    active : (C, N) bool, the rows that constrain (valid samples given a slot)
+    radius : 2 r_safety (m)
+    """
+
+    centres: np.ndarray
+    active: np.ndarray
+    radius: float
+
+
+@dataclass(frozen=True)
+class StepProblem:
+    """What constrains and shapes one step's plan, beyond the model and the goal.
+
+    Attributes
+    ----------
+    centres : (S, N, 2) predicted centres of the obstacles given a slot, k+1..k+N (m)
+    radii : (S,) their radii r_obstacle (m), without r_safety
+    robots : robot constraints: ``HalfPlaneTerms`` (buffered mode), ``RobotCircles``
+        (one-sided, priority) or None (off, or no neighbour)
+    formation : ``FormationTargets`` or None
+    neighbours : the neighbours within the communication radius
+    """
+
+    centres: np.ndarray
+    radii: np.ndarray
+    robots: HalfPlaneTerms | RobotCircles | None
+    formation: FormationTargets | None
+    neighbours: NeighbourPlans
+
+
+def formation_targets(
+    config: ControllerConfig, neighbours: dict[int, float], messages, k: int
+) -> FormationTargets | None:
+    """Align the formation neighbours' messages as ``SQPController`` does.
+
+    Parameters
+    ----------
+    neighbours : sender id -> desired distance d_ij (m), as given to ``set_formation``
+    messages : the messages received this step (any sender)
+    k : my control step
+
+    Returns
+    -------
+    ``FormationTargets`` over the neighbours whose message arrived (sorted by id), or
+    None when there are no formation neighbours or no message from any of them.
+    """
+    if not neighbours:
+        return None
+    by_sender = {m.sender: m for m in messages if m.sender in neighbours}
+    if not by_sender:
+        return None
+    ids = sorted(by_sender)
+    N = config.mpc.horizon
+    states, valid = align_many([by_sender[j] for j in ids], k, N, config.avoidance.interpolate)
+    desired = np.array([neighbours[j] for j in ids], dtype=float)
+    return FormationTargets(desired, states[:, 1:], valid[:, 1:])
+
+
+def robot_constraints(
+    config: ControllerConfig,
+    robot_id: int,
+    neighbours: NeighbourPlans,
+    linearisation_positions: np.ndarray,
+) -> HalfPlaneTerms | RobotCircles | None:
+    """The robot constraints of the true problem for the avoidance mode.
+
+    Parameters
+    ----------
+    neighbours : from ``gather_neighbours``
+    linearisation_positions : (N, 2) the initial guess's positions at k+1..k+N (m): the
+        convex controller's linearisation point. Used by the half-planes wherever the
+        controller uses it, and, as there, to choose which neighbours fill the ``slots``
+        at each step when there are more of them
+
+    Returns
+    -------
+    buffered: ``robot_halfplanes`` exactly as ``SQPController.linearise`` calls it;
+    one_sided / priority: ``RobotCircles`` (2 r_safety around each valid sample given a
+    slot; priority: lower ids only); off or no neighbour: None.
+    """
+    avoid = config.avoidance
+    slots = avoid.slots
+    if slots == 0 or neighbours.count == 0:
+        return None
+    keep_out = config.robot.safety_radius
+    if avoid.mode == "buffered":
+        return robot_halfplanes(
+            avoid, robot_id, neighbours, linearisation_positions, keep_out, slots
+        )
+    mask = neighbours.valid.copy()
+    if avoid.mode == "priority":
+        mask &= (neighbours.ids < robot_id)[:, None]
+    centres = neighbours.positions
+    if neighbours.count > slots:
+        diff = linearisation_positions[None] - centres
+        gap = np.where(mask, np.hypot(diff[..., 0], diff[..., 1]), np.inf)
+        order = np.argsort(gap, axis=0, kind="stable")[:slots]  # (slots, N)
+        centres = np.take_along_axis(centres, order[..., None], axis=0)
+        mask = np.take_along_axis(mask, order, axis=0)
+    return RobotCircles(centres, mask, 2.0 * keep_out)
+
+
+# -- the true cost ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Cost:
+    """Weights and references of the true cost; shapes as in ``_cost_terms``."""
+
+    polar: bool
+    goal: np.ndarray  # (nx,)
+    W: np.ndarray  # (N+1, nx) Q for n < N, Q_f for n = N
+    R: np.ndarray  # (nu,)
+    E: np.ndarray  # (N, nu) R_eff per Delta u_n (Delta phi_0 weight 0 when dropped)
+    last: np.ndarray  # (nu,) last applied command u_{-1}
+    theirs: np.ndarray | None  # (F, N, 2) neighbour positions at k+1..k+N
+    theirs_heading: np.ndarray | None  # (F, N)
+    desired: np.ndarray | None  # (F, 1)
+    S0: np.ndarray | None  # (F, N) S0 where valid, else 0
+    S1: np.ndarray | None  # (F, N) S1 where valid, else 0 (polar)
+
+
+def _make_cost(config, goal, last_command, formation) -> _Cost:
+    mpc, N = config.mpc, config.mpc.horizon
+    goal = np.asarray(goal, dtype=float)
+    last = np.asarray(last_command, dtype=float)
+    polar = goal.size == 3
+    if polar:
+        w, wf = np.array(mpc.state_weight), np.array(mpc.terminal_weight)
+        R, e = np.array(mpc.input_weight), np.array(mpc.effort_weight)
+    else:
+        w, wf = np.array(mpc.state_weight[:2]), np.array(mpc.terminal_weight[:2])
+        R, e = np.full(2, mpc.input_weight[0]), np.full(2, mpc.effort_weight[0])
+    E = np.tile(e, (N, 1))
+    if polar and last[0] < mpc.speed_floor:
+        E[0, 1] = 0.0  # phi is undefined at rest: no Delta phi_0 (as the controller)
+    theirs = heading = desired = S0 = S1 = None
+    if formation is not None:
+        desired_, states, valid = formation
+        states = np.asarray(states, dtype=float)
+        valid = np.asarray(valid, dtype=bool)
+        if states.ndim != 3 or states.shape[1] != N or valid.shape != states.shape[:2]:
+            raise DimensionError(
+                f"formation: expected states (F, {N}, nx) and valid (F, {N}), "
+                f"got {states.shape} and {valid.shape}"
+            )
+        theirs = states[..., :2]
+        desired = np.asarray(desired_, dtype=float).reshape(-1, 1)
+        S0 = config.formation.weight * valid
+        if polar:
+            heading = states[..., 2]
+            S1 = config.formation.heading_weight * valid
+    return _Cost(polar, goal, np.vstack([np.tile(w, (N, 1)), wf]), R, E, last, theirs,
+                 heading, desired, S0, S1)  # fmt: skip
+
+
+def _cost_terms(c: _Cost, X: np.ndarray, U: np.ndarray, gradient: bool = True):
+    """True cost of states X (N+1, nx) and inputs U (N, nu) -> (value, dX, dU).
+
+    The gradients (N+1, nx) and (N, nu) are None when ``gradient`` is False. The
+    derivative of ``wrap`` is taken as 1 (it is, except on its jumps at +-pi, where the
+    squared terms have a kink).
+    """
+    err = X - c.goal
+    if c.polar:
+        err[:, 2] = wrap_angle(X[:, 2] - c.goal[2])
+    value = float(np.sum(c.W * err * err))
+    Uw = U
+    if c.polar:
+        Uw = U.copy()
+        Uw[:, 1] = wrap_angle(U[:, 1])
+    value += float(np.sum(c.R * Uw * Uw))
+    D = np.diff(U, axis=0, prepend=c.last[None])
+    if c.polar:
+        D[:, 1] = wrap_angle(D[:, 1])
+    value += float(np.sum(c.E * D * D))
+    diff = dist = gap = hgap = None
+    if c.theirs is not None:
+        diff = X[None, 1:, :2] - c.theirs  # (F, N, 2)
+        dist = np.hypot(diff[..., 0], diff[..., 1])
+        gap = dist - c.desired
+        value += float(np.sum(c.S0 * gap * gap))
+        if c.S1 is not None:
+            hgap = wrap_angle(X[None, 1:, 2] - c.theirs_heading)
+            value += float(np.sum(c.S1 * hgap * hgap))
+    if not gradient:
+        return value, None, None
+    dX = 2.0 * c.W * err
+    dU = 2.0 * c.R * Uw
+    dD = 2.0 * c.E * D
+    dU += dD
+    dU[:-1] -= dD[1:]
+    if diff is not None:
+        scale = 2.0 * c.S0 * gap / np.maximum(dist, 1e-12)
+        dX[1:, :2] += np.sum(scale[..., None] * diff, axis=0)
+        if hgap is not None:
+            dX[1:, 2] += np.sum(2.0 * c.S1 * hgap, axis=0)
+    return value, dX, dU
+
+
+def _hold_direction_at_rest(U: np.ndarray, last_command: np.ndarray, rest_speed: float):
+    """Inputs whose phi, where v <= rest_speed, is the previous stage's (the robot at rest
+    keeps its phi); the stage before the first is the last command."""
+    slow = U[:, 0] <= rest_speed
+    if not slow.any():
+        return U
+    U = U.copy()
+    src = np.maximum.accumulate(np.where(slow, -1, np.arange(U.shape[0])))
+    U[:, 1] = np.where(src >= 0, U[np.maximum(src, 0), 1], last_command[1])
+    return U
+
+
+def nonlinear_cost(
+    config: ControllerConfig,
+    goal: Sequence[float],
+    states: np.ndarray,
+    inputs: np.ndarray,
+    last_command: Sequence[float],
+    formation: FormationTargets | tuple | None = None,
+    rest_speed: float = 0.0,
+) -> float:
+    """The true (nonlinear) MPC cost of a plan, without slack terms.
+
+    Eqs. 4.6, 4.9 (from n = 0, against the last command) and 4.14, exactly as the
+    module docstring states and ``ReferenceController`` minimises.
+
+    Parameters
+    ----------
+    config : the controllers' configuration (weights, horizon N, speed floor)
+    goal : (nx,) goal state
+    states : (N+1, nx) plan states q_0..q_N (q_0 the measured state)
+    inputs : (N, nu) plan inputs in the model's inputs, (v, phi, omega) for the polar model
+    last_command : (nu,) the command applied before this step (u_{-1})
+    formation : ``FormationTargets`` (or the triple ``(desired, states, valid)``) of the
+        formation neighbours, or None for no formation cost
+    rest_speed : polar model: at steps with v <= rest_speed (m/s) phi is taken from the
+        step before (the last command's before step 0): phi is undefined at rest, and a
+        QP plan's phi there is solver noise. 0 (the default) evaluates the plan as given
+
+    Returns
+    -------
+    The cost (dimensionless, the weights' units).
+    """
+    goal = np.asarray(goal, dtype=float)
+    nx, N = goal.size, config.mpc.horizon
+    nu = 3 if nx == 3 else 2
+    X = np.asarray(states, dtype=float)
+    U = np.asarray(inputs, dtype=float)
+    last = np.asarray(last_command, dtype=float)
+    if X.shape != (N + 1, nx) or U.shape != (N, nu) or last.shape != (nu,):
+        raise DimensionError(
+            f"expected states ({N + 1}, {nx}), inputs ({N}, {nu}), last_command ({nu},); "
+            f"got {X.shape}, {U.shape}, {last.shape}"
+        )
+    if nx == 3 and rest_speed > 0:
+        U = _hold_direction_at_rest(U, last, rest_speed)
+    return _cost_terms(_make_cost(config, goal, last, formation), X, U, gradient=False)[0]
+
+
+# -- the true constraints ------------------------------------------------------------------
+def constraint_violation(
+    config: ControllerConfig,
+    states: np.ndarray,
+    centres: np.ndarray | None = None,
+    radii: np.ndarray | None = None,
+    robots: HalfPlaneTerms | RobotCircles | None = None,
+    formation: FormationTargets | tuple | None = None,
+) -> dict[str, float]:
+    """Largest violation (m) of each true constraint class by a plan, at steps 1..N.
+
+    Parameters
+    ----------
+    config : the configuration (r_safety, map bounds, formation band)
+    states : (N+1, nx) plan states q_0..q_N
+    centres : (K, N, 2) obstacle centres predicted at k+1..k+N (``predict_centres`` with
+        times dt * (1..N)), or None for no obstacle
+    radii : (K,) obstacle radii (m); r_safety is added here
+    robots : the robot constraints: ``HalfPlaneTerms`` (the buffered half-planes, e.g.
+        the convex controller's ``subproblem(...).halfplanes["robot"]``), ``RobotCircles``
+        (``robot_constraints`` in one-sided mode), or None
+    formation : ``FormationTargets`` for the band |d - d_ij| <= band; only used when
+        ``config.formation.band`` is set
+
+    Returns
+    -------
+    {"obstacle": ..., "map": ..., "robot": ...}, each >= 0 (0 when satisfied), plus
+    "formation" when the band applies.
+    """
+    pos = np.asarray(states, dtype=float)[1:, :2]
+    out = {"obstacle": 0.0, "map": 0.0, "robot": 0.0}
+    rs = config.robot.safety_radius
+    if centres is not None and radii is not None and np.size(radii):
+        dist = np.linalg.norm(pos[None] - np.asarray(centres), axis=-1)
+        short = np.asarray(radii)[:, None] + rs - dist
+        out["obstacle"] = float(max(0.0, np.max(short)))
+    if config.mpc.map_bounds is not None:
+        (xmin, xmax), (ymin, ymax) = config.mpc.map_bounds
+        lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])
+        out["map"] = float(max(0.0, np.max(lo - pos), np.max(pos - hi)))
+    if isinstance(robots, HalfPlaneTerms) and robots.active.any():
+        short = robots.offset - np.einsum("snk,nk->sn", robots.normal, pos)
+        out["robot"] = float(max(0.0, np.max(short, where=robots.active, initial=0.0)))
+    elif isinstance(robots, RobotCircles) and robots.active.any():
+        dist = np.linalg.norm(pos[None] - robots.centres, axis=-1)
+        short = robots.radius - dist
+        out["robot"] = float(max(0.0, np.max(short, where=robots.active, initial=0.0)))
+    band = config.formation.band
+    if band is not None and formation is not None:
+        desired, their, valid = formation
+        dist = np.linalg.norm(pos[None] - np.asarray(their)[..., :2], axis=-1)
+        err = np.abs(dist - np.asarray(desired).reshape(-1, 1)) - band
+        active = np.asarray(valid, bool) & (config.formation.weight > 0)
+        out["formation"] = float(max(0.0, np.max(err, where=active, initial=0.0)))
+    return out
+
+
+@dataclass(frozen=True)
+class _Rows:
+    """Inequality rows g_i(z) >= 0 on the positions p_1..p_N, plus slacks.
+
+    Circle rows: g = sign * ||p_stage - centre|| + const (+ s). Linear rows:
+    g = a . p_stage + const (+ s). ``slack`` is the slack variable's index among the
+    slacks, -1 for a hard row; a slack may serve several rows.
+    """
+
+    c_stage: np.ndarray
+    c_centre: np.ndarray
+    c_sign: np.ndarray
+    c_const: np.ndarray
+    c_slack: np.ndarray
+    l_stage: np.ndarray
+    l_normal: np.ndarray
+    l_const: np.ndarray
+    l_slack: np.ndarray
+    l1: np.ndarray  # (n_slack,) weights of each slack
+    l2: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return self.c_stage.size + self.l_stage.size
+
+    @property
+    def slacks(self) -> int:
+        return self.l1.size
+
+
+def _build_rows(config: ControllerConfig, problem: StepProblem) -> _Rows:
+    N = config.mpc.horizon
+    rel = config.relaxation
+    rs = config.robot.safety_radius
+    circ: list[tuple] = []
+    lin: list[tuple] = []
+    l1: list[np.ndarray] = []
+    l2: list[np.ndarray] = []
+    used = 0
+
+    def slack(count: int, relaxation) -> np.ndarray:
+        nonlocal used
+        if not relaxation.soft:
+            return np.full(count, -1)
+        idx = np.arange(used, used + count)
+        used += count
+        l1.append(np.full(count, relaxation.l1_weight))
+        l2.append(np.full(count, relaxation.l2_weight))
+        return idx
+
+    stages = np.arange(N)
+    S = problem.radii.size
+    if S:  # obstacles, eq. 4.11a
+        r = np.repeat(problem.radii + rs, N)
+        circ.append(
+            (np.tile(stages, S), problem.centres.reshape(-1, 2), np.ones(S * N), -r,
+             slack(S * N, rel.obstacle))
+        )  # fmt: skip
+    robots = problem.robots
+    if isinstance(robots, HalfPlaneTerms) and robots.active.any():
+        s, n = np.nonzero(robots.active)
+        lin.append((n, robots.normal[s, n], -robots.offset[s, n], slack(n.size, rel.robot)))
+    elif isinstance(robots, RobotCircles) and robots.active.any():
+        s, n = np.nonzero(robots.active)
+        circ.append(
+            (n, robots.centres[s, n], np.ones(n.size), np.full(n.size, -robots.radius),
+             slack(n.size, rel.robot))
+        )  # fmt: skip
+    if config.mpc.map_bounds is not None and rel.map.soft:
+        (xmin, xmax), (ymin, ymax) = config.mpc.map_bounds
+        sl = slack(2 * N, rel.map).reshape(N, 2)
+        eye = np.eye(2)
+        for axis, lo, hi in ((0, xmin, xmax), (1, ymin, ymax)):
+            normal = np.broadcast_to(eye[axis], (N, 2))
+            lin.append((stages, normal, np.full(N, -lo), sl[:, axis]))  # p >= lo
+            lin.append((stages, -normal, np.full(N, hi), sl[:, axis]))  # p <= hi
+    band = config.formation.band
+    form = problem.formation
+    if band is not None and form is not None:
+        f, n = np.nonzero(np.asarray(form.valid, bool) & (config.formation.weight > 0))
+        if f.size:
+            sl = slack(f.size, rel.formation)
+            centre = np.asarray(form.states)[f, n, :2]
+            d = np.asarray(form.desired, dtype=float)[f]
+            circ.append((n, centre, -np.ones(f.size), band + d, sl))  # d - d_ij <= band
+            circ.append((n, centre, np.ones(f.size), band - d, sl))  # d - d_ij >= -band
+
+    def cat(groups, i, shape):
+        return np.concatenate([g[i] for g in groups]) if groups else np.zeros(shape)
+
+    return _Rows(
+        c_stage=cat(circ, 0, 0).astype(int),
+        c_centre=cat(circ, 1, (0, 2)),
+        c_sign=cat(circ, 2, 0),
+        c_const=cat(circ, 3, 0),
+        c_slack=cat(circ, 4, 0).astype(int),
+        l_stage=cat(lin, 0, 0).astype(int),
+        l_normal=cat(lin, 1, (0, 2)),
+        l_const=cat(lin, 2, 0),
+        l_slack=cat(lin, 3, 0).astype(int),
+        l1=np.concatenate(l1) if l1 else np.zeros(0),
+        l2=np.concatenate(l2) if l2 else np.zeros(0),
+    )
+
+
+class _NLP:
+    """One step's NLP in the decision vector z = [q_1..q_N, u_0..u_{N-1}, slacks].
+
+    Dense evaluation functions for SLSQP: objective, gradient, equality (dynamics) and
+    inequality rows with their Jacobians, all vectorised over the horizon.
+    """
+
+    def __init__(self, config: ControllerConfig, model, state: np.ndarray, cost: _Cost,
+                 rows: _Rows):  # fmt: skip
+        mpc = config.mpc
+        self.model, self.state, self.cost, self.rows = model, state, cost, rows
+        self.N = N = mpc.horizon
+        self.nx, self.nu = nx, nu = model.nx, model.nu
+        self.nX, self.nU = N * nx, N * nu
+        self.n = self.nX + self.nU + rows.slacks
+        self.m = rows.count
+        # bounds
+        lo, hi = np.full(self.n, -np.inf), np.full(self.n, np.inf)
+        u_lo, u_hi = input_bounds(config, nu)
+        if nu == 3:
+            u_lo[1], u_hi[1] = -np.inf, np.inf  # phi is free
+        lo[self.nX : self.nX + self.nU] = np.tile(u_lo, N)
+        hi[self.nX : self.nX + self.nU] = np.tile(u_hi, N)
+        lo[self.nX + self.nU :] = 0.0
+        if mpc.map_bounds is not None and not config.relaxation.map.soft:
+            (xmin, xmax), (ymin, ymax) = mpc.map_bounds
+            Xlo, Xhi = lo[: self.nX].reshape(N, nx), hi[: self.nX].reshape(N, nx)
+            Xlo[:, :2] = xmin, ymin
+            Xhi[:, :2] = xmax, ymax
+        self.lower, self.upper = lo, hi
+        # dynamics Jacobian: identity on q_{n+1}, -A_n on q_n (n >= 1), -B_n on u_n
+        self._eq_template = np.zeros((self.nX, self.n))
+        self._eq_template[np.arange(self.nX), np.arange(self.nX)] = 1.0
+        r = np.arange(self.nX).reshape(N, nx)
+        self._rA = r[1:, :, None]
+        self._cA = r[:-1, None, :]
+        self._rB = r[:, :, None]
+        self._cB = (self.nX + np.arange(self.nU).reshape(N, nu))[:, None, :]
+        # inequality Jacobian: constant parts once
+        self._in_template = np.zeros((self.m, self.n))
+        nc = rows.c_stage.size
+        self._c_rows = np.arange(nc)
+        self._c_cols = rows.c_stage[:, None] * nx + np.arange(2)
+        l_rows = nc + np.arange(rows.l_stage.size)
+        self._in_template[l_rows[:, None], rows.l_stage[:, None] * nx + np.arange(2)] = (
+            rows.l_normal
+        )
+        slack_of_row = np.concatenate([rows.c_slack, rows.l_slack])
+        soft = np.flatnonzero(slack_of_row >= 0)
+        self._slack_of_row = slack_of_row
+        self._in_template[soft, self.nX + self.nU + slack_of_row[soft]] = 1.0
+
+    # -- packing -----------------------------------------------------------------------
+    def unpack(self, z: np.ndarray):
+        X = np.vstack([self.state[None], z[: self.nX].reshape(self.N, self.nx)])
+        U = z[self.nX : self.nX + self.nU].reshape(self.N, self.nu)
+        return X, U, z[self.nX + self.nU :]
+
+    def pack(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """z from states (N+1, nx) and inputs (N, nu); slacks the least that are feasible."""
+        z = np.zeros(self.n)
+        z[: self.nX] = X[1:].ravel()
+        z[self.nX : self.nX + self.nU] = U.ravel()
+        z = np.clip(z, self.lower, self.upper)
+        if self.rows.slacks:
+            short = -self._rows_without_slack(z)
+            s = np.zeros(self.rows.slacks)
+            soft = self._slack_of_row >= 0
+            np.maximum.at(s, self._slack_of_row[soft], short[soft])
+            z[self.nX + self.nU :] = s
+        return z
+
+    # -- objective -----------------------------------------------------------------------
+    def objective(self, z: np.ndarray) -> float:
+        X, U, s = self.unpack(z)
+        value = _cost_terms(self.cost, X, U, gradient=False)[0]
+        return value + float(self.rows.l1 @ s + self.rows.l2 @ (s * s))
+
+    def gradient(self, z: np.ndarray) -> np.ndarray:
+        X, U, s = self.unpack(z)
+        _, dX, dU = _cost_terms(self.cost, X, U)
+        g = np.empty(self.n)
+        g[: self.nX] = dX[1:].ravel()
+        g[self.nX : self.nX + self.nU] = dU.ravel()
+        g[self.nX + self.nU :] = self.rows.l1 + 2.0 * self.rows.l2 * s
+        return g
+
+    # -- dynamics (eq. 4.5) ------------------------------------------------------------
+    def dynamics(self, z: np.ndarray) -> np.ndarray:
+        X, U, _ = self.unpack(z)
+        return (X[1:] - self.model.step(X[:-1], U)).ravel()
+
+    def dynamics_jacobian(self, z: np.ndarray) -> np.ndarray:
+        X, U, _ = self.unpack(z)
+        A, B = self.model.jacobians(X[:-1], U)
+        J = self._eq_template.copy()
+        J[self._rA, self._cA] = -A[1:]
+        J[self._rB, self._cB] = -B
+        return J
+
+    # -- inequality rows -----------------------------------------------------------------
+    def _positions(self, z: np.ndarray) -> np.ndarray:
+        return z[: self.nX].reshape(self.N, self.nx)[:, :2]
+
+    def _rows_without_slack(self, z: np.ndarray) -> np.ndarray:
+        r = self.rows
+        P = self._positions(z)
+        d = P[r.c_stage] - r.c_centre
+        circle = r.c_sign * np.hypot(d[:, 0], d[:, 1]) + r.c_const
+        line = np.einsum("rk,rk->r", r.l_normal, P[r.l_stage]) + r.l_const
+        return np.concatenate([circle, line])
+
+    def inequalities(self, z: np.ndarray) -> np.ndarray:
+        g = self._rows_without_slack(z)
+        soft = self._slack_of_row >= 0
+        g[soft] += z[self.nX + self.nU + self._slack_of_row[soft]]
+        return g
+
+    def inequality_jacobian(self, z: np.ndarray) -> np.ndarray:
+        r = self.rows
+        J = self._in_template.copy()
+        if r.c_stage.size:
+            d = self._positions(z)[r.c_stage] - r.c_centre
+            dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
+            J[self._c_rows[:, None], self._c_cols] = (r.c_sign / dist)[:, None] * d
+        return J
+
+    def violation(self, z: np.ndarray) -> float:
+        """Largest violation of the NLP's constraints: dynamics, rows, bounds."""
+        worst = float(np.max(np.abs(self.dynamics(z)), initial=0.0))
+        if self.m:
+            worst = max(worst, float(np.max(-self.inequalities(z), initial=0.0)))
+        bound = np.maximum(self.lower - z, z - self.upper)
+        return max(worst, float(np.max(bound, initial=0.0)))
+
+
+# -- the controller -------------------------------------------------------------------------
+class ReferenceController:
+    """The per-robot MPC as the original nonlinear program, solved by SLSQP each step.
+
+    Parameters
+    ----------
+    config : ControllerConfig, fixed for the controller's life (``sqp`` and the OSQP
+        settings but ``residual_tolerance`` and ``max_abs_value`` do not apply)
+    goal : (nx,) goal state q_goal
+    robot_id : this robot's id in the messages it sends
+    backend : ignored (accepted so that a factory for ``SQPController`` fits)
+    solver : ``"slsqp"`` (scipy) or ``"ipopt"`` (needs cyipopt, which is optional)
+    maxiter : iteration limit of the NLP solver
+    ftol : SLSQP's accuracy goal (ipopt: ``tol``)
+
+    Attributes
+    ----------
+    model : the true model (``PolarKinematics`` or ``SingleIntegrator``)
+    nx, nu, horizon : state and input dimensions, N
+    u_min, u_max : (nu,) bounds of the model's inputs; every command lies within them
+    """
+
+    def __init__(
+        self,
+        config: ControllerConfig,
+        goal: Sequence[float],
+        robot_id: int = 0,
+        backend=None,
+        *,
+        solver: str = "slsqp",
+        maxiter: int = 300,
+        ftol: float = 1e-9,
+    ):
+        if solver not in SOLVERS:
+            raise ConfigError("solver", f"must be one of {SOLVERS}, got {solver!r}")
+        if solver == "ipopt":
+            try:
+                import cyipopt  # noqa: F401
+            except ImportError:
+                raise ConfigError(
+                    "solver", "'ipopt' needs cyipopt, which is not installed"
+                ) from None
+        if not (isinstance(maxiter, int) and maxiter >= 1):
+            raise ConfigError("maxiter", f"must be a positive integer, got {maxiter!r}")
+        if not (np.isfinite(ftol) and ftol > 0):
+            raise ConfigError("ftol", f"must be positive, got {ftol!r}")
+        self.config = config
+        self.robot_id = int(robot_id)
+        self.solver, self.maxiter, self.ftol = solver, maxiter, float(ftol)
+        mpc = config.mpc
+        self.model = make_model(config)
+        self.polar = mpc.model == "polar"
+        self.internal = WorldVelocityKinematics(mpc.dt) if self.polar else self.model
+        self.nx, self.nu = self.model.nx, self.model.nu
+        self.horizon = mpc.horizon
+        self.u_min, self.u_max = input_bounds(config, self.nu)
+        self._times = mpc.dt * np.arange(1, self.horizon + 1)
+        self.set_goal(goal)
+        self.reset()
+
+    # -- state -----------------------------------------------------------------------------
+    def set_goal(self, goal: Sequence[float]) -> None:
+        """Change the goal state (nx,)."""
+        goal = np.asarray(goal, dtype=float)
+        if goal.shape != (self.nx,) or not np.all(np.isfinite(goal)):
+            raise DimensionError(f"goal: expected {self.nx} finite numbers, got {goal!r}")
+        self.goal = goal
+
+    def reset(self) -> None:
+        """Forget the plan, the warm start and the last applied input."""
+        self._states: np.ndarray | None = None  # (N+1, nx)
+        self._inputs: np.ndarray | None = None  # (N, nu), the model's inputs
+        self._last_command = np.zeros(self.nu)
+        self._sent: PlanMessage | None = None
+        self._k = 0
+        self._formation: dict[int, float] = {}
+
+    def set_formation(self, neighbours: dict[int, float]) -> None:
+        """Formation neighbours: sender id -> desired distance d_ij (m); {} for none."""
+        F = self.config.formation.max_neighbours
+        if len(neighbours) > F:
+            raise ConfigError(
+                "formation.max_neighbours",
+                f"{len(neighbours)} formation neighbours but only {F} slots",
+            )
+        for j, d in neighbours.items():
+            if int(j) == self.robot_id:
+                raise ConfigError("formation", f"robot {j} cannot be its own neighbour")
+            if not (np.isfinite(d) and d > 0):
+                raise ConfigError("formation", f"desired distance to robot {j} must be positive")
+        self._formation = {int(j): float(d) for j, d in neighbours.items()}
+
+    @property
+    def plan(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The current plan: states (N+1, nx) and the model's inputs (N, nu), or None."""
+        if self._states is None:
+            return None
+        return self._states, self._inputs.copy()
+
+    # -- the control step ----------------------------------------------------------------
+    def problem(
+        self,
+        state: Sequence[float],
+        obstacles: Sequence[Obstacle] = (),
+        messages: Sequence[PlanMessage] = (),
+        k: int | None = None,
+    ) -> StepProblem:
+        """The constraints and formation targets ``step`` would use now (no side effects)."""
+        state = self._check_state(state)
+        k = self._k if k is None else int(k)
+        X0, _ = self._initial_guess(state)
+        return self._problem(state, obstacles, messages, k, X0)
+
+    def step(
+        self,
+        state: Sequence[float],
+        obstacles: Sequence[Obstacle] = (),
+        messages: Sequence[PlanMessage] = (),
+        k: int | None = None,
+    ) -> StepResult:
+        """Solve the NLP for the measured ``state`` (nx,) at control step ``k``.
+
+        Arguments and result as ``SQPController.step``; ``qp_iterations`` counts the NLP
+        solver's iterations, ``sqp_iterations`` the NLP solves (1, or 2 after a recovery
+        solve), ``solver_time`` = ``solve_time`` the time inside the NLP solver (s).
+        """
+        t_start = time.perf_counter()
+        state = self._check_state(state)
+        k = self._k if k is None else int(k)
+        centres, velocities, radii = obstacle_arrays(obstacles)
+        predicted = predict_centres(centres, velocities, self._times)  # (K, N, 2)
+
+        X0, U0 = self._initial_guess(state)
+        problem = self._problem(state, obstacles, messages, k, X0)
+        status, X, U, iterations, solver_time = self._solve(state, problem, X0, U0)
+        solves, recovered = 1, False
+        if not status.usable and self._states is not None:
+            # as the convex controller: once more from holding still at the measured state
+            X0, U0 = self._initial_guess(state, hold=True)
+            problem = self._problem(state, obstacles, messages, k, X0)
+            status, X, U, its, t = self._solve(state, problem, X0, U0)
+            solves, recovered = 2, True
+            iterations += its
+            solver_time += t
+
+        if status.usable:
+            fallback, states, inputs = None, X, U
+        else:
+            fallback, states, inputs = self._fallback_plan(state)
+        command = self._safe_command(inputs[0])
+        inputs[0] = command
+        self._states, self._inputs = states, inputs
+        self._last_command = command
+        mpc = self.config.mpc
+        self._sent = make_message(
+            self.config.avoidance.policy, self.robot_id, k, k * mpc.dt, states, self.horizon
+        )
+        self._k = k + 1
+        violations = constraint_violation(
+            self.config, states, predicted, radii, problem.robots, problem.formation
+        )
+        violations.pop("formation", None)
+        return StepResult(
+            command=command.copy(),
+            plan_states=states.copy(),
+            plan_inputs=inputs.copy(),
+            status=status,
+            fallback=fallback,
+            qp_iterations=iterations,
+            sqp_iterations=solves,
+            step_time=time.perf_counter() - t_start,
+            solver_time=solver_time,
+            solve_time=solver_time,
+            violations=violations,
+            recovered=recovered and status.usable,
+            message=self._sent,
+            neighbours=problem.neighbours.count,
+        )
+
+    # -- pieces of the step ----------------------------------------------------------------
+    def _check_state(self, state) -> np.ndarray:
+        state = np.asarray(state, dtype=float)
+        if state.shape != (self.nx,) or not np.all(np.isfinite(state)):
+            raise DimensionError(f"state: expected {self.nx} finite numbers, got {state!r}")
+        return state
+
+    def _problem(self, state, obstacles, messages, k, X0) -> StepProblem:
+        centres, velocities, radii = obstacle_arrays(obstacles)
+        slots = self._nearest(state, centres, radii)
+        predicted = predict_centres(centres[slots], velocities[slots], self._times)
+        neighbours = gather_neighbours(
+            self.config.avoidance,
+            self.robot_id,
+            state,
+            self._sent,
+            messages,
+            k,
+            self.horizon,
+            always=self._formation,
+        )
+        robots = robot_constraints(self.config, self.robot_id, neighbours, X0[1:, :2])
+        formation = formation_targets(self.config, self._formation, messages, k)
+        return StepProblem(predicted, radii[slots], robots, formation, neighbours)
+
+    def _nearest(self, state, centres, radii) -> np.ndarray:
+        """Indices of the obstacles given a slot: all, or the nearest ``max_obstacles``."""
+        S = self.config.max_obstacles
+        if centres.shape[0] <= S:
+            return np.arange(centres.shape[0])
+        gap = np.hypot(*(centres - state[:2]).T) - radii
+        return np.sort(np.argpartition(gap, S - 1)[:S])
+
+    def _initial_guess(self, state, hold: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Previous plan shifted one step and started at ``state``; hold still if none."""
+        N = self.horizon
+        if self._states is None or hold:
+            X = np.tile(state, (N + 1, 1))
+            U = np.zeros((N, self.nu))
+            if self.polar:
+                U[:, 1] = self._last_command[1]
+            return X, U
+        X = np.concatenate([self._states[1:], self._states[-1:]])
+        U = np.concatenate([self._inputs[1:], self._inputs[-1:]])
+        X[0] = state
+        return X, U
+
+    def _untangle_rest(self, cost: _Cost, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """Point phi along the cost-to-go's steepest descent where the guess is (nearly) at
+        rest: at v = 0 with any other direction the guess is a KKT point of the NLP."""
+        slow = U[:, 0] < self.config.mpc.speed_floor
+        if not self.polar or not slow.any():
+            return U
+        _, dX, _ = _cost_terms(cost, X, U)
+        pull = -np.cumsum(dX[:0:-1, :2], axis=0)[::-1]  # (N, 2): -sum_{m > n} dJ/dp_m
+        strong = slow & (np.hypot(pull[:, 0], pull[:, 1]) > 1e-9)
+        U = U.copy()
+        U[strong, 1] = wrap_angle(np.arctan2(pull[strong, 1], pull[strong, 0]) - X[:-1, 2][strong])
+        return U
+
+    def _solve(self, state, problem: StepProblem, X0, U0):
+        """One NLP solve -> (status, states, inputs, iterations, solver time)."""
+        cost = _make_cost(self.config, self.goal, self._last_command, problem.formation)
+        nlp = _NLP(self.config, self.model, state, cost, _build_rows(self.config, problem))
+        U0 = self._untangle_rest(cost, X0, U0)
+        z0 = nlp.pack(X0, U0)
+        constraints = [{"type": "eq", "fun": nlp.dynamics, "jac": nlp.dynamics_jacobian}]
+        if nlp.m:
+            constraints.append(
+                {"type": "ineq", "fun": nlp.inequalities, "jac": nlp.inequality_jacobian}
+            )
+        bounds = [
+            (None if not np.isfinite(lo) else lo, None if not np.isfinite(hi) else hi)
+            for lo, hi in zip(nlp.lower, nlp.upper, strict=True)
+        ]
+        t0 = time.perf_counter()
+        try:
+            if self.solver == "ipopt":
+                from cyipopt import minimize_ipopt
+
+                res = minimize_ipopt(
+                    nlp.objective, z0, jac=nlp.gradient, bounds=bounds,
+                    constraints=constraints, tol=self.ftol,
+                    options={"max_iter": self.maxiter, "print_level": 0, "sb": "yes"},
+                )  # fmt: skip
+                status = _IPOPT_STATUS.get(int(res.status), SolveStatus.NUMERICAL_ERROR)
+            else:
+                res = minimize(
+                    nlp.objective,
+                    z0,
+                    jac=nlp.gradient,
+                    method="SLSQP",
+                    bounds=bounds,
+                    constraints=constraints,
+                    options={"maxiter": self.maxiter, "ftol": self.ftol},
+                )
+                status = _SLSQP_STATUS.get(int(res.status), SolveStatus.NUMERICAL_ERROR)
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+            elapsed = time.perf_counter() - t0
+            return SolveStatus.NUMERICAL_ERROR, None, None, 0, elapsed
+        elapsed = time.perf_counter() - t0
+        z = np.asarray(res.x, dtype=float)
+        iterations = int(getattr(res, "nit", 0) or 0)
+        if not np.all(np.isfinite(z)) or np.max(np.abs(z)) > self.config.solver.max_abs_value:
+            return SolveStatus.NUMERICAL_ERROR, None, None, iterations, elapsed
+        if status.usable and nlp.violation(z) > self.config.solver.residual_tolerance:
+            status = SolveStatus.RESIDUAL_CHECK_FAILED
+        X, U, _ = nlp.unpack(z)
+        U = U.copy()
+        if self.polar:
+            U[:, 1] = wrap_angle(U[:, 1])
+        U = np.clip(U, self.u_min, self.u_max)
+        return status, X.copy(), U, iterations, elapsed
+
+    def _fallback_plan(self, state) -> tuple[str, np.ndarray, np.ndarray]:
+        """``SQPController``'s fallback: the previous plan's internal inputs shifted one
+        step with a braking tail, re-predicted from the measured state; braking when none
+        is left. Returns (kind, states (N+1, nx), the model's inputs (N, nu))."""
+        N = self.horizon
+        if self._inputs is None:
+            internal = np.zeros((N, self.nu))
+            kind = "brake"
+        else:
+            previous = self._inputs
+            if self.polar:  # the controller keeps world velocities, not (v, phi)
+                previous = to_world_velocity(self._states[:-1, 2], previous)
+            internal = np.concatenate([previous[1:], np.zeros((1, self.nu))])
+            kind = "shifted_plan" if np.any(internal) else "brake"
+        states = np.empty((N + 1, self.nx))
+        states[0] = state
+        for n in range(N):
+            states[n + 1] = self.internal.step(states[n], internal[n])
+        if self.polar:
+            return kind, states, to_polar(states[:-1, 2], internal, self._last_command[1])
+        return kind, states, internal
+
+    def _safe_command(self, u: np.ndarray) -> np.ndarray:
+        """Clip to the input bounds; a non-finite command becomes braking."""
+        if not np.all(np.isfinite(u)):
+            u = np.zeros(self.nu)
+            if self.polar:
+                u[1] = self._last_command[1]
+        return np.clip(u, self.u_min, self.u_max)
+
+
+__all__ = [
+    "FormationTargets",
+    "ReferenceController",
+    "RobotCircles",
+    "StepProblem",
+    "constraint_violation",
+    "formation_targets",
+    "nonlinear_cost",
+    "robot_constraints",
+]

@@ -15,7 +15,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from linearize.angles import wrap_array, wrap_angle
+from linearize.angles import wrap_angle, wrap_array
 
 
 @dataclass(frozen=True)

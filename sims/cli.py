@@ -40,6 +40,7 @@ def _scenario_options(p: argparse.ArgumentParser, names: str) -> None:
     p.add_argument(
         "--alignment", choices=["skip", "interpolate"], help="steps a neighbour did not send"
     )
+    p.add_argument("--solver", help="QP solver: osqp (native, default) or one qpsolvers has")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -94,6 +95,10 @@ def _load(args, robots=None, horizon=None):
     scenario = load_scenario(args.scenario, robots=robots)
     mode = "off" if args.no_avoidance else args.avoidance
     interpolate = None if args.alignment is None else args.alignment == "interpolate"
+    if args.solver is not None:
+        from sqp_formation.qpsolvers_backend import check_solver_name
+
+        scenario = scenario.with_solver(check_solver_name(args.solver))
     return scenario.with_overrides(
         horizon=args.horizon if horizon is None else horizon,
         sharing=args.sharing,
@@ -177,7 +182,8 @@ def _print_run(m: dict, seeded: bool = False) -> None:
     )
     line = (
         f"  control step {m['step_time_ms']['median']:.3f} ms median "
-        f"({m['step_time_ms']['p95']:.3f} p95), OSQP {m['solver_time_ms']['median']:.3f} ms median"
+        f"({m['step_time_ms']['p95']:.3f} p95), {m['solver']} "
+        f"{m['solver_time_ms']['median']:.3f} ms median"
     )
     if m["min_obstacle_clearance_m"] is not None:
         line += f", min obstacle clearance {m['min_obstacle_clearance_m']:.3f} m"

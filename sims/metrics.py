@@ -50,6 +50,7 @@ def run_metrics(log: RunLog, input_weight) -> dict:
         "mean_path_length_m": float(path.mean()),
         "energy": energy,
         "final_position_error_m": [float(e) for e in final_err],
+        "solver": log.solver,
         "step_time_ms": summary_stats(log.step_time),
         "solver_time_ms": summary_stats(log.solver_time),
         "min_obstacle_clearance_m": None,

@@ -67,6 +67,7 @@ class RunLog:
     message_bytes: int = 0
     noise_level: int = 0
     seed: int = 0
+    solver: str = "osqp"
     active: np.ndarray | None = None
     formation: tuple[FormationPhase, ...] = ()
 

@@ -101,6 +101,12 @@ class Scenario:
         """The same scenario with another prediction horizon N."""
         return self.with_overrides(horizon=horizon)
 
+    def with_solver(self, backend: str, **settings) -> "Scenario":
+        """The same scenario with another QP back-end (and solver settings)."""
+        c = self.controller
+        solver = replace(c.solver, backend=backend, **settings)
+        return replace(self, controller=replace(c, solver=solver))
+
     def with_overrides(self, horizon=None, **avoidance) -> "Scenario":
         """The same scenario with another horizon and/or ``AvoidanceConfig`` fields.
 

@@ -139,6 +139,7 @@ def simulate(
         message_bytes=message_bytes,
         noise_level=noise.level,
         seed=noise.seed,
+        solver=cfg.solver.backend,
         active=active[: T + 1],
         formation=tuple(phases),
     )

@@ -133,7 +133,10 @@ class RelaxationConfig:
 
 @dataclass(frozen=True)
 class SolverConfig:
-    """OSQP settings (1.x names) and our own acceptance check of its solution.
+    """QP solver settings (OSQP 1.x names) and our own acceptance check of its solution.
+
+    ``backend`` is ``"osqp"`` (native: value updates, warm start) or any solver name that
+    qpsolvers finds installed (e.g. ``"clarabel"``), solved from scratch each time.
 
     ``residual_tolerance`` is the largest constraint violation ||max(l - Az, Az - u, 0)||_inf
     we accept from a solution OSQP calls solved (rows are in m, rad or m/s, so 1e-2 is 1 cm);
@@ -141,6 +144,7 @@ class SolverConfig:
     control loop needs; tighten it for offline comparisons.
     """
 
+    backend: str = "osqp"
     eps_abs: float = 1e-3
     eps_rel: float = 1e-3
     max_iter: int = 4000
@@ -151,6 +155,8 @@ class SolverConfig:
     max_abs_value: float = 1e5
 
     def __post_init__(self):
+        if not isinstance(self.backend, str) or not self.backend:
+            raise ConfigError("backend", f"expected a solver name, got {self.backend!r}")
         positive("eps_abs", self.eps_abs)
         positive("eps_rel", self.eps_rel, allow_zero=True)
         integer("max_iter", self.max_iter, minimum=1)

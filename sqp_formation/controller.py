@@ -107,7 +107,12 @@ class SQPController:
             formation_slots=config.formation.max_neighbours,
             formation_band=config.formation.band is not None,
         )
-        self.backend = (backend or OSQPBackend)(self.qp, config.solver)
+        if backend is None and config.solver.backend != "osqp":
+            from sqp_formation.qpsolvers_backend import QpsolversBackend
+
+            self.backend = QpsolversBackend(self.qp, config.solver, config.solver.backend)
+        else:
+            self.backend = (backend or OSQPBackend)(self.qp, config.solver)
         self.u_min, self.u_max = input_bounds(config, self.nu)
         # bounds of the internal inputs: a, b within the speed disk's box, omega
         lo = -np.full(self.nu, mpc.v_max)

@@ -1,0 +1,86 @@
+"""Any QP solver that qpsolvers offers, behind the back-end interface of ``OSQPBackend``.
+
+This is the comparison path, not the fast one: each solve converts the fixed-pattern QP
+(l <= A z <= u) to qpsolvers' form (equalities A_eq z = b, inequalities G z <= h) and the
+solver sets itself up anew, without warm start. The solution then goes through the same
+acceptance test as OSQP's (``osqp_backend.check_solution``).
+"""
+
+import time
+
+import numpy as np
+import scipy.sparse as sp
+
+from sqp_formation.config import SolverConfig
+from sqp_formation.errors import ConfigError
+from sqp_formation.mpc_qp import INF, MPCQuadraticProgram
+from sqp_formation.osqp_backend import check_solution
+from sqp_formation.status import SolveStatus
+
+
+def installed_solvers() -> list[str]:
+    """Names of the QP solvers qpsolvers finds installed, plus our native ``osqp``."""
+    import qpsolvers
+
+    return sorted(set(qpsolvers.available_solvers) | {"osqp"})
+
+
+def check_solver_name(name: str) -> str:
+    """``name`` if installed, else a ConfigError listing the installed solvers."""
+    if name not in installed_solvers():
+        raise ConfigError(
+            "solver",
+            f"unknown or not installed: {name!r} (installed: {', '.join(installed_solvers())})",
+        )
+    return name
+
+
+class QpsolversBackend:
+    """Solve the QP with ``qpsolvers.solve_problem(..., solver=name)``.
+
+    Parameters
+    ----------
+    qp : the fixed-pattern QP whose buffers are read at every solve
+    settings : tolerances are passed where the solver takes them (Clarabel, SCS)
+    solver : a name from ``qpsolvers.available_solvers``
+    """
+
+    def __init__(self, qp: MPCQuadraticProgram, settings: SolverConfig, solver: str):
+        import qpsolvers
+
+        self._qpsolvers = qpsolvers
+        self.qp = qp
+        self.settings = settings
+        self.name = check_solver_name(solver)
+        self._options = {}
+        if solver == "clarabel":
+            eps = min(settings.eps_abs, 1e-6)
+            self._options = {"tol_gap_abs": eps, "tol_gap_rel": eps, "tol_feas": eps}
+
+    def _problem(self):
+        qp = self.qp
+        P = qp.P + sp.triu(qp.P, 1).T  # full symmetric Hessian from OSQP's upper triangle
+        A, lo, hi = qp.A, qp.l, qp.u
+        eq = (hi - lo) <= 1e-12
+        upper = ~eq & (hi < INF)
+        lower = ~eq & (lo > -INF)
+        G = sp.vstack([A[upper], -A[lower]]).tocsc()
+        h = np.concatenate([hi[upper], -lo[lower]])
+        return self._qpsolvers.Problem(
+            sp.csc_matrix(P), qp.q.copy(), G, h, A[eq].tocsc(), hi[eq].copy()
+        )
+
+    def solve(self, warm_x, warm_y, hessian_changed: bool):
+        """Solve from scratch (no warm start) and check the solution like OSQP's."""
+        problem = self._problem()
+        t0 = time.perf_counter()
+        try:
+            solution = self._qpsolvers.solve_problem(problem, solver=self.name, **self._options)
+        except Exception:  # a back-end failure is a status, not a crash
+            solution = None
+        wall = time.perf_counter() - t0
+        if solution is None or not solution.found or solution.x is None:
+            status, x = SolveStatus.UNSOLVED, np.full(self.qp.n, np.nan)
+        else:
+            status, x = SolveStatus.SOLVED, np.asarray(solution.x, dtype=float)
+        return check_solution(self.qp, self.settings, x, np.zeros(self.qp.m), status, 0, wall, wall)

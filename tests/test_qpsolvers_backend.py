@@ -1,0 +1,49 @@
+"""QP back-ends through qpsolvers: the same answers as native OSQP."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sims.metrics import run_metrics
+from sims.scenario import load_scenario
+from sims.simulator import simulate
+from sqp_formation import ConfigError
+from sqp_formation.qpsolvers_backend import check_solver_name, installed_solvers
+
+
+def tight(scenario, backend):
+    return scenario.with_solver(backend, eps_abs=1e-6, eps_rel=1e-6, max_iter=20000)
+
+
+def test_clarabel_matches_osqp_on_one_robot():
+    a = simulate(tight(load_scenario("obstacle"), "osqp"))
+    b = simulate(tight(load_scenario("obstacle"), "clarabel"))
+    T = min(len(a.states), len(b.states))
+    assert np.abs(a.states[:T] - b.states[:T]).max() < 0.02
+
+
+def test_clarabel_gives_the_same_closed_loop_result_on_swap4():
+    results = {}
+    for backend in ("osqp", "clarabel"):
+        scenario = tight(load_scenario("swap4"), backend)
+        results[backend] = run_metrics(simulate(scenario), scenario.controller.mpc.input_weight)
+    o, c = results["osqp"], results["clarabel"]
+    assert o["reached"] and c["reached"]
+    assert o["collisions"] == c["collisions"] == 0
+    assert abs(o["mean_path_length_m"] - c["mean_path_length_m"]) <= 0.03 * o["mean_path_length_m"]
+    assert abs(o["travel_time_s"] - c["travel_time_s"]) <= 1.0
+
+
+def test_unknown_solver_is_an_error_listing_the_installed_ones():
+    assert "clarabel" in installed_solvers() and "osqp" in installed_solvers()
+    with pytest.raises(ConfigError, match=r"^solver: .*'nope'.*installed: .*clarabel"):
+        check_solver_name("nope")
+    exe = str(Path(sys.executable).with_name("sqp-formation"))
+    out = subprocess.run(
+        [exe, "run", "obstacle", "--solver", "nope"], capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 2
+    assert len(out.stderr.strip().splitlines()) == 1 and "installed:" in out.stderr

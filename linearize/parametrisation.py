@@ -5,7 +5,7 @@ at v = 0. The convex controller instead uses the world-frame velocity
 w = [a, b, omega] = [v cos(theta + phi), v sin(theta + phi), omega]: with it eq. 4.5 is
 *linear*, q+ = q + dt w, at rest too. The nonlinearity moves into the costs on phi and on
 Delta v, Delta phi (eqs. 4.6, 4.9), which ``linearize.gauss_newton`` linearises, and into
-the speed bound ||(a, b)|| <= v_max, which ``speed_polygon`` makes linear.
+the speed bound ||(a, b)|| <= v_max, which ``speed_polygon`` linearises.
 """
 
 import numpy as np
@@ -35,8 +35,19 @@ def to_polar(heading: np.ndarray, w: np.ndarray, phi_at_rest: np.ndarray | float
     return np.stack([speed, phi, w[..., 2]], axis=-1)
 
 
-def speed_polygon(direction: np.ndarray, v_max: float, sides: int = 8):
-    """Inner polygon of the speed disk ||(a, b)|| <= v_max, one vertex on ``direction``.
+def speed_polygon(direction: np.ndarray, v_max: float, sides: int = 8, outer: bool = False):
+    """Polygon approximating the speed disk ||(a, b)|| <= v_max, aligned with ``direction``.
+
+    ``outer=False``: inscribed, with a corner on the linearisation direction e. Always
+    feasible (the plan never exceeds v_max) and the full speed stays available along e; off
+    it the loss is at most 1 - cos(pi / sides) (7.6 % for 8 sides). The corner locks the
+    direction of a robot at full speed, so an SQP iterated to convergence can stop short of
+    the true optimum.
+
+    ``outer=True``: circumscribed, with a facet centred on e: e . w <= v_max is exactly the
+    first-order linearisation of ||w|| <= v_max at a velocity along e, so a converged SQP
+    meets the true bound's optimality conditions; between facet centres the speed may exceed
+    v_max by at most 1 / cos(pi / sides) - 1 (8.2 %), which the controller clips.
 
     Parameters
     ----------
@@ -48,17 +59,14 @@ def speed_polygon(direction: np.ndarray, v_max: float, sides: int = 8):
     -------
     normals : (N, sides/2, 2) unit normals of opposite facet pairs
     bound : float, each pair is -bound <= normal . (a, b) <= bound
-
-    With a vertex on the linearisation direction the full speed v_max stays available
-    along it; off it the loss is at most 1 - cos(pi / sides) (7.6 % for 8 sides).
     """
     direction = np.asarray(direction, dtype=float)
     if direction.ndim == 1:  # angles -> unit vectors
         direction = np.stack([np.cos(direction), np.sin(direction)], axis=-1)
-    # facet normals: the direction rotated by pi/sides + j 2 pi/sides, j < sides/2
-    angles = np.pi / sides + np.arange(sides // 2) * (2 * np.pi / sides)
+    # facet normals: the direction rotated by j 2 pi / sides (+ pi / sides when inscribed)
+    angles = (0.0 if outer else np.pi / sides) + np.arange(sides // 2) * (2 * np.pi / sides)
     c, s = np.cos(angles), np.sin(angles)
     normals = np.empty((direction.shape[0], sides // 2, 2))
     normals[..., 0] = direction[:, :1] * c - direction[:, 1:] * s
     normals[..., 1] = direction[:, :1] * s + direction[:, 1:] * c
-    return normals, v_max * np.cos(np.pi / sides)
+    return normals, float(v_max) if outer else v_max * np.cos(np.pi / sides)

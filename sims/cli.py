@@ -67,6 +67,15 @@ def _parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--json", type=Path, help="write the metrics as JSON")
 
+    compare = sub.add_parser(
+        "compare", help="convex (real-time iteration, converged) against the nonlinear reference"
+    )
+    _scenario_options(compare, names)
+    compare.add_argument("--samples", type=int, default=6, help="open-loop sampled steps")
+    compare.add_argument("--every", type=int, default=8, help="steps between samples")
+    compare.add_argument("--json", type=Path, help="write all numbers as JSON")
+    compare.add_argument("--plot", type=Path, help="write the comparison figure")
+
     bench = sub.add_parser("bench", help="time the control step on a scenario")
     _scenario_options(bench, names)
     bench.add_argument(
@@ -82,6 +91,8 @@ def main(argv=None) -> int:
     try:
         if args.command == "run":
             return _run(args)
+        if args.command == "compare":
+            return _compare(args)
         return _bench(args)
     except SqpFormationError as err:
         print(f"sqp-formation: error: {err}", file=sys.stderr)
@@ -214,6 +225,62 @@ def _print_summary(s: dict) -> None:
         f"{_fmt(s['travel_time_s']['mean'], ' s', 2)}, min separation "
         f"{_fmt(s['min_separation_m'])} m"
     )
+
+
+def _compare(args) -> int:
+    from sims.compare import closed_loop, open_loop, plot_comparison, summarise
+
+    if args.samples < 1:
+        raise ConfigError("samples", f"must be >= 1, got {args.samples}")
+    if args.every < 1:
+        raise ConfigError("every", f"must be >= 1, got {args.every}")
+    scenario = _load(args)
+    rows = open_loop(scenario, every=args.every, samples=args.samples)
+    loops, logs = closed_loop(scenario)
+    summary = summarise(rows, loops)
+    print(
+        f"{scenario.name}: open loop, {summary['samples']} robot problems "
+        f"({summary['reference_solved']} solved by the reference)"
+    )
+    print(
+        f"  {'controller':<11}{'cost gap med':>13}{'cost gap max':>13}{'viol max':>10}"
+        f"{'max dist':>10}   (gap = true cost above the reference's; m)"
+    )
+    for name in ("rti", "converged"):
+        v = summary[name]
+        print(
+            f"  {name:<11}{_pct(v['cost_gap_median']):>13}{_pct(v['cost_gap_max']):>13}"
+            f"{v['violation_max_m']:>10.4f}{v['max_distance_to_reference_m']:>10.3f}"
+        )
+    print(f"{scenario.name}: closed loop")
+    print(
+        f"  {'controller':<11}{'reached':>8}{'path m':>9}{'time s':>8}{'energy':>9}"
+        f"{'min sep':>9}{'step ms':>9}{'fallb.':>7}"
+    )
+    for name, m in loops.items():
+        sep = m["min_separation_m"]
+        print(
+            f"  {name:<11}{m['reached']!s:>8}{m['mean_path_length_m']:>9.3f}"
+            f"{_fmt(m['travel_time_s'], '', 1):>8}{m['energy']:>9.2f}"
+            f"{_fmt(sep):>9}{m['step_time_ms']['median']:>9.3f}{m['fallbacks']:>7}"
+        )
+    print(
+        f"  path vs reference: rti {_pct(summary['rti']['closed_loop_path_gap'])}, converged "
+        f"{_pct(summary['converged']['closed_loop_path_gap'])}; reference / rti step time "
+        f"(medians, same run): {summary['speed_ratio_reference_over_rti']:.0f}x"
+    )
+    if args.json:
+        args.json.write_text(
+            json.dumps({"open_loop": rows, "closed_loop": loops, "summary": summary}, indent=2)
+            + "\n"
+        )
+    if args.plot:
+        plot_comparison(rows, logs, str(args.plot))
+    return 0
+
+
+def _pct(x) -> str:
+    return "n/a" if x is None else f"{100 * x:+.2f} %"
 
 
 def _bench(args) -> int:

@@ -124,6 +124,7 @@ class SQPController:
             trust = config.sqp.trust_region * 2.0 * -lo
         self._trust = trust
         self._bounded_steps = bool(np.isfinite(trust).any())
+        self._converged_mode = config.sqp.mode == "converged"
         self._times = mpc.dt * np.arange(1, N + 1)
         self._keep_out = config.robot.safety_radius
         # the internal model is linear: its affine form never changes
@@ -217,6 +218,7 @@ class SQPController:
         solver_time = solve_time = 0.0
         status = SolveStatus.UNSOLVED
         recovered = False
+        merit = np.inf
         budget = self.config.sqp.iterations
         while sqp_iterations < budget:
             sub = self.linearise(
@@ -239,9 +241,23 @@ class SQPController:
                     warm = self._warm_start(xbar, wbar, cold=True)
                     continue
                 break
-            solution = result
             X = result.x[qp.state_slice].reshape(-1, self.nx)
             W = result.x[qp.input_slice].reshape(-1, self.nu)
+            if self._converged_mode:
+                # globalisation: backtrack along the step until the true merit falls
+                args = (predicted[slots], radii[slots], sub, formation)
+                value = self._merit(X, W, *args)
+                if solution is not None:
+                    step = 1.0
+                    while value > merit * (1 + 1e-12) and step > 1e-3:
+                        step *= 0.5
+                        X = xbar + step * (X - xbar)
+                        W = wbar + step * (W - wbar)
+                        value = self._merit(X, W, *args)
+                    if value > merit * (1 + 1e-12):
+                        break  # no descent along the step: the previous iterate stands
+                merit = value
+            solution = result
             change = max(float(np.max(np.abs(W - wbar))), float(np.max(np.abs(X - xbar))))
             xbar, wbar = X, W
             warm = (result.x, result.y)
@@ -250,7 +266,7 @@ class SQPController:
 
         if solution is not None:
             fallback = None
-            states, inputs = xbar.copy(), self._clip_internal(wbar)
+            inputs, states = self._clip_internal(wbar, xbar.copy())
             self._warm = (solution.x, solution.y)
             status = solution.status
         else:
@@ -355,7 +371,9 @@ class SQPController:
                 dv_weight=mpc.effort_weight[0],
                 dphi_weight=mpc.effort_weight[1],
             )
-            normals, bound = speed_polygon(direction, mpc.v_max)
+            # inscribed in real-time iteration (plans never too fast), circumscribed when
+            # iterated to convergence (exact at the fixed point), see ``speed_polygon``
+            normals, bound = speed_polygon(direction, mpc.v_max, outer=self._converged_mode)
         halfplanes = {}
         S = self.config.max_obstacles
         if S:
@@ -452,6 +470,34 @@ class SQPController:
         return dist.jacobian.reshape(F, N, 2), dist.constant.reshape(F, N), eps
 
     # -- pieces of the step ----------------------------------------------------------------
+    def _merit(self, X, W, centres, radii, sub, formation) -> float:
+        """True nonlinear cost of a plan plus an exact penalty on its true violations.
+
+        The converged mode's safeguard: Gauss–Newton SQP without it can drift (near the
+        goal the direction of motion is undefined and flips between iterations).
+        """
+        from sqp_formation.reference import constraint_violation, nonlinear_cost
+
+        inputs = self._model_inputs(X, W)
+        cost = nonlinear_cost(
+            self.config,
+            self.goal,
+            X,
+            inputs,
+            self._last_command,
+            formation,
+            rest_speed=self.config.mpc.speed_floor,
+        )
+        robots = sub.halfplanes.get("robot")
+        viol = constraint_violation(self.config, X, centres, radii, robots)
+        rel = self.config.relaxation
+        return float(
+            cost
+            + rel.obstacle.l1_weight * viol["obstacle"]
+            + rel.map.l1_weight * viol["map"]
+            + rel.robot.l1_weight * viol["robot"]
+        )
+
     def _check_state(self, state) -> np.ndarray:
         state = np.asarray(state, dtype=float)
         if state.shape != (self.nx,) or not np.all(np.isfinite(state)):
@@ -501,14 +547,23 @@ class SQPController:
             return inputs.copy()
         return to_polar(states[:-1, 2], inputs, phi_at_rest=self._last_command[1])
 
-    def _clip_internal(self, w: np.ndarray) -> np.ndarray:
-        """Internal inputs within their bounds and the speed disk (OSQP is only accurate)."""
-        w = np.clip(w, self._lo, self._hi)
+    def _clip_internal(self, w: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Inputs within their bounds and the speed disk, and the states they give.
+
+        OSQP is only accurate to its tolerance, and the speed polygon lets the plan exceed
+        v_max slightly off its facet centres: where clipping changes an input the states
+        are rolled out again (the internal model is linear: a cumulative sum).
+        """
+        clipped = np.clip(w, self._lo, self._hi)
         if self.polar:
-            speed = np.hypot(w[:, 0], w[:, 1])
+            speed = np.hypot(clipped[:, 0], clipped[:, 1])
             scale = np.minimum(1.0, self.config.mpc.v_max / np.maximum(speed, 1e-12))
-            w[:, :2] *= scale[:, None]
-        return w
+            clipped[:, :2] *= scale[:, None]
+        if np.array_equal(clipped, w):
+            return clipped, states
+        rolled = states.copy()
+        rolled[1:] = states[0] + self.config.mpc.dt * np.cumsum(clipped, axis=0)
+        return clipped, rolled
 
     def _fallback_plan(self, state) -> tuple[str, np.ndarray, np.ndarray]:
         """Previous plan shifted one step, its tail braking; braking when none is left."""

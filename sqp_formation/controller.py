@@ -550,16 +550,18 @@ class SQPController:
     def _clip_internal(self, w: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Inputs within their bounds and the speed disk, and the states they give.
 
-        OSQP is only accurate to its tolerance, and the speed polygon lets the plan exceed
-        v_max slightly off its facet centres: where clipping changes an input the states
-        are rolled out again (the internal model is linear: a cumulative sum).
+        OSQP is only accurate to its tolerance, and in converged mode the circumscribed
+        speed polygon lets the plan exceed v_max slightly off its facet centres: there, where
+        clipping changes an input, the states are rolled out again (the internal model is
+        linear: a cumulative sum).
         """
         clipped = np.clip(w, self._lo, self._hi)
         if self.polar:
             speed = np.hypot(clipped[:, 0], clipped[:, 1])
             scale = np.minimum(1.0, self.config.mpc.v_max / np.maximum(speed, 1e-12))
             clipped[:, :2] *= scale[:, None]
-        if np.array_equal(clipped, w):
+        if not self._converged_mode or np.array_equal(clipped, w):
+            # real-time iteration's inscribed polygon: clipping only trims solver tolerance
             return clipped, states
         rolled = states.copy()
         rolled[1:] = states[0] + self.config.mpc.dt * np.cumsum(clipped, axis=0)

@@ -19,7 +19,11 @@ eq. 4.8a), the thesis's inputs u_n = (v_n, phi_n, omega_n), n = 0..N-1 (eq. 4.3)
 slack s >= 0 per soft constraint row.
 
 Dynamics (eq. 4.5, 4.8b), equality constraints: q_{n+1} = f(q_n, u_n), with f
-``PolarKinematics.step`` exactly.
+``PolarKinematics.step`` exactly. With ``transcription="single_shooting"`` the states are
+eliminated instead (rolled out from q_0 by eq. 4.5 in closed form), which leaves the
+inputs and slacks as the only variables and no equality constraints: the same problem,
+and SLSQP's dense subproblems are smaller (about 2.5 times faster in closed loop at
+N = 20).
 
 Input bounds (eq. 4.8d): 0 <= v_n <= v_max (the speed bound is exact, where the QP uses an
 inscribed polygon), |omega_n| <= omega_max, phi_n free (a quadrotor flies in any
@@ -64,31 +68,56 @@ Inequality constraints, for the predicted positions p_1..p_N, each class hard or
 Solving
 -------
 Every function is vectorised over the horizon, with dense analytic gradients and
-Jacobians (fine for N <= 70). The initial guess is the previous solution shifted one step
-and started at the measured state (the convex controller's linearisation point); on the
-first step the robot holds still at the measured state. At v = 0 the model loses its phi
-column (eq. 4.5 is singular at rest), and holding still with a direction orthogonal to
-the descent direction is a KKT point SLSQP would stop at; so where the initial guess's
-speed is below ``speed_floor``, its phi points along the steepest descent of the cost-to-go
-(the direction the convex controller's QP would choose freely). SLSQP runs with
-``maxiter`` (300) and ``ftol`` (1e-9). Its exit mode maps to a ``SolveStatus``: 0 ->
-SOLVED, 9 -> MAX_ITER, 4 ("inequality constraints incompatible") -> PRIMAL_INFEASIBLE,
-anything else or a non-finite result -> NUMERICAL_ERROR; a solution whose largest
-violation of the NLP's constraints (dynamics, rows with their slacks, bounds) exceeds
-``SolverConfig.residual_tolerance`` is RESIDUAL_CHECK_FAILED. As in the convex controller,
-a failure with a previous plan is retried once from holding still ("recovered"); if that
-fails too, the fallback is the controller's: the previous plan shifted one step with a
-braking tail, re-predicted from the measured state in the world-velocity inputs, or
-braking when none is left. ``solver="ipopt"`` uses ``cyipopt.minimize_ipopt`` instead of
-SLSQP when cyipopt is installed (optional, not a dependency).
+Jacobians. SLSQP's quasi-Newton Hessian needs of the order of the number of variables in
+iterations, each dense and cubic in it: at N = 20 a step takes 0.05-0.5 s, at N = 40 some
+300-450 iterations (raise ``maxiter``) and 5-20 s; beyond that it is an offline tool.
+Rows the robot cannot reach within the horizon (an obstacle, neighbour, half-plane or map
+edge farther from q_0 than n dt v_max at step n) are implied by the dynamics and the speed
+bound and are left out, which keeps SLSQP's dense subproblems small without changing the
+problem.
+
+The initial guess is the previous solution shifted one step and started at the measured
+state (the convex controller's linearisation point); on the first step the robot holds
+still at the measured state. At v = 0 the model loses its phi column (eq. 4.5 is
+singular at rest), and holding still with a direction that does not descend (e.g. at
+right angles to the goal) is a KKT point SLSQP would stop at; so where the initial guess's
+speed is below ``speed_floor`` and its direction is more than 60 degrees off the steepest
+descent of the cost-to-go, its phi is turned onto that descent (the direction the convex
+controller's QP, linear in the world velocity, is free to choose).
+
+SLSQP runs with ``maxiter`` (300) and ``ftol`` (1e-9); SLSQP's ``ftol`` is absolute, so
+the objective is divided by max(1, its value at the initial guess), which makes ``ftol``
+relative. Its exit mode maps to a ``SolveStatus``: 0 -> SOLVED, 9 -> MAX_ITER, 4
+("inequality constraints incompatible") -> PRIMAL_INFEASIBLE, 8 ("positive directional
+derivative for linesearch": SLSQP's line search stalled) -> SOLVED_INACCURATE if the point
+passes the residual check (SLSQP stalled at its accuracy limit, typically at the optimum
+when the plan ends at rest; NUMERICAL_ERROR instead when ``accept_stalled`` is False),
+PRIMAL_INFEASIBLE if it does not (stalled at a local infeasibility), anything else
+(e.g. 3, "more than 3n iterations in LSQ subproblem") or a non-finite result ->
+NUMERICAL_ERROR. A solution whose largest violation of the NLP's constraints (dynamics,
+rows with their slacks, bounds) exceeds ``SolverConfig.residual_tolerance`` is
+RESIDUAL_CHECK_FAILED. As in the convex controller, a failure with a previous plan is
+retried once from holding still (``StepResult.recovered``); if that fails too, the
+fallback is the controller's: the previous plan shifted one step with a braking tail,
+re-predicted from the measured state in the world-velocity inputs, or braking when none is
+left. The solve runs with scipy's bundled OpenBLAS limited to one thread
+(``blas_threads``): on a small machine the threads otherwise slow SLSQP 10-20 fold.
+``solver="ipopt"`` uses ``cyipopt.minimize_ipopt`` instead of SLSQP when cyipopt is
+installed (optional, not a dependency; its return codes map alike).
 """
 
+import ctypes
+import glob
+import os
 import time
 from collections.abc import Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
+from functools import cache
 from typing import NamedTuple
 
 import numpy as np
+import scipy
 from scipy.optimize import minimize
 
 from linearize import WorldVelocityKinematics, to_polar, to_world_velocity
@@ -104,12 +133,15 @@ from sqp_formation.status import SolveStatus
 from sqp_formation.subproblem import HalfPlaneTerms
 
 SOLVERS = ("slsqp", "ipopt")
+TRANSCRIPTIONS = ("multiple_shooting", "single_shooting")
+_REACH_MARGIN = 1e-6  # m: a row is dropped only when it is that far out of reach
 
 _SLSQP_STATUS = {
     0: SolveStatus.SOLVED,
     4: SolveStatus.PRIMAL_INFEASIBLE,  # inequality constraints incompatible
     9: SolveStatus.MAX_ITER,
 }
+_STALLED = object()  # SLSQP's exit mode 8, decided by the residual check
 _IPOPT_STATUS = {
     0: SolveStatus.SOLVED,
     1: SolveStatus.SOLVED_INACCURATE,  # solved to acceptable level
@@ -118,6 +150,46 @@ _IPOPT_STATUS = {
     -4: SolveStatus.TIME_LIMIT,
     -5: SolveStatus.TIME_LIMIT,
 }
+
+
+# -- BLAS threads -----------------------------------------------------------------------------
+@cache
+def _openblas_threads():
+    """(get, set) of the thread count of scipy's bundled OpenBLAS, or None if not found.
+
+    SLSQP's dense linear algebra on matrices of a few hundred rows is 10-20 times slower
+    with a multi-threaded OpenBLAS on a small machine (the threads contend, worse after
+    other libraries started theirs), so the solve runs with one thread.
+    """
+    folder = os.path.join(os.path.dirname(scipy.__file__), os.pardir, "scipy.libs")
+    for path in sorted(glob.glob(os.path.join(folder, "libscipy_openblas*.so*"))):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for suffix in ("", "64_"):
+            get = getattr(lib, f"scipy_openblas_get_num_threads{suffix}", None)
+            put = getattr(lib, f"scipy_openblas_set_num_threads{suffix}", None)
+            if get is not None and put is not None:
+                get.restype, put.argtypes = ctypes.c_int, [ctypes.c_int]
+                return get, put
+    return None
+
+
+@contextmanager
+def _blas_threads(count: int | None):
+    """Limit scipy's OpenBLAS to ``count`` threads inside the block (no-op for None)."""
+    funcs = _openblas_threads() if count is not None else None
+    if funcs is None:
+        yield
+        return
+    get, put = funcs
+    before = get()
+    put(count)
+    try:
+        yield
+    finally:
+        put(before)
 
 
 # -- problem data ------------------------------------------------------------------------
@@ -296,8 +368,19 @@ def _make_cost(config, goal, last_command, formation) -> _Cost:
         if polar:
             heading = states[..., 2]
             S1 = config.formation.heading_weight * valid
-    return _Cost(polar, goal, np.vstack([np.tile(w, (N, 1)), wf]), R, E, last, theirs,
-                 heading, desired, S0, S1)  # fmt: skip
+    return _Cost(
+        polar,
+        goal,
+        np.vstack([np.tile(w, (N, 1)), wf]),
+        R,
+        E,
+        last,
+        theirs,
+        heading,
+        desired,
+        S0,
+        S1,
+    )
 
 
 def _cost_terms(c: _Cost, X: np.ndarray, U: np.ndarray, gradient: bool = True):
@@ -490,8 +573,28 @@ class _Rows:
         return self.l1.size
 
 
-def _build_rows(config: ControllerConfig, problem: StepProblem) -> _Rows:
+def _reach(config: ControllerConfig, nu: int) -> tuple[np.ndarray, np.ndarray]:
+    """How far (m) the robot can be from q_0 at steps 1..N: along any direction (N,) and
+    along one axis (N,), from the speed bound (polar: ||v|| <= v_max; single integrator:
+    the box). Rows that cannot be reached are implied by the dynamics and are dropped."""
+    mpc = config.mpc
+    axis = mpc.dt * mpc.v_max * np.arange(1, mpc.horizon + 1) + _REACH_MARGIN
+    return (axis if nu == 3 else np.sqrt(2.0) * axis), axis
+
+
+def _build_rows(
+    config: ControllerConfig,
+    problem: StepProblem,
+    state: np.ndarray,
+    nu: int,
+    hard_map_rows: bool = False,
+) -> _Rows:
+    """The inequality rows of ``problem`` that the robot can reach from ``state`` (nx,),
+    hard or with a slack per ``config.relaxation``. A hard map box becomes rows only with
+    ``hard_map_rows`` (single shooting; multiple shooting bounds the state variables)."""
     N = config.mpc.horizon
+    reach, reach_axis = _reach(config, nu)
+    p0 = state[:2]
     rel = config.relaxation
     rs = config.robot.safety_radius
     circ: list[tuple] = []
@@ -510,32 +613,47 @@ def _build_rows(config: ControllerConfig, problem: StepProblem) -> _Rows:
         l2.append(np.full(count, relaxation.l2_weight))
         return idx
 
-    stages = np.arange(N)
+    def reachable_circles(centres, radius):  # (S, N, 2), (S, N) -> (S, N) bool
+        gap = np.hypot(centres[..., 0] - p0[0], centres[..., 1] - p0[1])
+        return gap - reach < radius
+
     S = problem.radii.size
     if S:  # obstacles, eq. 4.11a
-        r = np.repeat(problem.radii + rs, N)
+        r = np.broadcast_to((problem.radii + rs)[:, None], (S, N))
+        s, n = np.nonzero(reachable_circles(problem.centres, r))
         circ.append(
-            (np.tile(stages, S), problem.centres.reshape(-1, 2), np.ones(S * N), -r,
-             slack(S * N, rel.obstacle))
-        )  # fmt: skip
+            (n, problem.centres[s, n], np.ones(n.size), -r[s, n], slack(n.size, rel.obstacle))
+        )
     robots = problem.robots
     if isinstance(robots, HalfPlaneTerms) and robots.active.any():
-        s, n = np.nonzero(robots.active)
-        lin.append((n, robots.normal[s, n], -robots.offset[s, n], slack(n.size, rel.robot)))
+        nrm = robots.normal
+        size = np.hypot(nrm[..., 0], nrm[..., 1]) if nu == 3 else np.abs(nrm).sum(axis=-1)
+        lowest = nrm[..., 0] * p0[0] + nrm[..., 1] * p0[1] - size * reach_axis
+        s, n = np.nonzero(robots.active & (lowest < robots.offset))
+        lin.append((n, nrm[s, n], -robots.offset[s, n], slack(n.size, rel.robot)))
     elif isinstance(robots, RobotCircles) and robots.active.any():
-        s, n = np.nonzero(robots.active)
+        s, n = np.nonzero(robots.active & reachable_circles(robots.centres, robots.radius))
         circ.append(
-            (n, robots.centres[s, n], np.ones(n.size), np.full(n.size, -robots.radius),
-             slack(n.size, rel.robot))
-        )  # fmt: skip
-    if config.mpc.map_bounds is not None and rel.map.soft:
-        (xmin, xmax), (ymin, ymax) = config.mpc.map_bounds
-        sl = slack(2 * N, rel.map).reshape(N, 2)
+            (
+                n,
+                robots.centres[s, n],
+                np.ones(n.size),
+                np.full(n.size, -robots.radius),
+                slack(n.size, rel.robot),
+            )
+        )
+    if config.mpc.map_bounds is not None and (rel.map.soft or hard_map_rows):
         eye = np.eye(2)
-        for axis, lo, hi in ((0, xmin, xmax), (1, ymin, ymax)):
-            normal = np.broadcast_to(eye[axis], (N, 2))
-            lin.append((stages, normal, np.full(N, -lo), sl[:, axis]))  # p >= lo
-            lin.append((stages, -normal, np.full(N, hi), sl[:, axis]))  # p <= hi
+        for axis, (lo, hi) in enumerate(config.mpc.map_bounds):
+            low = p0[axis] - reach_axis < lo
+            high = p0[axis] + reach_axis > hi
+            need = np.flatnonzero(low | high)
+            sl = np.full(N, -1)
+            sl[need] = slack(need.size, rel.map)  # one slack for both rows, as the QP
+            for keep, sign, const in ((low, 1.0, -lo), (high, -1.0, hi)):
+                n = np.flatnonzero(keep)
+                normal = np.broadcast_to(sign * eye[axis], (n.size, 2))
+                lin.append((n, normal, np.full(n.size, const), sl[n]))  # sign (p - bound) >= 0
     band = config.formation.band
     form = problem.formation
     if band is not None and form is not None:
@@ -572,8 +690,9 @@ class _NLP:
     inequality rows with their Jacobians, all vectorised over the horizon.
     """
 
-    def __init__(self, config: ControllerConfig, model, state: np.ndarray, cost: _Cost,
-                 rows: _Rows):  # fmt: skip
+    def __init__(
+        self, config: ControllerConfig, model, state: np.ndarray, cost: _Cost, rows: _Rows
+    ):
         mpc = config.mpc
         self.model, self.state, self.cost, self.rows = model, state, cost, rows
         self.N = N = mpc.horizon
@@ -590,10 +709,11 @@ class _NLP:
         hi[self.nX : self.nX + self.nU] = np.tile(u_hi, N)
         lo[self.nX + self.nU :] = 0.0
         if mpc.map_bounds is not None and not config.relaxation.map.soft:
-            (xmin, xmax), (ymin, ymax) = mpc.map_bounds
             Xlo, Xhi = lo[: self.nX].reshape(N, nx), hi[: self.nX].reshape(N, nx)
-            Xlo[:, :2] = xmin, ymin
-            Xhi[:, :2] = xmax, ymax
+            _, reach_axis = _reach(config, nu)
+            for axis, (b_lo, b_hi) in enumerate(mpc.map_bounds):  # bounds in reach only
+                Xlo[:, axis] = np.where(state[axis] - reach_axis < b_lo, b_lo, -np.inf)
+                Xhi[:, axis] = np.where(state[axis] + reach_axis > b_hi, b_hi, np.inf)
         self.lower, self.upper = lo, hi
         # dynamics Jacobian: identity on q_{n+1}, -A_n on q_n (n >= 1), -B_n on u_n
         self._eq_template = np.zeros((self.nX, self.n))
@@ -701,6 +821,123 @@ class _NLP:
         return max(worst, float(np.max(bound, initial=0.0)))
 
 
+class _SingleShootingNLP(_NLP):
+    """The same NLP with the states eliminated: z = [u_0..u_{N-1}, slacks].
+
+    The states are the model rolled out from q_0 (eq. 4.5, in closed form by cumulative
+    sums) and their Jacobian dq_n/du_m is assembled densely, without loops over the horizon.
+    No equality constraints; a hard map box is a set of rows.
+    """
+
+    def __init__(self, config, model, state, cost, rows):
+        mpc = config.mpc
+        self.config, self.model, self.state, self.cost, self.rows = (
+            config,
+            model,
+            state,
+            cost,
+            rows,
+        )
+        self.N = N = mpc.horizon
+        self.nx, self.nu = model.nx, model.nu
+        nu = model.nu
+        self.dt = mpc.dt
+        self.nX, self.nU = 0, N * nu
+        self.n = self.nU + rows.slacks
+        self.m = rows.count
+        lo, hi = np.full(self.n, -np.inf), np.full(self.n, np.inf)
+        u_lo, u_hi = input_bounds(config, nu)
+        if nu == 3:
+            u_lo[1], u_hi[1] = -np.inf, np.inf
+        lo[: self.nU], hi[: self.nU] = np.tile(u_lo, N), np.tile(u_hi, N)
+        lo[self.nU :] = 0.0
+        self.lower, self.upper = lo, hi
+        self._before = np.arange(N + 1)[:, None] > np.arange(N)[None, :]  # (N+1, N): m < n
+        self._slack_of_row = np.concatenate([rows.c_slack, rows.l_slack])
+        self._stage = np.concatenate([rows.c_stage, rows.l_stage]) + 1  # state index
+        self._l_rows = rows.c_stage.size + np.arange(rows.l_stage.size)
+        soft = np.flatnonzero(self._slack_of_row >= 0)
+        self._in_template = np.zeros((self.m, self.n))
+        self._in_template[soft, self.nU + self._slack_of_row[soft]] = 1.0
+
+    def _rollout(self, U: np.ndarray):
+        """States (N+1, nx) from the inputs, and the unit directions (N, 2) of motion."""
+        dt, q0 = self.dt, self.state
+        X = np.empty((self.N + 1, self.nx))
+        X[0] = q0
+        if self.nu == 2:
+            X[1:] = q0 + dt * np.cumsum(U, axis=0)
+            return X, None
+        X[1:, 2] = q0[2] + dt * np.cumsum(U[:, 2])
+        psi = X[:-1, 2] + U[:, 1]
+        e = np.column_stack([np.cos(psi), np.sin(psi)])
+        X[1:, :2] = q0[:2] + dt * np.cumsum(U[:, :1] * e, axis=0)
+        return X, e
+
+    def state_jacobian(self, U: np.ndarray) -> np.ndarray:
+        """dq_n/du_m, shape (N+1, nx, N, nu): nonzero for m < n."""
+        N, nx, nu, dt = self.N, self.nx, self.nu, self.dt
+        before = self._before
+        J = np.zeros((N + 1, nx, N, nu))
+        if nu == 2:
+            J[:, 0, :, 0] = J[:, 1, :, 1] = dt * before
+            return J
+        _, e = self._rollout(U)
+        side = np.column_stack([-e[:, 1], e[:, 0]])  # d e / d psi
+        J[:, :2, :, 0] = dt * before[:, None, :] * e.T[None]
+        J[:, :2, :, 1] = dt * before[:, None, :] * (U[:, 0:1] * side).T[None]
+        # omega_k turns every later direction: dp_n/domega_k = dt (C_n - C_{k+1}), k < n
+        C = np.zeros((N + 1, 2))
+        C[1:] = np.cumsum(dt * U[:, 0:1] * side, axis=0)
+        J[:, :2, :, 2] = dt * before[:, None, :] * (C[:, :, None] - C[1:].T[None])
+        J[:, 2, :, 2] = dt * before
+        return J
+
+    def unpack(self, z: np.ndarray):
+        U = z[: self.nU].reshape(self.N, self.nu)
+        return self._rollout(U)[0], U, z[self.nU :]
+
+    def pack(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        z = np.zeros(self.n)
+        z[: self.nU] = np.clip(U.ravel(), self.lower[: self.nU], self.upper[: self.nU])
+        if self.rows.slacks:
+            short = -self._rows_without_slack(z)
+            s = np.zeros(self.rows.slacks)
+            soft = self._slack_of_row >= 0
+            np.maximum.at(s, self._slack_of_row[soft], short[soft])
+            z[self.nU :] = s
+        return z
+
+    def gradient(self, z: np.ndarray) -> np.ndarray:
+        X, U, s = self.unpack(z)
+        _, dX, dU = _cost_terms(self.cost, X, U)
+        J = self.state_jacobian(U)
+        g = np.empty(self.n)
+        g[: self.nU] = (dU + np.einsum("ni,nimj->mj", dX, J)).ravel()
+        g[self.nU :] = self.rows.l1 + 2.0 * self.rows.l2 * s
+        return g
+
+    def dynamics(self, z: np.ndarray) -> np.ndarray:
+        return np.zeros(0)
+
+    def _positions(self, z: np.ndarray) -> np.ndarray:
+        return self.unpack(z)[0][1:, :2]
+
+    def inequality_jacobian(self, z: np.ndarray) -> np.ndarray:
+        r = self.rows
+        X, U, _ = self.unpack(z)
+        grad = np.empty((self.m, 2))  # d row / d p_stage
+        if r.c_stage.size:
+            d = X[1:, :2][r.c_stage] - r.c_centre
+            dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
+            grad[: r.c_stage.size] = (r.c_sign / dist)[:, None] * d
+        grad[self._l_rows] = r.l_normal
+        dP = self.state_jacobian(U)[self._stage, :2]  # (m, 2, N, nu)
+        J = self._in_template.copy()
+        J[:, : self.nU] = np.einsum("rk,rkmj->rmj", grad, dP).reshape(self.m, self.nU)
+        return J
+
+
 # -- the controller -------------------------------------------------------------------------
 class ReferenceController:
     """The per-robot MPC as the original nonlinear program, solved by SLSQP each step.
@@ -714,7 +951,13 @@ class ReferenceController:
     backend : ignored (accepted so that a factory for ``SQPController`` fits)
     solver : ``"slsqp"`` (scipy) or ``"ipopt"`` (needs cyipopt, which is optional)
     maxiter : iteration limit of the NLP solver
-    ftol : SLSQP's accuracy goal (ipopt: ``tol``)
+    ftol : SLSQP's accuracy goal, relative to the initial guess's cost (ipopt: ``tol``)
+    blas_threads : threads scipy's OpenBLAS may use during a solve (restored after);
+        None leaves it alone
+    accept_stalled : use a point SLSQP's line search stalled at (exit mode 8) when it
+        passes the residual check, as SOLVED_INACCURATE; False treats it as NUMERICAL_ERROR
+    transcription : ``"multiple_shooting"`` (states are variables, eq. 4.5 as equality
+        constraints) or ``"single_shooting"`` (states eliminated by the rollout)
 
     Attributes
     ----------
@@ -733,6 +976,9 @@ class ReferenceController:
         solver: str = "slsqp",
         maxiter: int = 300,
         ftol: float = 1e-9,
+        blas_threads: int | None = 1,
+        accept_stalled: bool = True,
+        transcription: str = "multiple_shooting",
     ):
         if solver not in SOLVERS:
             raise ConfigError("solver", f"must be one of {SOLVERS}, got {solver!r}")
@@ -743,13 +989,22 @@ class ReferenceController:
                 raise ConfigError(
                     "solver", "'ipopt' needs cyipopt, which is not installed"
                 ) from None
+        if transcription not in TRANSCRIPTIONS:
+            raise ConfigError(
+                "transcription", f"must be one of {TRANSCRIPTIONS}, got {transcription!r}"
+            )
         if not (isinstance(maxiter, int) and maxiter >= 1):
             raise ConfigError("maxiter", f"must be a positive integer, got {maxiter!r}")
         if not (np.isfinite(ftol) and ftol > 0):
             raise ConfigError("ftol", f"must be positive, got {ftol!r}")
+        if blas_threads is not None and not (isinstance(blas_threads, int) and blas_threads >= 1):
+            raise ConfigError("blas_threads", f"must be None or >= 1, got {blas_threads!r}")
         self.config = config
         self.robot_id = int(robot_id)
         self.solver, self.maxiter, self.ftol = solver, maxiter, float(ftol)
+        self.blas_threads = blas_threads
+        self.accept_stalled = bool(accept_stalled)
+        self.transcription = transcription
         mpc = config.mpc
         self.model = make_model(config)
         self.polar = mpc.model == "polar"
@@ -929,24 +1184,48 @@ class ReferenceController:
 
     def _untangle_rest(self, cost: _Cost, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         """Point phi along the cost-to-go's steepest descent where the guess is (nearly) at
-        rest: at v = 0 with any other direction the guess is a KKT point of the NLP."""
+        rest and its direction is not within 60 degrees of it: at v = 0 with a direction
+        that does not descend, the guess is a KKT point of the NLP (eq. 4.5's singularity).
+
+        ``pull`` (N, 2) is -sum_{m > n} dJ/dp_m, the descent direction of moving at step n.
+        """
+        if not self.polar:
+            return U
         slow = U[:, 0] < self.config.mpc.speed_floor
-        if not self.polar or not slow.any():
+        if not slow.any():
             return U
         _, dX, _ = _cost_terms(cost, X, U)
-        pull = -np.cumsum(dX[:0:-1, :2], axis=0)[::-1]  # (N, 2): -sum_{m > n} dJ/dp_m
-        strong = slow & (np.hypot(pull[:, 0], pull[:, 1]) > 1e-9)
+        pull = -np.cumsum(dX[:0:-1, :2], axis=0)[::-1]
+        size = np.hypot(pull[:, 0], pull[:, 1])
+        psi = X[:-1, 2] + U[:, 1]
+        along = np.cos(psi) * pull[:, 0] + np.sin(psi) * pull[:, 1]
+        turn = slow & (size > 1e-9) & (along < 0.5 * size)
+        if not turn.any():
+            return U
         U = U.copy()
-        U[strong, 1] = wrap_angle(np.arctan2(pull[strong, 1], pull[strong, 0]) - X[:-1, 2][strong])
+        U[turn, 1] = wrap_angle(np.arctan2(pull[turn, 1], pull[turn, 0]) - X[:-1, 2][turn])
         return U
 
     def _solve(self, state, problem: StepProblem, X0, U0):
         """One NLP solve -> (status, states, inputs, iterations, solver time)."""
         cost = _make_cost(self.config, self.goal, self._last_command, problem.formation)
-        nlp = _NLP(self.config, self.model, state, cost, _build_rows(self.config, problem))
+        single = self.transcription == "single_shooting"
+        rows = _build_rows(self.config, problem, state, self.nu, hard_map_rows=single)
+        nlp = (_SingleShootingNLP if single else _NLP)(self.config, self.model, state, cost, rows)
         U0 = self._untangle_rest(cost, X0, U0)
         z0 = nlp.pack(X0, U0)
-        constraints = [{"type": "eq", "fun": nlp.dynamics, "jac": nlp.dynamics_jacobian}]
+        # ftol is absolute in SLSQP: make it relative to the initial guess's cost
+        scale = 1.0 / max(1.0, abs(nlp.objective(z0)))
+
+        def objective(z):
+            return scale * nlp.objective(z)
+
+        def gradient(z):
+            return scale * nlp.gradient(z)
+
+        constraints = []
+        if not single:
+            constraints.append({"type": "eq", "fun": nlp.dynamics, "jac": nlp.dynamics_jacobian})
         if nlp.m:
             constraints.append(
                 {"type": "ineq", "fun": nlp.inequalities, "jac": nlp.inequality_jacobian}
@@ -957,26 +1236,8 @@ class ReferenceController:
         ]
         t0 = time.perf_counter()
         try:
-            if self.solver == "ipopt":
-                from cyipopt import minimize_ipopt
-
-                res = minimize_ipopt(
-                    nlp.objective, z0, jac=nlp.gradient, bounds=bounds,
-                    constraints=constraints, tol=self.ftol,
-                    options={"max_iter": self.maxiter, "print_level": 0, "sb": "yes"},
-                )  # fmt: skip
-                status = _IPOPT_STATUS.get(int(res.status), SolveStatus.NUMERICAL_ERROR)
-            else:
-                res = minimize(
-                    nlp.objective,
-                    z0,
-                    jac=nlp.gradient,
-                    method="SLSQP",
-                    bounds=bounds,
-                    constraints=constraints,
-                    options={"maxiter": self.maxiter, "ftol": self.ftol},
-                )
-                status = _SLSQP_STATUS.get(int(res.status), SolveStatus.NUMERICAL_ERROR)
+            with _blas_threads(self.blas_threads):
+                res, status = self._run_solver(objective, gradient, z0, bounds, constraints)
         except (ValueError, FloatingPointError, np.linalg.LinAlgError):
             elapsed = time.perf_counter() - t0
             return SolveStatus.NUMERICAL_ERROR, None, None, 0, elapsed
@@ -985,7 +1246,15 @@ class ReferenceController:
         iterations = int(getattr(res, "nit", 0) or 0)
         if not np.all(np.isfinite(z)) or np.max(np.abs(z)) > self.config.solver.max_abs_value:
             return SolveStatus.NUMERICAL_ERROR, None, None, iterations, elapsed
-        if status.usable and nlp.violation(z) > self.config.solver.residual_tolerance:
+        violation = nlp.violation(z)
+        if status is _STALLED:  # at the accuracy limit, or at a local infeasibility
+            if violation > self.config.solver.residual_tolerance:
+                status = SolveStatus.PRIMAL_INFEASIBLE
+            elif self.accept_stalled:
+                status = SolveStatus.SOLVED_INACCURATE
+            else:
+                status = SolveStatus.NUMERICAL_ERROR
+        elif status.usable and violation > self.config.solver.residual_tolerance:
             status = SolveStatus.RESIDUAL_CHECK_FAILED
         X, U, _ = nlp.unpack(z)
         U = U.copy()
@@ -993,6 +1262,34 @@ class ReferenceController:
             U[:, 1] = wrap_angle(U[:, 1])
         U = np.clip(U, self.u_min, self.u_max)
         return status, X.copy(), U, iterations, elapsed
+
+    def _run_solver(self, objective, gradient, z0, bounds, constraints):
+        """Call the NLP solver -> (its result, the mapped SolveStatus)."""
+        if self.solver == "ipopt":
+            from cyipopt import minimize_ipopt
+
+            res = minimize_ipopt(
+                objective,
+                z0,
+                jac=gradient,
+                bounds=bounds,
+                constraints=constraints,
+                tol=self.ftol,
+                options={"max_iter": self.maxiter, "print_level": 0, "sb": "yes"},
+            )
+            return res, _IPOPT_STATUS.get(int(res.status), SolveStatus.NUMERICAL_ERROR)
+        res = minimize(
+            objective,
+            z0,
+            jac=gradient,
+            method="SLSQP",
+            bounds=bounds,
+            constraints=constraints,
+            options={"maxiter": self.maxiter, "ftol": self.ftol},
+        )
+        if int(res.status) == 8:  # positive directional derivative for linesearch
+            return res, _STALLED
+        return res, _SLSQP_STATUS.get(int(res.status), SolveStatus.NUMERICAL_ERROR)
 
     def _fallback_plan(self, state) -> tuple[str, np.ndarray, np.ndarray]:
         """``SQPController``'s fallback: the previous plan's internal inputs shifted one

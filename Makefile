@@ -20,7 +20,18 @@ test: $(BIN)/sqp-formation
 	$(BIN)/pytest -q
 
 bench: $(BIN)/sqp-formation
-	$(BIN)/sqp-formation bench obstacle --json bench.json
+	mkdir -p out/bench
+	$(BIN)/sqp-formation bench obstacle --horizon 10 --horizon 20 --horizon 40 --horizon 60 \
+		--horizon 70 --repeats 10 --json out/bench/horizon.json --markdown out/bench/horizon.md
+	$(BIN)/sqp-formation bench circle --robots 8,16,32,64 --repeats 1 \
+		--json out/bench/robots.json --markdown out/bench/robots.md
+	$(BIN)/sqp-formation bench swap4 --horizon 20 --repeats 3 --json out/bench/osqp.json \
+		--markdown out/bench/osqp.md
+	$(BIN)/sqp-formation bench swap4 --horizon 20 --repeats 1 --solver clarabel \
+		--json out/bench/clarabel.json --markdown out/bench/clarabel.md
+	$(BIN)/sqp-formation compare swap4 --json out/bench/compare_swap4.json \
+		--plot out/bench/compare_swap4.png | tee out/bench/compare_swap4.txt
+	cat out/bench/*.md
 
 clean:
-	rm -rf $(VENV) demo.png demo.json bench.json
+	rm -rf $(VENV) demo.png demo.json out

@@ -24,10 +24,14 @@ def bench_scenario(scenario: Scenario, repeats: int = 5) -> dict:
         solver.append(log.solver_time.ravel())
     step_s, solver_s = np.concatenate(step), np.concatenate(solver)
     st, so = summary_stats(step_s), summary_stats(solver_s)
+    import resource
+
     return {
         "scenario": scenario.name,
+        "solver": scenario.controller.solver.backend,
         "horizon": scenario.controller.mpc.horizon,
         "robots": len(scenario.robots),
+        "peak_memory_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "samples": int(step_s.size),
         "step_time_ms": st,
         "solver_time_ms": so,

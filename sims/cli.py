@@ -29,9 +29,14 @@ def _int_list(text: str) -> list[int]:
     return values
 
 
-def _scenario_options(p: argparse.ArgumentParser, names: str) -> None:
+def _scenario_options(p: argparse.ArgumentParser, names: str, horizons: bool = False) -> None:
     p.add_argument("scenario", help=f"built-in name ({names}) or a scenario .toml file")
-    p.add_argument("--horizon", type=int, help="prediction horizon N (steps)")
+    if horizons:
+        p.add_argument(
+            "--horizon", type=int, action="append", help="horizon(s) N; default 20 and 40"
+        )
+    else:
+        p.add_argument("--horizon", type=int, help="prediction horizon N (steps)")
     p.add_argument("--sharing", help="position, full, exponential or uniform")
     p.add_argument("--rate", type=int, help="exponential sharing rate R")
     p.add_argument("--stride", type=int, help="uniform sharing stride s")
@@ -77,12 +82,13 @@ def _parser() -> argparse.ArgumentParser:
     compare.add_argument("--plot", type=Path, help="write the comparison figure")
 
     bench = sub.add_parser("bench", help="time the control step on a scenario")
-    _scenario_options(bench, names)
+    _scenario_options(bench, names, horizons=True)
     bench.add_argument(
         "--robots", type=_int_list, help="robot counts of the circle scenario, e.g. 8,16,32"
     )
     bench.add_argument("--repeats", type=int, default=5, help="closed-loop runs per setting")
     bench.add_argument("--json", type=Path, help="write the results as JSON")
+    bench.add_argument("--markdown", type=Path, help="write the results as a markdown table")
     return p
 
 
@@ -289,12 +295,11 @@ def _bench(args) -> int:
     if args.repeats < 1:
         raise ConfigError("repeats", f"must be >= 1, got {args.repeats}")
     settings = []
-    if args.robots:
-        for m in args.robots:
-            settings.append(_load(args, robots=m, horizon=args.horizon or 20))
-    else:
-        base = _load(args)
-        for n in [args.horizon] if args.horizon else [20, 40]:
+    horizons = args.horizon or ([20] if args.robots else [20, 40])
+    args.horizon = None  # applied per setting below
+    for m in args.robots or [None]:
+        base = _load(args, robots=m)
+        for n in horizons:
             settings.append(base.with_overrides(horizon=n))
     rows = []
     print(
@@ -312,7 +317,26 @@ def _bench(args) -> int:
         )
     if args.json:
         args.json.write_text(json.dumps({"machine": machine(), "results": rows}, indent=2) + "\n")
+    if args.markdown:
+        args.markdown.write_text(_markdown(rows, machine()))
     return 0
+
+
+def _markdown(rows: list[dict], info: dict) -> str:
+    head = (
+        "| scenario | solver | M | N | step median (ms) | step p95 (ms) | solver median (ms) "
+        "| solver p95 (ms) | step / solver | peak memory (MB) |\n"
+        "|---|---|---|---|---|---|---|---|---|---|\n"
+    )
+    lines = [
+        f"| {r['scenario']} | {r['solver']} | {r['robots']} | {r['horizon']} "
+        f"| {r['step_time_ms']['median']:.3f} | {r['step_time_ms']['p95']:.3f} "
+        f"| {r['solver_time_ms']['median']:.3f} | {r['solver_time_ms']['p95']:.3f} "
+        f"| {r['overhead_ratio_median']:.2f} | {r['peak_memory_mb']:.0f} |"
+        for r in rows
+    ]
+    where = f"{info['processor']}, {info['cpus']} cores, Python {info['python']}"
+    return f"Measured on {where}.\n\n" + head + "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

@@ -43,20 +43,25 @@ class GaussNewtonTerms:
         return np.einsum("rk,rk->r", self.jacobian, z) + self.constant
 
 
-def velocity_directions(w: np.ndarray, initial: np.ndarray, speed_floor: float):
+def velocity_directions(w: np.ndarray, heading: np.ndarray, initial_phi: float, speed_floor: float):
     """Unit direction (N, 2) and linearisation speed (N,) of world velocities w (N, >=2).
 
-    Below ``speed_floor`` the direction of motion is undefined; there the direction of
-    the previous stage is kept (``initial``, a unit 2-vector, before stage 0), as a
-    robot that slows down keeps its phi. The speed used to scale direction changes is at
-    least ``speed_floor``.
+    Below ``speed_floor`` the direction of motion is undefined; there the robot keeps the
+    phi (direction relative to its heading, ``heading`` (N,) rad) of the previous stage —
+    ``initial_phi`` before stage 0 — as a robot that slows down keeps its phi while it may
+    turn. The speed used to scale direction changes is at least ``speed_floor``.
     """
     speed = np.hypot(w[:, 0], w[:, 1])
     fast = speed >= max(speed_floor, 1e-9)
     direction = w[:, :2] / np.maximum(speed, 1e-9)[:, None]
     if not fast.all():
+        phi = np.arctan2(direction[:, 1], direction[:, 0]) - heading
         source = np.maximum.accumulate(np.where(fast, np.arange(fast.size), -1))
-        direction = np.where((source >= 0)[:, None], direction[np.maximum(source, 0)], initial)
+        held = np.where(source >= 0, phi[np.maximum(source, 0)], initial_phi)
+        psi = heading + held
+        slow = ~fast
+        direction[slow, 0] = np.cos(psi[slow])
+        direction[slow, 1] = np.sin(psi[slow])
     return direction, np.maximum(speed, speed_floor)
 
 

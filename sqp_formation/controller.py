@@ -125,6 +125,7 @@ class SQPController:
         self._trust = trust
         self._bounded_steps = bool(np.isfinite(trust).any())
         self._converged_mode = config.sqp.mode == "converged"
+        self._trust_scale = 1.0
         self._times = mpc.dt * np.arange(1, N + 1)
         self._keep_out = config.robot.safety_radius
         # the internal model is linear: its affine form never changes
@@ -219,6 +220,7 @@ class SQPController:
         status = SolveStatus.UNSOLVED
         recovered = False
         merit = np.inf
+        self._trust_scale = 1.0
         budget = self.config.sqp.iterations
         while sqp_iterations < budget:
             sub = self.linearise(
@@ -244,19 +246,16 @@ class SQPController:
             X = result.x[qp.state_slice].reshape(-1, self.nx)
             W = result.x[qp.input_slice].reshape(-1, self.nu)
             if self._converged_mode:
-                # globalisation: backtrack along the step until the true merit falls
-                args = (predicted[slots], radii[slots], sub, formation)
-                value = self._merit(X, W, *args)
-                if solution is not None:
-                    step = 1.0
-                    while value > merit * (1 + 1e-12) and step > 1e-3:
-                        step *= 0.5
-                        X = xbar + step * (X - xbar)
-                        W = wbar + step * (W - wbar)
-                        value = self._merit(X, W, *args)
-                    if value > merit * (1 + 1e-12):
-                        break  # no descent along the step: the previous iterate stands
+                # trust-region SQP on the true merit: a step that does not lower it is
+                # rejected and the trust region halved; an accepted one widens it again
+                value = self._merit(X, W, predicted[slots], radii[slots], sub, formation)
+                if solution is not None and value >= merit:
+                    self._trust_scale *= 0.5
+                    if self._trust_scale < 1e-3:
+                        break
+                    continue
                 merit = value
+                self._trust_scale = min(1.0, 2.0 * self._trust_scale)
             solution = result
             change = max(float(np.max(np.abs(W - wbar))), float(np.max(np.abs(X - xbar))))
             xbar, wbar = X, W
@@ -346,8 +345,9 @@ class SQPController:
         mpc, N = self.config.mpc, self.horizon
         reference = self._last_internal_reference(state)
         if self._bounded_steps:
-            lower = np.minimum(np.maximum(self._lo, wbar - self._trust), self._hi)
-            upper = np.maximum(np.minimum(self._hi, wbar + self._trust), lower)
+            trust = self._trust * self._trust_scale
+            lower = np.minimum(np.maximum(self._lo, wbar - trust), self._hi)
+            upper = np.maximum(np.minimum(self._hi, wbar + trust), lower)
         else:  # real-time iteration: the plain bounds, the same arrays every step
             lower, upper = self._lo, self._hi
         heading = normals = None
@@ -355,9 +355,8 @@ class SQPController:
         if self.polar:
             # eq. 4.6 with the heading error wrapped to (-pi, pi]
             heading = xbar[:, 2] - wrap_angle(xbar[:, 2] - self.goal[2])
-            psi0 = state[2] + self._last_command[1]  # the last applied direction of motion
             direction, speed_lin = velocity_directions(
-                wbar, np.array([np.cos(psi0), np.sin(psi0)]), mpc.speed_floor
+                wbar, xbar[:-1, 2], self._last_command[1], mpc.speed_floor
             )
             last_v, last_phi = self._last_command[0], self._last_command[1]
             terms = polar_input_terms(
@@ -471,15 +470,17 @@ class SQPController:
 
     # -- pieces of the step ----------------------------------------------------------------
     def _merit(self, X, W, centres, radii, sub, formation) -> float:
-        """True nonlinear cost of a plan plus an exact penalty on its true violations.
+        """True nonlinear cost of a plan plus the QP's own slack penalties on its true
+        violations, row by row (l1 v + l2 v^2 per obstacle circle, robot half-plane and
+        map bound at each step; hard classes with a large weight).
 
         The converged mode's safeguard: Gauss–Newton SQP without it can drift (near the
         goal the direction of motion is undefined and flips between iterations).
         """
-        from sqp_formation.reference import constraint_violation, nonlinear_cost
+        from sqp_formation.reference import nonlinear_cost
 
         inputs = self._model_inputs(X, W)
-        cost = nonlinear_cost(
+        value = nonlinear_cost(
             self.config,
             self.goal,
             X,
@@ -488,15 +489,28 @@ class SQPController:
             formation,
             rest_speed=self.config.mpc.speed_floor,
         )
-        robots = sub.halfplanes.get("robot")
-        viol = constraint_violation(self.config, X, centres, radii, robots)
         rel = self.config.relaxation
-        return float(
-            cost
-            + rel.obstacle.l1_weight * viol["obstacle"]
-            + rel.map.l1_weight * viol["map"]
-            + rel.robot.l1_weight * viol["robot"]
-        )
+        pos = X[1:, :2]
+
+        def penalty(v, r) -> float:
+            v = np.maximum(v, 0.0)
+            l1 = r.l1_weight if r.soft else 1e6
+            return float(l1 * v.sum() + r.l2_weight * (v * v).sum())
+
+        if radii.size:
+            d = pos[None] - centres
+            value += penalty(
+                radii[:, None] + self._keep_out - np.hypot(d[..., 0], d[..., 1]), rel.obstacle
+            )
+        robots = sub.halfplanes.get("robot")
+        if robots is not None and robots.active.any():
+            short = robots.offset - np.einsum("snk,nk->sn", robots.normal, pos)
+            value += penalty(np.where(robots.active, short, 0.0), rel.robot)
+        if self.config.mpc.map_bounds is not None:
+            (xmin, xmax), (ymin, ymax) = self.config.mpc.map_bounds
+            lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])
+            value += penalty(np.maximum(lo - pos, pos - hi), rel.map)
+        return float(value)
 
     def _check_state(self, state) -> np.ndarray:
         state = np.asarray(state, dtype=float)

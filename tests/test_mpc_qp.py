@@ -15,7 +15,7 @@ from sqp_formation import (
 )
 from sqp_formation.mpc_qp import MPCQuadraticProgram
 
-TIGHT = SolverConfig(eps_abs=1e-9, eps_rel=1e-9, polish=True, max_iter=200_000)
+TIGHT = SolverConfig(eps_abs=1e-11, eps_rel=1e-11, polish=True, max_iter=400_000)
 OBSTACLES = [Obstacle((2.0, 0.05), 0.5), Obstacle((3.0, 1.5), 0.3, velocity=(0.0, -0.2))]
 
 
@@ -112,7 +112,9 @@ def cvxpy_minimiser(cfg: ControllerConfig, sub, nx: int, nu: int):
         else:
             cons.append(lhs >= hp.offset[slot, rows])
     problem = cp.Problem(cp.Minimize(cost), cons)
-    problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+    problem.solve(
+        solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, max_iter=500
+    )
     assert problem.status == cp.OPTIMAL
     return X.value, U.value
 

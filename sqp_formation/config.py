@@ -35,7 +35,7 @@ class MPCConfig:
     v_max : speed bound (m/s); omega_max : yaw-rate bound (rad/s). The velocity direction
         phi relative to the heading is free (a quadrotor flies in any direction).
     speed_floor : below this linearisation speed (m/s) the velocity direction is undefined;
-        the controller then keeps the previous one and scales direction changes by this speed
+        the controller then keeps the previous phi and scales direction changes by this speed
         (see ``sqp_formation.controller``)
     map_bounds : ((x_min, x_max), (y_min, y_max)) in m, or None for no map constraint
     """

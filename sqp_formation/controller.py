@@ -19,9 +19,13 @@ Internally the controller therefore uses the world-frame velocity w = [a, b, ome
 (``linearize.parametrisation``), in which eq. 4.5 is linear and has no singularity. The
 thesis's costs on phi, Delta v and Delta phi become Gauss–Newton terms; where the
 linearisation speed is below ``MPCConfig.speed_floor`` the direction of motion is undefined
-and the previous one is kept (a robot that stops keeps its phi; at rest phi = the last
-command's), and direction changes are scaled by the floor speed instead of 1/v. Commands
-and plans are reported in the thesis's inputs.
+and the previous step's phi, relative to the heading, is kept (a robot that stops keeps its
+phi while it may turn; at rest phi = the last command's), and direction changes are scaled
+by the floor speed instead of 1/v. Commands and plans are reported in the thesis's inputs.
+
+In ``sqp.mode = "converged"`` the QPs form a trust-region SQP on the true merit (the
+nonlinear cost plus the QP's own slack penalties on the true violations): a step that does
+not lower it is rejected and the trust region halved.
 """
 
 import time

@@ -10,7 +10,7 @@ the speed bound ||(a, b)|| <= v_max, which ``speed_polygon`` linearises.
 
 import numpy as np
 
-from linearize.angles import wrap_angle
+from linearize.angles import wrap_array
 
 
 def to_world_velocity(heading: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -29,10 +29,16 @@ def to_polar(heading: np.ndarray, w: np.ndarray, phi_at_rest: np.ndarray | float
     ``phi_at_rest`` is returned instead.
     """
     w = np.asarray(w, dtype=float)
-    speed = np.hypot(w[..., 0], w[..., 1])
-    phi = wrap_angle(np.arctan2(w[..., 1], w[..., 0]) - np.asarray(heading))
-    phi = np.where(speed > 1e-9, phi, phi_at_rest)
-    return np.stack([speed, phi, w[..., 2]], axis=-1)
+    out = np.empty(w.shape)
+    speed = np.hypot(w[..., 0], w[..., 1], out=out[..., 0])
+    phi = np.arctan2(w[..., 1], w[..., 0], out=out[..., 1])
+    phi -= heading
+    out[..., 1] = wrap_array(phi)
+    rest = speed <= 1e-9
+    if rest.any():
+        out[..., 1] = np.where(rest, phi_at_rest, out[..., 1])
+    out[..., 2] = w[..., 2]
+    return out
 
 
 def speed_polygon(direction: np.ndarray, v_max: float, sides: int = 8, outer: bool = False):

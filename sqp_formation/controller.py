@@ -130,6 +130,7 @@ class SQPController:
         self._bounded_steps = bool(np.isfinite(trust).any())
         self._converged_mode = config.sqp.mode == "converged"
         self._trust_scale = 1.0
+        self._all_active = np.ones((config.max_obstacles, N), dtype=bool)
         self._times = mpc.dt * np.arange(1, N + 1)
         self._keep_out = config.robot.safety_radius
         # the internal model is linear: its affine form never changes
@@ -380,16 +381,21 @@ class SQPController:
         halfplanes = {}
         S = self.config.max_obstacles
         if S:
-            normal = np.zeros((S, N, 2))
-            offset = np.zeros((S, N))
-            active = np.zeros((S, N), dtype=bool)
             k = centres.shape[0]
             if k:
                 hp = circle_halfplanes(
                     xbar[None, 1:, :2], centres, (radii + self._keep_out)[:, None]
                 )
-                normal[:k], offset[:k], active[:k] = hp.normal, hp.offset, True
-            halfplanes["obstacle"] = HalfPlaneTerms(normal, offset, active)
+            if k == S:  # every slot used: the arrays as they are
+                terms_ = HalfPlaneTerms(hp.normal, hp.offset, self._all_active)
+            else:
+                normal = np.zeros((S, N, 2))
+                offset = np.zeros((S, N))
+                active = np.zeros((S, N), dtype=bool)
+                if k:
+                    normal[:k], offset[:k], active[:k] = hp.normal, hp.offset, True
+                terms_ = HalfPlaneTerms(normal, offset, active)
+            halfplanes["obstacle"] = terms_
         slots = self.config.avoidance.slots
         if slots and neighbours is not None:
             halfplanes["robot"] = robot_halfplanes(

@@ -49,7 +49,7 @@ from linearize import (
 from linearize.angles import wrap_angle
 from linearize.formation import distance_terms, heading_terms
 from sqp_formation.config import ControllerConfig
-from sqp_formation.errors import ConfigError, DimensionError
+from sqp_formation.controller_base import ControllerBase
 from sqp_formation.messages import PlanMessage, align_many, make_message
 from sqp_formation.mpc_qp import MPCQuadraticProgram
 from sqp_formation.neighbours import NeighbourPlans, gather_neighbours, robot_halfplanes
@@ -75,7 +75,7 @@ def input_bounds(config: ControllerConfig, nu: int) -> tuple[np.ndarray, np.ndar
     return np.full(2, -mpc.v_max), np.full(2, mpc.v_max)
 
 
-class SQPController:
+class SQPController(ControllerBase):
     """Convexified MPC for one robot (thesis eq. 4.10, linearised each step).
 
     Parameters
@@ -141,13 +141,6 @@ class SQPController:
         self.reset()
 
     # -- state -----------------------------------------------------------------------
-    def set_goal(self, goal: Sequence[float]) -> None:
-        """Change the goal state (nx,)."""
-        goal = np.asarray(goal, dtype=float)
-        if goal.shape != (self.nx,) or not np.all(np.isfinite(goal)):
-            raise DimensionError(f"goal: expected {self.nx} finite numbers, got {goal!r}")
-        self.goal = goal
-
     def reset(self) -> None:
         """Forget the plan, the warm start and the last applied input."""
         self._states: np.ndarray | None = None  # (N+1, nx)
@@ -158,25 +151,6 @@ class SQPController:
         self._last_robot_terms: HalfPlaneTerms | None = None
         self._k = 0
         self._formation: dict[int, float] = {}
-
-    def set_formation(self, neighbours: dict[int, float]) -> None:
-        """Formation neighbours: sender id -> desired distance d_ij (m); {} for none.
-
-        Formation neighbours are always communicated with and avoided, whatever the
-        communication radius.
-        """
-        F = self.config.formation.max_neighbours
-        if len(neighbours) > F:
-            raise ConfigError(
-                "formation.max_neighbours",
-                f"{len(neighbours)} formation neighbours but only {F} slots",
-            )
-        for j, d in neighbours.items():
-            if int(j) == self.robot_id:
-                raise ConfigError("formation", f"robot {j} cannot be its own neighbour")
-            if not (np.isfinite(d) and d > 0):
-                raise ConfigError("formation", f"desired distance to robot {j} must be positive")
-        self._formation = {int(j): float(d) for j, d in neighbours.items()}
 
     @property
     def plan(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -204,21 +178,9 @@ class SQPController:
         k = self._k if k is None else int(k)
         qp = self.qp
         xbar, wbar = self._linearisation_point(state)
-        centres, velocities, radii = obstacle_arrays(obstacles)
-        predicted = predict_centres(centres, velocities, self._times)  # (K, N, 2)
-        slots = self._nearest(state, centres, radii)
-        neighbours = gather_neighbours(
-            self.config.avoidance,
-            self.robot_id,
-            state,
-            self._sent,
-            messages,
-            k,
-            self.horizon,
-            always=self._formation,
+        predicted, radii, slots, neighbours, formation = self._received(
+            state, obstacles, messages, k
         )
-        formation = self._formation_plans(messages, k)
-
         warm = self._warm_start(xbar, wbar)
         solution, iterations, sqp_iterations = None, 0, 0
         solver_time = solve_time = 0.0
@@ -316,9 +278,22 @@ class SQPController:
         state = self._check_state(state)
         k = self._k if k is None else int(k)
         xbar, wbar = self._linearisation_point(state)
+        predicted, radii, slots, neighbours, formation = self._received(
+            state, obstacles, messages, k
+        )
+        return self.linearise(
+            state, xbar, wbar, predicted[slots], radii[slots], neighbours, formation
+        )
+
+    def _received(self, state, obstacles, messages, k):
+        """What the world and the neighbours gave this step, ready for ``linearise``.
+
+        Returns the obstacles' predicted centres (K, N, 2) and radii (K,), the indices of
+        those given a slot, the neighbours' aligned plans and the formation neighbours'.
+        """
         centres, velocities, radii = obstacle_arrays(obstacles)
+        predicted = predict_centres(centres, velocities, self._times)  # (K, N, 2)
         slots = self._nearest(state, centres, radii)
-        predicted = predict_centres(centres[slots], velocities[slots], self._times)
         neighbours = gather_neighbours(
             self.config.avoidance,
             self.robot_id,
@@ -329,8 +304,7 @@ class SQPController:
             self.horizon,
             always=self._formation,
         )
-        formation = self._formation_plans(messages, k)
-        return self.linearise(state, xbar, wbar, predicted, radii[slots], neighbours, formation)
+        return predicted, radii, slots, neighbours, self._formation_plans(messages, k)
 
     def linearise(
         self,
@@ -522,12 +496,6 @@ class SQPController:
             value += penalty(np.maximum(lo - pos, pos - hi), rel.map)
         return float(value)
 
-    def _check_state(self, state) -> np.ndarray:
-        state = np.asarray(state, dtype=float)
-        if state.shape != (self.nx,) or not np.all(np.isfinite(state)):
-            raise DimensionError(f"state: expected {self.nx} finite numbers, got {state!r}")
-        return state
-
     def _linearisation_point(
         self, state: np.ndarray, hold: bool = False
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -556,14 +524,6 @@ class SQPController:
         x[qp.state_slice] = xbar.ravel()
         x[qp.input_slice] = wbar.ravel()
         return x, y
-
-    def _nearest(self, state, centres, radii) -> np.ndarray:
-        """Indices of the obstacles that get a slot: all, or the nearest ``max_obstacles``."""
-        S = self.config.max_obstacles
-        if centres.shape[0] <= S:
-            return np.arange(centres.shape[0])
-        gap = np.hypot(*(centres - state[:2]).T) - radii
-        return np.sort(np.argpartition(gap, S - 1)[:S])
 
     def _model_inputs(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """Internal inputs (N, nu) -> the model's inputs, [v, phi, omega] for the polar robot."""
@@ -605,14 +565,6 @@ class SQPController:
         for n in range(N):
             states[n + 1] = self.internal.step(states[n], inputs[n])
         return kind, states, inputs
-
-    def _safe_command(self, u: np.ndarray) -> np.ndarray:
-        """Clip to the input bounds; a non-finite command becomes braking."""
-        if not np.all(np.isfinite(u)):
-            u = np.zeros(self.nu)
-            if self.polar:
-                u[1] = self._last_command[1]
-        return np.clip(u, self.u_min, self.u_max)
 
     def _robot_violation(self, states) -> float:
         """Largest violation (m) of the robot half-planes of the last QP by the plan."""

@@ -124,6 +124,7 @@ from linearize import WorldVelocityKinematics, to_polar, to_world_velocity
 from linearize.angles import wrap_angle
 from sqp_formation.config import ControllerConfig
 from sqp_formation.controller import input_bounds, make_model
+from sqp_formation.controller_base import ControllerBase
 from sqp_formation.errors import ConfigError, DimensionError
 from sqp_formation.messages import PlanMessage, align_many, make_message
 from sqp_formation.neighbours import NeighbourPlans, gather_neighbours, robot_halfplanes
@@ -939,7 +940,7 @@ class _SingleShootingNLP(_NLP):
 
 
 # -- the controller -------------------------------------------------------------------------
-class ReferenceController:
+class ReferenceController(ControllerBase):
     """The per-robot MPC as the original nonlinear program, solved by SLSQP each step.
 
     Parameters
@@ -1017,13 +1018,6 @@ class ReferenceController:
         self.reset()
 
     # -- state -----------------------------------------------------------------------------
-    def set_goal(self, goal: Sequence[float]) -> None:
-        """Change the goal state (nx,)."""
-        goal = np.asarray(goal, dtype=float)
-        if goal.shape != (self.nx,) or not np.all(np.isfinite(goal)):
-            raise DimensionError(f"goal: expected {self.nx} finite numbers, got {goal!r}")
-        self.goal = goal
-
     def reset(self) -> None:
         """Forget the plan, the warm start and the last applied input."""
         self._states: np.ndarray | None = None  # (N+1, nx)
@@ -1032,21 +1026,6 @@ class ReferenceController:
         self._sent: PlanMessage | None = None
         self._k = 0
         self._formation: dict[int, float] = {}
-
-    def set_formation(self, neighbours: dict[int, float]) -> None:
-        """Formation neighbours: sender id -> desired distance d_ij (m); {} for none."""
-        F = self.config.formation.max_neighbours
-        if len(neighbours) > F:
-            raise ConfigError(
-                "formation.max_neighbours",
-                f"{len(neighbours)} formation neighbours but only {F} slots",
-            )
-        for j, d in neighbours.items():
-            if int(j) == self.robot_id:
-                raise ConfigError("formation", f"robot {j} cannot be its own neighbour")
-            if not (np.isfinite(d) and d > 0):
-                raise ConfigError("formation", f"desired distance to robot {j} must be positive")
-        self._formation = {int(j): float(d) for j, d in neighbours.items()}
 
     @property
     def plan(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -1136,12 +1115,6 @@ class ReferenceController:
         )
 
     # -- pieces of the step ----------------------------------------------------------------
-    def _check_state(self, state) -> np.ndarray:
-        state = np.asarray(state, dtype=float)
-        if state.shape != (self.nx,) or not np.all(np.isfinite(state)):
-            raise DimensionError(f"state: expected {self.nx} finite numbers, got {state!r}")
-        return state
-
     def _problem(self, state, obstacles, messages, k, X0) -> StepProblem:
         centres, velocities, radii = obstacle_arrays(obstacles)
         slots = self._nearest(state, centres, radii)
@@ -1159,14 +1132,6 @@ class ReferenceController:
         robots = robot_constraints(self.config, self.robot_id, neighbours, X0[1:, :2])
         formation = formation_targets(self.config, self._formation, messages, k)
         return StepProblem(predicted, radii[slots], robots, formation, neighbours)
-
-    def _nearest(self, state, centres, radii) -> np.ndarray:
-        """Indices of the obstacles given a slot: all, or the nearest ``max_obstacles``."""
-        S = self.config.max_obstacles
-        if centres.shape[0] <= S:
-            return np.arange(centres.shape[0])
-        gap = np.hypot(*(centres - state[:2]).T) - radii
-        return np.sort(np.argpartition(gap, S - 1)[:S])
 
     def _initial_guess(self, state, hold: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Previous plan shifted one step and started at ``state``; hold still if none."""
@@ -1312,14 +1277,6 @@ class ReferenceController:
         if self.polar:
             return kind, states, to_polar(states[:-1, 2], internal, self._last_command[1])
         return kind, states, internal
-
-    def _safe_command(self, u: np.ndarray) -> np.ndarray:
-        """Clip to the input bounds; a non-finite command becomes braking."""
-        if not np.all(np.isfinite(u)):
-            u = np.zeros(self.nu)
-            if self.polar:
-                u[1] = self._last_command[1]
-        return np.clip(u, self.u_min, self.u_max)
 
 
 __all__ = [

@@ -1,0 +1,64 @@
+"""What every per-robot controller here shares: goal, formation neighbours, input checks.
+
+``SQPController`` (convex) and ``ReferenceController`` (nonlinear) both derive from it, so
+the simulator and ``compare`` can drive either. A subclass sets ``config``, ``robot_id``,
+``nx``, ``nu``, ``polar``, ``u_min``, ``u_max`` and ``_last_command``.
+"""
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from sqp_formation.errors import ConfigError, DimensionError
+
+
+class ControllerBase:
+    """Goal, formation neighbours and the checks on states and commands."""
+
+    def set_goal(self, goal: Sequence[float]) -> None:
+        """Change the goal state (nx,)."""
+        goal = np.asarray(goal, dtype=float)
+        if goal.shape != (self.nx,) or not np.all(np.isfinite(goal)):
+            raise DimensionError(f"goal: expected {self.nx} finite numbers, got {goal!r}")
+        self.goal = goal
+
+    def set_formation(self, neighbours: dict[int, float]) -> None:
+        """Formation neighbours: sender id -> desired distance d_ij (m); {} for none.
+
+        Formation neighbours are always communicated with and avoided, whatever the
+        communication radius.
+        """
+        F = self.config.formation.max_neighbours
+        if len(neighbours) > F:
+            raise ConfigError(
+                "formation.max_neighbours",
+                f"{len(neighbours)} formation neighbours but only {F} slots",
+            )
+        for j, d in neighbours.items():
+            if int(j) == self.robot_id:
+                raise ConfigError("formation", f"robot {j} cannot be its own neighbour")
+            if not (np.isfinite(d) and d > 0):
+                raise ConfigError("formation", f"desired distance to robot {j} must be positive")
+        self._formation = {int(j): float(d) for j, d in neighbours.items()}
+
+    def _check_state(self, state) -> np.ndarray:
+        state = np.asarray(state, dtype=float)
+        if state.shape != (self.nx,) or not np.all(np.isfinite(state)):
+            raise DimensionError(f"state: expected {self.nx} finite numbers, got {state!r}")
+        return state
+
+    def _nearest(self, state, centres, radii) -> np.ndarray:
+        """Indices of the obstacles given a slot: all, or the nearest ``max_obstacles``."""
+        S = self.config.max_obstacles
+        if centres.shape[0] <= S:
+            return np.arange(centres.shape[0])
+        gap = np.hypot(*(centres - state[:2]).T) - radii
+        return np.sort(np.argpartition(gap, S - 1)[:S])
+
+    def _safe_command(self, u: np.ndarray) -> np.ndarray:
+        """Clip to the input bounds; a non-finite command becomes braking."""
+        if not np.all(np.isfinite(u)):
+            u = np.zeros(self.nu)
+            if self.polar:
+                u[1] = self._last_command[1]
+        return np.clip(u, self.u_min, self.u_max)

@@ -56,6 +56,11 @@ def _parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="simulate a scenario in closed loop")
     _scenario_options(run, names)
     run.add_argument("--robots", type=int, help="robot count of the circle scenario")
+    run.add_argument(
+        "--controller",
+        default="qp",
+        help="qp (convex, default), reference (nonlinear SLSQP) or bvc (baseline)",
+    )
     run.add_argument("--noise", type=int, default=0, help="process noise level 0, 1 or 2")
     run.add_argument("--seed", type=int, default=0, help="noise seed (first of --seeds)")
     run.add_argument("--seeds", type=int, default=1, help="Monte Carlo runs, seeds seed..")
@@ -133,12 +138,16 @@ def _run(args) -> int:
     if args.seeds < 1:
         raise ConfigError("seeds", f"must be >= 1, got {args.seeds}")
     scenario = _load(args, robots=args.robots)
+    factory = _controller_factory(args.controller)
     noises = [ProcessNoise(args.noise, args.seed + i) for i in range(args.seeds)]
     runs, first_log = [], None
     logs = []
     for noise in noises:
-        log = simulate(scenario, noise=noise)
+        log = simulate(scenario, controller_factory=factory, noise=noise)
         metrics = run_metrics(log, scenario.controller.mpc.input_weight)
+        metrics["controller"] = args.controller
+        if args.controller != "qp":  # its own solver: SLSQP, or the BVC projection
+            metrics["solver"] = {"reference": "slsqp", "bvc": "projection"}[args.controller]
         runs.append(metrics)
         logs.append(log)
         first_log = first_log or log
@@ -184,6 +193,21 @@ def _run(args) -> int:
         if args.animate:
             plots.animate(first_log, str(args.animate))
     return 0
+
+
+def _controller_factory(name: str):
+    """The controller class for ``--controller``."""
+    if name == "qp":
+        return None
+    if name == "reference":
+        from sqp_formation.reference import ReferenceController
+
+        return ReferenceController
+    if name == "bvc":
+        from sqp_formation.bvc import BVCController
+
+        return BVCController
+    raise ConfigError("controller", f"must be one of 'qp', 'reference', 'bvc', got {name!r}")
 
 
 def _fmt(value, unit="", digits=3):

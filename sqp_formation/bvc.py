@@ -1,0 +1,199 @@
+"""Buffered Voronoi Cell baseline (Zhou et al., RA-L 2017; the thesis's §5.2).
+
+Each step robot i builds its buffered Voronoi cell from the neighbours' shared positions:
+for each neighbour j the half-plane n_ij . p <= n_ij . m_ij - r_safety (n_ij the unit vector
+towards j, m_ij the mid-point), and for each obstacle the half-plane tangent to its
+keep-out circle (r_obstacle + r_safety) facing the robot. The goal is projected into the
+cell (an exact 2-D projection over the cell's vertices and faces) and the robot flies
+straight at the projected point, as fast as ``v_max`` allows and without overshooting it.
+If the robot is stuck on a face of its cell away from the goal for ``stuck_steps`` steps,
+the right-hand rule moves its target along that face to the right (the deadlock escape).
+
+Because both robots of a pair keep out of the same buffered bisector, a pair that moves
+within its cells stays 2 r_safety apart. It shares positions only (one package): the
+position its command takes it to, which is where the neighbours find it when they read
+the message one step later.
+"""
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from linearize.angles import wrap_angle
+from sqp_formation.config import ControllerConfig
+from sqp_formation.controller import input_bounds, make_model
+from sqp_formation.controller_base import ControllerBase
+from sqp_formation.messages import PlanMessage, SharingPolicy, make_message
+from sqp_formation.obstacles import Obstacle, obstacle_arrays
+from sqp_formation.results import StepResult
+from sqp_formation.status import SolveStatus
+
+_POSITION = SharingPolicy("position")
+
+
+def project_into_cell(goal: np.ndarray, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Closest point to ``goal`` (2,) in {p : normals @ p <= offsets}, normals (K, 2).
+
+    Exact for the 2-D polygon: the goal itself, its projection on a face, or a vertex
+    (two faces), whichever is feasible and nearest. Returns ``goal`` when K = 0; when the
+    cell is empty (cannot happen for a robot inside its own cell) the least-violating
+    candidate.
+    """
+    if normals.shape[0] == 0:
+        return goal.copy()
+    tol = 1e-9
+    candidates = [goal[None]]
+    shift = (normals @ goal - offsets)[:, None] * normals  # to each face's line
+    candidates.append(goal[None] - shift)
+    K = normals.shape[0]
+    if K >= 2:
+        i, j = np.triu_indices(K, 1)
+        a = np.stack([normals[i], normals[j]], axis=1)  # (P, 2, 2)
+        det = a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]
+        ok = np.abs(det) > 1e-12
+        if ok.any():
+            b = np.stack([offsets[i], offsets[j]], axis=1)[ok]
+            candidates.append(np.linalg.solve(a[ok], b[..., None])[..., 0])
+    points = np.concatenate(candidates)
+    excess = np.max(points @ normals.T - offsets, axis=1)
+    feasible = excess <= tol
+    if not feasible.any():
+        return points[np.argmin(excess)]
+    dist = np.linalg.norm(points[feasible] - goal, axis=1)
+    return points[feasible][np.argmin(dist)]
+
+
+class BVCController(ControllerBase):
+    """The BVC baseline with the controller interface of ``SQPController``.
+
+    Parameters
+    ----------
+    config : ControllerConfig (robot geometry, v_max, omega_max, dt, horizon for messages)
+    goal : (nx,) goal state
+    stuck_steps : steps without progress on a face before the right-hand rule
+    """
+
+    def __init__(
+        self,
+        config: ControllerConfig,
+        goal: Sequence[float],
+        robot_id: int = 0,
+        backend=None,
+        stuck_steps: int = 3,
+    ):
+        self.config = config
+        self.robot_id = int(robot_id)
+        self.model = make_model(config)
+        self.polar = config.mpc.model == "polar"
+        self.nx, self.nu = self.model.nx, self.model.nu
+        self.horizon = config.mpc.horizon
+        self.u_min, self.u_max = input_bounds(config, self.nu)
+        self.stuck_steps = int(stuck_steps)
+        self.set_goal(goal)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the last command, the deadlock counter and the step."""
+        self._last_command = np.zeros(self.nu)
+        self._stuck = 0
+        self._k = 0
+        self._formation: dict[int, float] = {}
+        self._sent: PlanMessage | None = None
+
+    def cell(self, state, obstacles=(), messages=()) -> tuple[np.ndarray, np.ndarray]:
+        """The buffered Voronoi cell as half-planes normals (K, 2) . p <= offsets (K,)."""
+        p = np.asarray(state, dtype=float)[:2]
+        rs = self.config.robot.safety_radius
+        normals, offsets = [], []
+        radius2 = self.config.avoidance.communication_radius**2
+        for m in messages:
+            if m.sender == self.robot_id:
+                continue
+            q = m.states[0, :2]
+            d = q - p
+            dist = float(np.hypot(*d))
+            if dist < 1e-9 or dist * dist > radius2:
+                continue
+            n = d / dist
+            normals.append(n)
+            offsets.append(n @ (0.5 * (p + q)) - rs)
+        centres, _, radii = obstacle_arrays(obstacles)
+        for c, r in zip(centres, radii, strict=True):
+            d = p - c
+            dist = float(np.hypot(*d))
+            n = d / max(dist, 1e-9)
+            normals.append(-n)  # -n . p <= -(n . c + r + rs)
+            offsets.append(-(n @ c + r + rs))
+        if not normals:
+            return np.zeros((0, 2)), np.zeros(0)
+        return np.array(normals), np.array(offsets)
+
+    def step(
+        self,
+        state: Sequence[float],
+        obstacles: Sequence[Obstacle] = (),
+        messages: Sequence[PlanMessage] = (),
+        k: int | None = None,
+    ) -> StepResult:
+        """Fly towards the goal projected into the buffered Voronoi cell."""
+        t_start = time.perf_counter()
+        state = self._check_state(state)
+        k = self._k if k is None else int(k)
+        dt, v_max = self.config.mpc.dt, self.config.mpc.v_max
+        p, g = state[:2], self.goal[:2]
+        normals, offsets = self.cell(state, obstacles, messages)
+        t_solve = time.perf_counter()
+        target = project_into_cell(g, normals, offsets)
+        to_goal = g - p
+        far = np.hypot(*to_goal) > self.config.robot.radius
+        if far and np.hypot(*(target - p)) < 0.05 * v_max * dt:
+            self._stuck += 1
+        else:
+            self._stuck = 0
+        if self._stuck >= self.stuck_steps and normals.shape[0]:
+            # right-hand rule: along the blocking face, to the right of the goal direction
+            right = np.array([to_goal[1], -to_goal[0]]) / np.hypot(*to_goal)
+            target = project_into_cell(p + v_max * dt * right, normals, offsets)
+        solve_time = time.perf_counter() - t_solve
+        move = target - p
+        dist = float(np.hypot(*move))
+        speed = min(v_max, dist / dt)
+        velocity = move / dist * speed if dist > 1e-12 else np.zeros(2)
+        if self.polar:
+            heading_error = wrap_angle(self.goal[2] - state[2])
+            omega = np.clip(
+                heading_error / dt, -self.config.mpc.omega_max, self.config.mpc.omega_max
+            )
+            phi = (
+                np.arctan2(velocity[1], velocity[0]) - state[2]
+                if speed > 0
+                else self._last_command[1]
+            )
+            command = np.array([speed, wrap_angle(phi), omega])
+        else:
+            command = velocity
+        command = self._safe_command(command)
+        self._last_command = command
+        plan = np.tile(state, (self.horizon + 1, 1))
+        plan[1:] = self.model.step(state, command)  # where this command takes it, held
+        inputs = np.tile(command, (self.horizon, 1))
+        # share where this command puts me at k+1: the neighbours read it at k+1, so the
+        # cells they build then are from where I am, not from where I was
+        self._sent = make_message(_POSITION, self.robot_id, k, k * dt, plan[1:], self.horizon - 1)
+        self._k = k + 1
+        return StepResult(
+            command=command.copy(),
+            plan_states=plan,
+            plan_inputs=inputs,
+            status=SolveStatus.SOLVED,
+            fallback=None,
+            qp_iterations=0,
+            sqp_iterations=0,
+            step_time=time.perf_counter() - t_start,
+            solver_time=solve_time,
+            solve_time=solve_time,
+            violations={"obstacle": 0.0, "map": 0.0, "robot": 0.0},
+            message=self._sent,
+            neighbours=int(normals.shape[0]),
+        )

@@ -2,15 +2,18 @@
 
 A control step, top to bottom (``SQPController.step``):
 
-1. the linearisation point is the previous plan shifted one step, starting at the measured
+1. the measured state and the neighbours' messages come in; the messages are aligned to
+   my prediction times (``_received``: ``neighbours.gather_neighbours`` and the formation
+   neighbours' plans);
+2. the linearisation point is the previous plan shifted one step, starting at the measured
    state;
-2. ``linearize`` turns the nonlinear pieces — obstacle circles, the speed disk, the polar
-   input costs, and (later) robot and formation terms — into affine or quadratic pieces
-   (``linearise``), which are written into the QP whose structure was fixed at setup;
-3. OSQP is updated with values only and warm-started from the previous solution shifted;
-4. the status and our own residual check decide whether the solution is used; otherwise the
+3. ``linearize`` turns the nonlinear pieces — obstacle circles, robot half-planes, the
+   speed disk, the polar input costs and the formation cost — into affine or quadratic
+   pieces (``linearise``), written into the QP whose structure was fixed at setup;
+4. OSQP is updated with values only and warm-started from the previous solution shifted;
+5. the status and our own residual check decide whether the solution is used; otherwise the
    documented fallback (previous plan shifted, then braking) gives the command;
-5. the command u_0 and the new plan are returned.
+6. the command u_0 goes out, and my own plan is packed into the message I share.
 
 The singularity at rest. In the thesis's inputs [v, phi, omega] the model (eq. 4.5) loses
 the phi column of its Jacobian at v = 0, so a QP linearised at rest cannot see that the

@@ -81,26 +81,32 @@ class PolarKinematics:
 
 
 @dataclass(frozen=True)
-class SingleIntegrator:
-    """Single integrator, eq. 4.1: q = [x, y] (m), u = [u_x, u_y] (m/s), q+ = q + dt u."""
+class _Integrator:
+    """q+ = q + dt u with nx = nu: linear, so its Jacobians are constant."""
 
     dt: float
-    nx: int = 2
-    nu: int = 2
-    name: str = "single_integrator"
 
     def step(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Next state, shapes (..., 2) and (..., 2) -> (..., 2)."""
+        """Next state, shapes (..., nx) and (..., nx) -> (..., nx)."""
         return np.asarray(q, dtype=float) + self.dt * np.asarray(u, dtype=float)
 
     def jacobians(
         self, q: np.ndarray, u: np.ndarray, speed_floor: float = 0.0
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Constant Jacobians A = I and B = dt I, each of shape (..., 2, 2)."""
-        lead = np.asarray(q).shape[:-1]
-        A = np.broadcast_to(np.eye(2), (*lead, 2, 2)).copy()
-        B = np.broadcast_to(self.dt * np.eye(2), (*lead, 2, 2)).copy()
+        """Constant Jacobians A = I and B = dt I, each of shape (..., nx, nx)."""
+        lead, n = np.asarray(q).shape[:-1], self.nx
+        A = np.broadcast_to(np.eye(n), (*lead, n, n)).copy()
+        B = np.broadcast_to(self.dt * np.eye(n), (*lead, n, n)).copy()
         return A, B
+
+
+@dataclass(frozen=True)
+class SingleIntegrator(_Integrator):
+    """Single integrator, eq. 4.1: q = [x, y] (m), u = [u_x, u_y] (m/s), q+ = q + dt u."""
+
+    nx: int = 2
+    nu: int = 2
+    name: str = "single_integrator"
 
     def velocity(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
         """World-frame velocity (m/s) of shape (..., 2)."""
@@ -108,27 +114,13 @@ class SingleIntegrator:
 
 
 @dataclass(frozen=True)
-class WorldVelocityKinematics:
+class WorldVelocityKinematics(_Integrator):
     """Eq. 4.5 in the world-velocity parametrisation: q+ = q + dt w, w = [a, b, omega].
 
     The convex controller's internal model for the polar robot (see
     ``linearize.parametrisation``): linear, so its Jacobians are constant.
     """
 
-    dt: float
     nx: int = 3
     nu: int = 3
     name: str = "world_velocity"
-
-    def step(self, q: np.ndarray, w: np.ndarray) -> np.ndarray:
-        """Next state, shapes (..., 3) and (..., 3) -> (..., 3)."""
-        return np.asarray(q, dtype=float) + self.dt * np.asarray(w, dtype=float)
-
-    def jacobians(
-        self, q: np.ndarray, w: np.ndarray, speed_floor: float = 0.0
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Constant Jacobians A = I and B = dt I, each of shape (..., 3, 3)."""
-        lead = np.asarray(q).shape[:-1]
-        A = np.broadcast_to(np.eye(3), (*lead, 3, 3)).copy()
-        B = np.broadcast_to(self.dt * np.eye(3), (*lead, 3, 3)).copy()
-        return A, B

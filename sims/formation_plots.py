@@ -32,7 +32,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch
 
 from sims.metrics import edge_errors
-from sims.plots import _axis_limits, _draw_snapshot, _legend_handles, _robot_colour
+from sims.plots import _draw_snapshot, _legend_handles, _panel_layout, _robot_colour
 from sims.run_log import RunLog
 from sqp_formation.formation_graph import voronoi
 
@@ -374,13 +374,7 @@ def plot_formation_snapshots(
     colours = {key: _edge_colour(k, len(keys)) for k, key in enumerate(keys)}
 
     n = len(indices)
-    ncols = math.ceil(math.sqrt(n))
-    nrows = math.ceil(n / ncols)
-    limits = _axis_limits(log)
-    width = limits[0][1] - limits[0][0]
-    height = limits[1][1] - limits[1][0]
-    panel_w = 4.5
-    panel_h = float(np.clip(panel_w * height / width, 1.5, 7.0)) + 0.9
+    nrows, ncols, panel_w, panel_h, limits = _panel_layout(log, n)
     base = _legend_handles(log)
     edge_handles: list[Artist] = []
     if len(keys) <= _MAX_EDGE_LEGEND:

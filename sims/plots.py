@@ -238,6 +238,18 @@ def _legend_handles(log: RunLog) -> list[Artist]:
     return handles
 
 
+def _panel_layout(log: RunLog, n: int):
+    """Grid of ``n`` snapshot panels: rows, columns, panel width and height (in), limits."""
+    ncols = math.ceil(math.sqrt(n))
+    nrows = math.ceil(n / ncols)
+    limits = _axis_limits(log)
+    width = limits[0][1] - limits[0][0]
+    height = limits[1][1] - limits[1][0]
+    panel_w = 4.5
+    panel_h = float(np.clip(panel_w * height / width, 1.5, 7.0)) + 0.9
+    return nrows, ncols, panel_w, panel_h, limits
+
+
 def _nearest_indices(log: RunLog, times: Sequence[float]) -> list[int]:
     """Indices into ``log.times`` (T+1,) nearest to each of ``times`` (s)."""
     recorded = np.asarray(log.times, dtype=float)
@@ -273,13 +285,7 @@ def plot_snapshots(
             raise ValueError("times must not be empty")
 
     n = len(indices)
-    ncols = math.ceil(math.sqrt(n))
-    nrows = math.ceil(n / ncols)
-    limits = _axis_limits(log)
-    width = limits[0][1] - limits[0][0]
-    height = limits[1][1] - limits[1][0]
-    panel_w = 4.5
-    panel_h = float(np.clip(panel_w * height / width, 1.5, 7.0)) + 0.9
+    nrows, ncols, panel_w, panel_h, limits = _panel_layout(log, n)
     fig, axes = plt.subplots(
         nrows, ncols, figsize=(panel_w * ncols, panel_h * nrows + 0.6), squeeze=False
     )

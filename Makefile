@@ -2,7 +2,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint bench experiments experiments-quick clean
 
 $(BIN)/sqp-formation: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,17 @@ bench: $(BIN)/sqp-formation
 	$(BIN)/sqp-formation compare swap4 --json out/bench/compare_swap4.json \
 		--plot out/bench/compare_swap4.png | tee out/bench/compare_swap4.txt
 	cat out/bench/*.md
+
+# The thesis's evaluation (sims/sweeps/full.toml, 7350 trials); resumable: run it again
+# after an interruption and it finishes what is missing.
+experiments: $(BIN)/sqp-formation
+	$(BIN)/sqp-formation sweep full --results out/experiments/full.csv
+	$(BIN)/sqp-formation report out/experiments/full.csv --out out/experiments/full
+
+experiments-quick: $(BIN)/sqp-formation
+	rm -f out/experiments/quick.csv
+	$(BIN)/sqp-formation sweep quick --results out/experiments/quick.csv
+	$(BIN)/sqp-formation report out/experiments/quick.csv --out out/experiments/quick
 
 clean:
 	rm -rf $(VENV) demo.png demo.json out

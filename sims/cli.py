@@ -94,7 +94,41 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--repeats", type=int, default=5, help="closed-loop runs per setting")
     bench.add_argument("--json", type=Path, help="write the results as JSON")
     bench.add_argument("--markdown", type=Path, help="write the results as a markdown table")
+
+    sweep = sub.add_parser(
+        "sweep", help="Monte Carlo grid of trials, in parallel, resumable (results CSV)"
+    )
+    sweep.add_argument(
+        "sweep", nargs="?", help="sweep file, or built-in full / quick; or use the grid flags"
+    )
+    sweep.add_argument("--scenarios", type=_str_list, help="grid: scenarios, e.g. swap2,swap4")
+    sweep.add_argument(
+        "--methods", type=_str_list, help="grid: position,full,exp2,exp3,uniform3,bvc"
+    )
+    sweep.add_argument("--horizons", type=_int_list, help="grid: horizons, e.g. 20,40")
+    sweep.add_argument("--noise", type=_int_list, help="grid: noise levels, e.g. 0,1,2")
+    sweep.add_argument("--seeds", type=int, help="grid: seeds per cell (default 10)")
+    sweep.add_argument("--first-seed", type=int, help="grid: first seed (default 0)")
+    sweep.add_argument(
+        "--results", type=Path, help="results CSV to append to (default out/sweeps/NAME.csv)"
+    )
+    sweep.add_argument("--workers", type=int, help="local worker processes (default: CPUs)")
+    sweep.add_argument("--scheduler", help="Dask scheduler address, e.g. tcp://127.0.0.1:8786")
+    sweep.add_argument(
+        "--retry-failed", action="store_true", help="rerun trials recorded with an error"
+    )
+    sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    report = sub.add_parser("report", help="markdown report with figures from sweep results")
+    report.add_argument("results", type=Path, help="results CSV written by sweep")
+    report.add_argument(
+        "--out", type=Path, help="directory for report.md and figures (default: beside it)"
+    )
     return p
+
+
+def _str_list(text: str) -> list[str]:
+    return [v.strip() for v in text.split(",") if v.strip()]
 
 
 def main(argv=None) -> int:
@@ -104,6 +138,10 @@ def main(argv=None) -> int:
             return _run(args)
         if args.command == "compare":
             return _compare(args)
+        if args.command == "sweep":
+            return _sweep(args)
+        if args.command == "report":
+            return _report(args)
         return _bench(args)
     except SqpFormationError as err:
         print(f"sqp-formation: error: {err}", file=sys.stderr)
@@ -343,6 +381,71 @@ def _bench(args) -> int:
         args.json.write_text(json.dumps({"machine": machine(), "results": rows}, indent=2) + "\n")
     if args.markdown:
         args.markdown.write_text(_markdown(rows, machine()))
+    return 0
+
+
+def _sweep(args) -> int:
+    from sims.sweep import run_sweep
+    from sims.sweep_spec import load_sweep, parse_sweep
+
+    flags = {
+        "scenarios": args.scenarios,
+        "methods": args.methods,
+        "horizons": args.horizons,
+        "noise": args.noise,
+        "seeds": args.seeds,
+        "first_seed": args.first_seed,
+    }
+    given = {k: v for k, v in flags.items() if v is not None}
+    if args.sweep and given:
+        raise ConfigError("sweep", "give a sweep file or grid flags (--scenarios ...), not both")
+    if args.sweep:
+        sweep = load_sweep(args.sweep)
+    elif given:
+        grid = {"noise": [0], "seeds": 10, **given}
+        for key in ("scenarios", "methods"):
+            if key not in grid:
+                raise ConfigError(key, "missing (give --scenarios and --methods)")
+        sweep = parse_sweep({"name": "sweep", "grid": [grid]})
+    else:
+        raise ConfigError("sweep", "give a sweep file (or full / quick) or grid flags")
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError("workers", f"must be >= 1, got {args.workers}")
+    if args.scheduler is not None and "://" not in args.scheduler:
+        raise ConfigError(
+            "scheduler", f"expected an address like tcp://HOST:PORT, got {args.scheduler!r}"
+        )
+    results = args.results or Path("out/sweeps") / f"{sweep.name}.csv"
+    try:
+        outcome = run_sweep(
+            sweep,
+            results,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            retry_failed=args.retry_failed,
+            progress=not args.no_progress,
+        )
+    except KeyboardInterrupt:
+        print(
+            f"sqp-formation: sweep interrupted; finished trials are in {results}, "
+            "run the same command again to resume",
+            file=sys.stderr,
+        )
+        return 130
+    print(
+        f"sweep {sweep.name}: {outcome.total} trials, {outcome.skipped} already done, "
+        f"{outcome.ran} run now ({outcome.failed} failed) in {outcome.wall_time_s:.1f} s "
+        f"-> {results}"
+    )
+    return 0
+
+
+def _report(args) -> int:
+    from sims.report import write_report
+
+    out = args.out or args.results.with_suffix("")
+    path = write_report(args.results, out)
+    print(f"wrote {path}")
     return 0
 
 

@@ -61,6 +61,7 @@ def run_metrics(log: RunLog, input_weight) -> dict:
     out["shared_packages"] = int(log.shared_packages)
     out["message_bytes"] = int(log.message_bytes)
     out["deadlock"] = log.reached_step is None
+    out["stalled_at_s"] = None if log.stalled_step is None else float(log.times[log.stalled_step])
     out["noise"] = int(log.noise_level)
     out["seed"] = int(log.seed)
     if log.obstacle_radii.size:

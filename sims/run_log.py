@@ -41,6 +41,8 @@ class RunLog:
     noise_level, seed : the process noise of the run (``sims.noise``)
     active : (T+1, M) bool, robots still in the run (a removed robot leaves)
     formation : the formation graph's phases (a new one at every event)
+    stalled_step : index into ``times`` where an unreached run was ended for lack of
+        progress (``simulate(stall_timeout_s=...)``), or None
     step_time, solver_time are flattened over the robot-steps that ran (removed robots
     do not run)
     """
@@ -70,6 +72,7 @@ class RunLog:
     solver: str = "osqp"
     active: np.ndarray | None = None
     formation: tuple[FormationPhase, ...] = ()
+    stalled_step: int | None = None
 
     @property
     def n_robots(self) -> int:

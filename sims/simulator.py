@@ -11,6 +11,8 @@ from sims.scenario import Scenario
 from sqp_formation.controller import SQPController, make_model
 from sqp_formation.obstacles import Obstacle, obstacle_arrays
 
+STALL_PROGRESS_M = 0.1  # summed distance-to-goal gain (m) that counts as progress
+
 
 def obstacles_at(obstacles, t: float) -> list[Obstacle]:
     """Obstacles as they are at time t (s), each moved at its constant velocity."""
@@ -22,6 +24,7 @@ def simulate(
     controller_factory: Callable | None = None,
     stop_when_reached: bool = True,
     noise: ProcessNoise | None = None,
+    stall_timeout_s: float | None = None,
 ) -> RunLog:
     """Run ``scenario`` in closed loop until all robots reach their goals or time is up.
 
@@ -39,6 +42,9 @@ def simulate(
     controller_factory : ``f(config, goal, robot_id) -> controller`` with a
         ``step(state, obstacles, messages, k)`` method; ``SQPController`` by default
     noise : process noise (``sims.noise``); none by default
+    stall_timeout_s : end an unreached run early once the robots' summed distance to their
+        goals has not improved by ``STALL_PROGRESS_M`` for this long (s); the log's
+        ``stalled_step`` says when. ``None`` (default) runs to the scenario's duration.
     """
     cfg = scenario.controller
     factory = controller_factory or SQPController
@@ -66,7 +72,9 @@ def simulate(
         plan = plan_formation(scenario.formation, states[0, :, :2], np.arange(M))
         goals = _apply_formation(plan, controllers, goals, scenario)
         phases.append(FormationPhase(0.0, plan.edges, plan.lengths))
-    reached_step = None
+    reached_step = stalled_step = None
+    stall_steps = None if stall_timeout_s is None else int(np.ceil(stall_timeout_s / dt))
+    best_distance, best_step = np.inf, 0
     messages: list = []  # sent at the previous step
     packages = message_bytes = 0
     k = 0
@@ -84,6 +92,13 @@ def simulate(
         ):
             reached_step = k
             if stop_when_reached:
+                break
+        if stall_steps is not None and not events:
+            distance = _goal_distance(states[k], goals, active[k])
+            if distance < best_distance - STALL_PROGRESS_M:
+                best_distance, best_step = distance, k
+            elif k - best_step >= stall_steps:
+                stalled_step = k
                 break
         seen = obstacles_at(scenario.obstacles, now)
         sent = []
@@ -142,7 +157,13 @@ def simulate(
         solver=cfg.solver.backend,
         active=active[: T + 1],
         formation=tuple(phases),
+        stalled_step=stalled_step,
     )
+
+
+def _goal_distance(states: np.ndarray, goals: np.ndarray, active) -> float:
+    """Summed distance of the active robots to their goals (m)."""
+    return float(np.linalg.norm(states[active, :2] - goals[active, :2], axis=1).sum())
 
 
 def _apply_formation(plan: FormationPlan, controllers, goals, scenario) -> np.ndarray:

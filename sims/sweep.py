@@ -1,0 +1,333 @@
+"""Run a sweep: trials in parallel processes (or on a Dask cluster), one CSV row each.
+
+Each finished trial is appended to the results file at once (and flushed), so a sweep
+that is killed loses at most the trials that were running; started again with the same
+results file it runs only what is missing. A trial that raises is recorded as a row with
+``status = error`` and the error text, and is not rerun unless asked (``retry_failed``).
+"""
+
+import csv
+import os
+import platform
+import sys
+import time
+import traceback
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sims.sweep_spec import Sweep, Trial, parse_method
+from sqp_formation.errors import ConfigError
+
+STALL_TIMEOUT_S = 20.0  # an unreached trial ends after this long without progress
+
+KEY_COLUMNS = ("trial_id", "scenario", "method", "horizon", "noise", "seed")
+COLUMNS = (
+    *KEY_COLUMNS,
+    "status",
+    "error",
+    "reached",
+    "travel_time_s",
+    "mean_path_length_m",
+    "energy",
+    "step_time_mean_ms",
+    "step_time_median_ms",
+    "step_time_p95_ms",
+    "solver_time_mean_ms",
+    "collisions",
+    "safety_intrusions",
+    "min_separation_m",
+    "fallbacks",
+    "deadlock",
+    "stalled_at_s",
+    "shared_packages",
+    "message_bytes",
+    "robots",
+    "steps",
+    "formation_rms_error_m",
+    "wall_time_s",
+    "worker",
+)
+
+
+def run_trial(trial: Trial) -> dict:
+    """Simulate one trial; its row for the results file. Never raises: a failure is a row
+    with ``status = error``."""
+    t0 = time.perf_counter()
+    row = {**_key(trial), "worker": f"{platform.node()}:{os.getpid()}"}
+    try:
+        row.update(_simulate(trial))
+        row["status"] = "ok"
+    except Exception as err:  # recorded, not lost: the sweep goes on
+        row["status"] = "error"
+        row["error"] = _one_line(err)
+    row["wall_time_s"] = round(time.perf_counter() - t0, 3)
+    return row
+
+
+def _simulate(trial: Trial) -> dict:
+    from sims.metrics import run_metrics
+    from sims.noise import ProcessNoise
+    from sims.scenario import load_scenario
+    from sims.simulator import simulate
+
+    method = parse_method(trial.method)
+    scenario = load_scenario(trial.scenario)
+    factory = None
+    if method.controller == "bvc":
+        from sqp_formation.bvc import BVCController
+
+        factory = BVCController
+    else:
+        scenario = scenario.with_overrides(
+            horizon=trial.horizon, sharing=method.sharing, rate=method.rate, stride=method.stride
+        )
+    log = simulate(
+        scenario,
+        controller_factory=factory,
+        noise=ProcessNoise(trial.noise, trial.seed),
+        stall_timeout_s=STALL_TIMEOUT_S,
+    )
+    m = run_metrics(log, scenario.controller.mpc.input_weight)
+    step = log.step_time[np.isfinite(log.step_time)]
+    return {
+        "reached": m["reached"],
+        "travel_time_s": m["travel_time_s"],
+        "mean_path_length_m": m["mean_path_length_m"],
+        "energy": m["energy"],
+        "step_time_mean_ms": 1e3 * float(step.mean()) if step.size else None,
+        "step_time_median_ms": m["step_time_ms"]["median"],
+        "step_time_p95_ms": m["step_time_ms"]["p95"],
+        "solver_time_mean_ms": m["solver_time_ms"]["mean"],
+        "collisions": m["collisions"],
+        "safety_intrusions": m["safety_intrusions"],
+        "min_separation_m": m["min_separation_m"],
+        "fallbacks": m["fallbacks"],
+        "deadlock": m["deadlock"],
+        "stalled_at_s": m["stalled_at_s"],
+        "shared_packages": m["shared_packages"] if method.controller == "qp" else 0,
+        "message_bytes": m["message_bytes"] if method.controller == "qp" else 0,
+        "robots": m["robots"],
+        "steps": m["steps"],
+        "formation_rms_error_m": m.get("formation_rms_error_m"),
+    }
+
+
+def _key(trial: Trial) -> dict:
+    return {"trial_id": trial.trial_id, **asdict(trial)}
+
+
+def _one_line(err: BaseException) -> str:
+    where = traceback.extract_tb(err.__traceback__)[-1] if err.__traceback__ else None
+    at = f" (at {Path(where.filename).name}:{where.lineno})" if where else ""
+    return f"{type(err).__name__}: {err}{at}".replace("\n", " ")
+
+
+class ResultsFile:
+    """The CSV a sweep appends to; knows which trials it already holds."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.done: dict[str, str] = {}  # trial_id -> status of its last row
+        if self.path.exists() and self.path.stat().st_size > 0:
+            self._repair_and_read()
+        else:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            with self.path.open("w", newline="") as f:
+                csv.DictWriter(f, COLUMNS).writeheader()
+
+    def _repair_and_read(self) -> None:
+        data = self.path.read_bytes()
+        if not data.endswith(b"\n"):  # killed in the middle of a row: drop the fragment
+            cut = data.rfind(b"\n") + 1
+            with self.path.open("r+b") as f:
+                f.truncate(cut)
+        with self.path.open(newline="") as f:
+            reader = csv.DictReader(f)
+            if tuple(reader.fieldnames or ()) != COLUMNS:
+                raise ConfigError(
+                    "results",
+                    f"{self.path} has other columns than this version writes; "
+                    "give a new results file",
+                )
+            for row in reader:
+                if row.get("status") in ("ok", "error"):
+                    self.done[row["trial_id"]] = row["status"]
+
+    def append(self, row: dict) -> None:
+        with self.path.open("a", newline="") as f:
+            csv.DictWriter(f, COLUMNS).writerow({k: _cell(row.get(k)) for k in COLUMNS})
+            f.flush()
+        self.done[row["trial_id"]] = row["status"]
+
+
+def _cell(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return str(value)
+
+
+@dataclass(frozen=True)
+class SweepOutcome:
+    """What one invocation did."""
+
+    total: int  # trials in the sweep
+    skipped: int  # already in the results file
+    ran: int  # run now
+    failed: int  # of those, recorded with an error
+    wall_time_s: float
+
+
+def pending_trials(sweep: Sweep, results: ResultsFile, retry_failed: bool = False) -> list:
+    """The sweep's trials that the results file does not hold yet."""
+    redo = {"error"} if retry_failed else set()
+    return [
+        t
+        for t in sweep.trials()
+        if t.trial_id not in results.done or results.done[t.trial_id] in redo
+    ]
+
+
+def run_sweep(
+    sweep: Sweep,
+    results_path: Path,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    retry_failed: bool = False,
+    progress: bool = True,
+) -> SweepOutcome:
+    """Run the trials of ``sweep`` that ``results_path`` does not hold yet.
+
+    Parameters
+    ----------
+    workers : local worker processes (default: the number of CPUs); ignored with a scheduler
+    scheduler : address of a Dask distributed scheduler (``tcp://HOST:PORT``) to run on
+    """
+    t0 = time.perf_counter()
+    results = ResultsFile(results_path)
+    todo = pending_trials(sweep, results, retry_failed)
+    total = len(sweep.trials())
+    bar = Progress(len(todo), total - len(todo), enabled=progress)
+    failed = ran = 0
+    runner = _dask_rows if scheduler else _local_rows
+    target = scheduler if scheduler else (workers or os.cpu_count() or 1)
+    try:
+        for row in runner(todo, target):
+            results.append(row)
+            ran += 1
+            failed += row["status"] != "ok"
+            bar.update(failed)
+    finally:
+        bar.close()
+    return SweepOutcome(total, total - len(todo), ran, failed, time.perf_counter() - t0)
+
+
+def _local_rows(trials: list[Trial], workers: int) -> Iterator[dict]:
+    if not trials:
+        return
+    if workers == 1:  # in this process: simplest to debug and profile
+        for trial in trials:
+            yield run_trial(trial)
+        return
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        yield from _as_finished(pool.submit, trials, workers)
+
+
+def _as_finished(
+    submit: Callable, trials: Iterable[Trial], window: int, wait_any: Callable | None = None
+) -> Iterator[dict]:
+    """Keep ``2 * window`` trials in flight; yield each row as its trial finishes.
+
+    ``wait_any(futures) -> finished`` blocks until at least one is done (default: that of
+    ``concurrent.futures``).
+    """
+    wait_any = wait_any or (lambda fs: wait(fs, return_when=FIRST_COMPLETED)[0])
+    queue = iter(trials)
+    running = {}
+    for trial in queue:
+        running[submit(run_trial, trial)] = trial
+        if len(running) >= 2 * window:
+            break
+    while running:
+        for future in wait_any(list(running)):
+            trial = running.pop(future)
+            try:
+                yield future.result()
+            except Exception as err:  # the worker itself died: record the trial as failed
+                yield {**_key(trial), "status": "error", "error": _one_line(err)}
+            nxt = next(queue, None)
+            if nxt is not None:
+                running[submit(run_trial, nxt)] = nxt
+
+
+def _dask_rows(trials: list[Trial], address: str) -> Iterator[dict]:
+    try:
+        from distributed import Client
+        from distributed import wait as dask_wait
+    except ImportError:
+        raise ConfigError(
+            "scheduler", "Dask is not installed: pip install 'sqp-formation[dask]'"
+        ) from None
+    if not trials:
+        return
+    try:
+        client = Client(address, timeout="10s")
+    except (OSError, TimeoutError, ValueError) as err:
+        raise ConfigError("scheduler", f"cannot reach {address}: {err}") from None
+    with client:
+        workers = max(1, sum(client.nthreads().values()))
+        yield from _as_finished(
+            lambda f, t: client.submit(f, t, pure=False),
+            trials,
+            workers,
+            wait_any=lambda fs: dask_wait(fs, return_when="FIRST_COMPLETED").done,
+        )
+
+
+class Progress:
+    """A one-line progress bar with rate and ETA on stderr (a line per 10 % when not a
+    terminal)."""
+
+    def __init__(self, todo: int, skipped: int, enabled: bool = True, stream=None):
+        self.todo, self.skipped, self.done = todo, skipped, 0
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.tty = self.stream.isatty()
+        self.t0 = time.perf_counter()
+        self._next_report = 0.1
+        if enabled:
+            self.stream.write(
+                f"sweep: {todo} trials to run, {skipped} already in the results file\n"
+            )
+
+    def update(self, failed: int) -> None:
+        self.done += 1
+        if not self.enabled:
+            return
+        frac = self.done / self.todo if self.todo else 1.0
+        if not self.tty and frac < self._next_report and self.done < self.todo:
+            return
+        self._next_report = frac + 0.1
+        elapsed = time.perf_counter() - self.t0
+        eta = elapsed / self.done * (self.todo - self.done)
+        bar = "#" * int(30 * frac)
+        line = (
+            f"[{bar:<30}] {self.done}/{self.todo} {100 * frac:3.0f}% "
+            f"{self.done / elapsed:.2f} trials/s, ETA {_clock(eta)}, {failed} failed"
+        )
+        self.stream.write(("\r" + line) if self.tty else (line + "\n"))
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled and self.tty and self.done:
+            self.stream.write("\n")
+
+
+def _clock(seconds: float) -> str:
+    s = round(seconds)
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"

@@ -1,0 +1,224 @@
+"""What a sweep runs: grids of scenario × method × horizon × noise × seed (sweep files).
+
+A sweep file is TOML with an optional ``name`` and one or more ``[[grid]]`` tables, each a
+Cartesian product::
+
+    name = "quick"
+    [[grid]]
+    scenarios = ["swap2", "swap4"]          # built-in names or scenario files
+    methods = ["position", "full", "exp2"]  # see METHODS
+    horizons = [20, 40]                     # N; ignored by bvc, which has no prediction
+    noise = [0, 1]                          # process-noise levels (sims.noise)
+    seeds = 10                              # seeds first_seed .. first_seed + 9
+    first_seed = 0                          # optional
+
+Trials that several grids share run once. Every error names the field
+(``grid[1].methods``) and is raised before any trial runs.
+"""
+
+import re
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from sims.noise import LEVELS
+from sims.scenario import builtin_names
+from sqp_formation.errors import ConfigError
+
+SWEEP_DIR = Path(__file__).parent / "sweeps"
+
+#: method name -> what it means; ``expR`` and ``uniformS`` take any R >= 2, S >= 1
+METHODS = {
+    "position": "share the current position only",
+    "full": "share the complete predicted trajectory",
+    "expR": "share the exponentially sampled trajectory, indices 0, 1, R, R², … (e.g. exp2)",
+    "uniformS": "share every S-th predicted state (e.g. uniform3)",
+    "bvc": "Buffered Voronoi Cell baseline (no prediction, no messages)",
+}
+_SAMPLED = re.compile(r"^(exp|uniform)(\d+)$")
+_GRID_KEYS = ("scenarios", "methods", "horizons", "noise", "seeds", "first_seed")
+
+
+@dataclass(frozen=True)
+class Method:
+    """A sharing method (or the BVC baseline) as the controller options that select it."""
+
+    name: str
+    controller: str = "qp"  # qp or bvc
+    sharing: str | None = None
+    rate: int | None = None
+    stride: int | None = None
+
+    @property
+    def has_horizon(self) -> bool:
+        return self.controller == "qp"
+
+
+def parse_method(name: str, where: str = "method") -> Method:
+    """The ``Method`` for a name such as ``full``, ``exp2``, ``uniform3`` or ``bvc``."""
+    if name == "position":
+        return Method(name, sharing="position")
+    if name == "full":
+        return Method(name, sharing="full")
+    if name == "bvc":
+        return Method(name, controller="bvc")
+    match = _SAMPLED.match(name) if isinstance(name, str) else None
+    if match:
+        kind, value = match.group(1), int(match.group(2))
+        if kind == "exp" and value >= 2:
+            return Method(name, sharing="exponential", rate=value)
+        if kind == "uniform" and value >= 1:
+            return Method(name, sharing="uniform", stride=value)
+    raise ConfigError(
+        where,
+        f"unknown method {name!r} (known: position, full, expR with R >= 2, "
+        "uniformS with S >= 1, bvc)",
+    )
+
+
+@dataclass(frozen=True, order=True)
+class Trial:
+    """One closed-loop run of the sweep: the unit that is run, recorded and resumed."""
+
+    scenario: str
+    method: str
+    horizon: int  # 0 for a method without prediction (bvc)
+    noise: int
+    seed: int
+
+    @property
+    def trial_id(self) -> str:
+        return f"{self.scenario}|{self.method}|N{self.horizon}|noise{self.noise}|seed{self.seed}"
+
+
+@dataclass(frozen=True)
+class Grid:
+    """One Cartesian block of a sweep."""
+
+    scenarios: tuple[str, ...]
+    methods: tuple[str, ...]
+    horizons: tuple[int, ...]
+    noise: tuple[int, ...]
+    seeds: int
+    first_seed: int = 0
+
+    def trials(self) -> list[Trial]:
+        out = []
+        for scenario in self.scenarios:
+            for name in self.methods:
+                method = parse_method(name)
+                for horizon in self.horizons if method.has_horizon else (0,):
+                    for level in self.noise:
+                        for seed in range(self.first_seed, self.first_seed + self.seeds):
+                            out.append(Trial(scenario, name, horizon, level, seed))
+        return out
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A named union of grids."""
+
+    name: str
+    grids: tuple[Grid, ...]
+
+    def trials(self) -> list[Trial]:
+        """Every distinct trial, in grid order (the order they are started)."""
+        seen: dict[Trial, None] = {}
+        for grid in self.grids:
+            for trial in grid.trials():
+                seen.setdefault(trial, None)
+        return list(seen)
+
+
+def builtin_sweeps() -> list[str]:
+    return sorted(p.stem for p in SWEEP_DIR.glob("*.toml"))
+
+
+def load_sweep(name_or_path: str) -> Sweep:
+    """A built-in sweep (``full``, ``quick``) or a sweep file."""
+    path = Path(name_or_path)
+    if not path.is_file():
+        if name_or_path in builtin_sweeps():
+            path = SWEEP_DIR / f"{name_or_path}.toml"
+        else:
+            raise ConfigError(
+                "sweep",
+                f"no such sweep file or built-in sweep: {name_or_path!r} "
+                f"(built-in: {', '.join(builtin_sweeps())})",
+            )
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError("sweep", f"{path}: not valid TOML: {err}") from None
+    return parse_sweep(data, default_name=path.stem)
+
+
+def parse_sweep(data: dict, default_name: str = "sweep") -> Sweep:
+    """Validate a sweep table (see the module docstring) into a ``Sweep``."""
+    for key in data:
+        if key not in ("name", "grid"):
+            raise ConfigError(key, "unknown key (known: name, grid)")
+    name = data.get("name", default_name)
+    if not isinstance(name, str) or not name:
+        raise ConfigError("name", f"expected a non-empty string, got {name!r}")
+    tables = data.get("grid")
+    if not isinstance(tables, list) or not tables:
+        raise ConfigError("grid", "expected one or more [[grid]] tables")
+    return Sweep(name, tuple(parse_grid(t, f"grid[{i}]") for i, t in enumerate(tables)))
+
+
+def parse_grid(table: dict, where: str = "grid") -> Grid:
+    """Validate one ``[[grid]]`` table."""
+    if not isinstance(table, dict):
+        raise ConfigError(where, f"expected a table, got {table!r}")
+    for key in table:
+        if key not in _GRID_KEYS:
+            raise ConfigError(f"{where}.{key}", f"unknown key (known: {', '.join(_GRID_KEYS)})")
+    for key in ("scenarios", "methods", "noise", "seeds"):
+        if key not in table:
+            raise ConfigError(f"{where}.{key}", "missing")
+    scenarios = _list(table, "scenarios", str, where)
+    known = set(builtin_names())
+    for s in scenarios:
+        if s not in known and not Path(s).is_file():
+            raise ConfigError(
+                f"{where}.scenarios",
+                f"unknown scenario {s!r} (built-in: {', '.join(sorted(known))}, or a file)",
+            )
+    methods = _list(table, "methods", str, where)
+    for m in methods:
+        parse_method(m, f"{where}.methods")
+    needs_horizon = any(parse_method(m).has_horizon for m in methods)
+    if needs_horizon and "horizons" not in table:
+        raise ConfigError(f"{where}.horizons", "missing (needed by the MPC methods)")
+    horizons = _list(table, "horizons", int, where) if "horizons" in table else (0,)
+    if needs_horizon and any(n < 1 for n in horizons):
+        raise ConfigError(f"{where}.horizons", f"each must be >= 1, got {list(horizons)}")
+    noise = _list(table, "noise", int, where)
+    if any(level not in LEVELS for level in noise):
+        raise ConfigError(f"{where}.noise", f"each must be one of {list(LEVELS)}, got {noise}")
+    seeds = _integer(table, "seeds", where, minimum=1)
+    first = _integer(table, "first_seed", where, minimum=0) if "first_seed" in table else 0
+    return Grid(scenarios, methods, horizons, noise, seeds, first)
+
+
+def _list(table: dict, key: str, kind: type, where: str) -> tuple:
+    value = table[key]
+    if isinstance(value, kind) and not isinstance(value, bool):
+        value = [value]
+    if (
+        not isinstance(value, list)
+        or not value
+        or any(isinstance(v, bool) or not isinstance(v, kind) for v in value)
+    ):
+        raise ConfigError(
+            f"{where}.{key}", f"expected a non-empty list of {kind.__name__}, got {value!r}"
+        )
+    return tuple(dict.fromkeys(value))
+
+
+def _integer(table: dict, key: str, where: str, minimum: int) -> int:
+    value = table[key]
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ConfigError(f"{where}.{key}", f"expected an integer >= {minimum}, got {value!r}")
+    return value

@@ -1,0 +1,251 @@
+"""Sweep harness: grid files, parallel runs, resume after a kill, failures, Dask."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from sims import sweep as sweep_mod
+from sims.cli import main
+from sims.sweep import COLUMNS, ResultsFile, run_sweep
+from sims.sweep_spec import Trial, load_sweep, parse_method, parse_sweep
+from sqp_formation.errors import ConfigError
+
+SMALL = {
+    "name": "small",
+    "grid": [
+        {
+            "scenarios": ["swap2"],
+            "methods": ["exp2", "bvc"],
+            "horizons": [10],
+            "noise": [0, 1],
+            "seeds": 2,
+        }
+    ],
+}
+
+
+def _rows(path: Path) -> list[dict]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_grid_expands_and_bvc_has_no_horizon():
+    sweep = parse_sweep(SMALL)
+    ids = [t.trial_id for t in sweep.trials()]
+    assert len(ids) == len(set(ids)) == 2 * 2 + 2 * 2  # exp2: 2 noise x 2 seeds; bvc too
+    assert "swap2|bvc|N0|noise1|seed1" in ids
+    assert "swap2|exp2|N10|noise0|seed0" in ids
+
+
+def test_grids_share_trials_once():
+    data = {"grid": [SMALL["grid"][0], {**SMALL["grid"][0], "seeds": 3}]}
+    assert len(parse_sweep(data).trials()) == 2 * 2 * 3
+
+
+def test_builtin_sweeps_cover_the_acceptance_grid():
+    full = load_sweep("full")
+    trials = full.trials()
+    for scenario in ("swap2", "narrow_passage", "pentagon", "swap4"):
+        mine = [t for t in trials if t.scenario == scenario and t.method == "exp2"]
+        assert {t.horizon for t in mine} == {20, 40, 60, 70}
+        assert {t.noise for t in mine} == {0, 1, 2}
+        assert len({t.seed for t in mine}) >= 50
+    assert any(t.method == "bvc" and t.scenario == "swap4" for t in trials)
+    assert len(load_sweep("quick").trials()) < len(trials)
+
+
+def test_methods_map_to_sharing_policies():
+    assert parse_method("exp3").rate == 3 and parse_method("exp3").sharing == "exponential"
+    assert parse_method("uniform3").stride == 3
+    assert parse_method("bvc").controller == "bvc"
+    for bad in ("exp1", "uniform0", "fancy", "exp"):
+        with pytest.raises(ConfigError, match="method"):
+            parse_method(bad)
+
+
+@pytest.mark.parametrize(
+    ("grid", "field"),
+    [
+        ({"methods": ["full", "telepathy"]}, "grid[0].methods"),
+        ({"scenarios": ["swap2", "moon"]}, "grid[0].scenarios"),
+        ({"colour": "red"}, "grid[0].colour"),
+        ({"noise": [0, 3]}, "grid[0].noise"),
+        ({"seeds": 0}, "grid[0].seeds"),
+        ({"horizons": [0]}, "grid[0].horizons"),
+        ({"horizons": "20"}, "grid[0].horizons"),
+    ],
+)
+def test_bad_sweep_file_is_one_line_exit_2_before_any_trial(tmp_path, capsys, grid, field):
+    table = {**SMALL["grid"][0], **grid}
+    lines = [f"{k} = {_toml(v)}" for k, v in table.items()]
+    path = tmp_path / "bad.toml"
+    path.write_text("[[grid]]\n" + "\n".join(lines) + "\n")
+    results = tmp_path / "r.csv"
+    assert main(["sweep", str(path), "--results", str(results)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and field in err
+    assert not results.exists()  # nothing ran, nothing written
+
+
+def _toml(v) -> str:
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    return f'"{v}"' if isinstance(v, str) else str(v)
+
+
+def test_unknown_top_level_key_and_missing_file(tmp_path, capsys):
+    path = tmp_path / "s.toml"
+    path.write_text('nmae = "x"\n')
+    assert main(["sweep", str(path)]) == 2
+    assert "nmae" in capsys.readouterr().err
+    assert main(["sweep", str(tmp_path / "none.toml")]) == 2
+    assert "sweep" in capsys.readouterr().err
+
+
+def test_parallel_sweep_writes_one_row_per_trial_then_skips_them(tmp_path):
+    results = tmp_path / "r.csv"
+    out = run_sweep(parse_sweep(SMALL), results, workers=2, progress=False)
+    rows = _rows(results)
+    assert (out.total, out.ran, out.failed) == (8, 8, 0)
+    assert sorted(r["trial_id"] for r in rows) == sorted(
+        t.trial_id for t in parse_sweep(SMALL).trials()
+    )
+    assert all(r["status"] == "ok" and r["reached"] == "True" for r in rows)
+    assert {r["worker"] for r in rows} != {""}
+    noisy = {
+        r["seed"]: float(r["mean_path_length_m"])
+        for r in rows
+        if r["trial_id"].startswith("swap2|exp2|N10|noise1")
+    }
+    assert noisy["0"] != noisy["1"]  # the seed reaches the noise
+    again = run_sweep(parse_sweep(SMALL), results, workers=2, progress=False)
+    assert (again.skipped, again.ran) == (8, 0)
+    assert len(_rows(results)) == 8
+
+
+def test_failed_trial_is_recorded_and_retried_only_on_request(tmp_path, monkeypatch):
+    real = sweep_mod._simulate
+
+    def flaky(trial: Trial) -> dict:
+        if trial.seed == 1 and trial.method == "exp2":
+            raise RuntimeError("solver exploded")
+        return real(trial)
+
+    monkeypatch.setattr(sweep_mod, "_simulate", flaky)
+    results = tmp_path / "r.csv"
+    out = run_sweep(parse_sweep(SMALL), results, workers=1, progress=False)
+    assert (out.ran, out.failed) == (8, 2)
+    errors = [r for r in _rows(results) if r["status"] == "error"]
+    assert len(errors) == 2 and all("RuntimeError: solver exploded" in r["error"] for r in errors)
+    assert run_sweep(parse_sweep(SMALL), results, workers=1, progress=False).ran == 0
+    monkeypatch.setattr(sweep_mod, "_simulate", real)
+    retry = run_sweep(parse_sweep(SMALL), results, workers=1, retry_failed=True, progress=False)
+    assert (retry.ran, retry.failed) == (2, 0)
+    assert len(_rows(results)) == 10  # the failures stay on record; the last row counts
+
+
+def test_torn_last_row_is_dropped_and_rerun(tmp_path):
+    results = tmp_path / "r.csv"
+    run_sweep(parse_sweep(SMALL), results, workers=1, progress=False)
+    text = results.read_text().splitlines(keepends=True)
+    results.write_text("".join(text[:-1]) + text[-1][:25])  # killed mid-write
+    out = run_sweep(parse_sweep(SMALL), results, workers=1, progress=False)
+    assert out.ran == 1
+    rows = _rows(results)
+    assert len(rows) == 8 and len({r["trial_id"] for r in rows}) == 8
+
+
+def test_results_file_with_other_columns_is_refused(tmp_path):
+    path = tmp_path / "r.csv"
+    path.write_text("a,b\n1,2\n")
+    with pytest.raises(ConfigError, match="results"):
+        ResultsFile(path)
+
+
+def test_killed_sweep_resumes_without_redoing_trials(tmp_path):
+    sweep_file = tmp_path / "s.toml"
+    sweep_file.write_text(
+        '[[grid]]\nscenarios = ["swap2"]\nmethods = ["exp2"]\nhorizons = [10]\n'
+        "noise = [1]\nseeds = 24\n"
+    )
+    results = tmp_path / "r.csv"
+    cmd = [sys.executable, "-m", "sims.cli", "sweep", str(sweep_file), "--results", str(results)]
+    proc = subprocess.Popen(
+        [*cmd, "--workers", "2"],
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not results.exists() or len(_rows(results)) < 4):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    before = _rows(results)
+    assert 4 <= len(before) < 24, "the sweep should have been killed part-way"
+    done = subprocess.run([*cmd, "--workers", "2"], capture_output=True, text=True, check=True)
+    after = _rows(results)
+    assert f"{len(before)} already done, {24 - len(before)} run now" in done.stdout
+    assert after[: len(before)] == before  # what was written stays as it was
+    assert sorted(r["trial_id"] for r in after) == sorted(
+        f"swap2|exp2|N10|noise1|seed{s}" for s in range(24)
+    )
+
+
+def test_progress_reports_eta(tmp_path, capsys):
+    run_sweep(parse_sweep(SMALL), tmp_path / "r.csv", workers=1, progress=True)
+    err = capsys.readouterr().err
+    assert "8 trials to run" in err and "ETA" in err and "8/8 100%" in err
+
+
+def test_cli_grid_flags_and_summary(tmp_path, capsys):
+    results = tmp_path / "r.csv"
+    argv = ["sweep", "--scenarios", "swap2", "--methods", "full", "--horizons", "10"]
+    assert main([*argv, "--seeds", "1", "--results", str(results), "--no-progress"]) == 0
+    assert "1 trials, 0 already done, 1 run now (0 failed)" in capsys.readouterr().out
+    assert main([*argv, "--workers", "0", "--results", str(results)]) == 2
+    assert "workers" in capsys.readouterr().err
+    assert main(["sweep", "quick", "--seeds", "3"]) == 2  # a file or flags, not both
+    assert "not both" in capsys.readouterr().err
+
+
+def test_stalled_run_ends_early_and_reached_run_does_not_stall():
+    from sims.noise import ProcessNoise
+    from sims.scenario import load_scenario
+    from sims.simulator import simulate
+
+    stuck = load_scenario("narrow_passage").with_overrides(horizon=10, sharing="position")
+    log = simulate(stuck, noise=ProcessNoise(0, 0), stall_timeout_s=5.0)
+    assert log.reached_step is None and log.stalled_step is not None
+    assert log.times[-1] < load_scenario("narrow_passage").duration
+    ok = simulate(load_scenario("swap2"), stall_timeout_s=5.0)
+    assert ok.reached_step is not None and ok.stalled_step is None
+
+
+def test_dask_local_cluster_gives_the_same_rows_as_local_processes(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    local = tmp_path / "local.csv"
+    run_sweep(parse_sweep(SMALL), local, workers=2, progress=False)
+    with distributed.LocalCluster(
+        host="127.0.0.1", n_workers=2, threads_per_worker=1, dashboard_address=None
+    ) as cluster:
+        remote = tmp_path / "dask.csv"
+        out = run_sweep(parse_sweep(SMALL), remote, scheduler=cluster.scheduler_address)
+    assert (out.ran, out.failed) == (8, 0)
+    key = ("reached", "mean_path_length_m", "travel_time_s", "energy", "collisions")
+    mine = {r["trial_id"]: tuple(r[k] for k in key) for r in _rows(local)}
+    theirs = {r["trial_id"]: tuple(r[k] for k in key) for r in _rows(remote)}
+    assert mine == theirs
+    assert _rows(remote)[0].keys() == set(COLUMNS)
+
+
+def test_unreachable_scheduler_is_a_one_line_error(capsys):
+    argv = ["sweep", "--scenarios", "swap2", "--methods", "full", "--horizons", "10"]
+    assert main([*argv, "--scheduler", "tcp://127.0.0.1:9"]) == 2
+    assert "scheduler" in capsys.readouterr().err

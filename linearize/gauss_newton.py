@@ -15,7 +15,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from linearize.angles import wrap_angle, wrap_array
+from linearize.angles import wrap_array, wrap_float
 
 
 @dataclass(frozen=True)
@@ -52,16 +52,20 @@ def velocity_directions(w: np.ndarray, heading: np.ndarray, initial_phi: float, 
     turn. The speed used to scale direction changes is at least ``speed_floor``.
     """
     speed = np.hypot(w[:, 0], w[:, 1])
-    fast = speed >= max(speed_floor, 1e-9)
+    threshold = max(speed_floor, 1e-9)
+    if speed.min() >= threshold:
+        # every stage fast (the common case): then max(speed, 1e-9) and
+        # max(speed, speed_floor) are the speed itself
+        return w[:, :2] / speed[:, None], speed
+    fast = speed >= threshold
     direction = w[:, :2] / np.maximum(speed, 1e-9)[:, None]
-    if not fast.all():
-        phi = np.arctan2(direction[:, 1], direction[:, 0]) - heading
-        source = np.maximum.accumulate(np.where(fast, np.arange(fast.size), -1))
-        held = np.where(source >= 0, phi[np.maximum(source, 0)], initial_phi)
-        psi = heading + held
-        slow = ~fast
-        direction[slow, 0] = np.cos(psi[slow])
-        direction[slow, 1] = np.sin(psi[slow])
+    phi = np.arctan2(direction[:, 1], direction[:, 0]) - heading
+    source = np.maximum.accumulate(np.where(fast, np.arange(fast.size), -1))
+    held = np.where(source >= 0, phi[np.maximum(source, 0)], initial_phi)
+    psi = heading + held
+    slow = ~fast
+    direction[slow, 0] = np.cos(psi[slow])
+    direction[slow, 1] = np.sin(psi[slow])
     return direction, np.maximum(speed, speed_floor)
 
 
@@ -98,37 +102,37 @@ def polar_input_terms(
     ex, ey = direction[:, 0], direction[:, 1]
     a, b = w_bar[:, 0], w_bar[:, 1]
     inv = 1.0 / speed_lin
+    # one buffer for the three Jacobians, [J_phi | J_dv | J_dphi]; the terms are views
+    J = np.zeros((N, 13))
+    J_phi, J_dv, J_dphi = J[:, :3], J[:, 3:7], J[:, 7:]
     # d phi / d(a, b, theta) = (-e_y / v, e_x / v, -1) at the linearisation point
-    J_phi = np.empty((N, 3))
-    J_phi[:, 0] = -ey * inv
-    J_phi[:, 1] = ex * inv
+    np.multiply(direction[:, ::-1], inv[:, None], out=J_phi[:, :2])
+    np.negative(J_phi[:, 0], out=J_phi[:, 0])
     J_phi[:, 2] = -1.0
     phi_bar = wrap_array(np.arctan2(ey, ex) - theta_bar)
     jz = J_phi[:, 0] * a + J_phi[:, 1] * b - theta_bar  # J_phi . z_bar
     terms = {"phi": GaussNewtonTerms(J_phi, phi_bar - jz, _constant(N, phi_weight))}
     # v ~= ||w_bar|| + e . (w - w_bar) = e . w + v_const
     v_const = np.hypot(a, b) - (ex * a + ey * b)
-    J_dv = np.zeros((N, 4))
-    J_dv[:, 0], J_dv[:, 1] = ex, ey
-    J_dv[1:, 2], J_dv[1:, 3] = -ex[:-1], -ey[:-1]
-    d_dv = v_const.copy()
-    d_dv[1:] -= v_const[:-1]
-    d_dv[0] -= last_speed
+    J_dv[:, :2] = direction
+    np.negative(direction[:-1], out=J_dv[1:, 2:])
+    d_dv = np.empty(N)
+    np.subtract(v_const[1:], v_const[:-1], out=d_dv[1:])
+    d_dv[0] = v_const[0] - last_speed
     terms["dv"] = GaussNewtonTerms(J_dv, d_dv, _constant(N, dv_weight))
     # phi_n - phi_{n-1} ~= J_n z_n - J_{n-1} z_{n-1}
     #                      + wrap(phi_bar_n - phi_bar_{n-1}) - (J_n zb_n - J_{n-1} zb_{n-1})
-    J_dphi = np.zeros((N, 6))
     J_dphi[:, :3] = J_phi
-    J_dphi[1:, 3:] = -J_phi[:-1]
+    np.negative(J_phi[:-1], out=J_dphi[1:, 3:])
     d_dphi = np.empty(N)
-    d_dphi[1:] = wrap_array(phi_bar[1:] - phi_bar[:-1]) - (jz[1:] - jz[:-1])
+    np.subtract(wrap_array(phi_bar[1:] - phi_bar[:-1]), jz[1:] - jz[:-1], out=d_dphi[1:])
     weights = _constant(N, dphi_weight)
     if last_phi is None:
         weights = weights.copy()
         d_dphi[0] = 0.0
         weights[0] = 0.0
     else:
-        d_dphi[0] = wrap_angle(phi_bar[0] - last_phi) - jz[0]
+        d_dphi[0] = wrap_float(float(phi_bar[0]) - last_phi) - float(jz[0])
     terms["dphi"] = GaussNewtonTerms(J_dphi, d_dphi, weights)
     return terms
 

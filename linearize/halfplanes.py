@@ -51,13 +51,16 @@ def circle_halfplanes(
     centres = np.asarray(centres, dtype=float)
     diff = np.asarray(points, dtype=float) - centres
     dist = np.hypot(diff[..., 0], diff[..., 1])
-    degenerate = dist < 1e-9
-    normal = diff / np.maximum(dist, 1e-9)[..., None]
-    if degenerate.any():
-        fb = np.array([1.0, 0.0]) if fallback_direction is None else fallback_direction
-        fb = np.broadcast_to(np.asarray(fb, dtype=float), normal.shape)
-        fb = fb / np.maximum(np.linalg.norm(fb, axis=-1, keepdims=True), 1e-12)
-        normal = np.where(degenerate[..., None], fb, normal)
+    if dist.size and dist.min() >= 1e-9:  # the common case: no point on a centre
+        normal = diff / dist[..., None]
+    else:
+        degenerate = dist < 1e-9
+        normal = diff / np.maximum(dist, 1e-9)[..., None]
+        if degenerate.any():
+            fb = np.array([1.0, 0.0]) if fallback_direction is None else fallback_direction
+            fb = np.broadcast_to(np.asarray(fb, dtype=float), normal.shape)
+            fb = fb / np.maximum(np.linalg.norm(fb, axis=-1, keepdims=True), 1e-12)
+            normal = np.where(degenerate[..., None], fb, normal)
     offset = normal[..., 0] * centres[..., 0] + normal[..., 1] * centres[..., 1] + radius
     return HalfPlanes(normal=normal, offset=offset)
 

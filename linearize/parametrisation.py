@@ -8,6 +8,8 @@ Delta v, Delta phi (eqs. 4.6, 4.9), which ``linearize.gauss_newton`` linearises,
 the speed bound ||(a, b)|| <= v_max, which ``speed_polygon`` linearises.
 """
 
+from functools import lru_cache
+
 import numpy as np
 
 from linearize.angles import wrap_array
@@ -69,10 +71,23 @@ def speed_polygon(direction: np.ndarray, v_max: float, sides: int = 8, outer: bo
     direction = np.asarray(direction, dtype=float)
     if direction.ndim == 1:  # angles -> unit vectors
         direction = np.stack([np.cos(direction), np.sin(direction)], axis=-1)
-    # facet normals: the direction rotated by j 2 pi / sides (+ pi / sides when inscribed)
+    c, s, shrink = _facet_rotations(sides, outer)
+    normals = np.empty((direction.shape[0], sides // 2, 2))
+    x, y = direction[:, :1], direction[:, 1:]
+    np.subtract(x * c, y * s, out=normals[..., 0])
+    np.add(x * s, y * c, out=normals[..., 1])
+    return normals, float(v_max) if outer else v_max * shrink
+
+
+@lru_cache(maxsize=16)
+def _facet_rotations(sides: int, outer: bool) -> tuple[np.ndarray, np.ndarray, float]:
+    """cos and sin (sides/2,) of the facet normals' angles to the direction (read-only),
+    and cos(pi / sides), the inscribed polygon's inner radius over v_max.
+
+    The angles are j 2 pi / sides, j = 0..sides/2 - 1, plus pi / sides when inscribed.
+    """
     angles = (0.0 if outer else np.pi / sides) + np.arange(sides // 2) * (2 * np.pi / sides)
     c, s = np.cos(angles), np.sin(angles)
-    normals = np.empty((direction.shape[0], sides // 2, 2))
-    normals[..., 0] = direction[:, :1] * c - direction[:, 1:] * s
-    normals[..., 1] = direction[:, :1] * s + direction[:, 1:] * c
-    return normals, float(v_max) if outer else v_max * np.cos(np.pi / sides)
+    c.setflags(write=False)
+    s.setflags(write=False)
+    return c, s, np.cos(np.pi / sides)

@@ -49,13 +49,18 @@ from linearize import (
     to_world_velocity,
     velocity_directions,
 )
-from linearize.angles import wrap_angle
+from linearize.angles import wrap_array
 from linearize.formation import distance_terms, heading_terms
 from sqp_formation.config import ControllerConfig
 from sqp_formation.controller_base import ControllerBase
 from sqp_formation.messages import PlanMessage, align_many, make_message
 from sqp_formation.mpc_qp import MPCQuadraticProgram
-from sqp_formation.neighbours import NeighbourPlans, gather_neighbours, robot_halfplanes
+from sqp_formation.neighbours import (
+    NeighbourPlans,
+    gather_neighbours,
+    no_robot_terms,
+    robot_halfplanes,
+)
 from sqp_formation.obstacles import Obstacle, obstacle_arrays, predict_centres
 from sqp_formation.osqp_backend import OSQPBackend
 from sqp_formation.results import StepResult
@@ -133,7 +138,21 @@ class SQPController(ControllerBase):
         self._bounded_steps = bool(np.isfinite(trust).any())
         self._converged_mode = config.sqp.mode == "converged"
         self._trust_scale = 1.0
-        self._all_active = np.ones((config.max_obstacles, N), dtype=bool)
+        # which obstacle slots are used, by the number of obstacles given one (read-only)
+        self._obstacle_active = []
+        for used in range(config.max_obstacles + 1):
+            active = np.zeros((config.max_obstacles, N), dtype=bool)
+            active[:used] = True
+            active.setflags(write=False)
+            self._obstacle_active.append(active)
+        # configuration constants read every step (some are properties that build objects)
+        self._policy = config.avoidance.policy
+        self._budget = config.sqp.iterations
+        self._robot_slots = config.avoidance.slots
+        self._map_box = None
+        if mpc.map_bounds is not None:
+            (xmin, xmax), (ymin, ymax) = mpc.map_bounds
+            self._map_box = (np.array([xmin, ymin]), np.array([xmax, ymax]))
         self._times = mpc.dt * np.arange(1, N + 1)
         self._keep_out = config.robot.safety_radius
         # the internal model is linear: its affine form never changes
@@ -191,11 +210,10 @@ class SQPController(ControllerBase):
         recovered = False
         merit = np.inf
         self._trust_scale = 1.0
-        budget = self.config.sqp.iterations
+        budget = self._budget
+        centres, slot_radii = predicted[slots], radii[slots]
         while sqp_iterations < budget:
-            sub = self.linearise(
-                state, xbar, wbar, predicted[slots], radii[slots], neighbours, formation
-            )
+            sub = self.linearise(state, xbar, wbar, centres, slot_radii, neighbours, formation)
             qp.write(sub)
             result = self.backend.solve(warm[0], warm[1], hessian_changed=qp.has_gauss_newton)
             sqp_iterations += 1
@@ -218,7 +236,7 @@ class SQPController(ControllerBase):
             if self._converged_mode:
                 # trust-region SQP on the true merit: a step that does not lower it is
                 # rejected and the trust region halved; an accepted one widens it again
-                value = self._merit(X, W, predicted[slots], radii[slots], sub, formation)
+                value = self._merit(X, W, centres, slot_radii, sub, formation)
                 if solution is not None and value >= merit:
                     self._trust_scale *= 0.5
                     if self._trust_scale < 1e-3:
@@ -227,6 +245,9 @@ class SQPController(ControllerBase):
                 merit = value
                 self._trust_scale = min(1.0, 2.0 * self._trust_scale)
             solution = result
+            if sqp_iterations >= budget:  # the last QP allowed: no convergence test needed
+                xbar, wbar = X, W
+                break
             change = max(float(np.max(np.abs(W - wbar))), float(np.max(np.abs(X - xbar))))
             xbar, wbar = X, W
             warm = (result.x, result.y)
@@ -247,9 +268,7 @@ class SQPController(ControllerBase):
         model_inputs[0] = command
         self._last_command = command
         mpc = self.config.mpc
-        self._sent = make_message(
-            self.config.avoidance.policy, self.robot_id, k, k * mpc.dt, states, self.horizon
-        )
+        self._sent = make_message(self._policy, self.robot_id, k, k * mpc.dt, states, self.horizon)
         self._k = k + 1
         violations = self._violations(states, predicted, radii)
         violations["robot"] = self._robot_violation(states)
@@ -336,7 +355,7 @@ class SQPController(ControllerBase):
         terms = {}
         if self.polar:
             # eq. 4.6 with the heading error wrapped to (-pi, pi]
-            heading = xbar[:, 2] - wrap_angle(xbar[:, 2] - self.goal[2])
+            heading = xbar[:, 2] - wrap_array(xbar[:, 2] - self.goal[2])
             direction, speed_lin = velocity_directions(
                 wbar, xbar[:-1, 2], self._last_command[1], mpc.speed_floor
             )
@@ -364,16 +383,14 @@ class SQPController(ControllerBase):
                     xbar[None, 1:, :2], centres, (radii + self._keep_out)[:, None]
                 )
             if k == S:  # every slot used: the arrays as they are
-                terms_ = HalfPlaneTerms(hp.normal, hp.offset, self._all_active)
+                normal, offset = hp.normal, hp.offset
             else:
                 normal = np.zeros((S, N, 2))
                 offset = np.zeros((S, N))
-                active = np.zeros((S, N), dtype=bool)
                 if k:
-                    normal[:k], offset[:k], active[:k] = hp.normal, hp.offset, True
-                terms_ = HalfPlaneTerms(normal, offset, active)
-            halfplanes["obstacle"] = terms_
-        slots = self.config.avoidance.slots
+                    normal[:k], offset[:k] = hp.normal, hp.offset
+            halfplanes["obstacle"] = HalfPlaneTerms(normal, offset, self._obstacle_active[k])
+        slots = self._robot_slots
         if slots and neighbours is not None:
             halfplanes["robot"] = robot_halfplanes(
                 self.config.avoidance,
@@ -385,9 +402,7 @@ class SQPController(ControllerBase):
             )
             self._last_robot_terms = halfplanes["robot"]
         elif slots:
-            halfplanes["robot"] = HalfPlaneTerms(
-                np.zeros((slots, N, 2)), np.zeros((slots, N)), np.zeros((slots, N), dtype=bool)
-            )
+            halfplanes["robot"] = no_robot_terms(slots, N)
         band = None
         if formation is not None:
             band = self._formation_terms(xbar, formation, terms)
@@ -542,11 +557,13 @@ class SQPController(ControllerBase):
         clipping changes an input, the states are rolled out again (the internal model is
         linear: a cumulative sum).
         """
-        clipped = np.clip(w, self._lo, self._hi)
+        clipped = np.minimum(np.maximum(w, self._lo), self._hi)  # np.clip, without its overhead
         if self.polar:
+            v_max = self.config.mpc.v_max
             speed = np.hypot(clipped[:, 0], clipped[:, 1])
-            scale = np.minimum(1.0, self.config.mpc.v_max / np.maximum(speed, 1e-12))
-            clipped[:, :2] *= scale[:, None]
+            if speed.max() > v_max:  # else every scale below would be exactly 1
+                scale = np.minimum(1.0, v_max / np.maximum(speed, 1e-12))
+                clipped[:, :2] *= scale[:, None]
         if not self._converged_mode or np.array_equal(clipped, w):
             # real-time iteration's inscribed polygon: clipping only trims solver tolerance
             return clipped, states
@@ -588,10 +605,9 @@ class SQPController(ControllerBase):
             diff = pos[None] - predicted
             dist = np.hypot(diff[..., 0], diff[..., 1])
             out["obstacle"] = max(0.0, float((radii[:, None] + self._keep_out - dist).max()))
-        if self.config.mpc.map_bounds is not None:
-            (xmin, xmax), (ymin, ymax) = self.config.mpc.map_bounds
-            lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])
-            out["map"] = float(max(0.0, np.max(lo - pos), np.max(pos - hi)))
+        if self._map_box is not None:
+            lo, hi = self._map_box
+            out["map"] = max(0.0, float((lo - pos).max()), float((pos - hi).max()))
         return out
 
 

@@ -61,4 +61,4 @@ class ControllerBase:
             u = np.zeros(self.nu)
             if self.polar:
                 u[1] = self._last_command[1]
-        return np.clip(u, self.u_min, self.u_max)
+        return np.minimum(np.maximum(u, self.u_min), self.u_max)  # np.clip, faster

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from linearize import GaussNewtonTerms
 from sqp_formation.config import ControllerConfig, Relaxation
 from sqp_formation.sparse_pattern import PatternBuilder
 
@@ -242,7 +243,11 @@ class MPCQuadraticProgram:
         self._build_shift_maps(block_vars, block_rows)
         self._written_dynamics = None
         self._written_bounds = None
+        self._written_speed_bound = None
+        self._written_halfplanes: dict = {}
+        self._written_active: dict = {}
         self._target = np.zeros((N + 1, nx))
+        self._build_views()
 
     # ------------------------------------------------------------------------------------
     def _build_cost(self, config: ControllerConfig, block_vars: dict) -> None:
@@ -304,17 +309,17 @@ class MPCQuadraticProgram:
             r, k = var.shape
             self._gn_slices[name] = (slice(h0, h0 + r * k * k), slice(g0, g0 + r * k))
             h0, g0 = h0 + r * k * k, g0 + r * k
-        self._gn_hess, self._gn_grad = np.zeros(h0), np.zeros(g0)
         self._gn_q_index = (
             np.concatenate([var.ravel() for _, var in t_gn.values()]) if t_gn else np.zeros(0, int)
         )
         nnz = self.P.nnz
-        self._gn_P_scatter = sp.csr_matrix(
+        P_scatter = sp.csr_matrix(
             (self._gn_P_scale, (self._gn_P_index, np.arange(h0))), shape=(nnz, h0)
         )
-        self._gn_q_scatter = sp.csr_matrix(
+        q_scatter = sp.csr_matrix(
             (np.ones(g0), (self._gn_q_index, np.arange(g0))), shape=(self.n, g0)
         )
+        self._fuse_polar_groups(P_scatter, q_scatter, h0, g0)
         self.state_cost_index = index[t_state]  # (N+1, 4 or 3): xx, xy, yy[, tt]
 
         if nx == 3:
@@ -351,6 +356,69 @@ class MPCQuadraticProgram:
         for var, rel in slack_weights:
             self.q[var] = rel.l1_weight
         self.q_base = self.q.copy()
+
+    def _fuse_polar_groups(self, P_scatter, q_scatter, h0: int, g0: int) -> None:
+        """Lay out the Gauss–Newton buffers that ``write_gauss_newton`` scatters into P, q.
+
+        The polar robot's three groups ("phi", "dv", "dphi": N rows each, 3 + 4 + 6
+        variables) are handled as one: their Jacobians side by side, J (N, 13), and
+        2 w J likewise; every entry 2 w J_i J_j of their blocks is then one product of two
+        gathered entries (index maps ``left``, ``right``), in the group-by-group order. The
+        other groups (formation) keep a (R, k, k) block each. Their gradients 2 w d J are
+        computed side by side too, so the q scatter's columns are renumbered; each entry of
+        P and q still sums the same terms in the same order.
+        """
+        N = self.horizon
+        fused = [name for name in ("phi", "dv", "dphi") if name in self._gn_slices]
+        widths = [self.gauss_newton_vars[name].shape[1] for name in fused]
+        K = sum(widths)
+        self._gn_hess, self._gn_grad = np.zeros(h0), np.zeros(g0)
+        g_map = np.arange(g0)
+        left, right = [], []
+        offset = 0
+        for name, k in zip(fused, widths, strict=True):
+            r, i, j = np.indices((N, k, k))
+            left.append((r * K + offset + i).ravel())
+            right.append((r * K + offset + j).ravel())
+            r, i = np.indices((N, k))
+            g_map[self._gn_slices[name][1]] = (r * K + offset + i).ravel()
+            offset += k
+        self._gn_P_scatter = (
+            P_scatter.shape[0],
+            h0,
+            P_scatter.indptr,
+            P_scatter.indices,
+            P_scatter.data,
+        )
+        # the same rows, entries and order; the fused gradients' columns renumbered
+        self._gn_q_scatter = (
+            q_scatter.shape[0],
+            g0,
+            q_scatter.indptr,
+            g_map[q_scatter.indices].astype(q_scatter.indices.dtype),
+            q_scatter.data,
+        )
+        self._gn_fused = None
+        if fused:
+            h_end = self._gn_slices[fused[-1]][0].stop
+            g_end = self._gn_slices[fused[-1]][1].stop
+            self._gn_fused = (
+                fused,
+                np.repeat(np.arange(len(fused)), widths),  # group of each column
+                np.concatenate(left),
+                np.concatenate(right),
+                self._gn_hess[:h_end],
+                self._gn_grad[:g_end].reshape(N, K),
+            )
+        self._gn_weights = (None, None)  # (weights given, their 2 w per column) last step
+        self._gn_views = {}
+        for name, (h, g) in self._gn_slices.items():
+            if name not in fused:
+                r, k = self.gauss_newton_vars[name].shape
+                self._gn_views[name] = (
+                    self._gn_hess[h].reshape(r, k, k),
+                    self._gn_grad[g].reshape(r, k),
+                )
 
     def _gauss_newton_groups(self) -> dict[str, np.ndarray]:
         """Variables of each Gauss–Newton residual (see ``linearize.polar_input_terms``)."""
@@ -398,6 +466,31 @@ class MPCQuadraticProgram:
         self.primal_shift = primal
         self.dual_shift = dual
 
+    def _build_views(self) -> None:
+        """Views of the value buffers that the per-step writers fill (no fancy indexing).
+
+        Row blocks are contiguous, so each is a reshaped slice of ``l`` or ``u``; the
+        Gauss–Newton buffers are viewed per group as (R, k, k) and (R, k) blocks.
+        """
+
+        def view(buffer: np.ndarray, index: np.ndarray) -> np.ndarray:
+            start = int(index.flat[0]) if index.size else 0
+            assert np.array_equal(index.ravel(), np.arange(start, start + index.size))
+            return buffer[start : start + index.size].reshape(index.shape)
+
+        self._init_l, self._init_u = view(self.l, self.init_rows), view(self.u, self.init_rows)
+        self._hp_l = {name: view(self.l, b.rows) for name, b in self.blocks.items()}
+        self._hp_slack_u = {
+            name: view(self.u, self._slack_row_of_var[b.slack])
+            for name, b in self.blocks.items()
+            if b.slack is not None
+        }
+        if self.speed_rows is not None:
+            self._speed_l, self._speed_u = (
+                view(self.l, self.speed_rows),
+                view(self.u, self.speed_rows),
+            )
+
     # -- value writers: each control step ------------------------------------------------
     def write(self, sub) -> None:
         """Copy a ``ConvexSubproblem`` into the value buffers (no allocation of structure)."""
@@ -417,7 +510,10 @@ class MPCQuadraticProgram:
         if self.band_rows is not None:
             self.write_band(sub.formation_band)
         for name, hp in sub.halfplanes.items():
+            if hp is self._written_halfplanes.get(name) and _read_only(hp):
+                continue  # the same constant terms as last step (e.g. no neighbours)
             self.write_halfplanes(name, hp.normal, hp.offset, hp.active)
+            self._written_halfplanes[name] = hp
 
     @property
     def has_gauss_newton(self) -> bool:
@@ -442,34 +538,54 @@ class MPCQuadraticProgram:
     def write_speed_polygon(self, normals: np.ndarray, bound: float) -> None:
         """Rows -bound <= normal . (a_n, b_n) <= bound; normals (N, 4, 2)."""
         self.A.data[self._a_index["speed"]] = normals
-        self.l[self.speed_rows] = -bound
-        self.u[self.speed_rows] = bound
+        if bound != self._written_speed_bound:  # a constant of the configuration
+            self._speed_l[...] = -bound
+            self._speed_u[...] = bound
+            self._written_speed_bound = bound
 
     def write_gauss_newton(self, terms: dict) -> None:
         """P = constant part + every group's 2 w J J'; q += 2 w d J (after write_cost)."""
-        hess, grad = self._gn_hess, self._gn_grad
-        for name, (h, g) in self._gn_slices.items():
+        if self._gn_fused is not None:
+            names, columns, left, right, hess, grad = self._gn_fused
+            ts = [terms.get(name) for name in names]
+            if None in ts:  # a group without terms this step contributes nothing
+                rows = self.horizon
+                ts = [
+                    t or GaussNewtonTerms(np.zeros(v.shape), np.zeros(rows), np.zeros(rows))
+                    for t, v in zip(ts, (self.gauss_newton_vars[n] for n in names), strict=True)
+                ]
+            J = np.concatenate([t.jacobian for t in ts], axis=1)  # (N, 13)
+            weights = [t.weight for t in ts]
+            given, w2 = self._gn_weights
+            if given is None or any(
+                a is not b or a.flags.writeable for a, b in zip(weights, given, strict=True)
+            ):  # else the same read-only weights as last step (they rarely change)
+                w2 = 2.0 * np.array(weights).take(columns, axis=0).T
+                self._gn_weights = (weights, w2)
+            wJ = w2 * J
+            np.multiply(wJ.ravel().take(left), J.ravel().take(right), out=hess)
+            constants = np.array([t.constant for t in ts]).take(columns, axis=0).T
+            np.multiply(constants, wJ, out=grad)
+        for name, (hess, grad) in self._gn_views.items():
             t = terms.get(name)
             if t is None:  # no such terms this step (e.g. no formation neighbour)
-                hess[h] = 0.0
-                grad[g] = 0.0
+                hess[...] = 0.0
+                grad[...] = 0.0
                 continue
-            J, w2 = t.jacobian, 2.0 * t.weight
-            wJ = w2[:, None] * J
-            np.multiply(wJ[:, :, None], J[:, None, :], out=hess[h].reshape(J.shape + J.shape[1:]))
-            np.multiply(t.constant[:, None], wJ, out=grad[g].reshape(J.shape))
+            J = t.jacobian
+            wJ = (2.0 * t.weight)[:, None] * J
+            np.multiply(wJ[:, :, None], J[:, None, :], out=hess)
+            np.multiply(t.constant[:, None], wJ, out=grad)
         # scatter every block entry into P's values and q (sparse mat-vecs fixed at setup)
         P = self.P.data
         P[:] = self.P_base
-        S = self._gn_P_scatter
-        csr_matvec(S.shape[0], S.shape[1], S.indptr, S.indices, S.data, hess, P)
-        S = self._gn_q_scatter
-        csr_matvec(S.shape[0], S.shape[1], S.indptr, S.indices, S.data, grad, self.q)
+        csr_matvec(*self._gn_P_scatter, self._gn_hess, P)
+        csr_matvec(*self._gn_q_scatter, self._gn_grad, self.q)
 
     def write_initial_state(self, q0: np.ndarray) -> None:
         """Equality q_0 = measured state (eq. 4.8a)."""
-        self.l[self.init_rows] = q0
-        self.u[self.init_rows] = q0
+        self._init_l[...] = q0
+        self._init_u[...] = q0
 
     def write_dynamics(self, A: np.ndarray, B: np.ndarray, c: np.ndarray) -> None:
         """Rows q_{n+1} - A_n q_n - B_n u_n = c_n; shapes (N,nx,nx), (N,nx,nu), (N,nx)."""
@@ -493,11 +609,15 @@ class MPCQuadraticProgram:
         rows get an infinite lower bound and so constrain nothing.
         """
         block = self.blocks[name]
+        self._written_halfplanes.pop(name, None)  # ``write`` records what it wrote
         self.A.data[block.normal_index] = normal
-        self.l[block.rows] = np.where(active, offset, -INF)
-        if block.slack is not None:
+        self._hp_l[name][...] = np.where(active, offset, -INF)
+        if block.slack is not None and not (
+            active is self._written_active.get(name) and not active.flags.writeable
+        ):
             # the slack of an unused slot is pinned to zero instead of left free
-            self.u[self._slack_row_of_var[block.slack]] = np.where(active, INF, 0.0)
+            self._hp_slack_u[name][...] = np.where(active, INF, 0.0)
+            self._written_active[name] = active
 
     def write_cost(
         self, goal: np.ndarray, heading_targets: np.ndarray | None, last_input: np.ndarray
@@ -526,3 +646,10 @@ class MPCQuadraticProgram:
     def reset_hessian(self) -> None:
         """Restore P to its constant part (before formation terms add to it)."""
         self.P.data[:] = self.P_base
+
+
+def _read_only(terms) -> bool:
+    """Whether none of a ``HalfPlaneTerms``' arrays can change after it was written."""
+    return not (
+        terms.normal.flags.writeable or terms.offset.flags.writeable or terms.active.flags.writeable
+    )

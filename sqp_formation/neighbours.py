@@ -21,6 +21,7 @@ The half-planes follow the avoidance mode:
 """
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -82,9 +83,7 @@ def gather_neighbours(
     with_mine = config.mode == "buffered" and my_message is not None and bool(near)
     batch = [*near, my_message] if with_mine else near
     if not batch:
-        return NeighbourPlans(
-            np.zeros(0, int), np.zeros((0, N, 2)), np.zeros((0, N), bool), None, None
-        )
+        return _no_neighbours(N)
     states, valid = _align_many(batch, step, N, config.interpolate, columns=2)
     mine = mine_valid = None
     if with_mine:
@@ -111,11 +110,11 @@ def robot_halfplanes(
     """
     N = linearisation_positions.shape[0]
     C = plans.count
+    if C == 0 or slots == 0:
+        return no_robot_terms(slots, N)
     normal = np.zeros((slots, N, 2))
     offset = np.zeros((slots, N))
     active = np.zeros((slots, N), dtype=bool)
-    if C == 0 or slots == 0:
-        return HalfPlaneTerms(normal, offset, active)
     if config.mode == "buffered" and plans.mine is not None:
         mine = np.broadcast_to(plans.mine, plans.positions.shape)
         tie = np.zeros((C, 1, 2))
@@ -148,3 +147,26 @@ def robot_halfplanes(
     offset[:] = np.take_along_axis(hp.offset, order, axis=0)
     active[:] = np.take_along_axis(mask, order, axis=0)
     return HalfPlaneTerms(normal, offset, active)
+
+
+@lru_cache(maxsize=32)
+def _no_neighbours(horizon: int) -> NeighbourPlans:
+    """No neighbour this step (read-only, one object per horizon)."""
+    arrays = (np.zeros(0, int), np.zeros((0, horizon, 2)), np.zeros((0, horizon), bool))
+    for a in arrays:
+        a.setflags(write=False)
+    return NeighbourPlans(*arrays, None, None)
+
+
+@lru_cache(maxsize=32)
+def no_robot_terms(slots: int, horizon: int) -> HalfPlaneTerms:
+    """Unused neighbour slots, (slots, N): all inactive; one read-only object per shape, so
+    the QP writes it once (``MPCQuadraticProgram.write`` skips what it wrote last)."""
+    arrays = (
+        np.zeros((slots, horizon, 2)),
+        np.zeros((slots, horizon)),
+        np.zeros((slots, horizon), dtype=bool),
+    )
+    for a in arrays:
+        a.setflags(write=False)
+    return HalfPlaneTerms(*arrays)

@@ -43,10 +43,9 @@ def obstacle_arrays(obstacles) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     for i, ob in enumerate(obstacles):
         if not isinstance(ob, Obstacle):
             raise ConfigError(f"obstacles[{i}]", f"expected an Obstacle, got {type(ob).__name__}")
-    centres = np.array([ob.position for ob in obstacles], dtype=float)
-    velocities = np.array([ob.velocity for ob in obstacles], dtype=float)
-    radii = np.array([ob.radius for ob in obstacles], dtype=float)
-    return centres, velocities, radii
+    # one array built from Python floats, then split: rows [x, y, vx, vy, r]
+    table = np.array([(*ob.position, *ob.velocity, ob.radius) for ob in obstacles], dtype=float)
+    return table[:, :2], table[:, 2:4], table[:, 4]
 
 
 def predict_centres(centres: np.ndarray, velocities: np.ndarray, times: np.ndarray) -> np.ndarray:

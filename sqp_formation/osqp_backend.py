@@ -6,6 +6,7 @@ residual, recomputed here, is small. Status numbers differ between OSQP releases
 compared through the named constants of ``osqp.SolverStatus`` only.
 """
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -33,12 +34,12 @@ _STATUS = {
 }
 
 
+_STATUS_BY_VALUE = {int(osqp_status): ours for osqp_status, ours in _STATUS.items()}
+
+
 def map_status(status_val: int) -> SolveStatus:
     """OSQP's integer status -> SolveStatus (unknown values are UNSOLVED)."""
-    try:
-        return _STATUS[_S(status_val)]
-    except ValueError:
-        return SolveStatus.UNSOLVED
+    return _STATUS_BY_VALUE.get(int(status_val), SolveStatus.UNSOLVED)
 
 
 @dataclass(frozen=True)
@@ -153,14 +154,14 @@ def check_solution(qp, settings, x, y, status, iterations, solver_time, solve_ti
     y = np.asarray(y, dtype=float) if y is not None else np.zeros(qp.m)
     residual = np.inf
     # NaN propagates through max/min; the largest magnitude catches finite garbage
-    size = max(float(x.max()), -float(x.min())) if x.shape == (qp.n,) else np.nan
-    if np.isfinite(size):
+    size = max(float(x.max()), -float(x.min())) if x.shape == (qp.n,) else math.nan
+    if math.isfinite(size):
         Az = qp.matvec(x)
         short = qp.l - Az
         np.maximum(short, Az - qp.u, out=short)
         residual = max(0.0, float(short.max()))
         if status.usable:
-            if size > settings.max_abs_value or not np.isfinite(float(y.sum())):
+            if size > settings.max_abs_value or not math.isfinite(float(y.sum())):
                 status = SolveStatus.NUMERICAL_ERROR
             elif residual > settings.residual_tolerance:
                 status = SolveStatus.RESIDUAL_CHECK_FAILED

@@ -184,13 +184,17 @@ class SweepOutcome:
 
 
 def pending_trials(sweep: Sweep, results: ResultsFile, retry_failed: bool = False) -> list:
-    """The sweep's trials that the results file does not hold yet."""
+    """The sweep's trials that the results file does not hold yet, in a fixed shuffled
+    order: cheap and expensive cells mix, so the ETA is honest from the start and no
+    worker is left with only the slow cells at the end."""
     redo = {"error"} if retry_failed else set()
-    return [
+    todo = [
         t
         for t in sweep.trials()
         if t.trial_id not in results.done or results.done[t.trial_id] in redo
     ]
+    order = np.random.default_rng(0).permutation(len(todo))
+    return [todo[i] for i in order]
 
 
 def run_sweep(

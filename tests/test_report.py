@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 from matplotlib.axes import Axes
 
-from sims.report import figure_against_noise, load_rows, write_report
+from sims.report import load_rows, write_report
+from sims.report_figures import figure_against_noise
 from sqp_formation.errors import ConfigError
 
 FIELDS = [

@@ -23,9 +23,20 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
     return wrapped
 
 
-def wrap_array(angle: np.ndarray) -> np.ndarray:
-    """``wrap_angle`` for an ndarray, without the scalar handling (hot paths)."""
-    return np.pi - np.mod(np.pi - angle, 2.0 * np.pi)
+# 0-d float64 arrays: numpy converts a Python float operand on every call, these it does not
+_PI = np.array(np.pi)
+_TWO_PI = np.array(2.0 * np.pi)
+
+
+def wrap_array(angle: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``wrap_angle`` for a float64 ndarray, without the scalar handling (hot paths).
+
+    The same formula, bit for bit, computed in one buffer: a new array, or ``out`` (which
+    may be ``angle`` itself, to wrap in place).
+    """
+    out = np.subtract(_PI, angle, out=out)
+    np.mod(out, _TWO_PI, out=out)
+    return np.subtract(_PI, out, out=out)
 
 
 def wrap_float(angle: float) -> float:

@@ -10,12 +10,15 @@ parametrisation (see ``linearize.parametrisation``): phi = psi(a, b) - theta wit
 psi = atan2(b, a), and v = ||(a, b)||.
 """
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
 from linearize.angles import wrap_array, wrap_float
+
+_MINUS_ONE = np.array(-1.0)  # 0-d: numpy converts a Python float operand on every call
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,117 @@ def velocity_directions(w: np.ndarray, heading: np.ndarray, initial_phi: float, 
     return direction, np.maximum(speed, speed_floor)
 
 
+POLAR_GROUPS = ("phi", "dv", "dphi")
+"""Names of the polar robot's input Gauss–Newton groups, in the QP's order."""
+
+
+@dataclass(frozen=True)
+class PolarInputTerms:
+    """The polar robot's phi, Delta v and Delta phi groups in factored form.
+
+    Every Jacobian entry of the three groups is, up to its sign, one of four numbers of
+    stage n or n-1, or 1, or 0: d phi / d(a, b) = g = (-e_y, e_x) / v,
+    d phi / d theta = -1 and d v / d(a, b) = e, the unit direction of the linearisation
+    velocity. The QP writes P and q from these factors directly
+    (``MPCQuadraticProgram.write_gauss_newton``); ``groups`` expands them into the
+    ``GaussNewtonTerms`` of each group (those ``polar_input_terms`` returns).
+
+    Attributes
+    ----------
+    factors : (4, N) rows g_x, g_y, e_x, e_y
+    constants : (3, N) residual constants d of the "phi", "dv" and "dphi" rows
+    phi_weight, dv_weight, dphi_weight : the groups' weights (every row)
+    first_dphi : whether row 0 of "dphi" (against the last applied phi) counts; its weight
+        is zero otherwise
+    """
+
+    factors: np.ndarray
+    constants: np.ndarray
+    phi_weight: float
+    dv_weight: float
+    dphi_weight: float
+    first_dphi: bool
+
+    def groups(self) -> dict[str, GaussNewtonTerms]:
+        """The three groups as ``GaussNewtonTerms``, over the variables listed in
+        ``polar_input_terms``."""
+        N = self.factors.shape[1]
+        g, e = self.factors[:2].T, self.factors[2:].T
+        J = np.zeros((N, 13))  # one buffer, [J_phi | J_dv | J_dphi]; the terms are views
+        J_phi, J_dv, J_dphi = J[:, :3], J[:, 3:7], J[:, 7:]
+        J_phi[:, :2] = g
+        J_phi[:, 2] = -1.0
+        J_dv[:, :2] = e
+        np.negative(e[:-1], out=J_dv[1:, 2:])
+        J_dphi[:, :3] = J_phi
+        np.negative(J_phi[:-1], out=J_dphi[1:, 3:])
+        weights = _constant(N, self.dphi_weight)
+        if not self.first_dphi:
+            weights = weights.copy()
+            weights[0] = 0.0
+        d_phi, d_dv, d_dphi = self.constants
+        return {
+            "phi": GaussNewtonTerms(J_phi, d_phi, _constant(N, self.phi_weight)),
+            "dv": GaussNewtonTerms(J_dv, d_dv, _constant(N, self.dv_weight)),
+            "dphi": GaussNewtonTerms(J_dphi, d_dphi, weights),
+        }
+
+
+def polar_input_factors(
+    w_bar: np.ndarray,
+    theta_bar: np.ndarray,
+    direction: np.ndarray,
+    speed_lin: np.ndarray,
+    last_speed: float,
+    last_phi: float | None,
+    phi_weight: float,
+    dv_weight: float,
+    dphi_weight: float,
+) -> PolarInputTerms:
+    """``polar_input_terms`` in factored form (the parameters are the same).
+
+    The residual constants are those of the groups: phi_bar - J_phi . z_bar for "phi"
+    (phi_bar = wrap(psi - theta_bar)), v_c,n - v_c,n-1 for "dv" with
+    v_c = ||w_bar|| - e . w_bar (row 0: v_c,0 - last_speed), and
+    wrap(phi_bar_n - phi_bar_n-1) - (J_phi,n . zb_n - J_phi,n-1 . zb_n-1) for "dphi"
+    (row 0 against ``last_phi``; zero when it is None).
+    """
+    N = w_bar.shape[0]
+    ex, ey = direction[:, 0], direction[:, 1]
+    a, b = w_bar[:, 0], w_bar[:, 1]
+    factors = np.empty((4, N))
+    # d phi / d(a, b) = g = (-e_y / v, e_x / v) at the linearisation point
+    minus_inv = _MINUS_ONE / speed_lin
+    np.multiply(ey, minus_inv, out=factors[0])
+    np.multiply(ex, np.negative(minus_inv), out=factors[1])
+    factors[2:] = direction.T
+    # g . w_bar and e . w_bar at once: rows (g_x, g_y) and (e_x, e_y) times (a, b)
+    parts = factors.reshape(2, 2, N) * w_bar[:, :2].T
+    dots = np.add(parts[:, 0], parts[:, 1])
+    # per stage: v_const (v ~= e . w + v_const), J_phi . z_bar and phi_bar
+    stage = np.empty((3, N))
+    v_const, jz, phi_bar = stage[0], stage[1], stage[2]
+    np.subtract(np.hypot(a, b), dots[1], out=v_const)
+    np.subtract(dots[0], theta_bar, out=jz)
+    wrap_array(np.arctan2(ey, ex) - theta_bar, out=phi_bar)
+    steps = stage[:, 1:] - stage[:, :-1]  # their changes from stage n-1 to n
+    constants = np.empty((3, N))
+    d_phi, d_dv, d_dphi = constants[0], constants[1], constants[2]
+    np.subtract(phi_bar, jz, out=d_phi)
+    d_dv[1:] = steps[0]
+    d_dv[0] = v_const[0] - last_speed
+    # phi_n - phi_{n-1} ~= J_n z_n - J_{n-1} z_{n-1}
+    #                      + wrap(phi_bar_n - phi_bar_{n-1}) - (J_n zb_n - J_{n-1} zb_{n-1})
+    np.subtract(wrap_array(steps[2], out=steps[2]), steps[1], out=d_dphi[1:])
+    if last_phi is None:
+        d_dphi[0] = 0.0
+    else:
+        d_dphi[0] = wrap_float(float(phi_bar[0]) - last_phi) - float(jz[0])
+    return PolarInputTerms(
+        factors, constants, phi_weight, dv_weight, dphi_weight, last_phi is not None
+    )
+
+
 def polar_input_terms(
     w_bar: np.ndarray,
     theta_bar: np.ndarray,
@@ -96,45 +210,55 @@ def polar_input_terms(
     ``"dv"``: variables (a_n, b_n, a_{n-1}, b_{n-1}), residual v_n - v_{n-1};
     ``"dphi"``: variables (a_n, b_n, theta_n, a_{n-1}, b_{n-1}, theta_{n-1}), residual
     phi_n - phi_{n-1}. Row 0 of "dv" and "dphi" is against the last applied input; its
-    "previous" variables get a zero Jacobian.
+    "previous" variables get a zero Jacobian. ``polar_input_factors`` gives the same
+    terms in factored form.
     """
-    N = w_bar.shape[0]
-    ex, ey = direction[:, 0], direction[:, 1]
-    a, b = w_bar[:, 0], w_bar[:, 1]
-    inv = 1.0 / speed_lin
-    # one buffer for the three Jacobians, [J_phi | J_dv | J_dphi]; the terms are views
-    J = np.zeros((N, 13))
-    J_phi, J_dv, J_dphi = J[:, :3], J[:, 3:7], J[:, 7:]
-    # d phi / d(a, b, theta) = (-e_y / v, e_x / v, -1) at the linearisation point
-    np.multiply(direction[:, ::-1], inv[:, None], out=J_phi[:, :2])
-    np.negative(J_phi[:, 0], out=J_phi[:, 0])
-    J_phi[:, 2] = -1.0
-    phi_bar = wrap_array(np.arctan2(ey, ex) - theta_bar)
-    jz = J_phi[:, 0] * a + J_phi[:, 1] * b - theta_bar  # J_phi . z_bar
-    terms = {"phi": GaussNewtonTerms(J_phi, phi_bar - jz, _constant(N, phi_weight))}
-    # v ~= ||w_bar|| + e . (w - w_bar) = e . w + v_const
-    v_const = np.hypot(a, b) - (ex * a + ey * b)
-    J_dv[:, :2] = direction
-    np.negative(direction[:-1], out=J_dv[1:, 2:])
-    d_dv = np.empty(N)
-    np.subtract(v_const[1:], v_const[:-1], out=d_dv[1:])
-    d_dv[0] = v_const[0] - last_speed
-    terms["dv"] = GaussNewtonTerms(J_dv, d_dv, _constant(N, dv_weight))
-    # phi_n - phi_{n-1} ~= J_n z_n - J_{n-1} z_{n-1}
-    #                      + wrap(phi_bar_n - phi_bar_{n-1}) - (J_n zb_n - J_{n-1} zb_{n-1})
-    J_dphi[:, :3] = J_phi
-    np.negative(J_phi[:-1], out=J_dphi[1:, 3:])
-    d_dphi = np.empty(N)
-    np.subtract(wrap_array(phi_bar[1:] - phi_bar[:-1]), jz[1:] - jz[:-1], out=d_dphi[1:])
-    weights = _constant(N, dphi_weight)
-    if last_phi is None:
-        weights = weights.copy()
-        d_dphi[0] = 0.0
-        weights[0] = 0.0
-    else:
-        d_dphi[0] = wrap_float(float(phi_bar[0]) - last_phi) - float(jz[0])
-    terms["dphi"] = GaussNewtonTerms(J_dphi, d_dphi, weights)
-    return terms
+    return polar_input_factors(
+        w_bar,
+        theta_bar,
+        direction,
+        speed_lin,
+        last_speed,
+        last_phi,
+        phi_weight,
+        dv_weight,
+        dphi_weight,
+    ).groups()
+
+
+class GaussNewtonGroups(Mapping):
+    """Named Gauss–Newton groups: the polar input groups in factored form plus others.
+
+    Reads like a dict of ``GaussNewtonTerms`` ("phi", "dv", "dphi" expanded on first
+    access); ``polar`` and ``others`` give the parts as they are, for the QP writer.
+    """
+
+    __slots__ = ("_expanded", "others", "polar")
+
+    def __init__(self, polar: PolarInputTerms | None = None, others: dict | None = None):
+        self.polar = polar
+        self.others = {} if others is None else others
+        self._expanded = None
+
+    def _polar_groups(self) -> dict[str, GaussNewtonTerms]:
+        if self.polar is None:
+            return {}
+        if self._expanded is None:
+            self._expanded = self.polar.groups()
+        return self._expanded
+
+    def __getitem__(self, name: str) -> GaussNewtonTerms:
+        if self.polar is not None and name in POLAR_GROUPS:
+            return self._polar_groups()[name]
+        return self.others[name]
+
+    def __iter__(self):
+        if self.polar is not None:
+            yield from POLAR_GROUPS
+        yield from (name for name in self.others if name not in POLAR_GROUPS)
+
+    def __len__(self) -> int:
+        return sum(1 for _ in self)
 
 
 @lru_cache(maxsize=128)

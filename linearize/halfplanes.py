@@ -61,7 +61,8 @@ def circle_halfplanes(
             fb = np.broadcast_to(np.asarray(fb, dtype=float), normal.shape)
             fb = fb / np.maximum(np.linalg.norm(fb, axis=-1, keepdims=True), 1e-12)
             normal = np.where(degenerate[..., None], fb, normal)
-    offset = normal[..., 0] * centres[..., 0] + normal[..., 1] * centres[..., 1] + radius
+    products = normal * centres  # the dot product normal . centre, term by term
+    offset = products[..., 0] + products[..., 1] + radius
     return HalfPlanes(normal=normal, offset=offset)
 
 

@@ -35,10 +35,9 @@ def to_polar(heading: np.ndarray, w: np.ndarray, phi_at_rest: np.ndarray | float
     speed = np.hypot(w[..., 0], w[..., 1], out=out[..., 0])
     phi = np.arctan2(w[..., 1], w[..., 0], out=out[..., 1])
     phi -= heading
-    out[..., 1] = wrap_array(phi)
-    rest = speed <= 1e-9
-    if rest.any():
-        out[..., 1] = np.where(rest, phi_at_rest, out[..., 1])
+    wrap_array(phi, out=phi)
+    if speed.size and not speed.min() > 1e-9:  # else no input is at rest (nor NaN)
+        out[..., 1] = np.where(speed <= 1e-9, phi_at_rest, phi)
     out[..., 2] = w[..., 2]
     return out
 
@@ -71,23 +70,24 @@ def speed_polygon(direction: np.ndarray, v_max: float, sides: int = 8, outer: bo
     direction = np.asarray(direction, dtype=float)
     if direction.ndim == 1:  # angles -> unit vectors
         direction = np.stack([np.cos(direction), np.sin(direction)], axis=-1)
-    c, s, shrink = _facet_rotations(sides, outer)
-    normals = np.empty((direction.shape[0], sides // 2, 2))
-    x, y = direction[:, :1], direction[:, 1:]
-    np.subtract(x * c, y * s, out=normals[..., 0])
-    np.add(x * s, y * c, out=normals[..., 1])
+    rotations, shrink = _facet_rotations(sides, outer)
+    # normal_j = (x c_j - y s_j, x s_j + y c_j) = x (c_j, s_j) + y (-s_j, c_j)
+    terms = direction[:, :, None] * rotations  # (N, 2, sides): the x and the y parts
+    normals = np.add(terms[:, 0], terms[:, 1]).reshape(direction.shape[0], sides // 2, 2)
     return normals, float(v_max) if outer else v_max * shrink
 
 
 @lru_cache(maxsize=16)
-def _facet_rotations(sides: int, outer: bool) -> tuple[np.ndarray, np.ndarray, float]:
-    """cos and sin (sides/2,) of the facet normals' angles to the direction (read-only),
-    and cos(pi / sides), the inscribed polygon's inner radius over v_max.
+def _facet_rotations(sides: int, outer: bool) -> tuple[np.ndarray, float]:
+    """The rows (c_j, s_j) and (-s_j, c_j), j = 0..sides/2 - 1, side by side (2, sides),
+    read-only, of the facet normals' angles to the direction; and cos(pi / sides), the
+    inscribed polygon's inner radius over v_max.
 
-    The angles are j 2 pi / sides, j = 0..sides/2 - 1, plus pi / sides when inscribed.
+    The angles are j 2 pi / sides, plus pi / sides when inscribed.
     """
     angles = (0.0 if outer else np.pi / sides) + np.arange(sides // 2) * (2 * np.pi / sides)
     c, s = np.cos(angles), np.sin(angles)
-    c.setflags(write=False)
-    s.setflags(write=False)
-    return c, s, np.cos(np.pi / sides)
+    rotations = np.stack([np.stack([c, s], axis=-1), np.stack([-s, c], axis=-1)])
+    rotations = rotations.reshape(2, sides)
+    rotations.setflags(write=False)
+    return rotations, np.cos(np.pi / sides)

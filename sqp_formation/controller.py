@@ -37,13 +37,14 @@ from collections.abc import Sequence
 import numpy as np
 
 from linearize import (
+    GaussNewtonGroups,
     GaussNewtonTerms,
     PolarKinematics,
     SingleIntegrator,
     WorldVelocityKinematics,
     circle_halfplanes,
     linearize_dynamics,
-    polar_input_terms,
+    polar_input_factors,
     speed_polygon,
     to_polar,
     to_world_velocity,
@@ -66,6 +67,10 @@ from sqp_formation.osqp_backend import OSQPBackend
 from sqp_formation.results import StepResult
 from sqp_formation.status import SolveStatus
 from sqp_formation.subproblem import ConvexSubproblem, HalfPlaneTerms
+
+# 0-d float64 constants: numpy converts a Python float operand on every call, these it does not
+_ONE = np.array(1.0)
+_TINY_SPEED = np.array(1e-12)
 
 
 def make_model(config: ControllerConfig):
@@ -154,6 +159,7 @@ class SQPController(ControllerBase):
             (xmin, xmax), (ymin, ymax) = mpc.map_bounds
             self._map_box = (np.array([xmin, ymin]), np.array([xmax, ymax]))
         self._times = mpc.dt * np.arange(1, N + 1)
+        self._v_max = mpc.v_max
         self._keep_out = config.robot.safety_radius
         # the internal model is linear: its affine form never changes
         self._dynamics = linearize_dynamics(
@@ -211,7 +217,10 @@ class SQPController(ControllerBase):
         merit = np.inf
         self._trust_scale = 1.0
         budget = self._budget
-        centres, slot_radii = predicted[slots], radii[slots]
+        if slots.size == radii.size:  # every obstacle has a slot (slots is 0..K-1)
+            centres, slot_radii = predicted, radii
+        else:
+            centres, slot_radii = predicted[slots], radii[slots]
         while sqp_iterations < budget:
             sub = self.linearise(state, xbar, wbar, centres, slot_radii, neighbours, formation)
             qp.write(sub)
@@ -360,7 +369,7 @@ class SQPController(ControllerBase):
                 wbar, xbar[:-1, 2], self._last_command[1], mpc.speed_floor
             )
             last_v, last_phi = self._last_command[0], self._last_command[1]
-            terms = polar_input_terms(
+            polar_terms = polar_input_factors(
                 wbar,
                 xbar[:-1, 2],
                 direction,
@@ -406,6 +415,8 @@ class SQPController(ControllerBase):
         band = None
         if formation is not None:
             band = self._formation_terms(xbar, formation, terms)
+        if self.polar:  # the polar groups in factored form, the formation terms as they are
+            terms = GaussNewtonGroups(polar_terms, terms)
         return ConvexSubproblem(
             state0=state,
             dynamics=self._dynamics,
@@ -559,10 +570,10 @@ class SQPController(ControllerBase):
         """
         clipped = np.minimum(np.maximum(w, self._lo), self._hi)  # np.clip, without its overhead
         if self.polar:
-            v_max = self.config.mpc.v_max
+            v_max = self._v_max
             speed = np.hypot(clipped[:, 0], clipped[:, 1])
             if speed.max() > v_max:  # else every scale below would be exactly 1
-                scale = np.minimum(1.0, v_max / np.maximum(speed, 1e-12))
+                scale = np.minimum(_ONE, v_max / np.maximum(speed, _TINY_SPEED))
                 clipped[:, :2] *= scale[:, None]
         if not self._converged_mode or np.array_equal(clipped, w):
             # real-time iteration's inscribed polygon: clipping only trims solver tolerance
@@ -602,12 +613,12 @@ class SQPController(ControllerBase):
         out = {"obstacle": 0.0, "map": 0.0}
         pos = states[1:, :2]
         if radii.size:
-            diff = pos[None] - predicted
-            dist = np.hypot(diff[..., 0], diff[..., 1])
-            out["obstacle"] = max(0.0, float((radii[:, None] + self._keep_out - dist).max()))
+            diff = pos - predicted
+            reach = (radii + self._keep_out)[:, None]
+            out["obstacle"] = max(0.0, float((reach - np.hypot(diff[..., 0], diff[..., 1])).max()))
         if self._map_box is not None:
             lo, hi = self._map_box
-            out["map"] = max(0.0, float((lo - pos).max()), float((pos - hi).max()))
+            out["map"] = max(0.0, float(np.maximum(lo - pos, pos - hi).max()))
         return out
 
 

@@ -43,7 +43,7 @@ class ControllerBase:
 
     def _check_state(self, state) -> np.ndarray:
         state = np.asarray(state, dtype=float)
-        if state.shape != (self.nx,) or not np.all(np.isfinite(state)):
+        if state.shape != (self.nx,) or not np.isfinite(state).all():
             raise DimensionError(f"state: expected {self.nx} finite numbers, got {state!r}")
         return state
 
@@ -57,7 +57,7 @@ class ControllerBase:
 
     def _safe_command(self, u: np.ndarray) -> np.ndarray:
         """Clip to the input bounds; a non-finite command becomes braking."""
-        if not np.all(np.isfinite(u)):
+        if not np.isfinite(u).all():
             u = np.zeros(self.nu)
             if self.polar:
                 u[1] = self._last_command[1]

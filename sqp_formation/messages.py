@@ -274,7 +274,7 @@ def make_message(
             f"plan_states: expected shape ({horizon + 1}, nx), got {plan_states.shape}"
         )
     states = plan_states[indices]
-    if not np.all(np.isfinite(states)) or not 0 <= step <= _MAX_U32 or not 0 <= sender <= _MAX_U16:
+    if not np.isfinite(states).all() or not 0 <= step <= _MAX_U32 or not 0 <= sender <= _MAX_U16:
         return PlanMessage(sender, step, time, indices, states)  # raises the precise error
     # the hot path: indices come from a validated policy, the states were just checked
     message = object.__new__(PlanMessage)

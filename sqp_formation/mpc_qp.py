@@ -18,8 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from linearize import GaussNewtonTerms
+from linearize.gauss_newton import POLAR_GROUPS
 from sqp_formation.config import ControllerConfig, Relaxation
+from sqp_formation.errors import DimensionError
 from sqp_formation.sparse_pattern import PatternBuilder
 
 try:  # scipy's compiled mat-vecs; the public ``A @ z`` adds ~10 us of checks per call
@@ -319,7 +320,8 @@ class MPCQuadraticProgram:
         q_scatter = sp.csr_matrix(
             (np.ones(g0), (self._gn_q_index, np.arange(g0))), shape=(self.n, g0)
         )
-        self._fuse_polar_groups(P_scatter, q_scatter, h0, g0)
+        self._build_group_writer(P_scatter, q_scatter, h0, g0)
+        self._build_polar_writer()
         self.state_cost_index = index[t_state]  # (N+1, 4 or 3): xx, xy, yy[, tt]
 
         if nx == 3:
@@ -338,6 +340,7 @@ class MPCQuadraticProgram:
         self.state_weights = np.vstack([np.tile(w_stage, (N, 1)), w_final])  # (N+1, nx)
         self._minus_2w = -2.0 * self.state_weights
         self.effort_weight = e
+        self._minus_2e = -2.0 * e
         W = self.state_weights
         state_vals = [2 * W[:, 0], np.zeros(N + 1), 2 * W[:, 1]]
         if nx == 3:
@@ -357,68 +360,84 @@ class MPCQuadraticProgram:
             self.q[var] = rel.l1_weight
         self.q_base = self.q.copy()
 
-    def _fuse_polar_groups(self, P_scatter, q_scatter, h0: int, g0: int) -> None:
-        """Lay out the Gauss–Newton buffers that ``write_gauss_newton`` scatters into P, q.
+    def _build_group_writer(self, P_scatter, q_scatter, h0: int, g0: int) -> None:
+        """Buffers and scatters of the Gauss–Newton groups.
 
-        The polar robot's three groups ("phi", "dv", "dphi": N rows each, 3 + 4 + 6
-        variables) are handled as one: their Jacobians side by side, J (N, 13), and
-        2 w J likewise; every entry 2 w J_i J_j of their blocks is then one product of two
-        gathered entries (index maps ``left``, ``right``), in the group-by-group order. The
-        other groups (formation) keep a (R, k, k) block each. Their gradients 2 w d J are
-        computed side by side too, so the q scatter's columns are renumbered; each entry of
-        P and q still sums the same terms in the same order.
+        Each group's blocks 2 w J J' (R, k, k) and gradients 2 w d J (R, k) are written
+        into views of one buffer each (the polar groups first), then one sparse mat-vec adds
+        them all into P's values and one into q.
         """
-        N = self.horizon
-        fused = [name for name in ("phi", "dv", "dphi") if name in self._gn_slices]
-        widths = [self.gauss_newton_vars[name].shape[1] for name in fused]
-        K = sum(widths)
         self._gn_hess, self._gn_grad = np.zeros(h0), np.zeros(g0)
-        g_map = np.arange(g0)
-        left, right = [], []
-        offset = 0
-        for name, k in zip(fused, widths, strict=True):
-            r, i, j = np.indices((N, k, k))
-            left.append((r * K + offset + i).ravel())
-            right.append((r * K + offset + j).ravel())
-            r, i = np.indices((N, k))
-            g_map[self._gn_slices[name][1]] = (r * K + offset + i).ravel()
-            offset += k
-        self._gn_P_scatter = (
-            P_scatter.shape[0],
-            h0,
-            P_scatter.indptr,
-            P_scatter.indices,
-            P_scatter.data,
-        )
-        # the same rows, entries and order; the fused gradients' columns renumbered
-        self._gn_q_scatter = (
-            q_scatter.shape[0],
-            g0,
-            q_scatter.indptr,
-            g_map[q_scatter.indices].astype(q_scatter.indices.dtype),
-            q_scatter.data,
-        )
-        self._gn_fused = None
-        if fused:
-            h_end = self._gn_slices[fused[-1]][0].stop
-            g_end = self._gn_slices[fused[-1]][1].stop
-            self._gn_fused = (
-                fused,
-                np.repeat(np.arange(len(fused)), widths),  # group of each column
-                np.concatenate(left),
-                np.concatenate(right),
-                self._gn_hess[:h_end],
-                self._gn_grad[:g_end].reshape(N, K),
-            )
-        self._gn_weights = (None, None)  # (weights given, their 2 w per column) last step
         self._gn_views = {}
         for name, (h, g) in self._gn_slices.items():
-            if name not in fused:
-                r, k = self.gauss_newton_vars[name].shape
-                self._gn_views[name] = (
-                    self._gn_hess[h].reshape(r, k, k),
-                    self._gn_grad[g].reshape(r, k),
-                )
+            r, k = self.gauss_newton_vars[name].shape
+            self._gn_views[name] = (
+                self._gn_hess[h].reshape(r, k, k),
+                self._gn_grad[g].reshape(r, k),
+            )
+        self._gn_P_scatter = (P_scatter.shape[0], h0, *_csr_arrays(P_scatter))
+        self._gn_q_scatter = (q_scatter.shape[0], g0, *_csr_arrays(q_scatter))
+        polar = [name for name in POLAR_GROUPS if name in self._gn_slices]
+        self._gn_rest = [name for name in self._gn_slices if name not in polar]
+
+    def _build_polar_writer(self) -> None:
+        """Index maps that write the polar groups' blocks from their factors.
+
+        ``PolarInputTerms`` holds, per stage n, g = d phi / d(a, b) and e = d v / d(a, b);
+        every Jacobian entry of the three groups is, up to its sign, one of them at stage n
+        or n-1, or 1, or 0:
+            "phi"  (g_n, -1),   "dv"  (e_n, -e_n-1),   "dphi"  (g_n, -1, -g_n-1, 1),
+        with zeros for the "previous" variables of row 0. So each block entry
+        (2 w J_i) J_j is (s 2 w F_l) F_r, s = +-1, with F_l, F_r gathered from a factor
+        buffer [g_x, g_y, e_x, e_y, 1, 0] x N (index maps ``left``, ``right``), and each
+        gradient entry d (2 w J_i) likewise: the same products, bit for bit, as from the
+        expanded ``GaussNewtonTerms``. The signed 2 w of every entry is a linear function
+        (``coef``) of (w_phi, w_dv, w_dphi, w_dphi,0), recomputed only when they change.
+        """
+        self._polar_writer = False
+        fused = [name for name in POLAR_GROUPS if name in self._gn_slices]
+        if fused != list(POLAR_GROUPS):
+            return
+        N = self.horizon
+        G_X, G_Y, E_X, E_Y, ONE, ZERO = range(6)  # rows of the (6, N) factor buffer
+        columns = {  # per group: (factor row, stage offset, sign) of each Jacobian column
+            "phi": [(G_X, 0, 1.0), (G_Y, 0, 1.0), (ONE, 0, -1.0)],
+            "dv": [(E_X, 0, 1.0), (E_Y, 0, 1.0), (E_X, 1, -1.0), (E_Y, 1, -1.0)],
+            "dphi": [
+                (G_X, 0, 1.0),
+                (G_Y, 0, 1.0),
+                (ONE, 0, -1.0),
+                (G_X, 1, -1.0),
+                (G_Y, 1, -1.0),
+                (ONE, 1, 1.0),
+            ],
+        }
+        weight_of = {"phi": 0, "dv": 1, "dphi": 2}  # in (w_phi, w_dv, w_dphi, w_dphi,0)
+        h_left, h_right, h_coef, g_const, g_factor, g_coef = [], [], [], [], [], []
+        for row, name in enumerate(POLAR_GROUPS):  # the buffers' order: group, n, i (, j)
+            cols = columns[name]
+            for n in range(N):
+                weight = np.eye(4)[3 if name == "dphi" and n == 0 else weight_of[name]]
+                # flat index of each column's factor: row r at stage n - back (0 before 0)
+                at = [ZERO * N if n < back else r * N + n - back for r, back, _ in cols]
+                for fi, (*_, si) in zip(at, cols, strict=True):
+                    for fj, (*_, sj) in zip(at, cols, strict=True):
+                        h_left.append(fi)
+                        h_right.append(fj)
+                        h_coef.append(2.0 * si * sj * weight)
+                    g_const.append(row * N + n)
+                    g_factor.append(fi)
+                    g_coef.append(2.0 * si * weight)
+        h_end = self._gn_slices[fused[-1]][0].stop
+        g_end = self._gn_slices[fused[-1]][1].stop
+        assert len(h_left) == h_end and len(g_const) == g_end
+        self._polar_factors = np.zeros((6, N))
+        self._polar_factors[ONE] = 1.0
+        self._polar_hess = (np.asarray(h_left), np.asarray(h_right), np.asarray(h_coef))
+        self._polar_grad = (np.asarray(g_const), np.asarray(g_factor), np.asarray(g_coef))
+        self._polar_out = (self._gn_hess[:h_end], self._gn_grad[:g_end])
+        self._polar_weights = (None, None, None)  # (key, hess's, grad's) of the last weights
+        self._polar_writer = True
 
     def _gauss_newton_groups(self) -> dict[str, np.ndarray]:
         """Variables of each Gauss–Newton residual (see ``linearize.polar_input_terms``)."""
@@ -543,30 +562,20 @@ class MPCQuadraticProgram:
             self._speed_u[...] = bound
             self._written_speed_bound = bound
 
-    def write_gauss_newton(self, terms: dict) -> None:
-        """P = constant part + every group's 2 w J J'; q += 2 w d J (after write_cost)."""
-        if self._gn_fused is not None:
-            names, columns, left, right, hess, grad = self._gn_fused
-            ts = [terms.get(name) for name in names]
-            if None in ts:  # a group without terms this step contributes nothing
-                rows = self.horizon
-                ts = [
-                    t or GaussNewtonTerms(np.zeros(v.shape), np.zeros(rows), np.zeros(rows))
-                    for t, v in zip(ts, (self.gauss_newton_vars[n] for n in names), strict=True)
-                ]
-            J = np.concatenate([t.jacobian for t in ts], axis=1)  # (N, 13)
-            weights = [t.weight for t in ts]
-            given, w2 = self._gn_weights
-            if given is None or any(
-                a is not b or a.flags.writeable for a, b in zip(weights, given, strict=True)
-            ):  # else the same read-only weights as last step (they rarely change)
-                w2 = 2.0 * np.array(weights).take(columns, axis=0).T
-                self._gn_weights = (weights, w2)
-            wJ = w2 * J
-            np.multiply(wJ.ravel().take(left), J.ravel().take(right), out=hess)
-            constants = np.array([t.constant for t in ts]).take(columns, axis=0).T
-            np.multiply(constants, wJ, out=grad)
-        for name, (hess, grad) in self._gn_views.items():
+    def write_gauss_newton(self, terms) -> None:
+        """P = constant part + every group's 2 w J J'; q += 2 w d J (after write_cost).
+
+        ``terms`` maps group names to ``GaussNewtonTerms`` (a missing group contributes
+        nothing); a ``GaussNewtonGroups`` with the polar groups in factored form has those
+        blocks computed from their factors (``_build_polar_writer``), the same values.
+        """
+        polar = getattr(terms, "polar", None)
+        names = self._gn_views
+        if polar is not None and self._polar_writer:
+            self._write_polar(polar)
+            terms, names = terms.others, self._gn_rest
+        for name in names:
+            hess, grad = self._gn_views[name]
             t = terms.get(name)
             if t is None:  # no such terms this step (e.g. no formation neighbour)
                 hess[...] = 0.0
@@ -581,6 +590,26 @@ class MPCQuadraticProgram:
         P[:] = self.P_base
         csr_matvec(*self._gn_P_scatter, self._gn_hess, P)
         csr_matvec(*self._gn_q_scatter, self._gn_grad, self.q)
+
+    def _write_polar(self, polar) -> None:
+        """The polar groups' blocks and gradients from ``PolarInputTerms``."""
+        if polar.constants.shape != (3, self.horizon):
+            raise DimensionError(
+                f"PolarInputTerms.constants: expected shape (3, {self.horizon}), "
+                f"got {polar.constants.shape}"
+            )
+        factors = self._polar_factors
+        factors[:4] = polar.factors
+        left, right, h_coef = self._polar_hess
+        constant, factor, g_coef = self._polar_grad
+        hess, grad = self._polar_out
+        key = (polar.phi_weight, polar.dv_weight, polar.dphi_weight, polar.first_dphi)
+        if self._polar_weights[0] != key:  # the weights rarely change
+            w = np.array([key[0], key[1], key[2], key[2] if key[3] else 0.0])
+            self._polar_weights = (key, h_coef @ w, g_coef @ w)
+        _, h_weight, g_weight = self._polar_weights
+        np.multiply(h_weight * factors.take(left), factors.take(right), out=hess)
+        np.multiply(polar.constants.take(constant), g_weight * factors.take(factor), out=grad)
 
     def write_initial_state(self, q0: np.ndarray) -> None:
         """Equality q_0 = measured state (eq. 4.8a)."""
@@ -635,7 +664,7 @@ class MPCQuadraticProgram:
             target[:, 2] = heading_targets
         np.multiply(self._minus_2w, target, out=q[self.state_slice].reshape(target.shape))
         u0 = self.input_slice.start
-        q[u0 : u0 + self.nu] = -2.0 * self.effort_weight * last_input
+        np.multiply(self._minus_2e, last_input, out=q[u0 : u0 + self.nu])
 
     def matvec(self, z: np.ndarray) -> np.ndarray:
         """A z (m,) with the current values, without scipy's per-call overhead."""
@@ -646,6 +675,11 @@ class MPCQuadraticProgram:
     def reset_hessian(self) -> None:
         """Restore P to its constant part (before formation terms add to it)."""
         self.P.data[:] = self.P_base
+
+
+def _csr_arrays(matrix) -> tuple:
+    """indptr, indices and data of a CSR matrix, for ``csr_matvec``."""
+    return matrix.indptr, matrix.indices, matrix.data
 
 
 def _read_only(terms) -> bool:

@@ -134,8 +134,8 @@ class OSQPBackend:
             ext.warm_start(warm_x, warm_y)
             ext.solve()
             wall = time.perf_counter() - t0
-            info = ext.info
-            x, y = ext.solution.x, ext.solution.y
+            info, solution = ext.info, ext.solution
+            x, y = solution.x, solution.y
         return check_solution(
             qp,
             self.settings,
@@ -153,8 +153,8 @@ def check_solution(qp, settings, x, y, status, iterations, solver_time, solve_ti
     x = np.asarray(x, dtype=float) if x is not None else np.full(qp.n, np.nan)
     y = np.asarray(y, dtype=float) if y is not None else np.zeros(qp.m)
     residual = np.inf
-    # NaN propagates through max/min; the largest magnitude catches finite garbage
-    size = max(float(x.max()), -float(x.min())) if x.shape == (qp.n,) else math.nan
+    # NaN propagates through abs and max; the largest magnitude catches finite garbage
+    size = float(np.abs(x).max()) if x.shape == (qp.n,) else math.nan
     if math.isfinite(size):
         Az = qp.matvec(x)
         short = qp.l - Az

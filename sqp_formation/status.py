@@ -24,4 +24,5 @@ class SolveStatus(StrEnum):
 
     @property
     def usable(self) -> bool:
-        return self in (SolveStatus.SOLVED, SolveStatus.SOLVED_INACCURATE)
+        # members are singletons: identity, without StrEnum's string comparison
+        return self is SolveStatus.SOLVED or self is SolveStatus.SOLVED_INACCURATE

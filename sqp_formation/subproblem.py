@@ -5,6 +5,7 @@ copies it into the QP buffers, and tests can rebuild the same problem independen
 (in cvxpy) from it.
 """
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,7 +40,9 @@ class ConvexSubproblem:
     halfplanes : per constraint class ("obstacle", "robot")
     speed_normals, speed_bound : the polar robot's speed polygon, (N, 4, 2) and m/s
     gauss_newton : linearised costs: the polar robot's phi, Delta v, Delta phi
-        ("phi", "dv", "dphi") and the formation terms ("form_dist", "form_head")
+        ("phi", "dv", "dphi") and the formation terms ("form_dist", "form_head"); the
+        controller gives a ``GaussNewtonGroups``, which holds the polar groups in factored
+        form (written into the QP from those) and reads like a dict of them
     formation_band : (J (F, N, 2), d (F, N), eps (F, N)) of the band rows, or None
     """
 
@@ -53,5 +56,5 @@ class ConvexSubproblem:
     halfplanes: dict[str, HalfPlaneTerms] = field(default_factory=dict)
     speed_normals: np.ndarray | None = None
     speed_bound: float = 0.0
-    gauss_newton: dict[str, GaussNewtonTerms] = field(default_factory=dict)
+    gauss_newton: Mapping[str, GaussNewtonTerms] = field(default_factory=dict)
     formation_band: tuple | None = None

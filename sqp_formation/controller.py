@@ -244,7 +244,12 @@ class SQPController(ControllerBase):
             W = result.x[qp.input_slice].reshape(-1, self.nu)
             if self._converged_mode:
                 # trust-region SQP on the true merit: a step that does not lower it is
-                # rejected and the trust region halved; an accepted one widens it again
+                # rejected and the trust region halved; an accepted one widens it again.
+                # The merit is that of the plan the robot would fly: the circumscribed
+                # speed polygon lets an iterate exceed v_max between its tangent points,
+                # and scoring the unclipped iterate accepted infeasible, too cheap plans
+                # that then blocked every later step (2 % above the reference on swap4).
+                W, X = self._clip_internal(W, X)
                 value = self._merit(X, W, centres, slot_radii, sub, formation)
                 if solution is not None and value >= merit:
                     self._trust_scale *= 0.5

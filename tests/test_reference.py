@@ -382,3 +382,18 @@ def test_residual_check_rejects_an_inaccurate_solution():
     assert r.status in (SolveStatus.RESIDUAL_CHECK_FAILED, SolveStatus.NUMERICAL_ERROR)
     assert r.fallback == "brake"
     check_command(ctl, r)
+
+
+def test_converged_convex_matches_the_reference_while_speeds_saturate():
+    """Along the obstacle run (speeds at v_max, the obstacle's constraint active) the convex
+    controller iterated to convergence reaches the reference's true cost to 0.1 %. Scoring
+    unclipped iterates (above v_max between the speed polygon's tangent points) left it
+    0.1-0.6 % above."""
+    from sims.compare import open_loop
+
+    rows = open_loop(load_scenario("obstacle"), every=4, samples=5)
+    assert len(rows) == 5
+    for row in rows:
+        assert row["reference"]["status"] == "solved"
+        assert row["converged"]["cost_gap"] < 1e-3, row
+        assert row["converged"]["violation_m"] < 1e-3, row

@@ -9,37 +9,10 @@ from matplotlib.axes import Axes
 
 from sims.report import load_rows, write_report
 from sims.report_figures import figure_against_noise
+from sims.sweep import COLUMNS
 from sqp_formation.errors import ConfigError
 
-FIELDS = [
-    "trial_id",
-    "scenario",
-    "method",
-    "horizon",
-    "noise",
-    "seed",
-    "status",
-    "error",
-    "reached",
-    "travel_time_s",
-    "mean_path_length_m",
-    "energy",
-    "step_time_mean_ms",
-    "step_time_median_ms",
-    "step_time_p95_ms",
-    "solver_time_mean_ms",
-    "collisions",
-    "safety_intrusions",
-    "min_separation_m",
-    "fallbacks",
-    "deadlock",
-    "shared_packages",
-    "message_bytes",
-    "robots",
-    "steps",
-    "wall_time_s",
-    "formation_rms_error_m",
-]
+FIELDS = list(COLUMNS)  # the sweep's own schema, so the two cannot drift apart
 PACKAGES = {("position", 20): 1, ("full", 20): 21, ("exp2", 20): 6, ("bvc", 0): 1}
 PACKAGES |= {("position", 40): 1, ("full", 40): 41, ("exp2", 40): 7}
 

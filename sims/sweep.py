@@ -22,7 +22,7 @@ import numpy as np
 from sims.sweep_spec import Sweep, Trial, parse_method
 from sqp_formation.errors import ConfigError
 
-STALL_TIMEOUT_S = 20.0  # an unreached trial ends after this long without progress
+STALL_TIMEOUT_S = 20.0  # an unreached trial (no formation) ends this long without progress
 
 KEY_COLUMNS = ("trial_id", "scenario", "method", "horizon", "noise", "seed")
 COLUMNS = (
@@ -89,7 +89,10 @@ def _simulate(trial: Trial) -> dict:
         scenario,
         controller_factory=factory,
         noise=ProcessNoise(trial.noise, trial.seed),
-        stall_timeout_s=STALL_TIMEOUT_S,
+        # a formation drifts around its slots while it settles: the summed goal distance
+        # is no measure of progress there (pentagon, full sharing, N = 40 stood 20 s
+        # without gaining 0.1 m, then reached at 41 s), so formations run their duration
+        stall_timeout_s=None if scenario.formation is not None else STALL_TIMEOUT_S,
     )
     m = run_metrics(log, scenario.controller.mpc.input_weight)
     step = log.step_time[np.isfinite(log.step_time)]

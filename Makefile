@@ -33,8 +33,9 @@ bench: $(BIN)/sqp-formation
 		--plot out/bench/compare_swap4.png | tee out/bench/compare_swap4.txt
 	cat out/bench/*.md
 
-# The thesis's evaluation (sims/sweeps/full.toml, 7350 trials); resumable: run it again
-# after an interruption and it finishes what is missing.
+# The thesis's evaluation (sims/sweeps/full.toml: 6450 trials, about 45 min on 2 cores).
+# Resumable: run it again after an interruption and it finishes what is missing; delete
+# out/experiments/full.csv to start over.
 experiments: $(BIN)/sqp-formation
 	$(BIN)/sqp-formation sweep full --results out/experiments/full.csv
 	$(BIN)/sqp-formation report out/experiments/full.csv --out out/experiments/full

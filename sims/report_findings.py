@@ -76,6 +76,33 @@ def _finding_sampled_path(cells: Cells) -> Finding:
     return Finding("a1", claim, rule, verdict, summary, evidence)
 
 
+def _exp2_lower_than_full(
+    cells: Cells, statistic, noises: tuple[int, ...] | None = None
+) -> list[tuple[bool, str]]:
+    """Per (scenario, N, noise) cell with both: is exp2's statistic below full's?
+
+    ``statistic(cell) -> (value or None, unit text)``; returns (lower, description) pairs.
+    """
+    compared: list[tuple[bool, str]] = []
+    for s, h, z in _pair_keys(cells, "exp2", "full", noises=noises):
+        (a, fmt), (b, _) = (statistic(_cell(cells, s, m, h, z)) for m in ("exp2", "full"))
+        if a is not None and b is not None:
+            compared.append((a < b, f"{_where(s, h, z)}: {fmt.format(a=a, b=b)}"))
+    return compared
+
+
+def _lower_finding(key: str, claim: str, rule: str, compared, what: str, none: str) -> Finding:
+    """Holds if exp2 is lower in every compared cell; ``what`` names the statistic
+    in the summary ("" or e.g. "sd ")."""
+    if not compared:
+        return Finding(key, claim, rule, NOT_ENOUGH, none)
+    lower = sum(ok for ok, _ in compared)
+    verdict = HOLDS if lower == len(compared) else DOES_NOT_HOLD
+    summary = f"exp2 {what}lower in {lower} of {len(compared)} cells"
+    evidence = tuple(f"{text} ({'lower' if ok else 'not lower'})" for ok, text in compared)
+    return Finding(key, claim, rule, verdict, summary, evidence)
+
+
 def _finding_sampled_time(cells: Cells) -> Finding:
     """Claim a (time): exponential sampling lowers the mean computation time."""
     claim = "Sampled trajectory sharing (exp2) needs less computation time than full sharing"
@@ -83,19 +110,11 @@ def _finding_sampled_time(cells: Cells) -> Finding:
         "holds if exp2's mean computation time is lower than full's in every (scenario, N, "
         "noise) cell with completed trials of both"
     )
-    compared: list[tuple[bool, str]] = []
-    for s, h, z in _pair_keys(cells, "exp2", "full"):
-        a = _mean(_cell(cells, s, "exp2", h, z).completed, "step_time_mean_ms")
-        b = _mean(_cell(cells, s, "full", h, z).completed, "step_time_mean_ms")
-        if a is not None and b is not None:
-            compared.append((a < b, f"{_where(s, h, z)}: exp2 {a:.3f} ms, full {b:.3f} ms"))
-    if not compared:
-        return Finding("a2", claim, rule, NOT_ENOUGH, "no cell with completed trials of both")
-    lower = sum(ok for ok, _ in compared)
-    verdict = HOLDS if lower == len(compared) else DOES_NOT_HOLD
-    summary = f"exp2 lower in {lower} of {len(compared)} cells"
-    evidence = tuple(f"{text} ({'lower' if ok else 'not lower'})" for ok, text in compared)
-    return Finding("a2", claim, rule, verdict, summary, evidence)
+    compared = _exp2_lower_than_full(
+        cells,
+        lambda c: (_mean(c.completed, "step_time_mean_ms"), "exp2 {a:.3f} ms, full {b:.3f} ms"),
+    )
+    return _lower_finding("a2", claim, rule, compared, "", "no cell with completed trials of both")
 
 
 def _finding_variance(cells: Cells) -> Finding:
@@ -106,19 +125,14 @@ def _finding_variance(cells: Cells) -> Finding:
         "lower for exp2 than for full in every (scenario, N) cell at noise 1 and 2 with at "
         "least two reached trials of each"
     )
-    compared: list[tuple[bool, str]] = []
-    for s, h, z in _pair_keys(cells, "exp2", "full", noises=(1, 2)):
-        a = _sd(_cell(cells, s, "exp2", h, z).reached, "mean_path_length_m")
-        b = _sd(_cell(cells, s, "full", h, z).reached, "mean_path_length_m")
-        if a is not None and b is not None:
-            compared.append((a < b, f"{_where(s, h, z)}: sd exp2 {a:.4f} m, full {b:.4f} m"))
-    if not compared:
-        return Finding("b", claim, rule, NOT_ENOUGH, "no noisy cell with two reached of each")
-    lower = sum(ok for ok, _ in compared)
-    verdict = HOLDS if lower == len(compared) else DOES_NOT_HOLD
-    summary = f"exp2 sd lower in {lower} of {len(compared)} cells"
-    evidence = tuple(f"{text} ({'lower' if ok else 'not lower'})" for ok, text in compared)
-    return Finding("b", claim, rule, verdict, summary, evidence)
+    compared = _exp2_lower_than_full(
+        cells,
+        lambda c: (_sd(c.reached, "mean_path_length_m"), "sd exp2 {a:.4f} m, full {b:.4f} m"),
+        noises=(1, 2),
+    )
+    return _lower_finding(
+        "b", claim, rule, compared, "sd ", "no noisy cell with two reached of each"
+    )
 
 
 def _position_line(cells: Cells, s: str, h: int, z: int) -> tuple[bool, bool, str] | None:

@@ -14,43 +14,14 @@ from typing import Any
 
 import numpy as np
 
+from sims.sweep import COLUMN_TYPES
+from sims.sweep import KEY_COLUMNS as TRIAL_KEY
 from sqp_formation.errors import ConfigError
 
 Row = dict[str, Any]
 CellKey = tuple[str, str, int, int]  # scenario, method, horizon, noise
 
-COLUMN_TYPES: dict[str, type] = {
-    "trial_id": str,
-    "scenario": str,
-    "method": str,
-    "horizon": int,
-    "noise": int,
-    "seed": int,
-    "status": str,
-    "error": str,
-    "reached": bool,
-    "travel_time_s": float,
-    "mean_path_length_m": float,
-    "energy": float,
-    "step_time_mean_ms": float,
-    "step_time_median_ms": float,
-    "step_time_p95_ms": float,
-    "solver_time_mean_ms": float,
-    "collisions": int,
-    "safety_intrusions": int,
-    "min_separation_m": float,
-    "fallbacks": int,
-    "deadlock": bool,
-    "shared_packages": int,
-    "message_bytes": int,
-    "robots": int,
-    "steps": int,
-    "wall_time_s": float,
-    "formation_rms_error_m": float,
-    "stalled_at_s": float,
-    "worker": str,
-}
-KEY_COLUMNS = ("trial_id", "scenario", "method", "horizon", "noise", "seed", "status")
+KEY_COLUMNS = (*TRIAL_KEY, "status")
 REQUIRED_COLUMNS = (
     *KEY_COLUMNS,
     "error",

@@ -7,6 +7,7 @@ results file it runs only what is missing. A trial that raises is recorded as a 
 """
 
 import csv
+import math
 import os
 import platform
 import sys
@@ -24,33 +25,40 @@ from sqp_formation.errors import ConfigError
 
 STALL_TIMEOUT_S = 20.0  # an unreached trial (no formation) ends this long without progress
 
-KEY_COLUMNS = ("trial_id", "scenario", "method", "horizon", "noise", "seed")
-COLUMNS = (
-    *KEY_COLUMNS,
-    "status",
-    "error",
-    "reached",
-    "travel_time_s",
-    "mean_path_length_m",
-    "energy",
-    "step_time_mean_ms",
-    "step_time_median_ms",
-    "step_time_p95_ms",
-    "solver_time_mean_ms",
-    "collisions",
-    "safety_intrusions",
-    "min_separation_m",
-    "fallbacks",
-    "deadlock",
-    "stalled_at_s",
-    "shared_packages",
-    "message_bytes",
-    "robots",
-    "steps",
-    "formation_rms_error_m",
-    "wall_time_s",
-    "worker",
-)
+#: the results file's columns and their types (the report reads them back with these)
+COLUMN_TYPES: dict[str, type] = {
+    "trial_id": str,
+    "scenario": str,
+    "method": str,
+    "horizon": int,
+    "noise": int,
+    "seed": int,
+    "status": str,
+    "error": str,
+    "reached": bool,
+    "travel_time_s": float,
+    "mean_path_length_m": float,
+    "energy": float,
+    "step_time_mean_ms": float,
+    "step_time_median_ms": float,
+    "step_time_p95_ms": float,
+    "solver_time_mean_ms": float,
+    "collisions": int,
+    "safety_intrusions": int,
+    "min_separation_m": float,
+    "fallbacks": int,
+    "deadlock": bool,
+    "stalled_at_s": float,
+    "shared_packages": int,
+    "message_bytes": int,
+    "robots": int,
+    "steps": int,
+    "formation_rms_error_m": float,
+    "wall_time_s": float,
+    "worker": str,
+}
+COLUMNS = tuple(COLUMN_TYPES)
+KEY_COLUMNS = COLUMNS[:6]  # what identifies a trial
 
 
 def run_trial(trial: Trial) -> dict:
@@ -95,16 +103,16 @@ def _simulate(trial: Trial) -> dict:
         stall_timeout_s=None if scenario.formation is not None else STALL_TIMEOUT_S,
     )
     m = run_metrics(log, scenario.controller.mpc.input_weight)
-    step = log.step_time[np.isfinite(log.step_time)]
+    step, solver = m["step_time_ms"], m["solver_time_ms"]
     return {
         "reached": m["reached"],
         "travel_time_s": m["travel_time_s"],
         "mean_path_length_m": m["mean_path_length_m"],
         "energy": m["energy"],
-        "step_time_mean_ms": 1e3 * float(step.mean()) if step.size else None,
-        "step_time_median_ms": m["step_time_ms"]["median"],
-        "step_time_p95_ms": m["step_time_ms"]["p95"],
-        "solver_time_mean_ms": m["solver_time_ms"]["mean"],
+        "step_time_mean_ms": step["mean"],
+        "step_time_median_ms": step["median"],
+        "step_time_p95_ms": step["p95"],
+        "solver_time_mean_ms": solver["mean"],
         "collisions": m["collisions"],
         "safety_intrusions": m["safety_intrusions"],
         "min_separation_m": m["min_separation_m"],
@@ -170,8 +178,8 @@ class ResultsFile:
 def _cell(value) -> str:
     if value is None:
         return ""
-    if isinstance(value, float):
-        return f"{value:.6g}"
+    if isinstance(value, float):  # NaN (e.g. the mean of no steps) is a missing value
+        return f"{value:.6g}" if math.isfinite(value) else ""
     return str(value)
 
 

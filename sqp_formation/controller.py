@@ -58,7 +58,6 @@ from sqp_formation.messages import PlanMessage, align_many, make_message
 from sqp_formation.mpc_qp import MPCQuadraticProgram
 from sqp_formation.neighbours import (
     NeighbourPlans,
-    gather_neighbours,
     no_robot_terms,
     robot_halfplanes,
 )
@@ -330,16 +329,7 @@ class SQPController(ControllerBase):
         centres, velocities, radii = obstacle_arrays(obstacles)
         predicted = predict_centres(centres, velocities, self._times)  # (K, N, 2)
         slots = self._nearest(state, centres, radii)
-        neighbours = gather_neighbours(
-            self.config.avoidance,
-            self.robot_id,
-            state,
-            self._sent,
-            messages,
-            k,
-            self.horizon,
-            always=self._formation,
-        )
+        neighbours = self._neighbours(state, messages, k)
         return predicted, radii, slots, neighbours, self._formation_plans(messages, k)
 
     def linearise(

@@ -2,7 +2,8 @@
 
 ``SQPController`` (convex) and ``ReferenceController`` (nonlinear) both derive from it, so
 the simulator and ``compare`` can drive either. A subclass sets ``config``, ``robot_id``,
-``nx``, ``nu``, ``polar``, ``u_min``, ``u_max`` and ``_last_command``.
+``nx``, ``nu``, ``polar``, ``u_min``, ``u_max``, ``horizon``, ``_last_command``, ``_sent``
+and ``_formation``.
 """
 
 from collections.abc import Sequence
@@ -10,6 +11,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from sqp_formation.errors import ConfigError, DimensionError
+from sqp_formation.neighbours import NeighbourPlans, gather_neighbours
 
 
 class ControllerBase:
@@ -54,6 +56,20 @@ class ControllerBase:
             return np.arange(centres.shape[0])
         gap = np.hypot(*(centres - state[:2]).T) - radii
         return np.sort(np.argpartition(gap, S - 1)[:S])
+
+    def _neighbours(self, state, messages, k: int) -> NeighbourPlans:
+        """The neighbours' plans aligned to my horizon at step ``k`` (formation neighbours
+        always included), against the plan I shared last."""
+        return gather_neighbours(
+            self.config.avoidance,
+            self.robot_id,
+            state,
+            self._sent,
+            messages,
+            k,
+            self.horizon,
+            always=self._formation,
+        )
 
     def _safe_command(self, u: np.ndarray) -> np.ndarray:
         """Clip to the input bounds; a non-finite command becomes braking."""

@@ -127,7 +127,7 @@ from sqp_formation.controller import input_bounds, make_model
 from sqp_formation.controller_base import ControllerBase
 from sqp_formation.errors import ConfigError, DimensionError
 from sqp_formation.messages import PlanMessage, align_many, make_message
-from sqp_formation.neighbours import NeighbourPlans, gather_neighbours, robot_halfplanes
+from sqp_formation.neighbours import NeighbourPlans, robot_halfplanes
 from sqp_formation.obstacles import Obstacle, obstacle_arrays, predict_centres
 from sqp_formation.results import StepResult
 from sqp_formation.status import SolveStatus
@@ -1119,16 +1119,7 @@ class ReferenceController(ControllerBase):
         centres, velocities, radii = obstacle_arrays(obstacles)
         slots = self._nearest(state, centres, radii)
         predicted = predict_centres(centres[slots], velocities[slots], self._times)
-        neighbours = gather_neighbours(
-            self.config.avoidance,
-            self.robot_id,
-            state,
-            self._sent,
-            messages,
-            k,
-            self.horizon,
-            always=self._formation,
-        )
+        neighbours = self._neighbours(state, messages, k)
         robots = robot_constraints(self.config, self.robot_id, neighbours, X0[1:, :2])
         formation = formation_targets(self.config, self._formation, messages, k)
         return StepProblem(predicted, radii[slots], robots, formation, neighbours)

@@ -4,9 +4,11 @@
 controller in real-time iteration (the *driver*). At sampled steps every robot's problem —
 its measured state, the obstacles, the messages it received, its previous plan and last
 command — is handed unchanged to three solvers: the convex controller in real-time
-iteration (one QP), the convex controller iterated to convergence, and the nonlinear
-reference (SLSQP). Each solution is scored on the *true* nonlinear cost
-(``reference.nonlinear_cost``) and the true constraints (``reference.constraint_violation``,
+iteration (one QP, the scenario's solver settings), the convex controller iterated to
+convergence (``CONVERGED``, its QPs solved by Clarabel), and the nonlinear reference
+(SLSQP). Each solution is scored on the *true* nonlinear cost
+(``reference.nonlinear_cost``, phi blended into the previous stage's below the speed
+floor, where it is undefined) and the true constraints (``reference.constraint_violation``,
 with the reference's own constraint set), and the largest distance between the convex and
 the reference predicted positions is recorded.
 
@@ -26,12 +28,16 @@ from sqp_formation.controller import SQPController
 from sqp_formation.reference import ReferenceController, constraint_violation, nonlinear_cost
 
 CONVERGED = SQPConfig(mode="converged", max_iterations=50, tolerance=1e-6, trust_region=0.5)
-TIGHT = {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000}
+CONVERGED_SOLVER = {"backend": "clarabel", "eps_abs": 1e-8, "eps_rel": 1e-8}
+"""The converged setting's QPs go to Clarabel (interior point, through qpsolvers) at 1e-8:
+the column measures the convexification's fixed point, and OSQP's ADMM does not reach
+1e-6 within 20000 iterations on some stiff formation QPs (S0 = 3000), whose failed solves
+then end the SQP early (pentagon, step 2: 1.1 % above the reference)."""
 
 
 def _variant(scenario: Scenario, converged: bool) -> Scenario:
     c = scenario.controller
-    solver = replace(c.solver, **TIGHT) if converged else c.solver
+    solver = replace(c.solver, **CONVERGED_SOLVER) if converged else c.solver
     sqp = CONVERGED if converged else c.sqp
     return replace(scenario, controller=replace(c, solver=solver, sqp=sqp))
 

@@ -121,7 +121,7 @@ import scipy
 from scipy.optimize import minimize
 
 from linearize import WorldVelocityKinematics, to_polar, to_world_velocity
-from linearize.angles import wrap_angle
+from linearize.angles import wrap_angle, wrap_float
 from sqp_formation.config import ControllerConfig
 from sqp_formation.controller import input_bounds, make_model
 from sqp_formation.controller_base import ControllerBase
@@ -428,15 +428,30 @@ def _cost_terms(c: _Cost, X: np.ndarray, U: np.ndarray, gradient: bool = True):
     return value, dX, dU
 
 
-def _hold_direction_at_rest(U: np.ndarray, last_command: np.ndarray, rest_speed: float):
-    """Inputs whose phi, where v <= rest_speed, is the previous stage's (the robot at rest
-    keeps its phi); the stage before the first is the last command."""
-    slow = U[:, 0] <= rest_speed
+def _direction_at_low_speed(U: np.ndarray, last_command: np.ndarray, rest_speed: float):
+    """Inputs whose phi, at speeds below ``rest_speed``, blends into the previous stage's.
+
+    phi is undefined at rest, and a QP plan's phi at a crawl is solver noise, so a plan is
+    scored with phi_n' = phi_{n-1}' + s(v_n) wrap(phi_n - phi_{n-1}'), phi_{-1}' the last
+    command's: s = 1 at v_n >= rest_speed (the plan's own phi), s = 0 at
+    v_n <= rest_speed / 2 (phi held, as a robot at rest keeps it), and a smoothstep in
+    between. The blend keeps the cost continuous in the speed (a hard hold at one speed
+    makes the cost jump when a stage's speed crosses it, which stalls a merit-based SQP).
+    """
+    v = U[:, 0]
+    slow = v < rest_speed
     if not slow.any():
         return U
+    lower = 0.5 * rest_speed
+    s = np.clip((v - lower) / (rest_speed - lower), 0.0, 1.0)
+    s = s * s * (3.0 - 2.0 * s)
     U = U.copy()
-    src = np.maximum.accumulate(np.where(slow, -1, np.arange(U.shape[0])))
-    U[:, 1] = np.where(src >= 0, U[np.maximum(src, 0), 1], last_command[1])
+    phi = U[:, 1]
+    previous = float(last_command[1])
+    for n in range(U.shape[0]):
+        if slow[n]:
+            phi[n] = previous + s[n] * wrap_float(float(phi[n]) - previous)
+        previous = float(phi[n])
     return U
 
 
@@ -463,9 +478,10 @@ def nonlinear_cost(
     last_command : (nu,) the command applied before this step (u_{-1})
     formation : ``FormationTargets`` (or the triple ``(desired, states, valid)``) of the
         formation neighbours, or None for no formation cost
-    rest_speed : polar model: at steps with v <= rest_speed (m/s) phi is taken from the
-        step before (the last command's before step 0): phi is undefined at rest, and a
-        QP plan's phi there is solver noise. 0 (the default) evaluates the plan as given
+    rest_speed : polar model: below this speed (m/s) phi blends continuously into the
+        previous stage's (the last command's before step 0), fully held at half of it:
+        phi is undefined at rest, and a QP plan's phi at a crawl is solver noise (see
+        ``_direction_at_low_speed``). 0 (the default) evaluates the plan as given
 
     Returns
     -------
@@ -483,7 +499,7 @@ def nonlinear_cost(
             f"got {X.shape}, {U.shape}, {last.shape}"
         )
     if nx == 3 and rest_speed > 0:
-        U = _hold_direction_at_rest(U, last, rest_speed)
+        U = _direction_at_low_speed(U, last, rest_speed)
     return _cost_terms(_make_cost(config, goal, last, formation), X, U, gradient=False)[0]
 
 

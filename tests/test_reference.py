@@ -3,6 +3,8 @@ its fixed point, closed loop past an obstacle, and the fallback."""
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sims.metrics import run_metrics
 from sims.scenario import load_scenario
@@ -180,6 +182,54 @@ def test_delta_phi_0_is_dropped_below_the_speed_floor():
     assert cost(fast[1]) - cost(fast[0]) == pytest.approx(dphi, rel=1e-9)
 
 
+def _crawl_plan(cfg, speed: float, phi_slow: float):
+    """A plan at 0.5 m/s, phi 0.2, whose stage 5 moves at ``speed`` with ``phi_slow``."""
+    N = cfg.mpc.horizon
+    U = np.tile([0.5, 0.2, 0.0], (N, 1))
+    U[5] = [speed, phi_slow, 0.0]
+    return np.zeros((N + 1, 3)), U
+
+
+def test_low_speed_phi_is_the_plans_above_the_floor_and_held_below_half_of_it():
+    cfg = ControllerConfig()
+    floor, last, goal = cfg.mpc.speed_floor, np.array([0.5, 0.2, 0.0]), (1.0, 0.0, 0.0)
+
+    def cost(speed, phi_slow, rest_speed=floor):
+        X, U = _crawl_plan(cfg, speed, phi_slow)
+        return nonlinear_cost(cfg, goal, X, U, last, rest_speed=rest_speed)
+
+    # at and above the floor the plan is scored as given
+    assert cost(floor, 2.5) == pytest.approx(cost(floor, 2.5, rest_speed=0.0), rel=1e-12)
+    # at half the floor and below, phi is the previous stage's: any direction costs the same
+    for speed in (0.0, 0.25 * floor, 0.5 * floor):
+        assert cost(speed, 2.5) == pytest.approx(cost(speed, 0.2), rel=1e-12)
+    # in between the direction counts, partly
+    mid = 0.75 * floor
+    assert cost(mid, 0.2) < cost(mid, 2.5) < cost(mid, 2.5, rest_speed=0.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    # the ends of the blend (half the floor, the floor: 0.04, 0.08 m/s) and anywhere
+    speed=st.one_of(st.sampled_from([0.04, 0.08]), st.floats(1e-5, 0.2)),
+    phi_slow=st.floats(-3.0, 3.0),
+)
+def test_true_cost_is_continuous_in_a_stages_speed(speed, phi_slow):
+    # a hard hold at one speed made the merit jump there and stalled the converged SQP
+    cfg = ControllerConfig()
+    last, goal = np.array([0.5, 0.2, 0.0]), (1.0, 0.0, 0.0)
+
+    def cost(v):
+        X, U = _crawl_plan(cfg, v, phi_slow)
+        return nonlinear_cost(cfg, goal, X, U, last, rest_speed=cfg.mpc.speed_floor)
+
+    # the scored cost changes by at most (largest slope) x (speed change): the blend's
+    # slope is 1.5 / (floor / 2) times the phi terms' jump (R_eff (pi)^2 twice, at most)
+    h = 1e-6
+    bound = 1.5 / (0.5 * cfg.mpc.speed_floor) * 4 * cfg.mpc.effort_weight[1] * np.pi**2 * 2 * h
+    assert abs(cost(speed + h) - cost(speed - h)) <= bound + 1e-6
+
+
 def test_heading_errors_are_wrapped():
     cfg = ControllerConfig()
     N = cfg.mpc.horizon
@@ -200,7 +250,7 @@ def test_first_plan_agrees_with_converged_convex_controller(goal):
     assert ref.fallback is None
     floor = cfg.mpc.speed_floor
     # below the speed floor the convex controller's phi is its kept direction, not the
-    # direction of the QP's (tiny) velocity: evaluate its plan with phi held there
+    # direction of the QP's (tiny) velocity: evaluate its plan with phi held (blended) there
     j_convex = nonlinear_cost(
         cfg, goal, convex.plan_states, convex.plan_inputs, np.zeros(3), rest_speed=floor
     )

@@ -54,7 +54,8 @@ def speed_polygon(direction: np.ndarray, v_max: float, sides: int = 8, outer: bo
     ``outer=True``: circumscribed, with a facet centred on e: e . w <= v_max is exactly the
     first-order linearisation of ||w|| <= v_max at a velocity along e, so a converged SQP
     meets the true bound's optimality conditions; between facet centres the speed may exceed
-    v_max by at most 1 / cos(pi / sides) - 1 (8.2 %), which the controller clips.
+    v_max by at most 1 / cos(pi / sides) - 1 (8.2 %), which the controller clips. Its first
+    normal is e itself.
 
     Parameters
     ----------

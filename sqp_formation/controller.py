@@ -28,7 +28,14 @@ by the floor speed instead of 1/v. Commands and plans are reported in the thesis
 
 In ``sqp.mode = "converged"`` the QPs form a trust-region SQP on the true merit (the
 nonlinear cost plus the QP's own slack penalties on the true violations): a step that does
-not lower it is rejected and the trust region halved.
+not lower it below the best plan so far — the linearisation point itself, flown from the
+measured state, to begin with — is rejected and the trust region halved. Its QPs also keep
+e . w >= 0 at every stage, the linearisation of v >= 0 (eq. 4.8d) along the linearisation
+direction e: the Gauss–Newton terms see a velocity reversed along e only as a negative
+linearised speed, cheap, while in the thesis's inputs it is phi turned by pi, which
+R_eff's Delta phi weight (20) makes dear; without the row, plans arriving at a crawl
+reversed their tails and the SQP stalled up to +221 % above the reference's cost. At a
+fixed point e is the direction of w itself, so the row is inactive there.
 """
 
 import time
@@ -220,8 +227,17 @@ class SQPController(ControllerBase):
             centres, slot_radii = predicted, radii
         else:
             centres, slot_radii = predicted[slots], radii[slots]
+        start = last_usable = None  # converged mode: the plan every iterate must beat
         while sqp_iterations < budget:
             sub = self.linearise(state, xbar, wbar, centres, slot_radii, neighbours, formation)
+            if self._converged_mode and start is None:
+                # the linearisation point itself, flown from the measured state, is a plan
+                # too: an iterate is accepted only if it lowers the merit below it (the QP's
+                # model is blind to some true costs, e.g. reversing at a crawl flips phi by
+                # pi in the polar model but changes e . w only, and its solution can be
+                # worse than where it started)
+                W0, X0 = self._clip_internal(wbar, self._rollout(state, wbar))
+                start, merit = (X0, W0), self._merit(X0, W0, centres, slot_radii, sub, formation)
             qp.write(sub)
             result = self.backend.solve(warm[0], warm[1], hessian_changed=qp.has_gauss_newton)
             sqp_iterations += 1
@@ -250,7 +266,8 @@ class SQPController(ControllerBase):
                 # that then blocked every later step (2 % above the reference on swap4).
                 W, X = self._clip_internal(W, X)
                 value = self._merit(X, W, centres, slot_radii, sub, formation)
-                if solution is not None and value >= merit:
+                last_usable = result
+                if value >= merit:
                     self._trust_scale *= 0.5
                     if self._trust_scale < 1e-3:
                         break
@@ -267,6 +284,10 @@ class SQPController(ControllerBase):
             if change < self.config.sqp.tolerance:
                 break
 
+        if solution is None and last_usable is not None:
+            # converged mode, no iterate beat the linearisation point: fly that plan
+            solution = last_usable
+            xbar, wbar = start
         if solution is not None:
             fallback = None
             inputs, states = self._clip_internal(wbar, xbar.copy())
@@ -423,6 +444,7 @@ class SQPController(ControllerBase):
             halfplanes=halfplanes,
             speed_normals=normals,
             speed_bound=bound if self.polar else 0.0,
+            speed_forward=self.polar and self._converged_mode,
             gauss_newton=terms,
             formation_band=band,
         )
@@ -554,6 +576,14 @@ class SQPController(ControllerBase):
         if not self.polar:
             return inputs.copy()
         return to_polar(states[:-1, 2], inputs, phi_at_rest=self._last_command[1])
+
+    def _rollout(self, state: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """States (N+1, nx) of internal inputs w (N, nu) flown from ``state`` (the internal
+        model is linear: q_{n+1} = q_n + dt w_n)."""
+        states = np.empty((w.shape[0] + 1, self.nx))
+        states[0] = state
+        states[1:] = state + self.config.mpc.dt * np.cumsum(w, axis=0)
+        return states
 
     def _clip_internal(self, w: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Inputs within their bounds and the speed disk, and the states they give.

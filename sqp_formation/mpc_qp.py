@@ -523,7 +523,7 @@ class MPCQuadraticProgram:
             self._written_bounds = sub.input_lower
         self.write_cost(sub.goal, sub.heading_targets, sub.effort_reference)
         if self.polar:
-            self.write_speed_polygon(sub.speed_normals, sub.speed_bound)
+            self.write_speed_polygon(sub.speed_normals, sub.speed_bound, sub.speed_forward)
         if self.has_gauss_newton:
             self.write_gauss_newton(sub.gauss_newton)
         if self.band_rows is not None:
@@ -554,13 +554,16 @@ class MPCQuadraticProgram:
         if self.band_slack is not None:
             self.u[self._slack_row_of_var[self.band_slack]] = np.where(eps < INF, INF, 0.0)
 
-    def write_speed_polygon(self, normals: np.ndarray, bound: float) -> None:
-        """Rows -bound <= normal . (a_n, b_n) <= bound; normals (N, 4, 2)."""
+    def write_speed_polygon(self, normals: np.ndarray, bound: float, forward: bool = False):
+        """Rows -bound <= normal . (a_n, b_n) <= bound; normals (N, 4, 2). ``forward``:
+        the first pair's lower bound is 0 (normal . w >= 0, see ``ConvexSubproblem``)."""
         self.A.data[self._a_index["speed"]] = normals
-        if bound != self._written_speed_bound:  # a constant of the configuration
+        if (bound, forward) != self._written_speed_bound:  # constants of the configuration
             self._speed_l[...] = -bound
+            if forward:
+                self._speed_l[:, 0] = 0.0
             self._speed_u[...] = bound
-            self._written_speed_bound = bound
+            self._written_speed_bound = (bound, forward)
 
     def write_gauss_newton(self, terms) -> None:
         """P = constant part + every group's 2 w J J'; q += 2 w d J (after write_cost).

@@ -39,6 +39,10 @@ class ConvexSubproblem:
     effort_reference : (nu,) the input Delta u_0 is measured against (its exact part)
     halfplanes : per constraint class ("obstacle", "robot")
     speed_normals, speed_bound : the polar robot's speed polygon, (N, 4, 2) and m/s
+    speed_forward : the first facet pair's normal is the linearisation direction e (the
+        circumscribed polygon) and its lower bound is 0 instead of -bound: e . w >= 0, the
+        linearisation of v >= 0 (eq. 4.8d), which keeps a QP from reversing a stage
+        (see ``SQPController``)
     gauss_newton : linearised costs: the polar robot's phi, Delta v, Delta phi
         ("phi", "dv", "dphi") and the formation terms ("form_dist", "form_head"); the
         controller gives a ``GaussNewtonGroups``, which holds the polar groups in factored
@@ -56,5 +60,6 @@ class ConvexSubproblem:
     halfplanes: dict[str, HalfPlaneTerms] = field(default_factory=dict)
     speed_normals: np.ndarray | None = None
     speed_bound: float = 0.0
+    speed_forward: bool = False
     gauss_newton: Mapping[str, GaussNewtonTerms] = field(default_factory=dict)
     formation_band: tuple | None = None

@@ -447,3 +447,29 @@ def test_converged_convex_matches_the_reference_while_speeds_saturate():
         assert row["reference"]["status"] == "solved"
         assert row["converged"]["cost_gap"] < 1e-3, row
         assert row["converged"]["violation_m"] < 1e-3, row
+
+
+def test_converged_convex_matches_the_reference_when_robots_arrive_at_a_crawl():
+    """Pentagon robots arriving at their slots (step 42 of the undamped run, plans ending
+    at a crawl): the QP alone reverses a slow tail, which in the thesis's inputs turns phi
+    by pi; with the linearised v >= 0 row and the shifted plan as the merit to beat, the
+    converged controller is within 1 % of the reference (it was up to +221 % above)."""
+    from dataclasses import replace
+
+    from sims.compare import open_loop
+
+    scenario = load_scenario("pentagon")
+    c = scenario.controller
+    c = replace(
+        c,
+        solver=replace(c.solver, eps_rel=1e-4),
+        formation=replace(c.formation, damping=0.0),
+    )
+    rows = open_loop(replace(scenario, controller=c), every=40, samples=2)
+    assert [r["step"] for r in rows] == [2] * 5 + [42] * 5
+    for row in rows:
+        assert row["reference"]["status"] == "solved"
+        assert row["converged"]["cost_gap"] < 1e-2, row
+        # robot 2 at step 2 keeps a soft robot constraint 1.2 cm short at the optimum (the
+        # reference too): the convexification adds no violation of its own
+        assert row["converged"]["violation_m"] <= row["reference"]["violation_m"] + 1e-3, row

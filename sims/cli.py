@@ -320,6 +320,10 @@ def _compare(args) -> int:
             f"  {name:<11}{_pct(v['cost_gap_median']):>13}{_pct(v['cost_gap_max']):>13}"
             f"{v['violation_max_m']:>10.4f}{v['max_distance_to_reference_m']:>10.3f}"
         )
+    print(
+        f"  (rti: one QP per step, {scenario.controller.solver.backend}; converged: SQP to a "
+        "fixed point, QPs by Clarabel at 1e-8)"
+    )
     print(f"{scenario.name}: closed loop")
     print(
         f"  {'controller':<11}{'reached':>8}{'path m':>9}{'time s':>8}{'energy':>9}"

@@ -178,3 +178,32 @@ def test_monte_carlo_run_writes_a_summary(tmp_path):
     ):
         assert key in data["runs"][0]
     assert (tmp_path / "d.png").stat().st_size > 1000
+
+
+def test_compare_prints_both_tables_and_writes_json_and_figure(tmp_path):
+    scenario = write(tmp_path, "duration = 10.0\n" + GOOD)
+    out, fig = tmp_path / "c.json", tmp_path / "c.png"
+    r = cli(
+        "compare",
+        scenario,
+        "--samples",
+        "2",
+        "--every",
+        "3",
+        "--json",
+        str(out),
+        "--plot",
+        str(fig),
+    )
+    assert r.returncode == 0, r.stderr
+    assert "open loop, 2 robot problems (2 solved by the reference)" in r.stdout
+    assert "converged: SQP to a fixed point, QPs by Clarabel" in r.stdout
+    assert "path vs reference" in r.stdout
+    data = json.loads(out.read_text())
+    assert [row["step"] for row in data["open_loop"]] == [2, 5]
+    s = data["summary"]
+    # one robot and no obstacle: converged and reference are the same problem's optimum
+    assert s["converged"]["cost_gap_max"] < 1e-3
+    assert all(data["closed_loop"][name]["reached"] for name in ("rti", "converged", "reference"))
+    assert s["speed_ratio_reference_over_rti"] > 1.0
+    assert fig.stat().st_size > 10_000

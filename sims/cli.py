@@ -296,7 +296,13 @@ def _print_summary(s: dict) -> None:
 
 
 def _compare(args) -> int:
-    from sims.compare import closed_loop, open_loop, plot_comparison, summarise
+    from sims.compare import (
+        CONVERGED_SOLVER,
+        closed_loop,
+        open_loop,
+        plot_comparison,
+        summarise,
+    )
 
     if args.samples < 1:
         raise ConfigError("samples", f"must be >= 1, got {args.samples}")
@@ -320,9 +326,10 @@ def _compare(args) -> int:
             f"  {name:<11}{_pct(v['cost_gap_median']):>13}{_pct(v['cost_gap_max']):>13}"
             f"{v['violation_max_m']:>10.4f}{v['max_distance_to_reference_m']:>10.3f}"
         )
+    conv = CONVERGED_SOLVER
     print(
         f"  (rti: one QP per step, {scenario.controller.solver.backend}; converged: SQP to a "
-        "fixed point, QPs by Clarabel at 1e-8)"
+        f"fixed point, QPs by {conv['backend']} at {conv['eps_abs']:g})"
     )
     print(f"{scenario.name}: closed loop")
     print(

@@ -142,6 +142,17 @@ class SolverConfig:
     we accept from a solution OSQP calls solved (rows are in m, rad or m/s, so 1e-2 is 1 cm);
     ``max_abs_value`` rejects finite garbage. The default accuracy (1e-3) is what a 5 Hz
     control loop needs; tighten it for offline comparisons.
+
+    ``origin``: ``"world"`` solves the QP in world coordinates, ``"robot"`` in coordinates
+    centred on the robot's measured position (the same QP, shifted by value only). OSQP's
+    relative tolerances scale with the size of the data, so in world coordinates its accuracy
+    falls with the distance from the world's origin: with the scenario moved 100 m out,
+    ``narrow_passage`` no longer reaches (598 fallbacks: solutions fail the residual check)
+    and ``swap4`` falls back 58 times; 1000 m out ``obstacle`` and ``swap4`` fail too.
+    Centred on the robot the closed loop is the same at any offset (tested to 1e5 m). The
+    default stays ``"world"`` because every published result was measured with it (and the
+    formation scenarios, sensitive to the solver's accuracy, move: ``reconfigure`` ends
+    10 % off its shape with ``"robot"``).
     """
 
     backend: str = "osqp"
@@ -153,8 +164,10 @@ class SolverConfig:
     time_limit: float = 0.0
     residual_tolerance: float = 1e-2
     max_abs_value: float = 1e5
+    origin: str = "world"
 
     def __post_init__(self):
+        choice("origin", self.origin, ("world", "robot"))
         if not isinstance(self.backend, str) or not self.backend:
             raise ConfigError("backend", f"expected a solver name, got {self.backend!r}")
         positive("eps_abs", self.eps_abs)

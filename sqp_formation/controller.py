@@ -35,11 +35,14 @@ direction e: the Gauss–Newton terms see a velocity reversed along e only as a 
 linearised speed, cheap, while in the thesis's inputs it is phi turned by pi, which
 R_eff's Delta phi weight (20) makes dear; without the row, plans arriving at a crawl
 reversed their tails and the SQP stalled up to +221 % above the reference's cost. At a
-fixed point e is the direction of w itself, so the row is inactive there.
+fixed point e is the direction of w itself wherever the speed is at least the floor, so
+the row is inactive there; below the floor e is the held direction and the row keeps a
+crawling stage from reversing against it.
 """
 
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 
@@ -166,6 +169,7 @@ class SQPController(ControllerBase):
             self._map_box = (np.array([xmin, ymin]), np.array([xmax, ymax]))
         self._times = mpc.dt * np.arange(1, N + 1)
         self._v_max = mpc.v_max
+        self._robot_origin = config.solver.origin == "robot"
         self._keep_out = config.robot.safety_radius
         # the internal model is linear: its affine form never changes
         self._dynamics = linearize_dynamics(
@@ -239,20 +243,22 @@ class SQPController(ControllerBase):
                 W0, X0 = self._clip_internal(wbar, self._rollout(state, wbar))
                 start, merit = (X0, W0), self._merit(X0, W0, centres, slot_radii, sub, formation)
             qp.write(sub)
-            result = self.backend.solve(warm[0], warm[1], hessian_changed=qp.has_gauss_newton)
+            result = self._solve(state, warm)
             sqp_iterations += 1
             iterations += result.iterations
             solver_time += result.solver_time
             solve_time += result.solve_time
             status = result.status
             if not status.usable:
-                if solution is None and not recovered and self._states is not None:
+                if last_usable is None and not recovered and self._states is not None:
                     # recovery: the shifted plan may sit where its own linearisation is
                     # infeasible (e.g. inside a gap another robot claims); linearise once
                     # more around holding still at the measured state, from a cold start
+                    # (converged mode: holding still is then the plan to beat)
                     recovered, budget = True, budget + 1
                     xbar, wbar = self._linearisation_point(state, hold=True)
                     warm = self._warm_start(xbar, wbar, cold=True)
+                    start, merit = None, np.inf
                     continue
                 break
             X = result.x[qp.state_slice].reshape(-1, self.nx)
@@ -267,12 +273,14 @@ class SQPController(ControllerBase):
                 W, X = self._clip_internal(W, X)
                 value = self._merit(X, W, centres, slot_radii, sub, formation)
                 last_usable = result
-                if value >= merit:
+                # a tie is accepted: at a fixed point the QP returns the plan it started
+                # from, and rejecting that would halve the trust region ten times
+                if value > merit + 1e-9 * max(1.0, abs(merit)):
                     self._trust_scale *= 0.5
                     if self._trust_scale < 1e-3:
                         break
                     continue
-                merit = value
+                merit = min(merit, value)
                 self._trust_scale = min(1.0, 2.0 * self._trust_scale)
             solution = result
             if sqp_iterations >= budget:  # the last QP allowed: no convergence test needed
@@ -501,8 +509,8 @@ class SQPController(ControllerBase):
     # -- pieces of the step ----------------------------------------------------------------
     def _merit(self, X, W, centres, radii, sub, formation) -> float:
         """True nonlinear cost of a plan plus the QP's own slack penalties on its true
-        violations, row by row (l1 v + l2 v^2 per obstacle circle, robot half-plane and
-        map bound at each step; hard classes with a large weight).
+        violations, row by row (l1 v + l2 v^2 per obstacle circle, robot half-plane, map
+        bound and formation band row at each step; hard classes with a large weight).
 
         The converged mode's safeguard: Gauss–Newton SQP without it can drift (near the
         goal the direction of motion is undefined and flips between iterations).
@@ -540,6 +548,12 @@ class SQPController(ControllerBase):
             (xmin, xmax), (ymin, ymax) = self.config.mpc.map_bounds
             lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])
             value += penalty(np.maximum(lo - pos, pos - hi), rel.map)
+        band = self.config.formation.band
+        if band is not None and formation is not None:
+            desired, theirs, valid = formation
+            d = pos[None] - theirs[..., :2]
+            err = np.abs(np.hypot(d[..., 0], d[..., 1]) - desired[:, None]) - band
+            value += penalty(np.where(valid, err, 0.0), rel.formation)
         return float(value)
 
     def _linearisation_point(
@@ -576,6 +590,19 @@ class SQPController(ControllerBase):
         if not self.polar:
             return inputs.copy()
         return to_polar(states[:-1, 2], inputs, phi_at_rest=self._last_command[1])
+
+    def _solve(self, state: np.ndarray, warm):
+        """The QP as written, by the back-end, in world coordinates or (``solver.origin =
+        "robot"``) in coordinates centred on the measured position."""
+        qp = self.qp
+        if not self._robot_origin:
+            return self.backend.solve(warm[0], warm[1], hessian_changed=qp.has_gauss_newton)
+        offset = qp.origin_offset(state[:2])
+        with qp.shifted(offset):
+            result = self.backend.solve(
+                warm[0] - offset, warm[1], hessian_changed=qp.has_gauss_newton
+            )
+        return replace(result, x=result.x + offset)
 
     def _rollout(self, state: np.ndarray, w: np.ndarray) -> np.ndarray:
         """States (N+1, nx) of internal inputs w (N, nu) flown from ``state`` (the internal

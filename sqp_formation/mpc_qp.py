@@ -13,6 +13,7 @@ robot's phi, Delta v and Delta phi costs). Every block's entries are registered 
 step writes values only.
 """
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -668,6 +669,44 @@ class MPCQuadraticProgram:
         np.multiply(self._minus_2w, target, out=q[self.state_slice].reshape(target.shape))
         u0 = self.input_slice.start
         np.multiply(self._minus_2e, last_input, out=q[u0 : u0 + self.nu])
+
+    def origin_offset(self, position: np.ndarray) -> np.ndarray:
+        """(n,) offset of z that moves every predicted position q_0..q_N by ``position``
+        (x, y) in m; headings, inputs and slacks unchanged."""
+        offset = np.zeros(self.n)
+        offset[self.states[:, 0]] = position[0]
+        offset[self.states[:, 1]] = position[1]
+        return offset
+
+    @contextmanager
+    def shifted(self, offset: np.ndarray):
+        """Inside the block q, l, u are those of the same QP in z' = z - offset:
+        q' = q + P offset, l' = l - A offset, u' = u - A offset (infinite bounds stay
+        infinite); the buffers are restored afterwards."""
+        saved = self.q.copy(), self.l.copy(), self.u.copy()
+        self.q += self._hessian_matvec(offset)
+        shift = self.matvec(offset)
+        self.l -= np.where(self.l > -INF, shift, 0.0)
+        self.u -= np.where(self.u < INF, shift, 0.0)
+        try:
+            yield
+        finally:
+            self.q[:], self.l[:], self.u[:] = saved
+
+    def _hessian_matvec(self, z: np.ndarray) -> np.ndarray:
+        """P z (n,) with the full symmetric P from its stored upper triangle."""
+        P = self.P
+        out = np.zeros(self.n)
+        csc_matvec(self.n, self.n, P.indptr, P.indices, P.data, z, out)  # triu(P) z
+        # the CSC arrays read as CSR are triu(P)'; the diagonal is in both
+        csr_matvec(self.n, self.n, P.indptr, P.indices, P.data, z, out)
+        if not hasattr(self, "_diagonal_index"):
+            cols = np.repeat(np.arange(self.n), np.diff(P.indptr))
+            self._diagonal_index = np.flatnonzero(P.indices == cols)
+            self._diagonal_column = cols[self._diagonal_index]
+        diag = self._diagonal_column
+        out[diag] -= P.data[self._diagonal_index] * z[diag]
+        return out
 
     def matvec(self, z: np.ndarray) -> np.ndarray:
         """A z (m,) with the current values, without scipy's per-call overhead."""

@@ -197,7 +197,7 @@ def test_compare_prints_both_tables_and_writes_json_and_figure(tmp_path):
     )
     assert r.returncode == 0, r.stderr
     assert "open loop, 2 robot problems (2 solved by the reference)" in r.stdout
-    assert "converged: SQP to a fixed point, QPs by Clarabel" in r.stdout
+    assert "converged: SQP to a fixed point, QPs by clarabel at 1e-08" in r.stdout
     assert "path vs reference" in r.stdout
     data = json.loads(out.read_text())
     assert [row["step"] for row in data["open_loop"]] == [2, 5]

@@ -17,6 +17,7 @@ from sqp_formation import (
     SQPConfig,
     SQPController,
 )
+from sqp_formation.errors import ConfigError
 from sqp_formation.osqp_backend import OSQPBackend, check_solution, map_status
 
 HARD = RelaxationConfig(obstacle=Relaxation("hard"), map=Relaxation("hard"))
@@ -189,3 +190,63 @@ def test_builtin_scenarios_reach_with_clearance_and_no_fallback(name):
     assert m["fallbacks"] == 0
     if m["min_obstacle_clearance_m"] is not None:
         assert m["min_obstacle_clearance_m"] >= 0.31
+
+
+def test_robot_centred_qp_has_the_world_qps_minimiser():
+    tight = dict(eps_abs=1e-9, eps_rel=1e-9, max_iter=200_000, polish=True)
+    plans = {}
+    for origin in ("world", "robot"):
+        cfg = ControllerConfig(solver=SolverConfig(origin=origin, **tight))
+        ctl = SQPController(cfg, (4.0, 1.0, 0.0))
+        q = np.array([0.3, -0.2, 0.4])
+        obstacles = [Obstacle((2.0, 0.5), 0.5)]
+        for _ in range(3):
+            r = ctl.step(q, obstacles)
+            q = ctl.model.step(q, r.command)
+        plans[origin] = r.plan_states
+    np.testing.assert_allclose(plans["robot"], plans["world"], atol=1e-5)
+
+
+def _moved(scenario, dx: float, dy: float):
+    """The scenario with every position (robots, obstacles, map) moved by (dx, dy) m."""
+    from dataclasses import replace
+
+    robots = tuple(
+        replace(
+            r,
+            start=(r.start[0] + dx, r.start[1] + dy, r.start[2]),
+            goal=(r.goal[0] + dx, r.goal[1] + dy, r.goal[2]),
+        )
+        for r in scenario.robots
+    )
+    obstacles = tuple(
+        replace(o, position=(o.position[0] + dx, o.position[1] + dy)) for o in scenario.obstacles
+    )
+    c = scenario.controller
+    (x0, x1), (y0, y1) = c.mpc.map_bounds
+    mpc = replace(c.mpc, map_bounds=((x0 + dx, x1 + dx), (y0 + dy, y1 + dy)))
+    solver = replace(c.solver, origin="robot")
+    return replace(
+        scenario, robots=robots, obstacles=obstacles, controller=replace(c, mpc=mpc, solver=solver)
+    )
+
+
+def test_robot_centred_closed_loop_does_not_depend_on_the_world_origin():
+    # in world coordinates this run falls back at every step 1000 m out (OSQP's relative
+    # tolerance grows with the data; its solutions then fail the 1 cm residual check)
+    from sims.metrics import run_metrics
+
+    base = load_scenario("obstacle")
+    runs = [
+        run_metrics(simulate(_moved(base, dx, dy)), base.controller.mpc.input_weight)
+        for dx, dy in ((0.0, 0.0), (1000.0, -500.0))
+    ]
+    for m in runs:
+        assert m["reached"] and m["fallbacks"] == 0
+    assert abs(runs[0]["mean_path_length_m"] - runs[1]["mean_path_length_m"]) < 1e-3
+    assert runs[0]["travel_time_s"] == runs[1]["travel_time_s"]
+
+
+def test_unknown_origin_names_the_field():
+    with pytest.raises(ConfigError, match="origin"):
+        SolverConfig(origin="moon")

@@ -119,3 +119,41 @@ def test_bad_formation_file_is_one_line_exit_2(tmp_path):
     out = subprocess.run([exe, "run", str(path)], capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert out.stderr.strip().count("\n") == 0 and "formation.scale" in out.stderr
+
+
+def test_converged_pair_keeps_a_hard_formation_band():
+    """Two robots, 1 m apart and asked to stay within 1 +- 0.1 m (a hard band), fly side by
+    side in converged mode; every plan keeps the band. (This runs the merit's band term;
+    the QP's hard band rows alone keep the plans inside.)"""
+    from sqp_formation import ControllerConfig, SolverConfig, SQPConfig, SQPController
+    from sqp_formation.config import FormationConfig, Relaxation, RelaxationConfig
+    from sqp_formation.messages import align_many
+    from sqp_formation.reference import constraint_violation
+
+    cfg = ControllerConfig(
+        sqp=SQPConfig(mode="converged", max_iterations=20, tolerance=1e-5),
+        solver=SolverConfig(backend="clarabel", eps_abs=1e-8, eps_rel=1e-8),
+        formation=FormationConfig(band=0.1, max_neighbours=1),
+        relaxation=RelaxationConfig(formation=Relaxation(mode="hard")),
+    )
+    goals = [(3.0, 0.6, 0.0), (3.0, -0.6, 0.0)]  # 1.2 m apart: the band wins over the goals
+    robots = [SQPController(cfg, g, i) for i, g in enumerate(goals)]
+    robots[0].set_formation({1: 1.0})
+    robots[1].set_formation({0: 1.0})
+    states = [np.array([0.0, 0.5, 0.0]), np.array([0.0, -0.5, 0.0])]
+    messages = []
+    for k in range(12):
+        results = [r.step(q, messages=messages, k=k) for r, q in zip(robots, states, strict=True)]
+        for i, res in enumerate(results):
+            assert res.fallback is None and res.status.usable
+            if k:
+                their, valid = align_many([messages[1 - i]], k, cfg.mpc.horizon, True)
+                band = constraint_violation(
+                    cfg, res.plan_states, formation=(np.array([1.0]), their[:, 1:], valid[:, 1:])
+                )["formation"]
+                assert band < 1e-3, (k, i, band)
+        messages = [res.message for res in results]
+        states = [
+            r.model.step(q, res.command) for r, q, res in zip(robots, states, results, strict=True)
+        ]
+    assert abs(np.hypot(*(states[0][:2] - states[1][:2])) - 1.0) <= 0.1 + 1e-3

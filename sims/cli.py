@@ -6,6 +6,7 @@ field, and exit status 2.
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -133,19 +134,19 @@ def _str_list(text: str) -> list[str]:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    commands = {"run": _run, "compare": _compare, "sweep": _sweep, "report": _report}
     try:
-        if args.command == "run":
-            return _run(args)
-        if args.command == "compare":
-            return _compare(args)
-        if args.command == "sweep":
-            return _sweep(args)
-        if args.command == "report":
-            return _report(args)
-        return _bench(args)
+        code = commands.get(args.command, _bench)(args)
+        sys.stdout.flush()  # inside the try: a reader gone by now is caught below
+        return code
     except SqpFormationError as err:
         print(f"sqp-formation: error: {err}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # the reader went away (e.g. `| head`): not an input error; stop quietly, and keep
+        # Python from reporting the failed flush of stdout at exit
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except OSError as err:
         print(f"sqp-formation: error: {err.filename or ''}: {err.strerror}", file=sys.stderr)
         return 2

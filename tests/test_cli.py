@@ -207,3 +207,19 @@ def test_compare_prints_both_tables_and_writes_json_and_figure(tmp_path):
     assert all(data["closed_loop"][name]["reached"] for name in ("rti", "converged", "reference"))
     assert s["speed_ratio_reference_over_rti"] > 1.0
     assert fig.stat().st_size > 10_000
+
+
+def test_a_reader_that_stops_early_is_not_an_error():
+    # `sqp-formation run ... | head -1`: the pipe closes before the rest is written
+    proc = subprocess.Popen(
+        [EXE, "run", "swap2", "--seeds", "3"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    first = proc.stdout.readline()
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=300) == 0
+    assert first.startswith("swap2")
+    assert err == ""

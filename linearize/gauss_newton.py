@@ -105,7 +105,7 @@ class PolarInputTerms:
 
     def groups(self) -> dict[str, GaussNewtonTerms]:
         """The three groups as ``GaussNewtonTerms``, over the variables listed in
-        ``polar_input_terms``."""
+        ``polar_input_factors``."""
         N = self.factors.shape[1]
         g, e = self.factors[:2].T, self.factors[2:].T
         J = np.zeros((N, 13))  # one buffer, [J_phi | J_dv | J_dphi]; the terms are views
@@ -139,7 +139,22 @@ def polar_input_factors(
     dv_weight: float,
     dphi_weight: float,
 ) -> PolarInputTerms:
-    """``polar_input_terms`` in factored form (the parameters are the same).
+    """Gauss–Newton terms of R_phi phi^2 (eq. 4.6) and R_eff on Delta v, Delta phi (4.9),
+    in factored form (``polar_input_terms`` expands them).
+
+    Parameters
+    ----------
+    w_bar : (N, 3) linearisation inputs [a, b, omega]; theta_bar : (N,) headings theta_n
+    direction, speed_lin : from ``velocity_directions``
+    last_speed, last_phi : the applied input before this step (Delta u_0); ``last_phi``
+        None when it is undefined (the robot was at rest), which drops Delta phi_0
+    phi_weight, dv_weight, dphi_weight : R_phi and R_eff's v and phi weights
+
+    The groups, expanded: ``"phi"``: variables (a_n, b_n, theta_n), residual phi_n;
+    ``"dv"``: variables (a_n, b_n, a_{n-1}, b_{n-1}), residual v_n - v_{n-1};
+    ``"dphi"``: variables (a_n, b_n, theta_n, a_{n-1}, b_{n-1}, theta_{n-1}), residual
+    phi_n - phi_{n-1}. Row 0 of "dv" and "dphi" is against the last applied input; its
+    "previous" variables get a zero Jacobian.
 
     The residual constants are those of the groups: phi_bar - J_phi . z_bar for "phi"
     (phi_bar = wrap(psi - theta_bar)), v_c,n - v_c,n-1 for "dv" with
@@ -183,47 +198,10 @@ def polar_input_factors(
     )
 
 
-def polar_input_terms(
-    w_bar: np.ndarray,
-    theta_bar: np.ndarray,
-    direction: np.ndarray,
-    speed_lin: np.ndarray,
-    last_speed: float,
-    last_phi: float | None,
-    phi_weight: float,
-    dv_weight: float,
-    dphi_weight: float,
-) -> dict[str, GaussNewtonTerms]:
-    """Gauss–Newton terms of R_phi phi^2 (eq. 4.6) and R_eff on Delta v, Delta phi (4.9).
-
-    Parameters
-    ----------
-    w_bar : (N, 3) linearisation inputs [a, b, omega]; theta_bar : (N,) headings theta_n
-    direction, speed_lin : from ``velocity_directions``
-    last_speed, last_phi : the applied input before this step (Delta u_0); ``last_phi``
-        None when it is undefined (the robot was at rest), which drops Delta phi_0
-
-    Returns
-    -------
-    dict with
-    ``"phi"``: variables (a_n, b_n, theta_n), residual phi_n;
-    ``"dv"``: variables (a_n, b_n, a_{n-1}, b_{n-1}), residual v_n - v_{n-1};
-    ``"dphi"``: variables (a_n, b_n, theta_n, a_{n-1}, b_{n-1}, theta_{n-1}), residual
-    phi_n - phi_{n-1}. Row 0 of "dv" and "dphi" is against the last applied input; its
-    "previous" variables get a zero Jacobian. ``polar_input_factors`` gives the same
-    terms in factored form.
-    """
-    return polar_input_factors(
-        w_bar,
-        theta_bar,
-        direction,
-        speed_lin,
-        last_speed,
-        last_phi,
-        phi_weight,
-        dv_weight,
-        dphi_weight,
-    ).groups()
+def polar_input_terms(*args, **kwargs) -> dict[str, GaussNewtonTerms]:
+    """``polar_input_factors(...)`` (the same parameters) expanded into its three groups
+    of ``GaussNewtonTerms``, ``"phi"``, ``"dv"`` and ``"dphi"``."""
+    return polar_input_factors(*args, **kwargs).groups()
 
 
 class GaussNewtonGroups(Mapping):

@@ -630,9 +630,7 @@ class SQPController(ControllerBase):
         if not self._converged_mode or np.array_equal(clipped, w):
             # real-time iteration's inscribed polygon: clipping only trims solver tolerance
             return clipped, states
-        rolled = states.copy()
-        rolled[1:] = states[0] + self.config.mpc.dt * np.cumsum(clipped, axis=0)
-        return clipped, rolled
+        return clipped, self._rollout(states[0], clipped)
 
     def _fallback_plan(self, state) -> tuple[str, np.ndarray, np.ndarray]:
         """Previous plan shifted one step, its tail braking; braking when none is left."""

@@ -355,6 +355,10 @@ class MPCQuadraticProgram:
         for tok, (_, rel) in zip(t_slack, quad, strict=True):
             self.P.data[index[tok]] = 2 * rel.l2_weight
         self.P_base = self.P.data.copy()
+        # where P's diagonal sits in P.data (the pattern is fixed), for ``_hessian_matvec``
+        cols = np.repeat(np.arange(self.n), np.diff(self.P.indptr))
+        self._diagonal_index = np.flatnonzero(self.P.indices == cols)
+        self._diagonal_column = cols[self._diagonal_index]
 
         self.q = np.zeros(self.n)
         for var, rel in slack_weights:
@@ -441,7 +445,7 @@ class MPCQuadraticProgram:
         self._polar_writer = True
 
     def _gauss_newton_groups(self) -> dict[str, np.ndarray]:
-        """Variables of each Gauss–Newton residual (see ``linearize.polar_input_terms``)."""
+        """Variables of each Gauss–Newton residual (see ``linearize.polar_input_factors``)."""
         U, X = self.inputs, self.states
         prev = np.concatenate([[0], np.arange(self.horizon - 1)])  # row 0: Jacobian is zero
         a_b_theta = np.column_stack([U[:, 0], U[:, 1], X[:-1, 2]])
@@ -700,10 +704,6 @@ class MPCQuadraticProgram:
         csc_matvec(self.n, self.n, P.indptr, P.indices, P.data, z, out)  # triu(P) z
         # the CSC arrays read as CSR are triu(P)'; the diagonal is in both
         csr_matvec(self.n, self.n, P.indptr, P.indices, P.data, z, out)
-        if not hasattr(self, "_diagonal_index"):
-            cols = np.repeat(np.arange(self.n), np.diff(P.indptr))
-            self._diagonal_index = np.flatnonzero(P.indices == cols)
-            self._diagonal_column = cols[self._diagonal_index]
         diag = self._diagonal_column
         out[diag] -= P.data[self._diagonal_index] * z[diag]
         return out

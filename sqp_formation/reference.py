@@ -447,11 +447,9 @@ def _direction_at_low_speed(U: np.ndarray, last_command: np.ndarray, rest_speed:
     s = s * s * (3.0 - 2.0 * s)
     U = U.copy()
     phi = U[:, 1]
-    previous = float(last_command[1])
-    for n in range(U.shape[0]):
-        if slow[n]:
-            phi[n] = previous + s[n] * wrap_float(float(phi[n]) - previous)
-        previous = float(phi[n])
+    for n in np.flatnonzero(slow):  # in order: a slow stage may follow a blended one
+        previous = float(phi[n - 1]) if n else float(last_command[1])
+        phi[n] = previous + s[n] * wrap_float(float(phi[n]) - previous)
     return U
 
 

@@ -68,17 +68,21 @@ def test_factors_expand_to_the_terms_of_polar_input_terms():
         assert (groups["dphi"].weight[0] == 0.0) == (last_phi is None)
 
 
+def assert_factored_write_equals_expanded(qp, groups: GaussNewtonGroups) -> None:
+    """P and q written from the factors equal, bit for bit, those from the expanded terms."""
+    P_factored, q_factored = written(qp, groups)
+    P_expanded, q_expanded = written(qp, dict(groups))
+    np.testing.assert_array_equal(P_factored, P_expanded)
+    np.testing.assert_array_equal(q_factored, q_expanded)
+
+
 @pytest.mark.parametrize("horizon", [1, 2, 7, 20])
 @pytest.mark.parametrize("last_phi", [None, -2.5])
 def test_factored_write_equals_expanded_write(horizon, last_phi):
     rng = np.random.default_rng(horizon)
     qp = qp_for(horizon)
     factors, _ = random_factors(rng, horizon, last_phi)
-    groups = GaussNewtonGroups(factors)
-    P_factored, q_factored = written(qp, groups)
-    P_expanded, q_expanded = written(qp, dict(groups))
-    np.testing.assert_array_equal(P_factored, P_expanded)
-    np.testing.assert_array_equal(q_factored, q_expanded)
+    assert_factored_write_equals_expanded(qp, GaussNewtonGroups(factors))
 
 
 def test_factored_write_with_formation_terms_equals_expanded_write():
@@ -88,10 +92,7 @@ def test_factored_write_with_formation_terms_equals_expanded_write():
     factors, _ = random_factors(rng, N, 0.1)
     groups = GaussNewtonGroups(factors, formation_terms(rng, F, N))
     assert set(groups) == {"phi", "dv", "dphi", "form_dist", "form_head", "form_damp"}
-    P_factored, q_factored = written(qp, groups)
-    P_expanded, q_expanded = written(qp, dict(groups))
-    np.testing.assert_array_equal(P_factored, P_expanded)
-    np.testing.assert_array_equal(q_factored, q_expanded)
+    assert_factored_write_equals_expanded(qp, groups)
 
 
 def test_changed_weights_are_written_not_the_cached_ones():

@@ -97,7 +97,9 @@ class Relaxation:
     ``hard``: as a constraint. ``soft``: with a slack s >= 0 per constraint row, penalised
     by ``l1_weight * s + l2_weight * s**2``. The L1 term is an exact penalty: when the hard
     problem is feasible and the weight exceeds the constraint's multiplier, the soft
-    problem has the same solution.
+    problem has the same solution. Where classes conflict the cheaper slack is spent: with
+    the robot rows' l1 above the obstacle rows' (5000 against 2000), ``narrow_passage``
+    cuts 6 mm into a wall.
     """
 
     mode: str = "soft"
@@ -141,7 +143,11 @@ class SolverConfig:
     ``residual_tolerance`` is the largest constraint violation ||max(l - Az, Az - u, 0)||_inf
     we accept from a solution OSQP calls solved (rows are in m, rad or m/s, so 1e-2 is 1 cm);
     ``max_abs_value`` rejects finite garbage. The default accuracy (1e-3) is what a 5 Hz
-    control loop needs; tighten it for offline comparisons.
+    control loop needs; tighten it for offline comparisons. The relative tolerance scales
+    with the data (||q|| is about 70 on ``swap4``, from the goal's coordinates): at 1e-3 a
+    warm-started late-run QP can stop at its first termination check, 19.5 % above the
+    reference's true cost on ``compare swap4``'s worst sample; ``eps_rel = 1e-4`` fixes
+    that for 1.1-1.7 times the median OSQP time and a longer tail (swap4 p95 2.2 -> 7.0 ms).
 
     ``origin``: ``"world"`` solves the QP in world coordinates, ``"robot"`` in coordinates
     centred on the robot's measured position (the same QP, shifted by value only). OSQP's
@@ -189,18 +195,34 @@ class SQPConfig:
     re-linearise around each QP solution until the largest change of a state or input is below
     ``tolerance`` or ``max_iterations`` QPs were solved; each QP's inputs stay within
     ``trust_region`` times the input range of the linearisation point.
+
+    ``crawl_cone`` (real-time iteration, polar robot; off by default): stages whose
+    linearisation speed is below ``MPCConfig.speed_floor`` behind a faster stage of the same
+    plan (a robot slowing down) keep their velocity within 67.5 degrees of the held
+    direction e: two facets of the speed polygon get one-sided bounds, a value change only.
+    The Gauss–Newton terms see a reversal along e at a crawl as a cheap negative speed; in
+    the thesis's inputs it is phi turned by pi (the converged mode's e . w >= 0 row,
+    eq. 4.8d, plays the same part). On ``compare pentagon``'s worst sample the cone alone
+    takes the real-time iteration from +52.9 % to +11.2 % above the reference's true cost.
+    Only on stages behind a faster one: a robot at rest must stay free to back off
+    (``narrow_passage`` deadlocks with a forward row at every stage). Off by default
+    because it moves the formation closed loops (alone, ``dropout`` arrives in 40.6 s
+    instead of 20.2 s); it is part of the README's accurate real-time-iteration settings.
     """
 
     mode: str = "rti"
     max_iterations: int = 15
     tolerance: float = 1e-3
     trust_region: float = 0.5
+    crawl_cone: bool = False
 
     def __post_init__(self):
         choice("mode", self.mode, ("rti", "converged"))
         integer("max_iterations", self.max_iterations, minimum=1)
         positive("tolerance", self.tolerance)
         positive("trust_region", self.trust_region)
+        if not isinstance(self.crawl_cone, bool):
+            raise ConfigError("crawl_cone", f"expected true or false, got {self.crawl_cone!r}")
 
     @property
     def iterations(self) -> int:
@@ -275,7 +297,10 @@ class FormationConfig:
     damping : weight (per m^2 and step) on my predicted positions' change from the shifted
         previous plan while I have formation neighbours. The neighbours' plans are one step
         old, so a stiff formation cost alone makes the robots chase each other's stale
-        plans and oscillate; this proximal term damps that (a proximal Jacobi step)
+        plans and oscillate; this proximal term damps that (a proximal Jacobi step).
+        Without it ``pentagon`` wanders (mean path 11.6 m instead of 7.6 m, 34 s to arrive);
+        at 300 it holds real-time-iteration plans up to 9 % above the reference's true cost
+        (``compare pentagon``, the reversal sample aside), at 100 up to 8 %
     band : optional band |d_ij - d_bar_ij| <= band (m) as constraints, hard or soft per
         ``relaxation.formation``; None for the cost alone
     max_neighbours : formation-neighbour slots in the QP (the graph degree it can hold);

@@ -384,7 +384,7 @@ class SQPController(ControllerBase):
             upper = np.maximum(np.minimum(self._hi, wbar + trust), lower)
         else:  # real-time iteration: the plain bounds, the same arrays every step
             lower, upper = self._lo, self._hi
-        heading = normals = None
+        heading = normals = cone = None
         terms = {}
         if self.polar:
             # eq. 4.6 with the heading error wrapped to (-pi, pi]
@@ -407,6 +407,11 @@ class SQPController(ControllerBase):
             # inscribed in real-time iteration (plans never too fast), circumscribed when
             # iterated to convergence (exact at the fixed point), see ``speed_polygon``
             normals, bound = speed_polygon(direction, mpc.v_max, outer=self._converged_mode)
+            if self.config.sqp.crawl_cone and not self._converged_mode:
+                # crawling stages behind a faster one: no reversal against the held e
+                fast = speed_lin > mpc.speed_floor
+                crawl = ~fast & np.logical_or.accumulate(fast)
+                cone = crawl if crawl.any() else None
         halfplanes = {}
         S = self.config.max_obstacles
         if S:
@@ -453,6 +458,7 @@ class SQPController(ControllerBase):
             speed_normals=normals,
             speed_bound=bound if self.polar else 0.0,
             speed_forward=self.polar and self._converged_mode,
+            speed_cone=cone,
             gauss_newton=terms,
             formation_band=band,
         )

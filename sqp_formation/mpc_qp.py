@@ -528,7 +528,9 @@ class MPCQuadraticProgram:
             self._written_bounds = sub.input_lower
         self.write_cost(sub.goal, sub.heading_targets, sub.effort_reference)
         if self.polar:
-            self.write_speed_polygon(sub.speed_normals, sub.speed_bound, sub.speed_forward)
+            self.write_speed_polygon(
+                sub.speed_normals, sub.speed_bound, sub.speed_forward, sub.speed_cone
+            )
         if self.has_gauss_newton:
             self.write_gauss_newton(sub.gauss_newton)
         if self.band_rows is not None:
@@ -559,10 +561,25 @@ class MPCQuadraticProgram:
         if self.band_slack is not None:
             self.u[self._slack_row_of_var[self.band_slack]] = np.where(eps < INF, INF, 0.0)
 
-    def write_speed_polygon(self, normals: np.ndarray, bound: float, forward: bool = False):
+    def write_speed_polygon(
+        self,
+        normals: np.ndarray,
+        bound: float,
+        forward: bool = False,
+        cone: np.ndarray | None = None,
+    ):
         """Rows -bound <= normal . (a_n, b_n) <= bound; normals (N, 4, 2). ``forward``:
-        the first pair's lower bound is 0 (normal . w >= 0, see ``ConvexSubproblem``)."""
+        the first pair's lower bound is 0 (normal . w >= 0, see ``ConvexSubproblem``).
+        ``cone`` (N,) bool: at those stages normal_0 . w >= 0 and normal_3 . w <= 0 (the
+        inscribed polygon's facets at +-22.5 degrees from e, -normal_3 being the second)."""
         self.A.data[self._a_index["speed"]] = normals
+        if cone is not None:
+            self._speed_l[...] = -bound
+            self._speed_u[...] = bound
+            self._speed_l[cone, 0] = 0.0
+            self._speed_u[cone, 3] = 0.0
+            self._written_speed_bound = None
+            return
         if (bound, forward) != self._written_speed_bound:  # constants of the configuration
             self._speed_l[...] = -bound
             if forward:

@@ -43,6 +43,9 @@ class ConvexSubproblem:
         circumscribed polygon) and its lower bound is 0 instead of -bound: e . w >= 0, the
         linearisation of v >= 0 (eq. 4.8d), which keeps a QP from reversing a stage
         (see ``SQPController``)
+    speed_cone : (N,) bool or None: at these stages the inscribed polygon's facets at
+        +-22.5 degrees from e get the lower bound 0, which keeps w within 67.5 degrees of e
+        (``SQPConfig.crawl_cone``)
     gauss_newton : linearised costs: the polar robot's phi, Delta v, Delta phi
         ("phi", "dv", "dphi") and the formation terms ("form_dist", "form_head"); the
         controller gives a ``GaussNewtonGroups``, which holds the polar groups in factored
@@ -61,5 +64,6 @@ class ConvexSubproblem:
     speed_normals: np.ndarray | None = None
     speed_bound: float = 0.0
     speed_forward: bool = False
+    speed_cone: np.ndarray | None = None
     gauss_newton: Mapping[str, GaussNewtonTerms] = field(default_factory=dict)
     formation_band: tuple | None = None

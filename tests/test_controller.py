@@ -250,3 +250,42 @@ def test_robot_centred_closed_loop_does_not_depend_on_the_world_origin():
 def test_unknown_origin_names_the_field():
     with pytest.raises(ConfigError, match="origin"):
         SolverConfig(origin="moon")
+
+
+def _crawl_angles(cone: bool, goal, steps: int = 120):
+    """cos(angle between the plan's velocity and the held direction e) at the stages that
+    crawl behind a faster one (speeds > 1 cm/s), over a run from rest to ``goal``."""
+    cfg = ControllerConfig(sqp=SQPConfig(crawl_cone=cone))
+    ctl = SQPController(cfg, goal)
+    q, cosines = np.zeros(3), []
+    for _ in range(steps):
+        sub = ctl.subproblem(q)
+        _, wbar = ctl._linearisation_point(q)
+        fast = np.hypot(wbar[:, 0], wbar[:, 1]) > cfg.mpc.speed_floor
+        crawl = ~fast & np.logical_or.accumulate(fast)
+        r = ctl.step(q)
+        # the inscribed polygon's facets 0 and 3 sit at +-22.5 degrees from e
+        e = sub.speed_normals[:, 0] - sub.speed_normals[:, 3]
+        e /= np.linalg.norm(e, axis=1)[:, None]
+        w = ctl._inputs[:, :2]
+        speed = np.linalg.norm(w, axis=1)
+        keep = crawl & (speed > 0.01)
+        cosines.extend(np.einsum("ij,ij->i", e[keep], w[keep]) / speed[keep])
+        q = ctl.model.step(q, r.command)
+    return np.array(cosines), q
+
+
+@pytest.mark.parametrize("goal", [(2.0, 1.0, 1.5), (-1.0, 0.5, 0.0)])
+def test_crawl_cone_keeps_a_slowing_plan_from_reversing_its_tail(goal):
+    free, _ = _crawl_angles(False, goal)
+    coned, q = _crawl_angles(True, goal)
+    assert free.size and coned.size
+    assert free.min() < -0.5  # without it the crawling tail turns back (> 120 degrees)
+    # within 67.5 degrees of e, up to OSQP's tolerance (1e-3 m/s on speeds >= 1 cm/s)
+    assert coned.min() >= np.cos(np.radians(67.5)) - 0.05
+    assert np.hypot(*(q[:2] - np.asarray(goal[:2]))) < 0.05
+
+
+def test_crawl_cone_must_be_a_boolean():
+    with pytest.raises(ConfigError, match="crawl_cone"):
+        SQPConfig(crawl_cone="yes")

@@ -47,6 +47,14 @@ def _scenario_options(p: argparse.ArgumentParser, names: str, horizons: bool = F
         "--alignment", choices=["skip", "interpolate"], help="steps a neighbour did not send"
     )
     p.add_argument("--solver", help="QP solver: osqp (native, default) or one qpsolvers has")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a controller setting as the scenario file's [controller] table names it, e.g. "
+        "solver.eps_rel=1e-4 or relaxation.robot.l1_weight=5000 (repeatable)",
+    )
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -153,7 +161,7 @@ def main(argv=None) -> int:
 
 
 def _load(args, robots=None, horizon=None):
-    scenario = load_scenario(args.scenario, robots=robots)
+    scenario = load_scenario(args.scenario, robots=robots).with_settings(args.set)
     mode = "off" if args.no_avoidance else args.avoidance
     interpolate = None if args.alignment is None else args.alignment == "interpolate"
     if args.solver is not None:

@@ -32,7 +32,8 @@ Every value is checked on loading; an error names the field by its dotted path.
 
 import math
 import tomllib
-from dataclasses import dataclass, fields, replace
+from collections.abc import Sequence
+from dataclasses import dataclass, fields, is_dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -106,6 +107,30 @@ class Scenario:
         c = self.controller
         solver = replace(c.solver, backend=backend, **settings)
         return replace(self, controller=replace(c, solver=solver))
+
+    def with_settings(self, assignments: Sequence[str]) -> "Scenario":
+        """The same scenario with controller settings as ``KEY=VALUE`` (the CLI's ``--set``).
+
+        KEY is a field as the ``[controller]`` table of a scenario file spells it:
+        ``solver.eps_rel``, ``formation.damping``, ``relaxation.robot.l1_weight``, or an
+        MPC field at the top (``horizon``, ``v_max``). VALUE is read as a TOML value, or as a
+        string when it is not one (``solver.origin=robot``). Errors name ``--set KEY``.
+        """
+        c = self.controller
+        for text in assignments:
+            key, sep, raw = text.partition("=")
+            key = key.strip()
+            if not sep or not key:
+                raise ConfigError("--set", f"expected KEY=VALUE, got {text!r}")
+            try:
+                value = tomllib.loads(f"v = {raw}")["v"]
+            except tomllib.TOMLDecodeError:
+                value = raw.strip()
+            try:
+                c = _assign(c, key.split("."), value)
+            except ConfigError as err:
+                raise ConfigError(f"--set {key}", str(err).split(": ", 1)[1]) from None
+        return replace(self, controller=c)
 
     def with_overrides(self, horizon=None, **avoidance) -> "Scenario":
         """The same scenario with another horizon and/or ``AvoidanceConfig`` fields.
@@ -242,6 +267,28 @@ def _dataclass_from(kind, data, where: str):
         return kind(**data)
     except ConfigError as err:
         raise ConfigError(f"{where}.{err.field}", str(err).split(": ", 1)[1]) from None
+
+
+def _assign(config, path: list[str], value):
+    """``config`` (a frozen dataclass) with the field at ``path`` set to ``value``; the
+    dataclasses validate it. ``ControllerConfig``'s MPC fields are reached without a
+    section name, as in a scenario file."""
+    if isinstance(config, ControllerConfig) and path[0] in {f.name for f in fields(MPCConfig)}:
+        if path[0] == "map_bounds":
+            raise ConfigError(path[0], "set the map in the scenario file")
+        return replace(config, mpc=_assign(config.mpc, path, value))
+    known = {f.name for f in fields(config)}
+    name = path[0]
+    if name not in known:
+        raise ConfigError(name, f"unknown key (known: {', '.join(sorted(known))})")
+    current = getattr(config, name)
+    if len(path) > 1:
+        if not is_dataclass(current):
+            raise ConfigError(name, "has no fields")
+        return replace(config, **{name: _assign(current, path[1:], value)})
+    if is_dataclass(current):
+        raise ConfigError(name, "is a section: name one of its fields")
+    return replace(config, **{name: value})
 
 
 def parse_controller(data: dict, map_bounds) -> ControllerConfig:

@@ -46,6 +46,11 @@ goal = [1.0, 0.0, 0.0]
         (GOOD + "[[obstacles]]\nposition = [1.0, 0.1]\nradius = 0.3\n", [], "robots[0].goal"),
         (GOOD, ["--horizon", "0"], "controller.horizon"),
         (GOOD + "[controller]\nhorizon = 0\n", [], "controller.horizon"),
+        (GOOD, ["--set", "solver.nosuch=1"], "--set solver.nosuch: unknown key"),
+        (GOOD, ["--set", "solver.eps_rel=-1"], "--set solver.eps_rel"),
+        (GOOD, ["--set", "relaxation.robot.mode=squishy"], "--set relaxation.robot.mode"),
+        (GOOD, ["--set", "formation=1"], "--set formation: is a section"),
+        (GOOD, ["--set", "eps_rel"], "--set: expected KEY=VALUE"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_naming_the_field(tmp_path, text, extra, field):

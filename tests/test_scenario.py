@@ -122,3 +122,43 @@ def test_defaults_are_the_thesis_table_5_1():
     assert (c.mpc.v_max, c.mpc.omega_max) == (0.8, 0.6)
     assert (c.robot.radius, c.robot.safety_distance) == (0.08, 0.32)
     assert c.robot.safety_radius == pytest.approx(0.40)
+
+
+def test_settings_set_the_named_fields_and_leave_the_rest():
+    base = load_scenario("swap4")
+    s = base.with_settings(
+        [
+            "solver.eps_rel=1e-4",
+            "solver.origin=robot",
+            "formation.damping = 100",
+            "sqp.crawl_cone=true",
+            "relaxation.robot.l1_weight=5000",
+            "horizon=30",
+        ]
+    )
+    c, b = s.controller, base.controller
+    assert (c.solver.eps_rel, c.solver.origin) == (1e-4, "robot")
+    assert c.formation.damping == 100.0 and c.sqp.crawl_cone is True
+    assert c.relaxation.robot.l1_weight == 5000.0 and c.mpc.horizon == 30
+    assert c.relaxation.obstacle == b.relaxation.obstacle
+    assert c.solver.eps_abs == b.solver.eps_abs and c.mpc.v_max == b.mpc.v_max
+    assert s.robots == base.robots and base.with_settings([]) == base
+
+
+@pytest.mark.parametrize(
+    ("text", "pattern"),
+    [
+        ("solver.nosuch=1", r"--set solver.nosuch: unknown key \(known: .*eps_rel"),
+        (
+            "relaxation.people.l1_weight=1",
+            r"--set relaxation.people.l1_weight: unknown key \(known: formation, map",
+        ),
+        ("solver.eps_rel.x=1", r"--set solver.eps_rel.x: has no fields"),
+        ("sqp.crawl_cone=maybe", r"--set sqp.crawl_cone: expected true or false"),
+        ("map_bounds=[1, 2]", r"--set map_bounds: set the map in the scenario file"),
+        ("=3", r"--set: expected KEY=VALUE"),
+    ],
+)
+def test_bad_settings_name_the_key(text, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        load_scenario("swap4").with_settings([text])

@@ -30,14 +30,17 @@ In ``sqp.mode = "converged"`` the QPs form a trust-region SQP on the true merit 
 nonlinear cost plus the QP's own slack penalties on the true violations): a step that does
 not lower it below the best plan so far — the linearisation point itself, flown from the
 measured state, to begin with — is rejected and the trust region halved. Its QPs also keep
-e . w >= 0 at every stage, the linearisation of v >= 0 (eq. 4.8d) along the linearisation
-direction e: the Gauss–Newton terms see a velocity reversed along e only as a negative
-linearised speed, cheap, while in the thesis's inputs it is phi turned by pi, which
-R_eff's Delta phi weight (20) makes dear; without the row, plans arriving at a crawl
-reversed their tails and the SQP stalled up to +221 % above the reference's cost. At a
-fixed point e is the direction of w itself wherever the speed is at least the floor, so
-the row is inactive there; below the floor e is the held direction and the row keeps a
-crawling stage from reversing against it.
+e . w >= 0 at the stages linearised at a crawl behind a faster one, the linearisation of
+v >= 0 (eq. 4.8d) along the held direction e: the Gauss–Newton terms see a velocity
+reversed along e only as a negative linearised speed, cheap, while in the thesis's inputs
+it is phi turned by pi, which R_eff's Delta phi weight (20) makes dear; without the row,
+plans arriving at a crawl reversed their tails and the SQP stalled up to +221 % above the
+reference's cost. Where the linearisation point itself reverses, the row's bound is its
+own e . w, so that it stays feasible inside any trust region. (The row used to hold at
+every stage: that made such QPs infeasible once the trust region had shrunk, and held
+a pentagon robot 31 % above the reference, ``compare pentagon --set formation.damping=0
+--set sqp.crawl_cone=true``, step 42.) ``sqp.crawl_cone`` gives the real-time iteration
+the same protection.
 """
 
 import time
@@ -384,7 +387,7 @@ class SQPController(ControllerBase):
             upper = np.maximum(np.minimum(self._hi, wbar + trust), lower)
         else:  # real-time iteration: the plain bounds, the same arrays every step
             lower, upper = self._lo, self._hi
-        heading = normals = cone = None
+        heading = normals = cone = forward = None
         terms = {}
         if self.polar:
             # eq. 4.6 with the heading error wrapped to (-pi, pi]
@@ -407,11 +410,16 @@ class SQPController(ControllerBase):
             # inscribed in real-time iteration (plans never too fast), circumscribed when
             # iterated to convergence (exact at the fixed point), see ``speed_polygon``
             normals, bound = speed_polygon(direction, mpc.v_max, outer=self._converged_mode)
-            if self.config.sqp.crawl_cone and not self._converged_mode:
+            if self._converged_mode or self.config.sqp.crawl_cone:
                 # crawling stages behind a faster one: no reversal against the held e
                 fast = speed_lin > mpc.speed_floor
                 crawl = ~fast & np.logical_or.accumulate(fast)
-                cone = crawl if crawl.any() else None
+                if crawl.any() and not self._converged_mode:
+                    cone = crawl
+                elif crawl.any():
+                    # e . w >= 0 there, relaxed to the linearisation point where it reverses
+                    along = np.einsum("ij,ij->i", direction, wbar[:, :2])
+                    forward = np.where(crawl, np.minimum(along, 0.0), -bound)
         halfplanes = {}
         S = self.config.max_obstacles
         if S:
@@ -457,7 +465,7 @@ class SQPController(ControllerBase):
             halfplanes=halfplanes,
             speed_normals=normals,
             speed_bound=bound if self.polar else 0.0,
-            speed_forward=self.polar and self._converged_mode,
+            speed_forward=forward,
             speed_cone=cone,
             gauss_newton=terms,
             formation_band=band,

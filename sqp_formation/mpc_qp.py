@@ -565,27 +565,29 @@ class MPCQuadraticProgram:
         self,
         normals: np.ndarray,
         bound: float,
-        forward: bool = False,
+        forward: np.ndarray | None = None,
         cone: np.ndarray | None = None,
     ):
-        """Rows -bound <= normal . (a_n, b_n) <= bound; normals (N, 4, 2). ``forward``:
-        the first pair's lower bound is 0 (normal . w >= 0, see ``ConvexSubproblem``).
-        ``cone`` (N,) bool: at those stages normal_0 . w >= 0 and normal_3 . w <= 0 (the
-        inscribed polygon's facets at +-22.5 degrees from e, -normal_3 being the second)."""
+        """Rows -bound <= normal . (a_n, b_n) <= bound; normals (N, 4, 2). Tighter rows at
+        some stages (see ``ConvexSubproblem``): ``forward`` (N,) the first pair's lower
+        bounds (normal_0 . w >= forward); ``cone`` (N,) bool, normal_0 . w >= 0 and
+        normal_3 . w <= 0 (the inscribed polygon's facets at +-22.5 degrees from e,
+        -normal_3 being the second)."""
         self.A.data[self._a_index["speed"]] = normals
+        if forward is None and cone is None:
+            if bound != self._written_speed_bound:  # a constant of the configuration
+                self._speed_l[...] = -bound
+                self._speed_u[...] = bound
+                self._written_speed_bound = bound
+            return
+        self._speed_l[...] = -bound
+        self._speed_u[...] = bound
+        if forward is not None:
+            self._speed_l[:, 0] = forward
         if cone is not None:
-            self._speed_l[...] = -bound
-            self._speed_u[...] = bound
             self._speed_l[cone, 0] = 0.0
             self._speed_u[cone, 3] = 0.0
-            self._written_speed_bound = None
-            return
-        if (bound, forward) != self._written_speed_bound:  # constants of the configuration
-            self._speed_l[...] = -bound
-            if forward:
-                self._speed_l[:, 0] = 0.0
-            self._speed_u[...] = bound
-            self._written_speed_bound = (bound, forward)
+        self._written_speed_bound = None
 
     def write_gauss_newton(self, terms) -> None:
         """P = constant part + every group's 2 w J J'; q += 2 w d J (after write_cost).

@@ -39,10 +39,12 @@ class ConvexSubproblem:
     effort_reference : (nu,) the input Delta u_0 is measured against (its exact part)
     halfplanes : per constraint class ("obstacle", "robot")
     speed_normals, speed_bound : the polar robot's speed polygon, (N, 4, 2) and m/s
-    speed_forward : the first facet pair's normal is the linearisation direction e (the
-        circumscribed polygon) and its lower bound is 0 instead of -bound: e . w >= 0, the
-        linearisation of v >= 0 (eq. 4.8d), which keeps a QP from reversing a stage
-        (see ``SQPController``)
+    speed_forward : (N,) lower bounds of the first facet row, whose normal is the
+        linearisation direction e (the circumscribed polygon), or None (-bound): 0 at
+        stages linearised at a crawl behind a faster one, e . w >= 0, the linearisation of
+        v >= 0 (eq. 4.8d), which keeps a QP from reversing such a stage; e . wbar there
+        when the linearisation point is itself reversed, so that it stays feasible within
+        any trust region (see ``SQPController``)
     speed_cone : (N,) bool or None: at these stages the inscribed polygon's facets at
         +-22.5 degrees from e get the lower bound 0, which keeps w within 67.5 degrees of e
         (``SQPConfig.crawl_cone``)
@@ -63,7 +65,7 @@ class ConvexSubproblem:
     halfplanes: dict[str, HalfPlaneTerms] = field(default_factory=dict)
     speed_normals: np.ndarray | None = None
     speed_bound: float = 0.0
-    speed_forward: bool = False
+    speed_forward: np.ndarray | None = None
     speed_cone: np.ndarray | None = None
     gauss_newton: Mapping[str, GaussNewtonTerms] = field(default_factory=dict)
     formation_band: tuple | None = None

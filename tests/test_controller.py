@@ -289,3 +289,24 @@ def test_crawl_cone_keeps_a_slowing_plan_from_reversing_its_tail(goal):
 def test_crawl_cone_must_be_a_boolean():
     with pytest.raises(ConfigError, match="crawl_cone"):
         SQPConfig(crawl_cone="yes")
+
+
+def test_converged_forward_row_keeps_a_reversed_linearisation_point_feasible():
+    # a plan fast along +x whose tail crawls back along -x: the crawling stages hold the
+    # fast stages' direction e = +x, so e . w >= 0 there would exclude the linearisation
+    # point, and with a small trust region around it the QP would be infeasible
+    cfg = ControllerConfig(sqp=SQPConfig(mode="converged"))
+    ctl = SQPController(cfg, (3.0, 0.0, 0.0))
+    N, state = ctl.horizon, np.zeros(3)
+    wbar = np.zeros((N, 3))
+    wbar[:5, 0], wbar[5:, 0] = 0.5, -0.03
+    xbar = ctl._rollout(state, wbar)
+    ctl._trust_scale = 1e-3
+    sub = ctl.linearise(state, xbar, wbar, np.zeros((0, N, 2)), np.zeros(0))
+    np.testing.assert_allclose(sub.speed_forward[5:], -0.03, atol=1e-12)
+    assert np.all(sub.speed_forward[:5] < -0.5)  # free at the fast stages
+    ctl.qp.write(sub)
+    result = ctl._solve(state, ctl._warm_start(xbar, wbar, cold=True))
+    assert result.status.usable, result.status
+    w = result.x[ctl.qp.input_slice].reshape(N, -1)
+    assert np.all(w[5:, 0] >= -0.03 - 1e-3)  # no further back than the linearisation point

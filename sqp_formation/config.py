@@ -208,6 +208,19 @@ class SQPConfig:
     (``narrow_passage`` deadlocks with a forward row at every stage). Off by default
     because it moves the formation closed loops (alone, ``dropout`` arrives in 40.6 s
     instead of 20.2 s); it is part of the README's accurate real-time-iteration settings.
+
+    ``hold_check`` (real-time iteration, polar robot; off by default): when the shifted plan
+    turns its direction of motion by more than ``hold_check_turn`` (rad) between two
+    consecutive stages faster than the speed floor, its true merit is compared with that of
+    holding still, and if holding still is cheaper the step linearises around holding
+    still (cold start). Without it a robot that must turn on the spot at its goal (by 2
+    rad or more) wanders around the goal at up to full speed: the Gauss–Newton phi terms
+    around an erratic plan charge a stop with that plan's phi changes, which the true cost
+    does not, and each QP plan is as erratic as the last (README, "Known defect"). Smooth
+    plans never trip it (the check costs a few microseconds; the merit, 0.24 ms, is only
+    evaluated when it trips). Off by default until the full sweep has been re-run with it:
+    it moves the formation closed loops (``reconfigure`` arrives in 52.8 s instead of
+    35.0 s, 0.3 % off its shape instead of 4.7 %).
     """
 
     mode: str = "rti"
@@ -215,14 +228,18 @@ class SQPConfig:
     tolerance: float = 1e-3
     trust_region: float = 0.5
     crawl_cone: bool = False
+    hold_check: bool = False
+    hold_check_turn: float = 1.0
 
     def __post_init__(self):
         choice("mode", self.mode, ("rti", "converged"))
         integer("max_iterations", self.max_iterations, minimum=1)
         positive("tolerance", self.tolerance)
         positive("trust_region", self.trust_region)
-        if not isinstance(self.crawl_cone, bool):
-            raise ConfigError("crawl_cone", f"expected true or false, got {self.crawl_cone!r}")
+        for name in ("crawl_cone", "hold_check"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(name, f"expected true or false, got {getattr(self, name)!r}")
+        positive("hold_check_turn", self.hold_check_turn)
 
     @property
     def iterations(self) -> int:

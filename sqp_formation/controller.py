@@ -173,6 +173,8 @@ class SQPController(ControllerBase):
         self._times = mpc.dt * np.arange(1, N + 1)
         self._v_max = mpc.v_max
         self._robot_origin = config.solver.origin == "robot"
+        self._hold_check = config.sqp.hold_check and self.polar and not self._converged_mode
+        self.hold_restarts = 0  # steps linearised around holding still by the hold check
         self._keep_out = config.robot.safety_radius
         # the internal model is linear: its affine form never changes
         self._dynamics = linearize_dynamics(
@@ -235,6 +237,15 @@ class SQPController(ControllerBase):
         else:
             centres, slot_radii = predicted[slots], radii[slots]
         start = last_usable = None  # converged mode: the plan every iterate must beat
+        if self._hold_check and self._erratic(wbar):
+            sub = self.linearise(state, xbar, wbar, centres, slot_radii, neighbours, formation)
+            W0, X0 = self._clip_internal(wbar, self._rollout(state, wbar))
+            xh, wh = self._linearisation_point(state, hold=True)
+            shifted = self._merit(X0, W0, centres, slot_radii, sub, formation)
+            if self._merit(xh, wh, centres, slot_radii, sub, formation) < shifted:
+                xbar, wbar = xh, wh  # holding still beats the shifted plan: start from there
+                warm = self._warm_start(xbar, wbar, cold=True)
+                self.hold_restarts += 1
         while sqp_iterations < budget:
             sub = self.linearise(state, xbar, wbar, centres, slot_radii, neighbours, formation)
             if self._converged_mode and start is None:
@@ -569,6 +580,20 @@ class SQPController(ControllerBase):
             err = np.abs(np.hypot(d[..., 0], d[..., 1]) - desired[:, None]) - band
             value += penalty(np.where(valid, err, 0.0), rel.formation)
         return float(value)
+
+    def _erratic(self, w: np.ndarray) -> bool:
+        """Whether the direction of motion of a plan (internal inputs (N, nu)) turns by more
+        than ``sqp.hold_check_turn`` rad between two consecutive stages that both move
+        faster than the speed floor."""
+        a, b = w[:, 0], w[:, 1]
+        fast = np.hypot(a, b) > self.config.mpc.speed_floor
+        both = fast[1:] & fast[:-1]
+        if not both.any():
+            return False
+        # the angle between consecutive velocities, without arctan2 of each
+        cross = a[:-1] * b[1:] - b[:-1] * a[1:]
+        dot = a[:-1] * a[1:] + b[:-1] * b[1:]
+        return bool(np.any(np.abs(np.arctan2(cross, dot))[both] > self.config.sqp.hold_check_turn))
 
     def _linearisation_point(
         self, state: np.ndarray, hold: bool = False

@@ -310,3 +310,43 @@ def test_converged_forward_row_keeps_a_reversed_linearisation_point_feasible():
     assert result.status.usable, result.status
     w = result.x[ctl.qp.input_slice].reshape(N, -1)
     assert np.all(w[5:, 0] >= -0.03 - 1e-3)  # no further back than the linearisation point
+
+
+def _largest_error_after_arriving(cfg, goal, steps=150, settle=60):
+    ctl = SQPController(cfg, goal)
+    q, errors = np.zeros(3), []
+    for _ in range(steps):
+        r = ctl.step(q)
+        q = ctl.model.step(q, r.command)
+        errors.append(np.hypot(*(q[:2] - np.asarray(goal[:2]))))
+    return max(errors[settle:]), ctl
+
+
+@pytest.mark.parametrize("goal", [(1.0, -1.0, np.pi), (-1.0, 1.0, 3.0), (1.0, -1.0, 2.0)])
+def test_hold_check_lets_a_robot_turn_on_the_spot_at_its_goal(goal):
+    # without it the real-time iteration wanders around the goal while it turns
+    free, _ = _largest_error_after_arriving(ControllerConfig(), goal)
+    held, ctl = _largest_error_after_arriving(
+        ControllerConfig(sqp=SQPConfig(hold_check=True)), goal
+    )
+    assert free > 0.3
+    assert held < 0.01
+    assert ctl.hold_restarts >= 1
+
+
+def test_hold_check_leaves_smooth_plans_alone():
+    # a plain arrival never trips it: the run is the one without it, bit for bit
+    runs = []
+    for on in (False, True):
+        _, ctl = _largest_error_after_arriving(
+            ControllerConfig(sqp=SQPConfig(hold_check=on)), (3.0, 2.0, 1.5), steps=40, settle=0
+        )
+        runs.append((ctl._states.copy(), ctl._inputs.copy(), ctl.hold_restarts))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+    assert runs[1][2] == 0
+
+
+def test_hold_check_turn_must_be_positive():
+    with pytest.raises(ConfigError, match="hold_check_turn"):
+        SQPConfig(hold_check_turn=0.0)

@@ -217,7 +217,7 @@ class SQPConfig:
     rad or more) wanders around the goal at up to full speed: the Gauss–Newton phi terms
     around an erratic plan charge a stop with that plan's phi changes, which the true cost
     does not, and each QP plan is as erratic as the last (README, "Known defect"). Smooth
-    plans never trip it (the check costs a few microseconds; the merit, 0.24 ms, is only
+    plans never trip it (the jump test costs about 10 us a step; the merit, 0.24 ms, is only
     evaluated when it trips). Off by default until the full sweep has been re-run with it:
     it moves the formation closed loops (``reconfigure`` arrives in 52.8 s instead of
     35.0 s, 0.3 % off its shape instead of 4.7 %).

@@ -218,9 +218,14 @@ class SQPConfig:
     around an erratic plan charge a stop with that plan's phi changes, which the true cost
     does not, and each QP plan is as erratic as the last (README, "Known defect"). Smooth
     plans never trip it (the jump test costs about 10 us a step; the merit, 0.24 ms, is only
-    evaluated when it trips). Off by default until the full sweep has been re-run with it:
-    it moves the formation closed loops (``reconfigure`` arrives in 52.8 s instead of
-    35.0 s, 0.3 % off its shape instead of 4.7 %).
+    evaluated when it trips). Off by default: on the full grid (6450 trials, 42 min either
+    way) it costs the pentagon with full sharing at N = 40 its reaches (104 of 150 against
+    147 of 150; the failures are under process noise) and position sharing its few passes of
+    the narrow passage (1 of 600 against 186), while the pentagon with exp2 (600 of 600
+    against 593), the narrow passage with exp2 at N = 20 (149 against 142) and swap2 with
+    position sharing at N = 40 (150 against 148) gain; and it moves the formation closed
+    loops (``reconfigure`` arrives in 52.8 s instead of 35.0 s, 0.3 % off its shape
+    instead of 4.7 %).
     """
 
     mode: str = "rti"

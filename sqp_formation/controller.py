@@ -237,25 +237,30 @@ class SQPController(ControllerBase):
         else:
             centres, slot_radii = predicted[slots], radii[slots]
         start = last_usable = None  # converged mode: the plan every iterate must beat
+        pending = None  # a subproblem already linearised around (xbar, wbar)
         if self._hold_check and self._erratic(wbar):
-            sub = self.linearise(state, xbar, wbar, centres, slot_radii, neighbours, formation)
-            W0, X0 = self._clip_internal(wbar, self._rollout(state, wbar))
+            pending = self.linearise(state, xbar, wbar, centres, slot_radii, neighbours, formation)
+            X0, W0 = self._flown(state, wbar)
             xh, wh = self._linearisation_point(state, hold=True)
-            shifted = self._merit(X0, W0, centres, slot_radii, sub, formation)
-            if self._merit(xh, wh, centres, slot_radii, sub, formation) < shifted:
+            shifted = self._merit(X0, W0, centres, slot_radii, pending, formation)
+            if self._merit(xh, wh, centres, slot_radii, pending, formation) < shifted:
                 xbar, wbar = xh, wh  # holding still beats the shifted plan: start from there
                 warm = self._warm_start(xbar, wbar, cold=True)
+                pending = None
                 self.hold_restarts += 1
         while sqp_iterations < budget:
-            sub = self.linearise(state, xbar, wbar, centres, slot_radii, neighbours, formation)
+            sub = pending or self.linearise(
+                state, xbar, wbar, centres, slot_radii, neighbours, formation
+            )
+            pending = None
             if self._converged_mode and start is None:
                 # the linearisation point itself, flown from the measured state, is a plan
                 # too: an iterate is accepted only if it lowers the merit below it (the QP's
                 # model is blind to some true costs, e.g. reversing at a crawl flips phi by
                 # pi in the polar model but changes e . w only, and its solution can be
                 # worse than where it started)
-                W0, X0 = self._clip_internal(wbar, self._rollout(state, wbar))
-                start, merit = (X0, W0), self._merit(X0, W0, centres, slot_radii, sub, formation)
+                start = self._flown(state, wbar)
+                merit = self._merit(*start, centres, slot_radii, sub, formation)
             qp.write(sub)
             result = self._solve(state, warm)
             sqp_iterations += 1
@@ -425,12 +430,12 @@ class SQPController(ControllerBase):
                 # crawling stages behind a faster one: no reversal against the held e
                 fast = speed_lin > mpc.speed_floor
                 crawl = ~fast & np.logical_or.accumulate(fast)
-                if crawl.any() and not self._converged_mode:
-                    cone = crawl
-                elif crawl.any():
+                if crawl.any() and self._converged_mode:
                     # e . w >= 0 there, relaxed to the linearisation point where it reverses
                     along = np.einsum("ij,ij->i", direction, wbar[:, :2])
                     forward = np.where(crawl, np.minimum(along, 0.0), -bound)
+                elif crawl.any():
+                    cone = crawl
         halfplanes = {}
         S = self.config.max_obstacles
         if S:
@@ -642,6 +647,12 @@ class SQPController(ControllerBase):
                 warm[0] - offset, warm[1], hessian_changed=qp.has_gauss_newton
             )
         return replace(result, x=result.x + offset)
+
+    def _flown(self, state: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(states, inputs) of the plan the robot would fly with internal inputs w from
+        ``state``: w clipped to the bounds, then rolled out."""
+        inputs, states = self._clip_internal(w, self._rollout(state, w))
+        return states, inputs
 
     def _rollout(self, state: np.ndarray, w: np.ndarray) -> np.ndarray:
         """States (N+1, nx) of internal inputs w (N, nu) flown from ``state`` (the internal

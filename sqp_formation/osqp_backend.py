@@ -19,6 +19,7 @@ from sqp_formation.mpc_qp import INF, MPCQuadraticProgram
 from sqp_formation.status import SolveStatus
 
 _S = osqp.SolverStatus
+_SOLVED = int(_S.OSQP_SOLVED)
 _STATUS = {
     _S.OSQP_SOLVED: SolveStatus.SOLVED,
     _S.OSQP_SOLVED_INACCURATE: SolveStatus.SOLVED_INACCURATE,
@@ -97,6 +98,8 @@ class OSQPBackend:
         ext = getattr(self._solver, "_solver", None)
         needed = ("update_data_vec", "update_data_mat", "warm_start", "solve", "info")
         self._ext = ext if ext is not None and all(hasattr(ext, a) for a in needed) else None
+        self._first_check = int(self._solver.settings.check_termination)
+        self._refine = 0 < settings.refine_eps_rel < settings.eps_rel
         if float(self._solver.constant("OSQP_INFTY")) != INF:
             self._ext = None  # bounds would need clipping: use the public interface
 
@@ -121,8 +124,17 @@ class OSQPBackend:
                 self._solver.update(q=qp.q, l=qp.l, u=qp.u, Ax=qp.A.data)
             self._solver.warm_start(x=warm_x, y=warm_y)
             res = self._solver.solve(raise_error=False)
+            x, y, status = res.x, res.y, res.info.status_val
+            iterations, run_time = res.info.iter, res.info.run_time
+            if self._early(res.info):
+                self._tighten(run_time)
+                self._solver.update(q=qp.q)  # resets the status, see the compiled path
+                more = self._solver.solve(raise_error=False)
+                self._restore()
+                iterations, run_time = iterations + more.info.iter, run_time + more.info.run_time
+                if more.info.status_val == _SOLVED:  # else keep the solution at eps_rel
+                    x, y = more.x, more.y
             wall = time.perf_counter() - t0
-            x, y, info = res.x, res.y, res.info
         else:
             # the same calls the public ``update``/``solve`` make, without their copies; the
             # QP's bounds are already within +-OSQP_INFTY (``mpc_qp.INF``)
@@ -133,19 +145,61 @@ class OSQPBackend:
             )
             ext.warm_start(warm_x, warm_y)
             ext.solve()
-            wall = time.perf_counter() - t0
             info, solution = ext.info, ext.solution
-            x, y = solution.x, solution.y
+            x, y, status = solution.x, solution.y, info.status_val
+            iterations, run_time = info.iter, info.run_time
+            if self._early(info):
+                self._tighten(run_time)
+                # the same q again: it resets OSQP's status, which a bare second solve keeps
+                # at "solved" when it ends at max_iter (osqp 1.1.3)
+                ext.update_data_vec(q=qp.q, l=None, u=None)
+                ext.solve()  # warm_starting: ADMM resumes from its last iterate
+                self._restore()
+                iterations, run_time = iterations + ext.info.iter, run_time + ext.info.run_time
+                if ext.info.status_val == _SOLVED:  # else keep the solution at eps_rel
+                    x, y = ext.solution.x, ext.solution.y
+            wall = time.perf_counter() - t0
         return check_solution(
             qp,
             self.settings,
             x,
             y,
-            map_status(info.status_val),
-            int(info.iter),
+            map_status(status),
+            int(iterations),
             wall,
-            float(info.run_time),
+            float(run_time),
         )
+
+    def _early(self, info) -> bool:
+        """Solved at the first termination check, with a tighter ``refine_eps_rel`` to go on
+        to (and, under a ``time_limit``, time left for it)."""
+        if not (self._refine and info.iter <= self._first_check and info.status_val == _SOLVED):
+            return False
+        limit = self.settings.time_limit
+        return limit <= 0 or info.run_time < limit
+
+    def _tighten(self, spent: float) -> None:
+        """Settings for the continuation: ``refine_eps_rel``, and what is left of the time
+        limit after ``spent`` seconds."""
+        s = self._solver.settings
+        s.eps_rel = self.settings.refine_eps_rel
+        if self.settings.time_limit > 0:
+            s.time_limit = self.settings.time_limit - spent
+        self._send_settings()
+
+    def _restore(self) -> None:
+        s = self._solver.settings
+        s.eps_rel = self.settings.eps_rel
+        if self.settings.time_limit > 0:
+            s.time_limit = self.settings.time_limit
+        self._send_settings()
+
+    def _send_settings(self) -> None:
+        if self._ext is not None:
+            self._ext.update_settings(self._solver.settings)
+        else:  # the public call loops over every setting
+            s = self._solver.settings
+            self._solver.update_settings(eps_rel=s.eps_rel, time_limit=s.time_limit)
 
 
 def check_solution(qp, settings, x, y, status, iterations, solver_time, solve_time):

@@ -73,6 +73,47 @@ def test_warm_start_cuts_osqp_iterations_on_the_following_step():
     assert sum(warm) < 0.8 * sum(cold)
 
 
+def test_refine_continues_only_the_qps_that_stop_at_the_first_termination_check():
+    # the same warm-started QPs along a run, solved at eps_rel 1e-3 without and with
+    # refine_eps_rel, against a 1e-9 solve: the early stops (25 iterations) are the
+    # inaccurate ones and the refinement brings them closer; the others are untouched
+    loose = SolverConfig(refine_eps_rel=0.0)
+    refined = SolverConfig(refine_eps_rel=1e-4)
+    tight = SolverConfig(eps_abs=1e-9, eps_rel=1e-9, max_iter=100000, refine_eps_rel=0.0)
+    obstacles = [Obstacle((2.0, 0.05), 0.5)]
+    ctl = SQPController(ControllerConfig(solver=loose), (4.0, 0.0, 0.0))
+    q = np.zeros(3)
+    early, late = [], []
+    for k in range(30):
+        if k >= 3:
+            ctl.qp.write(ctl.subproblem(q, obstacles))
+            warm = ctl._warm_start(*ctl._linearisation_point(q))
+            a, b, best = (
+                OSQPBackend(ctl.qp, s).solve(warm[0].copy(), warm[1], True)
+                for s in (loose, refined, tight)
+            )
+            assert best.status is SolveStatus.SOLVED
+            error_a = np.abs(a.x - best.x).max()
+            error_b = np.abs(b.x - best.x).max()
+            if a.iterations <= 25:
+                early.append((error_a, error_b, b.iterations))
+            else:
+                late.append((a.x, b.x, a.iterations, b.iterations))
+        r = ctl.step(q, obstacles)
+        q = ctl.model.step(q, r.command)
+    assert len(early) >= 5 and late
+    errors_a, errors_b, iterations = np.array(early).T
+    assert np.all(iterations > 25)  # it went on
+    assert np.median(errors_b) < 0.5 * np.median(errors_a)
+    for xa, xb, ia, ib in late:
+        assert ia == ib and np.array_equal(xa, xb)
+
+
+def test_refine_eps_rel_must_not_be_negative():
+    with pytest.raises(ConfigError, match="refine_eps_rel"):
+        SolverConfig(refine_eps_rel=-1e-4)
+
+
 @settings(max_examples=40, deadline=None)
 @given(
     x=st.floats(-3, 3),
@@ -350,3 +391,26 @@ def test_hold_check_leaves_smooth_plans_alone():
 def test_hold_check_turn_must_be_positive():
     with pytest.raises(ConfigError, match="hold_check_turn"):
         SQPConfig(hold_check_turn=0.0)
+
+
+@pytest.mark.parametrize("public", [False, True])
+def test_refine_keeps_the_first_solution_when_the_continuation_runs_out_of_iterations(public):
+    # a continuation that cannot finish (max_iter = its first check) leaves the solution
+    # OSQP called solved at eps_rel in place, with its status; through the compiled
+    # solver and through the public interface
+    obstacles = [Obstacle((2.0, 0.05), 0.5)]
+    ctl = SQPController(ControllerConfig(solver=SolverConfig(refine_eps_rel=0.0)), (4.0, 0.0, 0.0))
+    q = np.zeros(3)
+    for _ in range(12):
+        q = ctl.model.step(q, ctl.step(q, obstacles).command)
+    ctl.qp.write(ctl.subproblem(q, obstacles))
+    warm = ctl._warm_start(*ctl._linearisation_point(q))
+    loose = OSQPBackend(ctl.qp, SolverConfig(eps_abs=1e-7, max_iter=25, refine_eps_rel=0.0))
+    capped = OSQPBackend(ctl.qp, SolverConfig(eps_abs=1e-7, max_iter=25, refine_eps_rel=1e-9))
+    if public:
+        loose._ext = capped._ext = None
+    a = loose.solve(warm[0].copy(), warm[1], True)
+    b = capped.solve(warm[0].copy(), warm[1], True)
+    assert a.status is SolveStatus.SOLVED and a.iterations == 25
+    assert b.status is SolveStatus.SOLVED and b.iterations == 50  # it went on, and stopped
+    np.testing.assert_array_equal(a.x, b.x)

@@ -85,7 +85,15 @@ def cvxpy_minimiser(cfg: ControllerConfig, sub, nx: int, nu: int):
             proj = cp.multiply(sub.speed_normals[:, j, 0], U[:, 0]) + cp.multiply(
                 sub.speed_normals[:, j, 1], U[:, 1]
             )
-            cons += [proj <= sub.speed_bound, proj >= -sub.speed_bound]
+            lower, upper = np.full(N, -sub.speed_bound), np.full(N, sub.speed_bound)
+            if j == 0 and sub.speed_forward is not None:
+                lower = sub.speed_forward.copy()
+            if sub.speed_cone is not None:  # one-sided facets 0 and 3 at the cone's stages
+                if j == 0:
+                    lower[sub.speed_cone] = 0.0
+                if j == 3:
+                    upper[sub.speed_cone] = 0.0
+            cons += [proj <= upper, proj >= lower]
     cons += [X[n + 1] == d.A[n] @ X[n] + d.B[n] @ U[n] + d.c[n] for n in range(N)]
     (xmin, xmax), (ymin, ymax) = mpc.map_bounds
     lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])
@@ -113,7 +121,7 @@ def cvxpy_minimiser(cfg: ControllerConfig, sub, nx: int, nu: int):
             cons.append(lhs >= hp.offset[slot, rows])
     problem = cp.Problem(cp.Minimize(cost), cons)
     problem.solve(
-        solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, max_iter=500
+        solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10, max_iter=500
     )
     assert problem.status == cp.OPTIMAL
     return X.value, U.value

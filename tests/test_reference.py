@@ -473,3 +473,23 @@ def test_converged_convex_matches_the_reference_when_robots_arrive_at_a_crawl():
         # robot 2 at step 2 keeps a soft robot constraint 1.2 cm short at the optimum (the
         # reference too): the convexification adds no violation of its own
         assert row["converged"]["violation_m"] <= row["reference"]["violation_m"] + 1e-3, row
+
+
+@pytest.mark.parametrize("name", ["swap4", "pentagon"])
+def test_convex_plans_are_close_to_the_references_on_compares_samples(name):
+    """``compare swap4`` / ``compare pentagon``'s open loop with the default settings
+    (issue 5): on every sample the reference solved, the true cost of the real-time
+    iteration's plan is within 5 % of the reference's and the converged plan's within 1 %,
+    and neither violates the true constraints by more than 1 cm. With the earlier defaults
+    (no refinement, no crawl cone, damping 300) swap4 was at +19.5 %, the pentagon at
+    +52.9 %, and swap4 violated by 10.3 mm."""
+    from sims.compare import open_loop
+
+    rows = open_loop(load_scenario(name))
+    assert len(rows) >= 24
+    for row in rows:
+        if row["reference"]["status"] != "solved":
+            continue
+        assert row["rti"]["cost_gap"] < 0.05, row
+        assert row["converged"]["cost_gap"] < 0.01, row
+        assert max(row["rti"]["violation_m"], row["converged"]["violation_m"]) <= 0.01, row

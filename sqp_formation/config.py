@@ -144,18 +144,21 @@ class SolverConfig:
     we accept from a solution OSQP calls solved (rows are in m, rad or m/s, so 1e-2 is 1 cm);
     ``max_abs_value`` rejects finite garbage.
 
-    ``refine_eps_rel``: a QP that OSQP calls solved at its first termination check (25 ADMM
-    iterations) resumes from its last iterate until ``eps_rel = refine_eps_rel``; 0 (or a
-    value not below ``eps_rel``) turns this off. OSQP's relative criterion scales with the
-    data (||q|| is about 70 on ``swap4``, from the goal's coordinates), so late in a run the
-    warm start itself passes the first check at 1e-3 and the plan barely moves: 19.5 % above
-    the reference's true cost on ``compare swap4``'s worst sample (+2.8 % refined). Those
-    early stops are the cheap QPs; the ones that need more iterations keep ``eps_rel``. A
-    plain ``eps_rel = 1e-4`` has the same accuracy but lengthens the hard QPs too (a 4-seed
-    slice of the full grid took 2.48 times as long). An early stop is also an implicit
-    damping (it returns nearly the previous plan): 2e-4 rather than 1e-4, because with 1e-4
-    and ``FormationConfig.damping = 100`` the noise-free ``reconfigure`` never settles at its
-    goal (README, "The nonlinear reference").
+    ``refine_eps_rel`` (off by default): a QP that OSQP calls solved at its first
+    termination check (25 ADMM iterations) resumes from its last iterate until
+    ``eps_rel = refine_eps_rel``; 0 (or a value not below ``eps_rel``) turns this off.
+    OSQP's relative criterion scales with the data (||q|| is about 70 on ``swap4``, from the
+    goal's coordinates), so late in a run the warm start itself passes the first check at
+    1e-3 and the plan barely moves: 19.5 % above the reference's true cost on ``compare
+    swap4``'s worst sample (+2.8 % refined to 2e-4). Those early stops are the cheap QPs;
+    the ones that need more iterations keep ``eps_rel``, where a plain ``eps_rel = 1e-4``
+    lengthens them too (a 4-seed slice of the full grid took 2.48 times as long). An early
+    stop is also an implicit damping (it returns nearly the previous plan), so the
+    refinement changes the formation closed loops: with 2e-4, the crawl cone and
+    ``FormationConfig.damping = 100`` every ``compare`` accuracy bound holds, but on the
+    full grid the pentagon with full sharing at N = 40 no longer reaches without noise and
+    one swap4 trial (full sharing, N = 60, noise 2) collides; with 1e-4 and damping 100
+    the noise-free ``reconfigure`` never settles (README, "The nonlinear reference").
 
     ``origin``: ``"world"`` solves the QP in world coordinates, ``"robot"`` in coordinates
     centred on the robot's measured position (the same QP, shifted by value only). OSQP's
@@ -179,7 +182,7 @@ class SolverConfig:
     residual_tolerance: float = 1e-2
     max_abs_value: float = 1e5
     origin: str = "world"
-    refine_eps_rel: float = 2e-4
+    refine_eps_rel: float = 0.0
 
     def __post_init__(self):
         choice("origin", self.origin, ("world", "robot"))
@@ -206,7 +209,7 @@ class SQPConfig:
     ``tolerance`` or ``max_iterations`` QPs were solved; each QP's inputs stay within
     ``trust_region`` times the input range of the linearisation point.
 
-    ``crawl_cone`` (real-time iteration, polar robot; on by default): stages whose
+    ``crawl_cone`` (real-time iteration, polar robot; off by default): stages whose
     linearisation speed is below ``MPCConfig.speed_floor`` behind a faster stage of the same
     plan (a robot slowing down) keep their velocity within 67.5 degrees of the held
     direction e: two facets of the speed polygon get one-sided bounds, a value change only.
@@ -215,7 +218,9 @@ class SQPConfig:
     eq. 4.8d, plays the same part). On ``compare pentagon``'s worst sample the cone alone
     takes the real-time iteration from +52.9 % to +11.2 % above the reference's true cost.
     Only on stages behind a faster one: a robot at rest must stay free to back off
-    (``narrow_passage`` deadlocks with a forward row at every stage).
+    (``narrow_passage`` deadlocks with a forward row at every stage). Off by default: it
+    moves the formation closed loops, and it is part of the README's accurate
+    real-time-iteration settings.
 
     ``hold_check`` (real-time iteration, polar robot; off by default): when the shifted plan
     turns its direction of motion by more than ``hold_check_turn`` (rad) between two
@@ -227,20 +232,21 @@ class SQPConfig:
     does not, and each QP plan is as erratic as the last (README, "Known defect"). Smooth
     plans never trip it (the jump test costs about 10 us a step; the merit, 0.24 ms, is only
     evaluated when it trips). Off by default: on the full grid (6450 trials, 42 min either
-    way; measured with the earlier defaults: no crawl cone, no refinement) it
-    costs the pentagon with full sharing at N = 40 its reaches (104 of 150 against
+    way) it costs the pentagon with full sharing at N = 40 its reaches (104 of 150 against
     147 of 150; the failures are under process noise) and position sharing its few passes of
     the narrow passage (1 of 600 against 186), while the pentagon with exp2 (600 of 600
     against 593), the narrow passage with exp2 at N = 20 (149 against 142) and swap2 with
-    position sharing at N = 40 (150 against 148) gain. With the current defaults
-    ``reconfigure`` no longer reaches with it (104 restarts).
+    position sharing at N = 40 (150 against 148) gain; and it moves the formation closed
+    loops (``reconfigure`` arrives in 52.8 s instead of 35.0 s, 0.3 % off its shape
+    instead of 4.7 %; with the README's accurate settings it no longer reaches, 104
+    restarts).
     """
 
     mode: str = "rti"
     max_iterations: int = 15
     tolerance: float = 1e-3
     trust_region: float = 0.5
-    crawl_cone: bool = True
+    crawl_cone: bool = False
     hold_check: bool = False
     hold_check_turn: float = 1.0
 
@@ -328,12 +334,10 @@ class FormationConfig:
         previous plan while I have formation neighbours. The neighbours' plans are one step
         old, so a stiff formation cost alone makes the robots chase each other's stale
         plans and oscillate; this proximal term damps that (a proximal Jacobi step).
-        Without it ``pentagon`` ends 4.5 % off its shape (8.1 m instead of 7.6 m; before the
-        refinement it wandered, 11.6 m and 34 s to arrive);
-        it pulls real-time-iteration plans toward the previous one: at 300 (with the
-        refinement and the crawl cone) ``compare pentagon`` is up to +10.2 % above the
-        reference's true cost, at 100 +1.8 %; below 100 too little damping is left for
-        ``reconfigure`` (see ``SolverConfig.refine_eps_rel``)
+        Without it ``pentagon`` wanders (mean path 11.6 m instead of 7.6 m, 34 s to arrive).
+        It pulls real-time-iteration plans toward the previous one: with the refinement
+        (``SolverConfig.refine_eps_rel``) and the crawl cone, ``compare pentagon`` is up to
+        +10.2 % above the reference's true cost at 300 and +1.8 % at 100
     band : optional band |d_ij - d_bar_ij| <= band (m) as constraints, hard or soft per
         ``relaxation.formation``; None for the cost alone
     max_neighbours : formation-neighbour slots in the QP (the graph degree it can hold);
@@ -342,7 +346,7 @@ class FormationConfig:
 
     weight: float = 3000.0
     heading_weight: float = 0.5
-    damping: float = 100.0
+    damping: float = 300.0
     band: float | None = None
     max_neighbours: int = 0
 

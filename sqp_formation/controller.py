@@ -11,9 +11,9 @@ A control step, top to bottom (``SQPController.step``):
    speed disk, the polar input costs and the formation cost — into affine or quadratic
    pieces (``linearise``), written into the QP whose structure was fixed at setup;
 4. OSQP is updated with values only and warm-started from the previous solution shifted
-   (a QP it calls solved at its first termination check goes on to a tighter tolerance,
-   ``SolverConfig.refine_eps_rel``: there the warm start passed a test too loose to mean
-   anything);
+   (with ``SolverConfig.refine_eps_rel`` set, a QP it calls solved at its first
+   termination check goes on to a tighter tolerance: there the warm start passed a test
+   too loose to mean anything);
 5. the status and our own residual check decide whether the solution is used; otherwise the
    documented fallback (previous plan shifted, then braking) gives the command;
 6. the command u_0 goes out, and my own plan is packed into the message I share.

@@ -142,7 +142,9 @@ class SolverConfig:
 
     ``residual_tolerance`` is the largest constraint violation ||max(l - Az, Az - u, 0)||_inf
     we accept from a solution OSQP calls solved (rows are in m, rad or m/s, so 1e-2 is 1 cm);
-    ``max_abs_value`` rejects finite garbage.
+    ``max_abs_value`` rejects finite garbage. The default accuracy (1e-3) is what a 5 Hz
+    control loop needs; tighten it for offline comparisons (``eps_rel = 1e-4``: 1.1-1.7
+    times the median OSQP time, swap4 p95 2.2 -> 7.0 ms).
 
     ``refine_eps_rel`` (off by default): a QP that OSQP calls solved at its first
     termination check (25 ADMM iterations) resumes from its last iterate until
@@ -218,9 +220,9 @@ class SQPConfig:
     eq. 4.8d, plays the same part). On ``compare pentagon``'s worst sample the cone alone
     takes the real-time iteration from +52.9 % to +11.2 % above the reference's true cost.
     Only on stages behind a faster one: a robot at rest must stay free to back off
-    (``narrow_passage`` deadlocks with a forward row at every stage). Off by default: it
-    moves the formation closed loops, and it is part of the README's accurate
-    real-time-iteration settings.
+    (``narrow_passage`` deadlocks with a forward row at every stage). Off by default
+    because it moves the formation closed loops (alone, ``dropout`` arrives in 40.6 s
+    instead of 20.2 s); it is part of the README's accurate real-time-iteration settings.
 
     ``hold_check`` (real-time iteration, polar robot; off by default): when the shifted plan
     turns its direction of motion by more than ``hold_check_turn`` (rad) between two

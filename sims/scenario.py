@@ -129,7 +129,7 @@ class Scenario:
             try:
                 c = _assign(c, key.split("."), value)
             except ConfigError as err:
-                raise ConfigError(f"--set {key}", str(err).split(": ", 1)[1]) from None
+                raise ConfigError(f"--set {key}", err.problem) from None
         return replace(self, controller=c)
 
     def with_overrides(self, horizon=None, **avoidance) -> "Scenario":
@@ -143,15 +143,13 @@ class Scenario:
             if horizon is not None:
                 c = replace(c, mpc=replace(c.mpc, horizon=horizon))
         except ConfigError as err:
-            raise ConfigError(f"controller.{err.field}", str(err).split(": ", 1)[1]) from None
+            raise ConfigError(f"controller.{err.field}", err.problem) from None
         changes = {k: v for k, v in avoidance.items() if v is not None}
         try:
             if changes:
                 c = replace(c, avoidance=replace(c.avoidance, **changes))
         except ConfigError as err:
-            raise ConfigError(
-                f"controller.avoidance.{err.field}", str(err).split(": ", 1)[1]
-            ) from None
+            raise ConfigError(f"controller.avoidance.{err.field}", err.problem) from None
         return replace(self, controller=c)
 
 
@@ -266,7 +264,7 @@ def _dataclass_from(kind, data, where: str):
     try:
         return kind(**data)
     except ConfigError as err:
-        raise ConfigError(f"{where}.{err.field}", str(err).split(": ", 1)[1]) from None
+        raise ConfigError(f"{where}.{err.field}", err.problem) from None
 
 
 def _assign(config, path: list[str], value):
@@ -324,7 +322,7 @@ def parse_controller(data: dict, map_bounds) -> ControllerConfig:
     try:
         return ControllerConfig(**parts)
     except ConfigError as err:
-        raise ConfigError(f"{where}.{err.field}", str(err).split(": ", 1)[1]) from None
+        raise ConfigError(f"{where}.{err.field}", err.problem) from None
 
 
 def parse_scenario(data: dict, default_name: str = "scenario") -> Scenario:

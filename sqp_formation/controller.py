@@ -252,10 +252,10 @@ class SQPController(ControllerBase):
                 pending = None
                 self.hold_restarts += 1
         while sqp_iterations < budget:
-            sub = pending or self.linearise(
-                state, xbar, wbar, centres, slot_radii, neighbours, formation
-            )
-            pending = None
+            if pending is None:
+                sub = self.linearise(state, xbar, wbar, centres, slot_radii, neighbours, formation)
+            else:
+                sub, pending = pending, None
             if self._converged_mode and start is None:
                 # the linearisation point itself, flown from the measured state, is a plan
                 # too: an iterate is accepted only if it lowers the merit below it (the QP's

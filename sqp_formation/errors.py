@@ -13,6 +13,7 @@ class ConfigError(SqpFormationError, ValueError):
 
     def __init__(self, field: str, problem: str):
         self.field = field
+        self.problem = problem
         super().__init__(f"{field}: {problem}")
 
 

@@ -116,49 +116,39 @@ class OSQPBackend:
             raise DimensionError("QP value buffers no longer match the pattern given to setup")
         warm_y = self._zeros_m if warm_y is None else warm_y
         ext = self._ext
+        t0 = time.perf_counter()
         if ext is None:  # the public interface (slower: copies and a derivative cache)
-            t0 = time.perf_counter()
             if hessian_changed:
                 self._solver.update(q=qp.q, l=qp.l, u=qp.u, Ax=qp.A.data, Px=qp.P.data)
             else:
                 self._solver.update(q=qp.q, l=qp.l, u=qp.u, Ax=qp.A.data)
             self._solver.warm_start(x=warm_x, y=warm_y)
-            res = self._solver.solve(raise_error=False)
-            x, y, status = res.x, res.y, res.info.status_val
-            iterations, run_time = res.info.iter, res.info.run_time
-            if self._early(res.info):
-                self._tighten(run_time)
-                self._solver.update(q=qp.q)  # resets the status, see the compiled path
-                more = self._solver.solve(raise_error=False)
-                self._restore()
-                iterations, run_time = iterations + more.info.iter, run_time + more.info.run_time
-                if more.info.status_val == _SOLVED:  # else keep the solution at eps_rel
-                    x, y = more.x, more.y
-            wall = time.perf_counter() - t0
         else:
             # the same calls the public ``update``/``solve`` make, without their copies; the
             # QP's bounds are already within +-OSQP_INFTY (``mpc_qp.INF``)
-            t0 = time.perf_counter()
             ext.update_data_vec(q=qp.q, l=qp.l, u=qp.u)
             ext.update_data_mat(
                 P_x=qp.P.data if hessian_changed else None, P_i=None, A_x=qp.A.data, A_i=None
             )
             ext.warm_start(warm_x, warm_y)
-            ext.solve()
-            info, solution = ext.info, ext.solution
-            x, y, status = solution.x, solution.y, info.status_val
-            iterations, run_time = info.iter, info.run_time
-            if self._early(info):
-                self._tighten(run_time)
-                # the same q again: it resets OSQP's status, which a bare second solve keeps
-                # at "solved" when it ends at max_iter (osqp 1.1.3)
+        x, y, info = self._run()
+        status, iterations, run_time = info.status_val, info.iter, info.run_time
+        if self._refine and self._early(info):
+            # go on from the last iterate at refine_eps_rel (within what is left of the time
+            # limit); keep this solution unless the continuation solves too
+            self._send_settings(self.settings.refine_eps_rel, self.settings.time_limit - run_time)
+            # the same q again: it resets OSQP's status, which a bare second solve keeps at
+            # "solved" when it ends at max_iter (osqp 1.1.3)
+            if ext is None:
+                self._solver.update(q=qp.q)
+            else:
                 ext.update_data_vec(q=qp.q, l=None, u=None)
-                ext.solve()  # warm_starting: ADMM resumes from its last iterate
-                self._restore()
-                iterations, run_time = iterations + ext.info.iter, run_time + ext.info.run_time
-                if ext.info.status_val == _SOLVED:  # else keep the solution at eps_rel
-                    x, y = ext.solution.x, ext.solution.y
-            wall = time.perf_counter() - t0
+            x2, y2, more = self._run()  # warm_starting: ADMM resumes from its last iterate
+            self._send_settings(self.settings.eps_rel, self.settings.time_limit)
+            iterations, run_time = iterations + more.iter, run_time + more.run_time
+            if more.status_val == _SOLVED:
+                x, y = x2, y2
+        wall = time.perf_counter() - t0
         return check_solution(
             qp,
             self.settings,
@@ -170,35 +160,32 @@ class OSQPBackend:
             float(run_time),
         )
 
+    def _run(self):
+        """One OSQP solve from its current state: (x, y, info)."""
+        if self._ext is None:
+            res = self._solver.solve(raise_error=False)
+            return res.x, res.y, res.info
+        self._ext.solve()
+        solution = self._ext.solution
+        return solution.x, solution.y, self._ext.info
+
     def _early(self, info) -> bool:
-        """Solved at the first termination check, with a tighter ``refine_eps_rel`` to go on
-        to (and, under a ``time_limit``, time left for it)."""
-        if not (self._refine and info.iter <= self._first_check and info.status_val == _SOLVED):
+        """Solved at the first termination check (and, under a ``time_limit``, with time
+        left for a continuation)."""
+        if info.iter > self._first_check or info.status_val != _SOLVED:
             return False
         limit = self.settings.time_limit
         return limit <= 0 or info.run_time < limit
 
-    def _tighten(self, spent: float) -> None:
-        """Settings for the continuation: ``refine_eps_rel``, and what is left of the time
-        limit after ``spent`` seconds."""
+    def _send_settings(self, eps_rel: float, time_limit: float) -> None:
+        """Change OSQP's ``eps_rel`` (and its ``time_limit`` when one is set)."""
         s = self._solver.settings
-        s.eps_rel = self.settings.refine_eps_rel
+        s.eps_rel = eps_rel
         if self.settings.time_limit > 0:
-            s.time_limit = self.settings.time_limit - spent
-        self._send_settings()
-
-    def _restore(self) -> None:
-        s = self._solver.settings
-        s.eps_rel = self.settings.eps_rel
-        if self.settings.time_limit > 0:
-            s.time_limit = self.settings.time_limit
-        self._send_settings()
-
-    def _send_settings(self) -> None:
+            s.time_limit = time_limit
         if self._ext is not None:
-            self._ext.update_settings(self._solver.settings)
+            self._ext.update_settings(s)
         else:  # the public call loops over every setting
-            s = self._solver.settings
             self._solver.update_settings(eps_rel=s.eps_rel, time_limit=s.time_limit)
 
 

@@ -7,6 +7,8 @@ scenario loader can prefix the section they came from.
 import math
 from dataclasses import dataclass, field, fields
 
+import numpy as np
+
 from sqp_formation.errors import ConfigError
 from sqp_formation.messages import SharingPolicy
 from sqp_formation.validation import choice, finite_number, integer, positive, vector
@@ -100,16 +102,38 @@ class Relaxation:
     problem has the same solution. Where classes conflict the cheaper slack is spent: with
     the robot rows' l1 above the obstacle rows' (5000 against 2000), ``narrow_passage``
     cuts 6 mm into a wall.
+
+    ``urgency`` multiplies ``l1_weight`` at predicted step 1, falling linearly to 1 at step
+    ``urgency_steps + 1`` (``stage_factors``); the QP, the converged mode's merit and the
+    reference price slack alike. At 1 (the default) every step costs the same, so a
+    violation the QP plans far ahead costs as much when it is one step away and can be
+    carried there unresolved: in a four-way crossing a robot's buffered half-planes can
+    leave it no room 2 s ahead (swap4, full sharing, N = 40, noise 2, seed 29), and with
+    the README's accurate settings the same 1.1 m violation against one neighbour reached
+    the present and the two touched. With ``urgency = 4`` on the robot and obstacle rows it
+    gives way 1.8 s ahead (``tests/test_neighbours.py``), but on the full grid the same seed
+    still collides at N = 60 and the dearer obstacle rows cost the narrow passage with exp2
+    sharing at N = 20 a fifth of its reaches (README, "The nonlinear reference").
     """
 
     mode: str = "soft"
     l1_weight: float = 2000.0
     l2_weight: float = 1000.0
+    urgency: float = 1.0
+    urgency_steps: int = 10
 
     def __post_init__(self):
         choice("mode", self.mode, MODES)
         positive("l1_weight", self.l1_weight, allow_zero=True)
         positive("l2_weight", self.l2_weight, allow_zero=True)
+        positive("urgency", self.urgency)
+        integer("urgency_steps", self.urgency_steps, minimum=1)
+
+    def stage_factors(self, horizon: int) -> np.ndarray:
+        """(horizon,) factor on ``l1_weight`` at predicted steps 1..N: ``urgency`` at step
+        1, falling linearly to 1 at step ``urgency_steps + 1`` and 1 from there on."""
+        ramp = np.maximum(0.0, 1.0 - np.arange(horizon) / self.urgency_steps)
+        return 1.0 + (self.urgency - 1.0) * ramp
 
     @property
     def soft(self) -> bool:
@@ -156,11 +180,13 @@ class SolverConfig:
     the ones that need more iterations keep ``eps_rel``, where a plain ``eps_rel = 1e-4``
     lengthens them too (a 4-seed slice of the full grid took 2.48 times as long). An early
     stop is also an implicit damping (it returns nearly the previous plan), so the
-    refinement changes the formation closed loops: with 2e-4, the crawl cone and
+    refinement changes the closed loops: with 2e-4, the crawl cone and
     ``FormationConfig.damping = 100`` every ``compare`` accuracy bound holds, but on the
     full grid the pentagon with full sharing at N = 40 no longer reaches without noise and
-    one swap4 trial (full sharing, N = 60, noise 2) collides; with 1e-4 and damping 100
-    the noise-free ``reconfigure`` never settles (README, "The nonlinear reference").
+    one swap4 trial (full sharing, N = 60, noise 2) collides; adding
+    ``SQPConfig.rest_damping = 50`` brings every pentagon trial to its shape but leaves two
+    swap4 collisions (seed 29) and few passes of the narrow passage with position sharing
+    (README, "The nonlinear reference").
 
     ``origin``: ``"world"`` solves the QP in world coordinates, ``"robot"`` in coordinates
     centred on the robot's measured position (the same QP, shifted by value only). OSQP's
@@ -224,6 +250,21 @@ class SQPConfig:
     because it moves the formation closed loops (alone, ``dropout`` arrives in 40.6 s
     instead of 20.2 s); it is part of the README's accurate real-time-iteration settings.
 
+    ``rest_damping`` (real-time iteration, polar robot; 0 = off, the default): a
+    Levenberg–Marquardt term ``rest_damping * ||(a_n, b_n) - (a_bar_n, b_bar_n)||^2`` (per
+    (m/s)^2 and stage) at every stage the shifted plan moves slower than
+    ``MPCConfig.speed_floor``. There the direction is held and the phi terms' gradient is
+    1 / speed_floor, a model only within about the floor of the shifted plan's velocity. A
+    QP solved accurately (``SolverConfig.refine_eps_rel``) leaves that region: it plans
+    bursts of speed inside a stop, the next plan is as erratic, and a robot that must turn
+    on the spot at its goal wanders around it. OSQP's early stops at 1e-3 hide this (they
+    return nearly the warm start). From rest to six goals with the refinement at 2e-4 and
+    the crawl cone, the largest distance from the goal after 12 s is 0.58-1.0 m on four of
+    them without the term; with 50, 1-2 mm on five and 0.59 m on (-1, 1, 3.0), which the
+    hold check settles with one restart; 200 settles all six but puts ``compare swap4``'s
+    worst sample at +8.3 % (100: +5.7 %, 50: +2.5 %). Part of the README's accurate
+    settings.
+
     ``hold_check`` (real-time iteration, polar robot; off by default): when the shifted plan
     turns its direction of motion by more than ``hold_check_turn`` (rad) between two
     consecutive stages faster than the speed floor, its true merit is compared with that of
@@ -251,6 +292,7 @@ class SQPConfig:
     crawl_cone: bool = False
     hold_check: bool = False
     hold_check_turn: float = 1.0
+    rest_damping: float = 0.0
 
     def __post_init__(self):
         choice("mode", self.mode, ("rti", "converged"))
@@ -261,6 +303,7 @@ class SQPConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(name, f"expected true or false, got {getattr(self, name)!r}")
         positive("hold_check_turn", self.hold_check_turn)
+        positive("rest_damping", self.rest_damping, allow_zero=True)
 
     @property
     def iterations(self) -> int:

@@ -426,6 +426,15 @@ class SQPController(ControllerBase):
                 dv_weight=mpc.effort_weight[0],
                 dphi_weight=mpc.effort_weight[1],
             )
+            # a trust region where the shifted plan crawls: the phi terms' gradient there
+            # is 1 / speed_floor, a model only within about the floor (SQPConfig.rest_damping)
+            mu = self.config.sqp.rest_damping
+            if mu > 0 and not self._converged_mode:
+                slow = np.repeat(speed_lin <= mpc.speed_floor, 2)
+                if slow.any():
+                    terms["rest_prox"] = GaussNewtonTerms(
+                        np.ones((2 * N, 1)), -wbar[:, :2].reshape(-1), np.where(slow, mu, 0.0)
+                    )
             # inscribed in real-time iteration (plans never too fast), circumscribed when
             # iterated to convergence (exact at the fixed point), see ``speed_polygon``
             normals, bound = speed_polygon(direction, mpc.v_max, outer=self._converged_mode)
@@ -563,10 +572,13 @@ class SQPController(ControllerBase):
         rel = self.config.relaxation
         pos = X[1:, :2]
 
-        def penalty(v, r) -> float:
+        def penalty(v, r, stage_axis: int = -1) -> float:
             v = np.maximum(v, 0.0)
-            l1 = r.l1_weight if r.soft else 1e6
-            return float(l1 * v.sum() + r.l2_weight * (v * v).sum())
+            if not r.soft:
+                return float(1e6 * v.sum() + r.l2_weight * (v * v).sum())
+            factors = r.stage_factors(v.shape[stage_axis])  # the QP's urgency per stage
+            l1 = r.l1_weight * (factors if stage_axis == -1 else factors[:, None])
+            return float((l1 * v).sum() + r.l2_weight * (v * v).sum())
 
         if radii.size:
             d = pos[None] - centres
@@ -580,7 +592,7 @@ class SQPController(ControllerBase):
         if self.config.mpc.map_bounds is not None:
             (xmin, xmax), (ymin, ymax) = self.config.mpc.map_bounds
             lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])
-            value += penalty(np.maximum(lo - pos, pos - hi), rel.map)
+            value += penalty(np.maximum(lo - pos, pos - hi), rel.map, stage_axis=0)
         band = self.config.formation.band
         if band is not None and formation is not None:
             desired, theirs, valid = formation

@@ -618,13 +618,16 @@ def _build_rows(
     l2: list[np.ndarray] = []
     used = 0
 
-    def slack(count: int, relaxation) -> np.ndarray:
+    def slack(stages: np.ndarray, relaxation) -> np.ndarray:
+        """Slack indices for rows at ``stages`` (0 for predicted step 1), priced as the QP
+        prices them (``Relaxation.stage_factors``)."""
         nonlocal used
+        count = stages.size
         if not relaxation.soft:
             return np.full(count, -1)
         idx = np.arange(used, used + count)
         used += count
-        l1.append(np.full(count, relaxation.l1_weight))
+        l1.append(relaxation.l1_weight * relaxation.stage_factors(N)[stages])
         l2.append(np.full(count, relaxation.l2_weight))
         return idx
 
@@ -636,16 +639,14 @@ def _build_rows(
     if S:  # obstacles, eq. 4.11a
         r = np.broadcast_to((problem.radii + rs)[:, None], (S, N))
         s, n = np.nonzero(reachable_circles(problem.centres, r))
-        circ.append(
-            (n, problem.centres[s, n], np.ones(n.size), -r[s, n], slack(n.size, rel.obstacle))
-        )
+        circ.append((n, problem.centres[s, n], np.ones(n.size), -r[s, n], slack(n, rel.obstacle)))
     robots = problem.robots
     if isinstance(robots, HalfPlaneTerms) and robots.active.any():
         nrm = robots.normal
         size = np.hypot(nrm[..., 0], nrm[..., 1]) if nu == 3 else np.abs(nrm).sum(axis=-1)
         lowest = nrm[..., 0] * p0[0] + nrm[..., 1] * p0[1] - size * reach_axis
         s, n = np.nonzero(robots.active & (lowest < robots.offset))
-        lin.append((n, nrm[s, n], -robots.offset[s, n], slack(n.size, rel.robot)))
+        lin.append((n, nrm[s, n], -robots.offset[s, n], slack(n, rel.robot)))
     elif isinstance(robots, RobotCircles) and robots.active.any():
         s, n = np.nonzero(robots.active & reachable_circles(robots.centres, robots.radius))
         circ.append(
@@ -654,7 +655,7 @@ def _build_rows(
                 robots.centres[s, n],
                 np.ones(n.size),
                 np.full(n.size, -robots.radius),
-                slack(n.size, rel.robot),
+                slack(n, rel.robot),
             )
         )
     if config.mpc.map_bounds is not None and (rel.map.soft or hard_map_rows):
@@ -664,7 +665,7 @@ def _build_rows(
             high = p0[axis] + reach_axis > hi
             need = np.flatnonzero(low | high)
             sl = np.full(N, -1)
-            sl[need] = slack(need.size, rel.map)  # one slack for both rows, as the QP
+            sl[need] = slack(need, rel.map)  # one slack for both rows, as the QP
             for keep, sign, const in ((low, 1.0, -lo), (high, -1.0, hi)):
                 n = np.flatnonzero(keep)
                 normal = np.broadcast_to(sign * eye[axis], (n.size, 2))
@@ -674,7 +675,7 @@ def _build_rows(
     if band is not None and form is not None:
         f, n = np.nonzero(np.asarray(form.valid, bool) & (config.formation.weight > 0))
         if f.size:
-            sl = slack(f.size, rel.formation)
+            sl = slack(n, rel.formation)
             centre = np.asarray(form.states)[f, n, :2]
             d = np.asarray(form.desired, dtype=float)[f]
             circ.append((n, centre, -np.ones(f.size), band + d, sl))  # d - d_ij <= band

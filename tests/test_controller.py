@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import osqp
 import pytest
@@ -363,7 +365,14 @@ def _largest_error_after_arriving(cfg, goal, steps=150, settle=60):
     return max(errors[settle:]), ctl
 
 
-@pytest.mark.parametrize("goal", [(1.0, -1.0, np.pi), (-1.0, 1.0, 3.0), (1.0, -1.0, 2.0)])
+TURNS = [(1.0, -1.0, np.pi), (-1.0, 1.0, 3.0), (1.0, -1.0, 2.0), (0.5, 1.5, -2.0)]
+# the README's accurate real-time iteration (the refinement makes every QP accurate)
+ACCURATE = dict(
+    sqp=SQPConfig(crawl_cone=True, rest_damping=50.0), solver=SolverConfig(refine_eps_rel=2e-4)
+)
+
+
+@pytest.mark.parametrize("goal", TURNS[:3])
 def test_hold_check_lets_a_robot_turn_on_the_spot_at_its_goal(goal):
     # without it the real-time iteration wanders around the goal while it turns
     free, _ = _largest_error_after_arriving(ControllerConfig(), goal)
@@ -373,6 +382,59 @@ def test_hold_check_lets_a_robot_turn_on_the_spot_at_its_goal(goal):
     assert free > 0.3
     assert held < 0.01
     assert ctl.hold_restarts >= 1
+
+
+@pytest.mark.parametrize("goal", [g for g in TURNS if g != (-1.0, 1.0, 3.0)])
+def test_rest_damping_lets_a_robot_turn_on_the_spot_at_its_goal(goal):
+    # the accurate settings settle within 1 cm; without the rest damping the same controller
+    # jumps out of the slow stages' model (accurate QPs go far from the plan) and wanders
+    undamped = ControllerConfig(
+        sqp=replace(ACCURATE["sqp"], rest_damping=0.0), solver=ACCURATE["solver"]
+    )
+    undamped, _ = _largest_error_after_arriving(undamped, goal)
+    damped, _ = _largest_error_after_arriving(ControllerConfig(**ACCURATE), goal)
+    assert undamped > 0.3
+    assert damped < 0.01
+
+
+def test_rest_damping_leaves_one_turn_to_the_hold_check():
+    # goal (-1, 1, 3.0) still wanders with the accurate settings (0.59 m); the hold check
+    # settles it with one restart (README, "Known defect")
+    goal = (-1.0, 1.0, 3.0)
+    free, _ = _largest_error_after_arriving(ControllerConfig(**ACCURATE), goal)
+    sqp = replace(ACCURATE["sqp"], hold_check=True)
+    held, ctl = _largest_error_after_arriving(
+        ControllerConfig(sqp=sqp, solver=ACCURATE["solver"]), goal
+    )
+    assert free > 0.3
+    assert held < 0.01 and ctl.hold_restarts >= 1
+
+
+def test_rest_damping_weights_only_the_stages_below_the_speed_floor():
+    # mu (w - w_bar)^2 on a and b where the shifted plan is slower than the floor
+    cfg = ControllerConfig(sqp=SQPConfig(rest_damping=50.0))
+    ctl = SQPController(cfg, (3.0, 0.0, 0.0))
+    N, state = ctl.horizon, np.zeros(3)
+    wbar = np.zeros((N, 3))
+    wbar[:5, 0], wbar[5:, 0] = 0.5, 0.03
+    xbar = ctl._rollout(state, wbar)
+    sub = ctl.linearise(state, xbar, wbar, np.zeros((0, N, 2)), np.zeros(0))
+    term = sub.gauss_newton["rest_prox"]
+    mu = cfg.sqp.rest_damping
+    np.testing.assert_array_equal(term.weight.reshape(N, 2)[:5], 0.0)
+    np.testing.assert_array_equal(term.weight.reshape(N, 2)[5:], mu)
+    np.testing.assert_allclose(term.value(wbar[:, :2].reshape(-1, 1)), 0.0, atol=1e-15)
+    wbar[5:, 0] = 0.5  # a plan that never crawls gets no such term
+    sub = ctl.linearise(state, ctl._rollout(state, wbar), wbar, np.zeros((0, N, 2)), np.zeros(0))
+    assert "rest_prox" not in sub.gauss_newton
+    off = SQPController(ControllerConfig(), (3.0, 0.0, 0.0))  # 0 by default: no term at all
+    sub = off.linearise(state, xbar, wbar, np.zeros((0, N, 2)), np.zeros(0))
+    assert "rest_prox" not in sub.gauss_newton
+
+
+def test_rest_damping_must_not_be_negative():
+    with pytest.raises(ConfigError, match="rest_damping"):
+        SQPConfig(rest_damping=-1.0)
 
 
 def test_hold_check_leaves_smooth_plans_alone():

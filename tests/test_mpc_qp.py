@@ -11,6 +11,7 @@ from sqp_formation import (
     Relaxation,
     RelaxationConfig,
     SolverConfig,
+    SQPConfig,
     SQPController,
 )
 from sqp_formation.mpc_qp import MPCQuadraticProgram
@@ -25,6 +26,7 @@ def config(mode: str, model: str = "polar") -> ControllerConfig:
         mpc=MPCConfig(model=model, map_bounds=((-1.0, 6.0), (-0.9, 3.0))),
         relaxation=RelaxationConfig(obstacle=rel, map=rel),
         solver=TIGHT,
+        sqp=SQPConfig(rest_damping=50.0),  # the rest damping's rows in the model too
         max_obstacles=3,
     )
 
@@ -77,6 +79,12 @@ def cvxpy_minimiser(cfg: ControllerConfig, sub, nx: int, nu: int):
             if name != "phi":
                 J[0, len(cols) // 2 :] = 0.0
             r = t.constant + sum(cp.multiply(J[:, i], c) for i, c in enumerate(cols))
+            cost += cp.sum(cp.multiply(t.weight, cp.square(r)))
+        if "rest_prox" in sub.gauss_newton:  # slow stages' (a, b) near the shifted plan's
+            t = sub.gauss_newton["rest_prox"]
+            r = t.constant + cp.multiply(
+                t.jacobian[:, 0], cp.reshape(U[:, :2], (2 * N,), order="C")
+            )
             cost += cp.sum(cp.multiply(t.weight, cp.square(r)))
     d = sub.dynamics
     cons = [X[0] == sub.state0, U >= sub.input_lower, U <= sub.input_upper]

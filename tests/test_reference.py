@@ -475,7 +475,12 @@ def test_converged_convex_matches_the_reference_when_robots_arrive_at_a_crawl():
         assert row["converged"]["violation_m"] <= row["reference"]["violation_m"] + 1e-3, row
 
 
-ACCURATE = ("solver.refine_eps_rel=2e-4", "sqp.crawl_cone=true", "formation.damping=100")
+ACCURATE = (
+    "solver.refine_eps_rel=2e-4",
+    "sqp.crawl_cone=true",
+    "sqp.rest_damping=50",
+    "formation.damping=100",
+)
 
 
 @pytest.mark.parametrize("name", ["swap4", "pentagon"])

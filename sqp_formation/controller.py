@@ -178,6 +178,11 @@ class SQPController(ControllerBase):
         self._robot_origin = config.solver.origin == "robot"
         self._hold_check = config.sqp.hold_check and self.polar and not self._converged_mode
         self.hold_restarts = 0  # steps linearised around holding still by the hold check
+        # the rest damping's Jacobian (2N, 1) of ones, when the QP has its group
+        self._rest_ones = None
+        if "rest_prox" in self.qp.gauss_newton_vars:
+            self._rest_ones = np.ones((2 * N, 1))
+            self._rest_ones.setflags(write=False)
         self._keep_out = config.robot.safety_radius
         # the internal model is linear: its affine form never changes
         self._dynamics = linearize_dynamics(
@@ -426,21 +431,20 @@ class SQPController(ControllerBase):
                 dv_weight=mpc.effort_weight[0],
                 dphi_weight=mpc.effort_weight[1],
             )
-            # a trust region where the shifted plan crawls: the phi terms' gradient there
-            # is 1 / speed_floor, a model only within about the floor (SQPConfig.rest_damping)
-            mu = self.config.sqp.rest_damping
-            if mu > 0 and not self._converged_mode:
-                slow = np.repeat(speed_lin <= mpc.speed_floor, 2)
-                if slow.any():
-                    terms["rest_prox"] = GaussNewtonTerms(
-                        np.ones((2 * N, 1)), -wbar[:, :2].reshape(-1), np.where(slow, mu, 0.0)
-                    )
+            fast = speed_lin > mpc.speed_floor  # else the direction is held (a crawl)
+            if self._rest_ones is not None and not fast.all():
+                # a trust region where the shifted plan crawls: the phi terms' gradient
+                # there is 1 / speed_floor, a model only within about the floor
+                # (SQPConfig.rest_damping)
+                weight = np.repeat(np.where(fast, 0.0, self.config.sqp.rest_damping), 2)
+                terms["rest_prox"] = GaussNewtonTerms(
+                    self._rest_ones, -wbar[:, :2].reshape(-1), weight
+                )
             # inscribed in real-time iteration (plans never too fast), circumscribed when
             # iterated to convergence (exact at the fixed point), see ``speed_polygon``
             normals, bound = speed_polygon(direction, mpc.v_max, outer=self._converged_mode)
             if self._converged_mode or self.config.sqp.crawl_cone:
                 # crawling stages behind a faster one: no reversal against the held e
-                fast = speed_lin > mpc.speed_floor
                 crawl = ~fast & np.logical_or.accumulate(fast)
                 if crawl.any() and self._converged_mode:
                     # e . w >= 0 there, relaxed to the linearisation point where it reverses
@@ -572,12 +576,9 @@ class SQPController(ControllerBase):
         rel = self.config.relaxation
         pos = X[1:, :2]
 
-        def penalty(v, r, stage_axis: int = -1) -> float:
+        def penalty(v, r) -> float:  # v (..., N): violations per row and predicted step
             v = np.maximum(v, 0.0)
-            if not r.soft:
-                return float(1e6 * v.sum() + r.l2_weight * (v * v).sum())
-            factors = r.stage_factors(v.shape[stage_axis])  # the QP's urgency per stage
-            l1 = r.l1_weight * (factors if stage_axis == -1 else factors[:, None])
+            l1 = r.l1_weight * r.stage_factors(v.shape[-1]) if r.soft else 1e6
             return float((l1 * v).sum() + r.l2_weight * (v * v).sum())
 
         if radii.size:
@@ -592,7 +593,7 @@ class SQPController(ControllerBase):
         if self.config.mpc.map_bounds is not None:
             (xmin, xmax), (ymin, ymax) = self.config.mpc.map_bounds
             lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])
-            value += penalty(np.maximum(lo - pos, pos - hi), rel.map, stage_axis=0)
+            value += penalty(np.maximum(lo - pos, pos - hi).T, rel.map)
         band = self.config.formation.band
         if band is not None and formation is not None:
             desired, theirs, valid = formation

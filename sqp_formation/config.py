@@ -106,14 +106,12 @@ class Relaxation:
     ``urgency`` multiplies ``l1_weight`` at predicted step 1, falling linearly to 1 at step
     ``urgency_steps + 1`` (``stage_factors``); the QP, the converged mode's merit and the
     reference price slack alike. At 1 (the default) every step costs the same, so a
-    violation the QP plans far ahead costs as much when it is one step away and can be
-    carried there unresolved: in a four-way crossing a robot's buffered half-planes can
-    leave it no room 2 s ahead (swap4, full sharing, N = 40, noise 2, seed 29), and with
-    the README's accurate settings the same 1.1 m violation against one neighbour reached
-    the present and the two touched. With ``urgency = 4`` on the robot and obstacle rows it
-    gives way 1.8 s ahead (``tests/test_neighbours.py``), but on the full grid the same seed
-    still collides at N = 60 and the dearer obstacle rows cost the narrow passage with exp2
-    sharing at N = 20 a fifth of its reaches (README, "The nonlinear reference").
+    violation the QP plans far ahead costs as much when it is one step away. It was tried
+    on the four-way crossing that ``AvoidanceConfig.give_way`` resolves (swap4, full
+    sharing, noise 2, seed 29): with 4 on the robot and obstacle rows the crossing passes at
+    N = 40 (``tests/test_neighbours.py``) but still collides at N = 60, and the dearer
+    obstacle rows cost the narrow passage with exp2 sharing at N = 20 a fifth of its
+    reaches (README, "The nonlinear reference").
     """
 
     mode: str = "soft"
@@ -170,23 +168,18 @@ class SolverConfig:
     control loop needs; tighten it for offline comparisons (``eps_rel = 1e-4``: 1.1-1.7
     times the median OSQP time, swap4 p95 2.2 -> 7.0 ms).
 
-    ``refine_eps_rel`` (off by default): a QP that OSQP calls solved at its first
-    termination check (25 ADMM iterations) resumes from its last iterate until
-    ``eps_rel = refine_eps_rel``; 0 (or a value not below ``eps_rel``) turns this off.
-    OSQP's relative criterion scales with the data (||q|| is about 70 on ``swap4``, from the
-    goal's coordinates), so late in a run the warm start itself passes the first check at
-    1e-3 and the plan barely moves: 19.5 % above the reference's true cost on ``compare
-    swap4``'s worst sample (+2.8 % refined to 2e-4). Those early stops are the cheap QPs;
-    the ones that need more iterations keep ``eps_rel``, where a plain ``eps_rel = 1e-4``
-    lengthens them too (a 4-seed slice of the full grid took 2.48 times as long). An early
-    stop is also an implicit damping (it returns nearly the previous plan), so the
-    refinement changes the closed loops: with 2e-4, the crawl cone and
-    ``FormationConfig.damping = 100`` every ``compare`` accuracy bound holds, but on the
-    full grid the pentagon with full sharing at N = 40 no longer reaches without noise and
-    one swap4 trial (full sharing, N = 60, noise 2) collides; adding
-    ``SQPConfig.rest_damping = 50`` brings every pentagon trial to its shape but leaves two
-    swap4 collisions (seed 29) and few passes of the narrow passage with position sharing
-    (README, "The nonlinear reference").
+    ``refine_eps_rel`` (2e-4): a QP that OSQP calls solved at its first termination check
+    (25 ADMM iterations) resumes from its last iterate until ``eps_rel = refine_eps_rel``;
+    0 (or a value not below ``eps_rel``) turns this off. OSQP's relative criterion scales
+    with the data (||q|| is about 70 on ``swap4``, from the goal's coordinates), so late in
+    a run the warm start itself passes the first check at 1e-3 and the plan barely moves:
+    without the refinement ``compare swap4``'s worst sample is 19.5 % above the reference's
+    true cost. Those early stops are the cheap QPs; the ones that need more iterations keep
+    ``eps_rel``, where a plain ``eps_rel = 1e-4`` lengthens them too (a 4-seed slice of the
+    full grid took 2.48 times as long). An early stop is also an implicit damping (it
+    returns nearly the previous plan), so the refinement needs the crawl cone, the rest
+    damping (``SQPConfig``), a third of the formation damping (``FormationConfig``) and the
+    give-way price (``AvoidanceConfig``) beside it (README, "The nonlinear reference").
 
     ``origin``: ``"world"`` solves the QP in world coordinates, ``"robot"`` in coordinates
     centred on the robot's measured position (the same QP, shifted by value only). OSQP's
@@ -210,7 +203,7 @@ class SolverConfig:
     residual_tolerance: float = 1e-2
     max_abs_value: float = 1e5
     origin: str = "world"
-    refine_eps_rel: float = 0.0
+    refine_eps_rel: float = 2e-4
 
     def __post_init__(self):
         choice("origin", self.origin, ("world", "robot"))
@@ -237,20 +230,18 @@ class SQPConfig:
     ``tolerance`` or ``max_iterations`` QPs were solved; each QP's inputs stay within
     ``trust_region`` times the input range of the linearisation point.
 
-    ``crawl_cone`` (real-time iteration, polar robot; off by default): stages whose
+    ``crawl_cone`` (real-time iteration, polar robot; on by default): stages whose
     linearisation speed is below ``MPCConfig.speed_floor`` behind a faster stage of the same
     plan (a robot slowing down) keep their velocity within 67.5 degrees of the held
     direction e: two facets of the speed polygon get one-sided bounds, a value change only.
     The Gauss–Newton terms see a reversal along e at a crawl as a cheap negative speed; in
     the thesis's inputs it is phi turned by pi (the converged mode's e . w >= 0 row,
-    eq. 4.8d, plays the same part). On ``compare pentagon``'s worst sample the cone alone
-    takes the real-time iteration from +52.9 % to +11.2 % above the reference's true cost.
-    Only on stages behind a faster one: a robot at rest must stay free to back off
-    (``narrow_passage`` deadlocks with a forward row at every stage). Off by default
-    because it moves the formation closed loops (alone, ``dropout`` arrives in 40.6 s
-    instead of 20.2 s); it is part of the README's accurate real-time-iteration settings.
+    eq. 4.8d, plays the same part). On ``compare pentagon``'s worst sample without it the
+    cone alone takes the real-time iteration from +52.9 % to +11.2 % above the reference's
+    true cost. Only on stages behind a faster one: a robot at rest must stay free to back
+    off (``narrow_passage`` deadlocks with a forward row at every stage).
 
-    ``rest_damping`` (real-time iteration, polar robot; 0 = off, the default): a
+    ``rest_damping`` (real-time iteration, polar robot; 50 by default, 0 = off): a
     Levenberg–Marquardt term ``rest_damping * ||(a_n, b_n) - (a_bar_n, b_bar_n)||^2`` (per
     (m/s)^2 and stage) at every stage the shifted plan moves slower than
     ``MPCConfig.speed_floor``. There the direction is held and the phi terms' gradient is
@@ -262,8 +253,7 @@ class SQPConfig:
     the crawl cone, the largest distance from the goal after 12 s is 0.58-1.0 m on four of
     them without the term; with 50, 1-2 mm on five and 0.59 m on (-1, 1, 3.0), which the
     hold check settles with one restart; 200 settles all six but puts ``compare swap4``'s
-    worst sample at +8.3 % (100: +5.7 %, 50: +2.5 %). Part of the README's accurate
-    settings.
+    worst sample at +8.3 % (100: +5.7 %, 50: +2.5 %).
 
     ``hold_check`` (real-time iteration, polar robot; off by default): when the shifted plan
     turns its direction of motion by more than ``hold_check_turn`` (rad) between two
@@ -274,14 +264,15 @@ class SQPConfig:
     around an erratic plan charge a stop with that plan's phi changes, which the true cost
     does not, and each QP plan is as erratic as the last (README, "Known defect"). Smooth
     plans never trip it (the jump test costs about 10 us a step; the merit, 0.24 ms, is only
-    evaluated when it trips). Off by default: on the full grid (6450 trials, 42 min either
-    way) it costs the pentagon with full sharing at N = 40 its reaches (104 of 150 against
-    147 of 150; the failures are under process noise) and position sharing its few passes of
-    the narrow passage (1 of 600 against 186), while the pentagon with exp2 (600 of 600
-    against 593), the narrow passage with exp2 at N = 20 (149 against 142) and swap2 with
-    position sharing at N = 40 (150 against 148) gain; and it moves the formation closed
-    loops (``reconfigure`` arrives in 52.8 s instead of 35.0 s, 0.3 % off its shape
-    instead of 4.7 %; with the README's accurate settings it no longer reaches, 104
+    evaluated when it trips). Off by default. Measured with the defaults before the
+    refinement, on the full grid (6450 trials, 42 min either way) it costs the pentagon with
+    full sharing at N = 40 its reaches (104 of 150 against 147 of 150; the failures are
+    under process noise) and position sharing its few passes of the narrow passage (1 of
+    600 against 186), while the pentagon with exp2 (600 of 600 against 593), the narrow
+    passage with exp2 at N = 20 (149 against 142) and swap2 with position sharing at N = 40
+    (150 against 148) gain; and it moves the formation closed loops (``reconfigure``
+    arrives in 52.8 s instead of 35.0 s, 0.3 % off its shape instead of 4.7 %; with the
+    refinement, the cone and damping 100 but no rest damping it no longer reaches, 104
     restarts).
     """
 
@@ -289,10 +280,10 @@ class SQPConfig:
     max_iterations: int = 15
     tolerance: float = 1e-3
     trust_region: float = 0.5
-    crawl_cone: bool = False
+    crawl_cone: bool = True
     hold_check: bool = False
     hold_check_turn: float = 1.0
-    rest_damping: float = 0.0
+    rest_damping: float = 50.0
 
     def __post_init__(self):
         choice("mode", self.mode, ("rti", "converged"))
@@ -333,6 +324,18 @@ class AvoidanceConfig:
         neighbours fill them
     right_hand_bias : buffered mode: rotate each pair's separating line by this angle (rad)
         so both pass on their right; breaks the symmetric standoffs of swaps early
+    give_way : my robot rows against a neighbour with a higher id (one that gives way to
+        me in a conflict) cost ``l1_weight / give_way``; rows against a lower id keep
+        ``l1_weight``. The same in the QP, the converged mode's merit and the reference.
+        A pair keeps apart only if at least one of the two keeps its half-plane; priced
+        alike, both can spend slack on the same line when a crossing leaves a robot little
+        room (swap4, full sharing, noise 2, seed 29, with the refinement: robot 2 planned
+        1.3 m into robot 0's side and robot 0 0.36 m into robot 2's, until they touched).
+        At 3 (the default; 1 prices every neighbour alike) the senior spends the slack and
+        the junior keeps its line, and the crossing resolves early
+        (``tests/test_neighbours.py``). A discount, not a premium, so that no robot row is
+        dearer than an obstacle row: with the junior's rows at 3 x 2000 the QP spent
+        obstacle slack instead (``narrow_passage`` clearance 0.290 m against 0.319 m)
     """
 
     sharing: str = "exponential"
@@ -343,6 +346,7 @@ class AvoidanceConfig:
     communication_radius: float = 4.0
     max_neighbours: int = 4
     right_hand_bias: float = 0.2
+    give_way: float = 3.0
 
     def __post_init__(self):
         SharingPolicy(self.sharing, self.rate, self.stride)
@@ -352,6 +356,7 @@ class AvoidanceConfig:
         positive("communication_radius", self.communication_radius)
         integer("max_neighbours", self.max_neighbours, minimum=0)
         finite_number("right_hand_bias", self.right_hand_bias)
+        positive("give_way", self.give_way)
         if abs(self.right_hand_bias) >= math.pi / 2:
             raise ConfigError(
                 "right_hand_bias", f"must be within (-pi/2, pi/2), got {self.right_hand_bias}"
@@ -382,7 +387,8 @@ class FormationConfig:
         Without it ``pentagon`` wanders (mean path 11.6 m instead of 7.6 m, 34 s to arrive).
         It pulls real-time-iteration plans toward the previous one: with the refinement
         (``SolverConfig.refine_eps_rel``) and the crawl cone, ``compare pentagon`` is up to
-        +10.2 % above the reference's true cost at 300 and +1.8 % at 100
+        +10.2 % above the reference's true cost at 300 and +1.8 % at 100 (the default;
+        300 until the refinement was)
     band : optional band |d_ij - d_bar_ij| <= band (m) as constraints, hard or soft per
         ``relaxation.formation``; None for the cost alone
     max_neighbours : formation-neighbour slots in the QP (the graph degree it can hold);
@@ -391,7 +397,7 @@ class FormationConfig:
 
     weight: float = 3000.0
     heading_weight: float = 0.5
-    damping: float = 300.0
+    damping: float = 100.0
     band: float | None = None
     max_neighbours: int = 0
 

@@ -576,9 +576,11 @@ class SQPController(ControllerBase):
         rel = self.config.relaxation
         pos = X[1:, :2]
 
-        def penalty(v, r) -> float:  # v (..., N): violations per row and predicted step
+        def penalty(v, r, price=None) -> float:  # v (..., N): violations per row and step
             v = np.maximum(v, 0.0)
             l1 = r.l1_weight * r.stage_factors(v.shape[-1]) if r.soft else 1e6
+            if r.soft and price is not None:  # the rows' own factor (avoidance.give_way)
+                l1 = l1 * price
             return float((l1 * v).sum() + r.l2_weight * (v * v).sum())
 
         if radii.size:
@@ -589,7 +591,7 @@ class SQPController(ControllerBase):
         robots = sub.halfplanes.get("robot")
         if robots is not None and robots.active.any():
             short = robots.offset - np.einsum("snk,nk->sn", robots.normal, pos)
-            value += penalty(np.where(robots.active, short, 0.0), rel.robot)
+            value += penalty(np.where(robots.active, short, 0.0), rel.robot, robots.price)
         if self.config.mpc.map_bounds is not None:
             (xmin, xmax), (ymin, ymax) = self.config.mpc.map_bounds
             lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])

@@ -543,7 +543,7 @@ class MPCQuadraticProgram:
         for name, hp in sub.halfplanes.items():
             if hp is self._written_halfplanes.get(name) and _read_only(hp):
                 continue  # the same constant terms as last step (e.g. no neighbours)
-            self.write_halfplanes(name, hp.normal, hp.offset, hp.active)
+            self.write_halfplanes(name, hp.normal, hp.offset, hp.active, hp.price)
             self._written_halfplanes[name] = hp
 
     @property
@@ -662,7 +662,12 @@ class MPCQuadraticProgram:
         self.u[self.input_rows] = upper
 
     def write_halfplanes(
-        self, name: str, normal: np.ndarray, offset: np.ndarray, active: np.ndarray
+        self,
+        name: str,
+        normal: np.ndarray,
+        offset: np.ndarray,
+        active: np.ndarray,
+        price: np.ndarray | None = None,
     ) -> None:
         """Half-planes normal . p_k >= offset for slots x stages k = 1..N.
 
@@ -679,6 +684,8 @@ class MPCQuadraticProgram:
             # the slack of an unused slot is pinned to zero instead of left free
             self._hp_slack_u[name][...] = np.where(active, INF, 0.0)
             self._written_active[name] = active
+        if block.slack is not None and price is not None:  # after write_cost's reset of q
+            self.q[block.slack] *= price
 
     def write_cost(
         self, goal: np.ndarray, heading_targets: np.ndarray | None, last_input: np.ndarray
@@ -749,7 +756,8 @@ def _csr_arrays(matrix) -> tuple:
 
 
 def _read_only(terms) -> bool:
-    """Whether none of a ``HalfPlaneTerms``' arrays can change after it was written."""
-    return not (
+    """Whether none of a ``HalfPlaneTerms``' arrays can change after it was written (a price
+    is re-applied every step, after ``write_cost`` resets q)."""
+    return terms.price is None and not (
         terms.normal.flags.writeable or terms.offset.flags.writeable or terms.active.flags.writeable
     )

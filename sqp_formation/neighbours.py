@@ -137,16 +137,27 @@ def robot_halfplanes(
             mask = mask & (plans.ids < my_id)[:, None]
         diff = linearisation_positions[None] - plans.positions
         gap = None if C <= slots else np.hypot(diff[..., 0], diff[..., 1])
+    give_way = config.give_way != 1.0
+    if give_way:  # my slack against a neighbour that gives way to me (a higher id) is cheaper
+        senior = np.broadcast_to((plans.ids < my_id)[:, None], mask.shape)
+        junior_price = 1.0 / config.give_way
     if C <= slots:
         normal[:C], offset[:C], active[:C] = hp.normal, hp.offset, mask
-        return HalfPlaneTerms(normal, offset, active)
+        price = None
+        if give_way:
+            price = np.ones((slots, N))
+            price[:C] = np.where(senior, 1.0, junior_price)
+        return HalfPlaneTerms(normal, offset, active, price)
     # at every step the nearest `slots` neighbours (among the constraining ones) get a slot
     gap = np.where(mask, gap, np.inf)
     order = np.argsort(gap, axis=0, kind="stable")[:slots]  # (slots, N)
     normal[:] = np.take_along_axis(hp.normal, order[..., None], axis=0)
     offset[:] = np.take_along_axis(hp.offset, order, axis=0)
     active[:] = np.take_along_axis(mask, order, axis=0)
-    return HalfPlaneTerms(normal, offset, active)
+    price = None
+    if give_way:
+        price = np.where(np.take_along_axis(senior, order, axis=0), 1.0, junior_price)
+    return HalfPlaneTerms(normal, offset, active, price)
 
 
 @lru_cache(maxsize=32)

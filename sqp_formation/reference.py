@@ -618,16 +618,17 @@ def _build_rows(
     l2: list[np.ndarray] = []
     used = 0
 
-    def slack(stages: np.ndarray, relaxation) -> np.ndarray:
+    def slack(stages: np.ndarray, relaxation, price: np.ndarray | None = None) -> np.ndarray:
         """Slack indices for rows at ``stages`` (0 for predicted step 1), priced as the QP
-        prices them (``Relaxation.stage_factors``)."""
+        prices them (``Relaxation.stage_factors``, times the rows' ``price``)."""
         nonlocal used
         count = stages.size
         if not relaxation.soft:
             return np.full(count, -1)
         idx = np.arange(used, used + count)
         used += count
-        l1.append(relaxation.l1_weight * relaxation.stage_factors(N)[stages])
+        weight = relaxation.l1_weight * relaxation.stage_factors(N)[stages]
+        l1.append(weight if price is None else weight * price)
         l2.append(np.full(count, relaxation.l2_weight))
         return idx
 
@@ -646,7 +647,8 @@ def _build_rows(
         size = np.hypot(nrm[..., 0], nrm[..., 1]) if nu == 3 else np.abs(nrm).sum(axis=-1)
         lowest = nrm[..., 0] * p0[0] + nrm[..., 1] * p0[1] - size * reach_axis
         s, n = np.nonzero(robots.active & (lowest < robots.offset))
-        lin.append((n, nrm[s, n], -robots.offset[s, n], slack(n, rel.robot)))
+        price = None if robots.price is None else robots.price[s, n]
+        lin.append((n, nrm[s, n], -robots.offset[s, n], slack(n, rel.robot, price)))
     elif isinstance(robots, RobotCircles) and robots.active.any():
         s, n = np.nonzero(robots.active & reachable_circles(robots.centres, robots.radius))
         circ.append(

@@ -17,12 +17,14 @@ from linearize import AffineDynamics, GaussNewtonTerms
 class HalfPlaneTerms:
     """normal . p_k >= offset for slots x stages k = 1..N where ``active``.
 
-    Shapes: normal (S, N, 2), offset (S, N), active (S, N) bool.
+    Shapes: normal (S, N, 2), offset (S, N), active (S, N) bool; ``price`` (S, N) is a
+    factor on the rows' slack weight (None: 1 everywhere).
     """
 
     normal: np.ndarray
     offset: np.ndarray
     active: np.ndarray
+    price: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -366,18 +366,25 @@ def _largest_error_after_arriving(cfg, goal, steps=150, settle=60):
 
 
 TURNS = [(1.0, -1.0, np.pi), (-1.0, 1.0, 3.0), (1.0, -1.0, 2.0), (0.5, 1.5, -2.0)]
-# the README's accurate real-time iteration (the refinement makes every QP accurate)
+# the defaults' real-time iteration, spelled out (the refinement makes every QP accurate)
 ACCURATE = dict(
     sqp=SQPConfig(crawl_cone=True, rest_damping=50.0), solver=SolverConfig(refine_eps_rel=2e-4)
 )
 
 
+# the plain real-time iteration: OSQP's early stops, no crawl cone, no rest damping
+PLAIN = dict(
+    sqp=SQPConfig(crawl_cone=False, rest_damping=0.0), solver=SolverConfig(refine_eps_rel=0.0)
+)
+
+
 @pytest.mark.parametrize("goal", TURNS[:3])
 def test_hold_check_lets_a_robot_turn_on_the_spot_at_its_goal(goal):
-    # without it the real-time iteration wanders around the goal while it turns
-    free, _ = _largest_error_after_arriving(ControllerConfig(), goal)
+    # without it the plain real-time iteration wanders around the goal while it turns
+    free, _ = _largest_error_after_arriving(ControllerConfig(**PLAIN), goal)
+    held_sqp = replace(PLAIN["sqp"], hold_check=True)
     held, ctl = _largest_error_after_arriving(
-        ControllerConfig(sqp=SQPConfig(hold_check=True)), goal
+        ControllerConfig(sqp=held_sqp, solver=PLAIN["solver"]), goal
     )
     assert free > 0.3
     assert held < 0.01
@@ -386,7 +393,7 @@ def test_hold_check_lets_a_robot_turn_on_the_spot_at_its_goal(goal):
 
 @pytest.mark.parametrize("goal", [g for g in TURNS if g != (-1.0, 1.0, 3.0)])
 def test_rest_damping_lets_a_robot_turn_on_the_spot_at_its_goal(goal):
-    # the accurate settings settle within 1 cm; without the rest damping the same controller
+    # the defaults settle within 1 cm; without the rest damping the same controller
     # jumps out of the slow stages' model (accurate QPs go far from the plan) and wanders
     undamped = ControllerConfig(
         sqp=replace(ACCURATE["sqp"], rest_damping=0.0), solver=ACCURATE["solver"]
@@ -398,7 +405,7 @@ def test_rest_damping_lets_a_robot_turn_on_the_spot_at_its_goal(goal):
 
 
 def test_rest_damping_leaves_one_turn_to_the_hold_check():
-    # goal (-1, 1, 3.0) still wanders with the accurate settings (0.59 m); the hold check
+    # goal (-1, 1, 3.0) still wanders with the defaults (0.59 m); the hold check
     # settles it with one restart (README, "Known defect")
     goal = (-1.0, 1.0, 3.0)
     free, _ = _largest_error_after_arriving(ControllerConfig(**ACCURATE), goal)

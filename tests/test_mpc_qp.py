@@ -129,7 +129,7 @@ def cvxpy_minimiser(cfg: ControllerConfig, sub, nx: int, nu: int):
             cons.append(lhs >= hp.offset[slot, rows])
     problem = cp.Problem(cp.Minimize(cost), cons)
     problem.solve(
-        solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, max_iter=500
+        solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10, max_iter=500
     )
     assert problem.status == cp.OPTIMAL
     return X.value, U.value

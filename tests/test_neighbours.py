@@ -181,7 +181,7 @@ def test_urgency_is_the_references_pricing_too():
 
 @pytest.mark.parametrize(("urgency", "collides"), [(1.0, True), (4.0, False)])
 def test_urgency_resolves_a_four_way_conflict_before_it_arrives(urgency, collides):
-    # swap4, full sharing, N = 40, noise 2, seed 29, with the README's accurate settings:
+    # swap4, full sharing, N = 40, noise 2, seed 29, with the refinement and rest damping:
     # robot 2's three buffered half-planes leave it no room 2.2 s ahead, and at one price
     # for every step the QP keeps the same 1.1 m violation against robot 0 until the two
     # touch; priced 4 times higher at the first step it gives way 1.8 s ahead
@@ -193,9 +193,121 @@ def test_urgency_resolves_a_four_way_conflict_before_it_arrives(urgency, collide
         "sqp.rest_damping=50",
         f"relaxation.robot.urgency={urgency}",
         f"relaxation.obstacle.urgency={urgency}",
+        "avoidance.give_way=1",  # one price for every neighbour: the urgency alone
     )
     scenario = load_scenario("swap4").with_overrides(horizon=40, sharing="full")
     scenario = scenario.with_settings(settings)
     log = simulate(scenario, noise=ProcessNoise(2, 29))
     m = run_metrics(log, scenario.controller.mpc.input_weight)
     assert (m["collisions"] > 0) is collides, m["min_separation_m"]
+
+
+def _three_in_a_row(give_way: float, max_neighbours: int = 4):
+    """Robots 0, 1, 2 one metre apart on the x axis, each bound for the far end; robot 1's
+    controller and the messages all three sent at step 0."""
+    from sqp_formation.config import AvoidanceConfig
+
+    cfg = ControllerConfig(
+        avoidance=AvoidanceConfig(sharing="full", give_way=give_way, max_neighbours=max_neighbours)
+    )
+    starts = [np.array([x, 0.0, 0.0]) for x in (0.0, 1.0, 2.0)]
+    goals = [(3.0, 0.5, 0.0), (-1.0, 0.0, 0.0), (-1.0, -0.5, 0.0)]
+    ctls = [SQPController(cfg, g, robot_id=i) for i, g in enumerate(goals)]
+    messages = [c.step(s, (), [], 0).message for c, s in zip(ctls, starts, strict=True)]
+    return ctls[1], starts[1], messages
+
+
+def test_give_way_discounts_my_slack_against_a_neighbour_that_gives_way_to_me():
+    ctl, state, messages = _three_in_a_row(give_way=3.0)
+    robots = ctl.subproblem(state, (), messages, 1).halfplanes["robot"]
+    assert robots.active[:2].any(axis=1).all()  # both neighbours constrain robot 1
+    # slot 0 holds robot 0 (a lower id: it goes first), slot 1 robot 2 (it gives way)
+    np.testing.assert_array_equal(robots.price[0], 1.0)
+    np.testing.assert_allclose(robots.price[1], 1.0 / 3.0)
+    np.testing.assert_array_equal(robots.price[2:], 1.0)  # empty slots
+    sub = ctl.subproblem(state, (), messages, 1)
+    ctl.qp.write(sub)
+    slack = ctl.qp.blocks["robot"].slack
+    price = sub.halfplanes["robot"].price
+    np.testing.assert_allclose(ctl.qp.q[slack], ctl.qp.q_base[slack] * price)
+    # at 1 the half-planes carry no price and q keeps its base weights
+    ctl1, _, messages1 = _three_in_a_row(give_way=1.0)
+    sub1 = ctl1.subproblem(state, (), messages1, 1)
+    assert sub1.halfplanes["robot"].price is None
+    ctl1.qp.write(sub1)
+    np.testing.assert_array_equal(ctl1.qp.q[slack], ctl1.qp.q_base[slack])
+
+
+def test_give_way_follows_the_neighbour_each_slot_holds():
+    # one slot for two neighbours: at every step it goes to the nearer plan, and the price
+    # is that neighbour's
+    ctl, state, messages = _three_in_a_row(give_way=5.0, max_neighbours=1)
+    sub = ctl.subproblem(state, (), messages, 1)
+    robots = sub.halfplanes["robot"]
+    from sqp_formation.neighbours import gather_neighbours
+
+    plans = gather_neighbours(ctl.config.avoidance, 1, state, ctl._sent, messages, 1, 20)
+    assert list(plans.ids) == [0, 2]
+    gap = np.linalg.norm(plans.mine[None] - plans.positions, axis=-1)  # (2, N)
+    nearer_is_0 = gap[0] < gap[1]
+    assert nearer_is_0.any() and not nearer_is_0.all()  # the slot changes hands
+    on = robots.active[0]  # an inactive row's slack is pinned to 0: its price is moot
+    assert on.sum() >= 15
+    np.testing.assert_array_equal(robots.price[0][on], np.where(nearer_is_0, 1.0, 0.2)[on])
+
+
+def test_give_way_is_the_references_pricing_too():
+    from sqp_formation.reference import ReferenceController, _build_rows
+
+    ctl, state, messages = _three_in_a_row(give_way=3.0)
+    ref = ReferenceController(ctl.config, ctl.goal, robot_id=1)
+    problem = ref.problem(state, (), messages, 1)
+    rows = _build_rows(ctl.config, problem, state, 3)
+    assert ctl.config.mpc.map_bounds is None  # every linear row is a robot half-plane
+    assert rows.l_slack.size >= 10 and np.all(rows.l_slack >= 0)
+    robots = problem.robots
+    expected = []
+    for stage, normal in zip(rows.l_stage, rows.l_normal, strict=True):
+        # the row's slot: the active half-plane at that step with the row's normal
+        match = robots.active[:, stage] & np.all(robots.normal[:, stage] == normal, axis=1)
+        assert match.sum() == 1
+        expected.append(robots.price[np.argmax(match), stage])
+    l1 = ctl.config.relaxation.robot.l1_weight
+    np.testing.assert_allclose(rows.l1[rows.l_slack], l1 * np.array(expected))
+    assert {1.0, 1.0 / 3.0} <= set(expected)  # rows against both neighbours are in the problem
+
+
+def test_give_way_must_be_positive():
+    from sqp_formation import ConfigError
+    from sqp_formation.config import AvoidanceConfig
+
+    with pytest.raises(ConfigError, match="give_way"):
+        AvoidanceConfig(give_way=0.0)
+
+
+@pytest.mark.parametrize(
+    ("horizon", "give_way", "collides"),
+    [(40, 1.0, True), (70, 1.0, True), (40, 3.0, False), (60, 3.0, False), (70, 3.0, False)],
+)
+def test_give_way_resolves_the_four_way_crossing(horizon, give_way, collides):
+    # the seed-29 crossing with the defaults' refinement. At one price for every row,
+    # robots 0 and 2 both spend slack on their common line (at N = 40 robot 2 plans up to
+    # 1.3 m into robot 0's side, robot 0 0.36 m into robot 2's) until the two touch; the
+    # pair's guarantee needs one of them to keep it. With the slack against a neighbour
+    # that gives way (a higher id) 3 times cheaper, the crossing resolves early
+    from sims.noise import ProcessNoise
+
+    settings = (
+        "solver.refine_eps_rel=2e-4",
+        "sqp.crawl_cone=true",
+        "sqp.rest_damping=50",
+        "formation.damping=100",
+        f"avoidance.give_way={give_way}",
+    )
+    scenario = load_scenario("swap4").with_overrides(horizon=horizon, sharing="full")
+    scenario = scenario.with_settings(settings)
+    log = simulate(scenario, noise=ProcessNoise(2, 29))
+    m = run_metrics(log, scenario.controller.mpc.input_weight)
+    assert (m["collisions"] > 0) is collides, m["min_separation_m"]
+    if not collides:
+        assert m["reached"] and m["min_separation_m"] > 0.5

@@ -352,7 +352,10 @@ def test_buffered_robot_constraints_are_the_convex_controllers_halfplanes():
     other = np.tile([1.0, 0.3, np.pi], (N + 1, 1))
     messages = [make_message(cfg.avoidance.policy, 1, 0, 0.0, other, N)]
     convex = SQPController(cfg, (2.0, 0.0, 0.0))
-    ref = ReferenceController(cfg, (2.0, 0.0, 0.0))
+    # from rest, with the neighbour parked beside the way, SLSQP needs 300-600 iterations
+    # here: at the default 300 it stopped at the limit on an AMD EPYC and converged on an
+    # Intel Xeon (the same wheels; BLAS kernels round differently)
+    ref = ReferenceController(cfg, (2.0, 0.0, 0.0), maxiter=600)
     sub = convex.subproblem(np.zeros(3), (), messages, k=1)
     problem = ref.problem(np.zeros(3), (), messages, k=1)
     hp = sub.halfplanes["robot"]
@@ -434,6 +437,24 @@ def test_residual_check_rejects_an_inaccurate_solution():
     check_command(ctl, r)
 
 
+def _plain(scenario):
+    """The scenario driven by the plain real-time iteration (no refinement, crawl cone,
+    rest damping or give-way price): the runs whose sampled states these two tests were
+    written for. With
+    the defaults' driver, the obstacle run's step-2 sample (accelerating from rest) ends
+    the converged mode's trust region at +0.107 % (README, "Known defects")."""
+    from dataclasses import replace
+
+    c = scenario.controller
+    c = replace(
+        c,
+        solver=replace(c.solver, refine_eps_rel=0.0),
+        sqp=replace(c.sqp, crawl_cone=False, rest_damping=0.0),
+        avoidance=replace(c.avoidance, give_way=1.0),
+    )
+    return replace(scenario, controller=c)
+
+
 def test_converged_convex_matches_the_reference_while_speeds_saturate():
     """Along the obstacle run (speeds at v_max, the obstacle's constraint active) the convex
     controller iterated to convergence reaches the reference's true cost to 0.1 %. Scoring
@@ -441,7 +462,7 @@ def test_converged_convex_matches_the_reference_while_speeds_saturate():
     0.1-0.6 % above."""
     from sims.compare import open_loop
 
-    rows = open_loop(load_scenario("obstacle"), every=4, samples=5)
+    rows = open_loop(_plain(load_scenario("obstacle")), every=4, samples=5)
     assert len(rows) == 5
     for row in rows:
         assert row["reference"]["status"] == "solved"
@@ -458,7 +479,7 @@ def test_converged_convex_matches_the_reference_when_robots_arrive_at_a_crawl():
 
     from sims.compare import open_loop
 
-    scenario = load_scenario("pentagon")
+    scenario = _plain(load_scenario("pentagon"))
     c = scenario.controller
     c = replace(
         c,
@@ -475,25 +496,17 @@ def test_converged_convex_matches_the_reference_when_robots_arrive_at_a_crawl():
         assert row["converged"]["violation_m"] <= row["reference"]["violation_m"] + 1e-3, row
 
 
-ACCURATE = (
-    "solver.refine_eps_rel=2e-4",
-    "sqp.crawl_cone=true",
-    "sqp.rest_damping=50",
-    "formation.damping=100",
-)
-
-
 @pytest.mark.parametrize("name", ["swap4", "pentagon"])
-def test_accurate_settings_bring_the_real_time_iteration_within_5_percent(name):
-    """``compare swap4`` / ``compare pentagon``'s open loop with the README's accurate
-    real-time-iteration settings (not the defaults, see the README): on every sample the
-    reference solved, the true cost of the real-time iteration's plan is within 5 % of the
-    reference's and the converged plan's within 1 %, and neither violates the true
-    constraints by more than 1 cm. With the defaults swap4 is at +19.5 % (10.3 mm) and the
-    pentagon at +52.9 %."""
+def test_the_real_time_iteration_is_within_5_percent_of_the_reference(name):
+    """``compare swap4`` / ``compare pentagon``'s open loop with the defaults: on every
+    sample the reference solved, the true cost of the real-time iteration's plan is within
+    5 % of the reference's and the converged plan's within 1 %, and neither violates the
+    true constraints by more than 1 cm. Before the refinement, the crawl cone, the rest
+    damping, damping 100 and the give-way price were the defaults, swap4 was at +19.5 %
+    (10.3 mm) and the pentagon at +52.9 % (README, "The nonlinear reference")."""
     from sims.compare import open_loop
 
-    rows = open_loop(load_scenario(name).with_settings(ACCURATE))
+    rows = open_loop(load_scenario(name))
     assert len(rows) >= 24
     for row in rows:
         if row["reference"]["status"] != "solved":

@@ -262,7 +262,7 @@ class SQPConfig:
     still (cold start). Without it a robot that must turn on the spot at its goal (by 2
     rad or more) wanders around the goal at up to full speed: the Gauss–Newton phi terms
     around an erratic plan charge a stop with that plan's phi changes, which the true cost
-    does not, and each QP plan is as erratic as the last (README, "Known defect"). Smooth
+    does not, and each QP plan is as erratic as the last (README, "Known defects"). Smooth
     plans never trip it (the jump test costs about 10 us a step; the merit, 0.24 ms, is only
     evaluated when it trips). Off by default. Measured with the defaults before the
     refinement, on the full grid (6450 trials, 42 min either way) it costs the pentagon with

@@ -406,7 +406,7 @@ def test_rest_damping_lets_a_robot_turn_on_the_spot_at_its_goal(goal):
 
 def test_rest_damping_leaves_one_turn_to_the_hold_check():
     # goal (-1, 1, 3.0) still wanders with the defaults (0.59 m); the hold check
-    # settles it with one restart (README, "Known defect")
+    # settles it with one restart (README, "Known defects")
     goal = (-1.0, 1.0, 3.0)
     free, _ = _largest_error_after_arriving(ControllerConfig(**ACCURATE), goal)
     sqp = replace(ACCURATE["sqp"], hold_check=True)

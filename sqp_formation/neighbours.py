@@ -137,16 +137,17 @@ def robot_halfplanes(
             mask = mask & (plans.ids < my_id)[:, None]
         diff = linearisation_positions[None] - plans.positions
         gap = None if C <= slots else np.hypot(diff[..., 0], diff[..., 1])
-    give_way = config.give_way != 1.0
-    if give_way:  # my slack against a neighbour that gives way to me (a higher id) is cheaper
-        senior = np.broadcast_to((plans.ids < my_id)[:, None], mask.shape)
-        junior_price = 1.0 / config.give_way
+    # my slack against a neighbour that gives way to me (a higher id) is cheaper; at 1 the
+    # terms carry no price and the QP keeps its base weights
+    factor = None
+    if config.give_way != 1.0:
+        factor = np.where(plans.ids < my_id, 1.0, 1.0 / config.give_way)  # (C,)
     if C <= slots:
         normal[:C], offset[:C], active[:C] = hp.normal, hp.offset, mask
         price = None
-        if give_way:
-            price = np.ones((slots, N))
-            price[:C] = np.where(senior, 1.0, junior_price)
+        if factor is not None:
+            price = np.ones((slots, N))  # empty slots: their slack is pinned to 0
+            price[:C] = factor[:, None]
         return HalfPlaneTerms(normal, offset, active, price)
     # at every step the nearest `slots` neighbours (among the constraining ones) get a slot
     gap = np.where(mask, gap, np.inf)
@@ -154,9 +155,7 @@ def robot_halfplanes(
     normal[:] = np.take_along_axis(hp.normal, order[..., None], axis=0)
     offset[:] = np.take_along_axis(hp.offset, order, axis=0)
     active[:] = np.take_along_axis(mask, order, axis=0)
-    price = None
-    if give_way:
-        price = np.where(np.take_along_axis(senior, order, axis=0), 1.0, junior_price)
+    price = None if factor is None else factor[order]  # each slot's neighbour, per step
     return HalfPlaneTerms(normal, offset, active, price)
 
 

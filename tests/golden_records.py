@@ -1,0 +1,104 @@
+"""Golden records of the control step: every QP handed to the solver and every StepResult.
+
+``record(case)`` runs one of ``CASES`` for ``STEPS`` control steps in closed loop and returns
+flat arrays: for each solve, the QP values (P's and A's CSC data, q, l, u) as the back-end
+received them, and for each robot step the fields of its ``StepResult``. A refactor of the
+control step must reproduce them bit for bit (``tests/test_golden.py``);
+``python -m tests.golden_records`` rewrites the stored records (only for a change that says,
+with numbers, why the closed loops move).
+"""
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from sims.scenario import load_scenario
+from sims.simulator import simulate
+from sqp_formation.controller import SQPController
+
+STEPS = 40
+DIRECTORY = Path(__file__).parent / "golden"
+CASES = {
+    "obstacle": ("obstacle", {}),
+    "swap4": ("swap4", {}),
+    "swap4_full_N40": ("swap4", {"sharing": "full", "horizon": 40}),
+    "pentagon": ("pentagon", {}),
+    "circle8": ("circle", {"robots": 8}),
+}
+STEP_FIELDS = ("command", "plan_states", "plan_inputs")
+STEP_SCALARS = ("qp_iterations", "sqp_iterations", "recovered", "neighbours")
+
+
+def _scenario(case: str):
+    name, options = CASES[case]
+    options = dict(options)
+    scenario = load_scenario(name, robots=options.pop("robots", None))
+    scenario = scenario.with_overrides(**options) if options else scenario
+    return replace(scenario, duration=STEPS * scenario.controller.mpc.dt)
+
+
+def record(case: str) -> dict[str, np.ndarray]:
+    """Run ``case`` for ``STEPS`` steps; the QPs solved and the step results, as arrays."""
+    qps: dict[str, list] = {"P": [], "q": [], "A": [], "l": [], "u": [], "robot": []}
+    steps: dict[str, list] = {name: [] for name in (*STEP_FIELDS, *STEP_SCALARS)}
+    steps.update(status=[], fallback=[], violations=[], message=[])
+
+    def factory(config, goal, robot_id):
+        controller = SQPController(config, goal, robot_id)
+        backend, solve = controller.backend, controller.backend.solve
+
+        def recording_solve(*args, **kwargs):
+            qp = backend.qp
+            for key, value in (("P", qp.P.data), ("q", qp.q), ("A", qp.A.data)):
+                qps[key].append(np.array(value, dtype=float))
+            qps["l"].append(qp.l.copy())
+            qps["u"].append(qp.u.copy())
+            qps["robot"].append(robot_id)
+            return solve(*args, **kwargs)
+
+        backend.solve = recording_solve
+        step = controller.step
+
+        def recording_step(*args, **kwargs):
+            result = step(*args, **kwargs)
+            for name in STEP_FIELDS:
+                steps[name].append(np.asarray(getattr(result, name), dtype=float).ravel())
+            for name in STEP_SCALARS:
+                steps[name].append(int(getattr(result, name)))
+            steps["status"].append(result.status.value)
+            steps["fallback"].append(result.fallback or "")
+            steps["violations"].append(
+                [result.violations.get(c, np.nan) for c in ("obstacle", "map", "robot")]
+            )
+            steps["message"].append(np.frombuffer(result.message.to_bytes(), dtype=np.uint8))
+            return result
+
+        controller.step = recording_step
+        return controller
+
+    simulate(_scenario(case), controller_factory=factory, stop_when_reached=False)
+    out: dict[str, np.ndarray] = {}
+    for key, values in {**qps, **steps}.items():
+        if key in ("status", "fallback"):
+            out[key] = np.array(values, dtype=str)
+        elif key in ("robot", *STEP_SCALARS):
+            out[key] = np.array(values, dtype=np.int64)
+        elif key == "violations":
+            out[key] = np.array(values, dtype=float)
+        else:  # ragged: concatenated, with the lengths to split them again
+            out[key] = np.concatenate(values) if values else np.zeros(0)
+            out[key + "_sizes"] = np.array([v.size for v in values], dtype=np.int64)
+    return out
+
+
+def path(case: str) -> Path:
+    return DIRECTORY / f"{case}.npz"
+
+
+if __name__ == "__main__":
+    DIRECTORY.mkdir(exist_ok=True)
+    for case in CASES:
+        arrays = record(case)
+        np.savez_compressed(path(case), **arrays)
+        print(case, {k: v.shape for k, v in arrays.items() if not k.endswith("_sizes")})

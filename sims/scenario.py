@@ -23,7 +23,7 @@ A scenario file looks like this (every section but ``[[robots]]`` is optional)::
     [controller]               # any field of ControllerConfig / MPCConfig
     horizon = 20
     [controller.robot]         # RobotGeometry: radius, safety_distance
-    [controller.relaxation.obstacle]   # mode = "hard" | "soft", l1_weight, l2_weight, urgency
+    [controller.relaxation.obstacle]   # mode = "hard" | "soft", l1_weight, l2_weight
     [controller.solver]        # SolverConfig
     [controller.sqp]           # SQPConfig
 

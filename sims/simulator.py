@@ -206,7 +206,7 @@ def _current_graph(controllers, active) -> tuple[np.ndarray, np.ndarray]:
     for i, ctl in enumerate(controllers):
         if not active[i]:
             continue
-        for j, d in ctl._formation.items():
+        for j, d in ctl.formation.items():
             if i < j and active[j]:
                 edges.append((i, j))
                 lengths.append(d)

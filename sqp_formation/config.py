@@ -7,8 +7,6 @@ scenario loader can prefix the section they came from.
 import math
 from dataclasses import dataclass, field, fields
 
-import numpy as np
-
 from sqp_formation.errors import ConfigError
 from sqp_formation.messages import SharingPolicy
 from sqp_formation.validation import choice, finite_number, integer, positive, vector
@@ -102,36 +100,16 @@ class Relaxation:
     problem has the same solution. Where classes conflict the cheaper slack is spent: with
     the robot rows' l1 above the obstacle rows' (5000 against 2000), ``narrow_passage``
     cuts 6 mm into a wall.
-
-    ``urgency`` multiplies ``l1_weight`` at predicted step 1, falling linearly to 1 at step
-    ``urgency_steps + 1`` (``stage_factors``); the QP, the converged mode's merit and the
-    reference price slack alike. At 1 (the default) every step costs the same, so a
-    violation the QP plans far ahead costs as much when it is one step away. It was tried
-    on the four-way crossing that ``AvoidanceConfig.give_way`` resolves (swap4, full
-    sharing, noise 2, seed 29): with 4 on the robot and obstacle rows the crossing passes at
-    N = 40 (``tests/test_neighbours.py``) but still collides at N = 60, and the dearer
-    obstacle rows cost the narrow passage with exp2 sharing at N = 20 a fifth of its
-    reaches (README, "The nonlinear reference").
     """
 
     mode: str = "soft"
     l1_weight: float = 2000.0
     l2_weight: float = 1000.0
-    urgency: float = 1.0
-    urgency_steps: int = 10
 
     def __post_init__(self):
         choice("mode", self.mode, MODES)
         positive("l1_weight", self.l1_weight, allow_zero=True)
         positive("l2_weight", self.l2_weight, allow_zero=True)
-        positive("urgency", self.urgency)
-        integer("urgency_steps", self.urgency_steps, minimum=1)
-
-    def stage_factors(self, horizon: int) -> np.ndarray:
-        """(horizon,) factor on ``l1_weight`` at predicted steps 1..N: ``urgency`` at step
-        1, falling linearly to 1 at step ``urgency_steps + 1`` and 1 from there on."""
-        ramp = np.maximum(0.0, 1.0 - np.arange(horizon) / self.urgency_steps)
-        return 1.0 + (self.urgency - 1.0) * ramp
 
     @property
     def soft(self) -> bool:

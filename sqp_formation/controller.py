@@ -578,7 +578,7 @@ class SQPController(ControllerBase):
 
         def penalty(v, r, price=None) -> float:  # v (..., N): violations per row and step
             v = np.maximum(v, 0.0)
-            l1 = r.l1_weight * r.stage_factors(v.shape[-1]) if r.soft else 1e6
+            l1 = r.l1_weight if r.soft else 1e6
             if r.soft and price is not None:  # the rows' own factor (avoidance.give_way)
                 l1 = l1 * price
             return float((l1 * v).sum() + r.l2_weight * (v * v).sum())

@@ -43,6 +43,11 @@ class ControllerBase:
                 raise ConfigError("formation", f"desired distance to robot {j} must be positive")
         self._formation = {int(j): float(d) for j, d in neighbours.items()}
 
+    @property
+    def formation(self) -> dict[int, float]:
+        """Formation neighbours in force: sender id -> desired distance d_ij (m), a copy."""
+        return dict(self._formation)
+
     def _check_state(self, state) -> np.ndarray:
         state = np.asarray(state, dtype=float)
         if state.shape != (self.nx,) or not np.isfinite(state).all():

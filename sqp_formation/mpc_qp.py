@@ -264,16 +264,13 @@ class MPCQuadraticProgram:
         t_uoff = pattern.add(U[:-1], U[1:]) if N > 1 else None
         slack_weights = []
         if self.map_slack is not None:
-            stage = np.repeat(np.arange(N), 2)  # the map's slack is (N, 2)
-            slack_weights.append((self.map_slack.ravel(), config.relaxation.map, stage))
+            slack_weights.append((self.map_slack.ravel(), config.relaxation.map))
         if self.band_slack is not None:
-            stage = np.tile(np.arange(N), self.band_slack.shape[0])  # (F, N)
-            slack_weights.append((self.band_slack.ravel(), config.relaxation.formation, stage))
+            slack_weights.append((self.band_slack.ravel(), config.relaxation.formation))
         for name, var in block_vars.items():
             if var is not None:
-                stage = np.tile(np.arange(N), var.shape[0])  # (slots, N)
-                slack_weights.append((var.ravel(), getattr(config.relaxation, name), stage))
-        quad = [(v, rel) for v, rel, _ in slack_weights if rel.l2_weight > 0]
+                slack_weights.append((var.ravel(), getattr(config.relaxation, name)))
+        quad = [(v, rel) for v, rel in slack_weights if rel.l2_weight > 0]
         t_slack = [pattern.add(v, v) for v, _ in quad]
         self.gauss_newton_vars = self._gauss_newton_groups() if self.polar else {}
         if self.polar and config.sqp.rest_damping > 0 and config.sqp.mode == "rti":
@@ -366,8 +363,8 @@ class MPCQuadraticProgram:
         self._diagonal_column = cols[self._diagonal_index]
 
         self.q = np.zeros(self.n)
-        for var, rel, stage in slack_weights:
-            self.q[var] = rel.l1_weight * rel.stage_factors(N)[stage]
+        for var, rel in slack_weights:
+            self.q[var] = rel.l1_weight
         self.q_base = self.q.copy()
 
     def _build_group_writer(self, P_scatter, q_scatter, h0: int, g0: int) -> None:

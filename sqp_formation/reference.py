@@ -620,14 +620,14 @@ def _build_rows(
 
     def slack(stages: np.ndarray, relaxation, price: np.ndarray | None = None) -> np.ndarray:
         """Slack indices for rows at ``stages`` (0 for predicted step 1), priced as the QP
-        prices them (``Relaxation.stage_factors``, times the rows' ``price``)."""
+        prices them (``l1_weight``, times the rows' ``price``)."""
         nonlocal used
         count = stages.size
         if not relaxation.soft:
             return np.full(count, -1)
         idx = np.arange(used, used + count)
         used += count
-        weight = relaxation.l1_weight * relaxation.stage_factors(N)[stages]
+        weight = np.full(count, relaxation.l1_weight)
         l1.append(weight if price is None else weight * price)
         l2.append(np.full(count, relaxation.l2_weight))
         return idx

@@ -11,7 +11,6 @@ from sims.scenario import load_scenario
 from sims.simulator import simulate
 from sqp_formation import (
     ControllerConfig,
-    Obstacle,
     Relaxation,
     RelaxationConfig,
     SolverConfig,
@@ -152,54 +151,6 @@ def test_noisy_monte_carlo_has_no_collisions(name, sharing, level):
         log = simulate(scenario, noise=ProcessNoise(level, seed))
         m = run_metrics(log, scenario.controller.mpc.input_weight)
         assert m["collisions"] == 0, (seed, m["min_separation_m"])
-
-
-def test_urgency_prices_the_first_steps_slack_higher():
-    rel = Relaxation(urgency=4.0, urgency_steps=10)
-    np.testing.assert_allclose(rel.stage_factors(20)[[0, 5, 10, 19]], [4.0, 2.5, 1.0, 1.0])
-    assert np.all(Relaxation().stage_factors(20) == 1.0)  # the default: every step alike
-    cfg = ControllerConfig(relaxation=RelaxationConfig(robot=rel))
-    ctl = SQPController(cfg, (3.0, 0.0, 0.0))
-    slack = ctl.qp.blocks["robot"].slack  # (slots, N): q holds l1 * factor per step
-    expected = np.broadcast_to(2000.0 * rel.stage_factors(20), slack.shape)
-    np.testing.assert_allclose(ctl.qp.q_base[slack], expected)
-
-
-def test_urgency_is_the_references_pricing_too():
-    from sqp_formation.reference import ReferenceController, _build_rows
-
-    rel = Relaxation(urgency=3.0, urgency_steps=5)
-    cfg = ControllerConfig(relaxation=RelaxationConfig(obstacle=rel))
-    ref = ReferenceController(cfg, (3.0, 0.0, 0.0))
-    state = np.zeros(3)
-    rows = _build_rows(cfg, ref.problem(state, [Obstacle((1.0, 0.0), 0.3)]), state, 3)
-    soft = rows.c_slack >= 0
-    assert soft.sum() >= 5  # the obstacle is within reach from step 1 on
-    expected = 2000.0 * rel.stage_factors(20)[rows.c_stage[soft]]
-    np.testing.assert_allclose(rows.l1[rows.c_slack[soft]], expected)
-
-
-@pytest.mark.parametrize(("urgency", "collides"), [(1.0, True), (4.0, False)])
-def test_urgency_resolves_a_four_way_conflict_before_it_arrives(urgency, collides):
-    # swap4, full sharing, N = 40, noise 2, seed 29, with the refinement and rest damping:
-    # robot 2's three buffered half-planes leave it no room 2.2 s ahead, and at one price
-    # for every step the QP keeps the same 1.1 m violation against robot 0 until the two
-    # touch; priced 4 times higher at the first step it gives way 1.8 s ahead
-    from sims.noise import ProcessNoise
-
-    settings = (
-        "solver.refine_eps_rel=2e-4",
-        "sqp.crawl_cone=true",
-        "sqp.rest_damping=50",
-        f"relaxation.robot.urgency={urgency}",
-        f"relaxation.obstacle.urgency={urgency}",
-        "avoidance.give_way=1",  # one price for every neighbour: the urgency alone
-    )
-    scenario = load_scenario("swap4").with_overrides(horizon=40, sharing="full")
-    scenario = scenario.with_settings(settings)
-    log = simulate(scenario, noise=ProcessNoise(2, 29))
-    m = run_metrics(log, scenario.controller.mpc.input_weight)
-    assert (m["collisions"] > 0) is collides, m["min_separation_m"]
 
 
 def _three_in_a_row(give_way: float, max_neighbours: int = 4):

@@ -8,7 +8,8 @@ from sims.formation_spec import FormationPlan, plan_formation
 from sims.noise import ProcessNoise
 from sims.run_log import FormationPhase, RunLog
 from sims.scenario import Scenario
-from sqp_formation.controller import SQPController, make_model
+from sqp_formation.controller import SQPController
+from sqp_formation.model import make_model
 from sqp_formation.obstacles import Obstacle, obstacle_arrays
 
 STALL_PROGRESS_M = 0.1  # summed distance-to-goal gain (m) that counts as progress

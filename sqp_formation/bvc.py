@@ -22,9 +22,9 @@ import numpy as np
 
 from linearize.angles import wrap_angle
 from sqp_formation.config import ControllerConfig
-from sqp_formation.controller import input_bounds, make_model
 from sqp_formation.controller_base import ControllerBase
 from sqp_formation.messages import PlanMessage, SharingPolicy, make_message
+from sqp_formation.model import input_bounds, make_model
 from sqp_formation.obstacles import Obstacle, obstacle_arrays
 from sqp_formation.results import StepResult
 from sqp_formation.status import SolveStatus

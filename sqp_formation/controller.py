@@ -55,15 +55,12 @@ import numpy as np
 from linearize import (
     GaussNewtonGroups,
     GaussNewtonTerms,
-    PolarKinematics,
-    SingleIntegrator,
     WorldVelocityKinematics,
     circle_halfplanes,
     linearize_dynamics,
     polar_input_factors,
     speed_polygon,
     to_polar,
-    to_world_velocity,
     velocity_directions,
 )
 from linearize.angles import wrap_array
@@ -71,6 +68,7 @@ from linearize.formation import distance_terms, heading_terms
 from sqp_formation.config import ControllerConfig
 from sqp_formation.controller_base import ControllerBase
 from sqp_formation.messages import PlanMessage, align_many, make_message
+from sqp_formation.model import input_bounds, make_model
 from sqp_formation.mpc_qp import MPCQuadraticProgram
 from sqp_formation.neighbours import (
     NeighbourPlans,
@@ -86,21 +84,6 @@ from sqp_formation.subproblem import ConvexSubproblem, HalfPlaneTerms
 # 0-d float64 constants: numpy converts a Python float operand on every call, these it does not
 _ONE = np.array(1.0)
 _TINY_SPEED = np.array(1e-12)
-
-
-def make_model(config: ControllerConfig):
-    """The true discrete model named by ``config.mpc.model``."""
-    if config.mpc.model == "polar":
-        return PolarKinematics(dt=config.mpc.dt)
-    return SingleIntegrator(dt=config.mpc.dt)
-
-
-def input_bounds(config: ControllerConfig, nu: int) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds (nu,) of the model's own inputs (eq. 4.8d): [v, phi, omega] or [u_x, u_y]."""
-    mpc = config.mpc
-    if nu == 3:
-        return np.array([0.0, -np.pi, -mpc.omega_max]), np.array([mpc.v_max, np.pi, mpc.omega_max])
-    return np.full(2, -mpc.v_max), np.full(2, mpc.v_max)
 
 
 class SQPController(ControllerBase):
@@ -740,4 +723,4 @@ class SQPController(ControllerBase):
         return out
 
 
-__all__ = ["SQPController", "input_bounds", "make_model", "to_world_velocity"]
+__all__ = ["SQPController"]

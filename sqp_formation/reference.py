@@ -123,10 +123,10 @@ from scipy.optimize import minimize
 from linearize import WorldVelocityKinematics, to_polar, to_world_velocity
 from linearize.angles import wrap_angle, wrap_float
 from sqp_formation.config import ControllerConfig
-from sqp_formation.controller import input_bounds, make_model
 from sqp_formation.controller_base import ControllerBase
 from sqp_formation.errors import ConfigError, DimensionError
 from sqp_formation.messages import PlanMessage, align_many, make_message
+from sqp_formation.model import input_bounds, make_model
 from sqp_formation.neighbours import NeighbourPlans, robot_halfplanes
 from sqp_formation.obstacles import Obstacle, obstacle_arrays, predict_centres
 from sqp_formation.results import StepResult

@@ -21,9 +21,9 @@ from sqp_formation import (
     SQPController,
 )
 from sqp_formation.config import AvoidanceConfig, FormationConfig
-from sqp_formation.controller import make_model
 from sqp_formation.errors import ConfigError
 from sqp_formation.messages import make_message
+from sqp_formation.model import make_model
 from sqp_formation.reference import (
     _NLP,
     FormationTargets,

@@ -133,6 +133,9 @@ def _parser() -> argparse.ArgumentParser:
     report.add_argument(
         "--out", type=Path, help="directory for report.md and figures (default: beside it)"
     )
+    from sims import cli_runtime  # launch, agent, world, faults, run --async
+
+    cli_runtime.register(sub)
     return p
 
 
@@ -144,7 +147,7 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     commands = {"run": _run, "compare": _compare, "sweep": _sweep, "report": _report}
     try:
-        code = commands.get(args.command, _bench)(args)
+        code = (getattr(args, "func", None) or commands.get(args.command, _bench))(args)
         sys.stdout.flush()  # inside the try: a reader gone by now is caught below
         return code
     except SqpFormationError as err:

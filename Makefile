@@ -2,7 +2,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test lint bench experiments experiments-quick clean
+.PHONY: demo test lint bench experiments experiments-quick check-core clean
 
 $(BIN)/sqp-formation: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -44,6 +44,47 @@ experiments-quick: $(BIN)/sqp-formation
 	rm -f out/experiments/quick.csv
 	$(BIN)/sqp-formation sweep quick --results out/experiments/quick.csv
 	$(BIN)/sqp-formation report out/experiments/quick.csv --out out/experiments/quick
+
+# The controller alone (issue 15): `pip install .` without extras into a fresh venv, then a
+# closed loop that must run without matplotlib, cvxpy or qpsolvers, and the CLI's `run`.
+# Run from inside the venv's folder so that the installed package is imported, not ./.
+CORE_VENV := build/check-core
+
+define CHECK_CORE_PY
+import importlib, math, sys
+for name in ("matplotlib", "cvxpy", "qpsolvers"):
+    try:
+        importlib.import_module(name)
+    except ImportError:
+        continue
+    sys.exit(f"check-core: {name} is installed, but the core install must not pull it in")
+import numpy as np
+import sqp_formation
+from sqp_formation import ControllerConfig, Obstacle, SQPController
+assert "site-packages" in sqp_formation.__file__, sqp_formation.__file__
+goal, centre, radius = (4.0, 0.0, 0.0), (2.0, 0.05), 0.5
+robot = SQPController(ControllerConfig(), goal=goal)
+obstacles = [Obstacle(position=centre, radius=radius)]
+state = np.zeros(3)
+for k in range(100):
+    result = robot.step(state, obstacles)
+    assert result.fallback is None, f"step {k}: fallback {result.fallback}"
+    state = robot.model.step(state, result.command)
+    assert math.dist(state[:2], centre) > radius, f"step {k}: inside the obstacle"
+    if math.dist(state[:2], goal[:2]) < 0.1:
+        break
+else:
+    sys.exit("check-core: the robot did not reach its goal in 100 steps")
+print(f"check-core: reached the goal in {k + 1} steps; matplotlib, cvxpy, qpsolvers absent")
+endef
+export CHECK_CORE_PY
+
+check-core:
+	rm -rf $(CORE_VENV)
+	$(PYTHON) -m venv $(CORE_VENV)
+	$(CORE_VENV)/bin/pip install --quiet .
+	cd $(CORE_VENV) && bin/python -c "$$CHECK_CORE_PY"
+	cd $(CORE_VENV) && bin/sqp-formation run obstacle --json run_obstacle.json
 
 clean:
 	rm -rf $(VENV) demo.png demo.json out

@@ -20,9 +20,11 @@ class SolveStatus(StrEnum):
     NUMERICAL_ERROR = "numerical_error"  # NaN/inf or finite garbage in the solution
     RESIDUAL_CHECK_FAILED = "residual_check_failed"  # solver said solved; our check did not
     INTERRUPTED = "interrupted"
+    SOLVER_ERROR = "solver_error"  # the back-end raised: a failed solve, not a crashed loop
     UNSOLVED = "unsolved"
 
     @property
     def usable(self) -> bool:
+        """True for ``SOLVED`` and ``SOLVED_INACCURATE``: the solution may be used."""
         # members are singletons: identity, without StrEnum's string comparison
         return self is SolveStatus.SOLVED or self is SolveStatus.SOLVED_INACCURATE

@@ -114,24 +114,25 @@ from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
-from typing import NamedTuple
 
 import numpy as np
 import scipy
 from scipy.optimize import minimize
 
 from linearize import WorldVelocityKinematics, to_polar, to_world_velocity
-from linearize.angles import wrap_angle, wrap_float
+from linearize.angles import wrap_angle
 from sqp_formation.config import ControllerConfig
 from sqp_formation.controller_base import ControllerBase
-from sqp_formation.errors import ConfigError, DimensionError
-from sqp_formation.messages import PlanMessage, align_many, make_message
+from sqp_formation.errors import ConfigError
+from sqp_formation.messages import PlanMessage, make_message
 from sqp_formation.model import input_bounds, make_model
 from sqp_formation.neighbours import NeighbourPlans, robot_halfplanes
 from sqp_formation.obstacles import Obstacle, obstacle_arrays, predict_centres
+from sqp_formation.problem import FormationTargets, RobotCircles, formation_targets
 from sqp_formation.results import StepResult
 from sqp_formation.status import SolveStatus
 from sqp_formation.subproblem import HalfPlaneTerms
+from sqp_formation.truth import _Cost, _cost_terms, _make_cost, nonlinear_cost, violations
 
 SOLVERS = ("slsqp", "ipopt")
 TRANSCRIPTIONS = ("multiple_shooting", "single_shooting")
@@ -194,40 +195,6 @@ def _blas_threads(count: int | None):
 
 
 # -- problem data ------------------------------------------------------------------------
-class FormationTargets(NamedTuple):
-    """The formation neighbours' aligned plans at my prediction times k+1..k+N.
-
-    The same triple ``SQPController`` builds for its formation terms, so either can be
-    passed where one is expected.
-
-    Attributes
-    ----------
-    desired : (F,) desired distances d_ij (m)
-    states : (F, N, nx) the neighbours' predicted states at k+1..k+N (m, m, rad)
-    valid : (F, N) bool, which of them are backed by what the neighbours sent
-    """
-
-    desired: np.ndarray
-    states: np.ndarray
-    valid: np.ndarray
-
-
-@dataclass(frozen=True)
-class RobotCircles:
-    """True robot keep-out constraints ||p_n - centre|| >= radius where ``active``.
-
-    Attributes
-    ----------
-    centres : (C, N, 2) the neighbours' aligned positions at k+1..k+N (m)
-    active : (C, N) bool, the rows that constrain (valid samples given a slot)
-    radius : 2 r_safety (m)
-    """
-
-    centres: np.ndarray
-    active: np.ndarray
-    radius: float
-
-
 @dataclass(frozen=True)
 class StepProblem:
     """What constrains and shapes one step's plan, beyond the model and the goal.
@@ -247,34 +214,6 @@ class StepProblem:
     robots: HalfPlaneTerms | RobotCircles | None
     formation: FormationTargets | None
     neighbours: NeighbourPlans
-
-
-def formation_targets(
-    config: ControllerConfig, neighbours: dict[int, float], messages, k: int
-) -> FormationTargets | None:
-    """Align the formation neighbours' messages as ``SQPController`` does.
-
-    Parameters
-    ----------
-    neighbours : sender id -> desired distance d_ij (m), as given to ``set_formation``
-    messages : the messages received this step (any sender)
-    k : my control step
-
-    Returns
-    -------
-    ``FormationTargets`` over the neighbours whose message arrived (sorted by id), or
-    None when there are no formation neighbours or no message from any of them.
-    """
-    if not neighbours:
-        return None
-    by_sender = {m.sender: m for m in messages if m.sender in neighbours}
-    if not by_sender:
-        return None
-    ids = sorted(by_sender)
-    N = config.mpc.horizon
-    states, valid = align_many([by_sender[j] for j in ids], k, N, config.avoidance.interpolate)
-    desired = np.array([neighbours[j] for j in ids], dtype=float)
-    return FormationTargets(desired, states[:, 1:], valid[:, 1:])
 
 
 def robot_constraints(
@@ -321,186 +260,6 @@ def robot_constraints(
     return RobotCircles(centres, mask, 2.0 * keep_out)
 
 
-# -- the true cost ---------------------------------------------------------------------------
-@dataclass(frozen=True)
-class _Cost:
-    """Weights and references of the true cost; shapes as in ``_cost_terms``."""
-
-    polar: bool
-    goal: np.ndarray  # (nx,)
-    W: np.ndarray  # (N+1, nx) Q for n < N, Q_f for n = N
-    R: np.ndarray  # (nu,)
-    E: np.ndarray  # (N, nu) R_eff per Delta u_n (Delta phi_0 weight 0 when dropped)
-    last: np.ndarray  # (nu,) last applied command u_{-1}
-    theirs: np.ndarray | None  # (F, N, 2) neighbour positions at k+1..k+N
-    theirs_heading: np.ndarray | None  # (F, N)
-    desired: np.ndarray | None  # (F, 1)
-    S0: np.ndarray | None  # (F, N) S0 where valid, else 0
-    S1: np.ndarray | None  # (F, N) S1 where valid, else 0 (polar)
-
-
-def _make_cost(config, goal, last_command, formation) -> _Cost:
-    mpc, N = config.mpc, config.mpc.horizon
-    goal = np.asarray(goal, dtype=float)
-    last = np.asarray(last_command, dtype=float)
-    polar = goal.size == 3
-    if polar:
-        w, wf = np.array(mpc.state_weight), np.array(mpc.terminal_weight)
-        R, e = np.array(mpc.input_weight), np.array(mpc.effort_weight)
-    else:
-        w, wf = np.array(mpc.state_weight[:2]), np.array(mpc.terminal_weight[:2])
-        R, e = np.full(2, mpc.input_weight[0]), np.full(2, mpc.effort_weight[0])
-    E = np.tile(e, (N, 1))
-    if polar and last[0] < mpc.speed_floor:
-        E[0, 1] = 0.0  # phi is undefined at rest: no Delta phi_0 (as the controller)
-    theirs = heading = desired = S0 = S1 = None
-    if formation is not None:
-        desired_, states, valid = formation
-        states = np.asarray(states, dtype=float)
-        valid = np.asarray(valid, dtype=bool)
-        if states.ndim != 3 or states.shape[1] != N or valid.shape != states.shape[:2]:
-            raise DimensionError(
-                f"formation: expected states (F, {N}, nx) and valid (F, {N}), "
-                f"got {states.shape} and {valid.shape}"
-            )
-        theirs = states[..., :2]
-        desired = np.asarray(desired_, dtype=float).reshape(-1, 1)
-        S0 = config.formation.weight * valid
-        if polar:
-            heading = states[..., 2]
-            S1 = config.formation.heading_weight * valid
-    return _Cost(
-        polar,
-        goal,
-        np.vstack([np.tile(w, (N, 1)), wf]),
-        R,
-        E,
-        last,
-        theirs,
-        heading,
-        desired,
-        S0,
-        S1,
-    )
-
-
-def _cost_terms(c: _Cost, X: np.ndarray, U: np.ndarray, gradient: bool = True):
-    """True cost of states X (N+1, nx) and inputs U (N, nu) -> (value, dX, dU).
-
-    The gradients (N+1, nx) and (N, nu) are None when ``gradient`` is False. The
-    derivative of ``wrap`` is taken as 1 (it is, except on its jumps at +-pi, where the
-    squared terms have a kink).
-    """
-    err = X - c.goal
-    if c.polar:
-        err[:, 2] = wrap_angle(X[:, 2] - c.goal[2])
-    value = float(np.sum(c.W * err * err))
-    Uw = U
-    if c.polar:
-        Uw = U.copy()
-        Uw[:, 1] = wrap_angle(U[:, 1])
-    value += float(np.sum(c.R * Uw * Uw))
-    D = np.diff(U, axis=0, prepend=c.last[None])
-    if c.polar:
-        D[:, 1] = wrap_angle(D[:, 1])
-    value += float(np.sum(c.E * D * D))
-    diff = dist = gap = hgap = None
-    if c.theirs is not None:
-        diff = X[None, 1:, :2] - c.theirs  # (F, N, 2)
-        dist = np.hypot(diff[..., 0], diff[..., 1])
-        gap = dist - c.desired
-        value += float(np.sum(c.S0 * gap * gap))
-        if c.S1 is not None:
-            hgap = wrap_angle(X[None, 1:, 2] - c.theirs_heading)
-            value += float(np.sum(c.S1 * hgap * hgap))
-    if not gradient:
-        return value, None, None
-    dX = 2.0 * c.W * err
-    dU = 2.0 * c.R * Uw
-    dD = 2.0 * c.E * D
-    dU += dD
-    dU[:-1] -= dD[1:]
-    if diff is not None:
-        scale = 2.0 * c.S0 * gap / np.maximum(dist, 1e-12)
-        dX[1:, :2] += np.sum(scale[..., None] * diff, axis=0)
-        if hgap is not None:
-            dX[1:, 2] += np.sum(2.0 * c.S1 * hgap, axis=0)
-    return value, dX, dU
-
-
-def _direction_at_low_speed(U: np.ndarray, last_command: np.ndarray, rest_speed: float):
-    """Inputs whose phi, at speeds below ``rest_speed``, blends into the previous stage's.
-
-    phi is undefined at rest, and a QP plan's phi at a crawl is solver noise, so a plan is
-    scored with phi_n' = phi_{n-1}' + s(v_n) wrap(phi_n - phi_{n-1}'), phi_{-1}' the last
-    command's: s = 1 at v_n >= rest_speed (the plan's own phi), s = 0 at
-    v_n <= rest_speed / 2 (phi held, as a robot at rest keeps it), and a smoothstep in
-    between. The blend keeps the cost continuous in the speed (a hard hold at one speed
-    makes the cost jump when a stage's speed crosses it, which stalls a merit-based SQP).
-    """
-    v = U[:, 0]
-    slow = v < rest_speed
-    if not slow.any():
-        return U
-    lower = 0.5 * rest_speed
-    s = np.clip((v - lower) / (rest_speed - lower), 0.0, 1.0)
-    s = s * s * (3.0 - 2.0 * s)
-    U = U.copy()
-    phi = U[:, 1]
-    for n in np.flatnonzero(slow):  # in order: a slow stage may follow a blended one
-        previous = float(phi[n - 1]) if n else float(last_command[1])
-        phi[n] = previous + s[n] * wrap_float(float(phi[n]) - previous)
-    return U
-
-
-def nonlinear_cost(
-    config: ControllerConfig,
-    goal: Sequence[float],
-    states: np.ndarray,
-    inputs: np.ndarray,
-    last_command: Sequence[float],
-    formation: FormationTargets | tuple | None = None,
-    rest_speed: float = 0.0,
-) -> float:
-    """The true (nonlinear) MPC cost of a plan, without slack terms.
-
-    Eqs. 4.6, 4.9 (from n = 0, against the last command) and 4.14, exactly as the
-    module docstring states and ``ReferenceController`` minimises.
-
-    Parameters
-    ----------
-    config : the controllers' configuration (weights, horizon N, speed floor)
-    goal : (nx,) goal state
-    states : (N+1, nx) plan states q_0..q_N (q_0 the measured state)
-    inputs : (N, nu) plan inputs in the model's inputs, (v, phi, omega) for the polar model
-    last_command : (nu,) the command applied before this step (u_{-1})
-    formation : ``FormationTargets`` (or the triple ``(desired, states, valid)``) of the
-        formation neighbours, or None for no formation cost
-    rest_speed : polar model: below this speed (m/s) phi blends continuously into the
-        previous stage's (the last command's before step 0), fully held at half of it:
-        phi is undefined at rest, and a QP plan's phi at a crawl is solver noise (see
-        ``_direction_at_low_speed``). 0 (the default) evaluates the plan as given
-
-    Returns
-    -------
-    The cost (dimensionless, the weights' units).
-    """
-    goal = np.asarray(goal, dtype=float)
-    nx, N = goal.size, config.mpc.horizon
-    nu = 3 if nx == 3 else 2
-    X = np.asarray(states, dtype=float)
-    U = np.asarray(inputs, dtype=float)
-    last = np.asarray(last_command, dtype=float)
-    if X.shape != (N + 1, nx) or U.shape != (N, nu) or last.shape != (nu,):
-        raise DimensionError(
-            f"expected states ({N + 1}, {nx}), inputs ({N}, {nu}), last_command ({nu},); "
-            f"got {X.shape}, {U.shape}, {last.shape}"
-        )
-    if nx == 3 and rest_speed > 0:
-        U = _direction_at_low_speed(U, last, rest_speed)
-    return _cost_terms(_make_cost(config, goal, last, formation), X, U, gradient=False)[0]
-
-
 # -- the true constraints ------------------------------------------------------------------
 def constraint_violation(
     config: ControllerConfig,
@@ -510,52 +269,9 @@ def constraint_violation(
     robots: HalfPlaneTerms | RobotCircles | None = None,
     formation: FormationTargets | tuple | None = None,
 ) -> dict[str, float]:
-    """Largest violation (m) of each true constraint class by a plan, at steps 1..N.
-
-    Parameters
-    ----------
-    config : the configuration (r_safety, map bounds, formation band)
-    states : (N+1, nx) plan states q_0..q_N
-    centres : (K, N, 2) obstacle centres predicted at k+1..k+N (``predict_centres`` with
-        times dt * (1..N)), or None for no obstacle
-    radii : (K,) obstacle radii (m); r_safety is added here
-    robots : the robot constraints: ``HalfPlaneTerms`` (the buffered half-planes, e.g.
-        the convex controller's ``subproblem(...).halfplanes["robot"]``), ``RobotCircles``
-        (``robot_constraints`` in one-sided mode), or None
-    formation : ``FormationTargets`` for the band |d - d_ij| <= band; only used when
-        ``config.formation.band`` is set
-
-    Returns
-    -------
-    {"obstacle": ..., "map": ..., "robot": ...}, each >= 0 (0 when satisfied), plus
-    "formation" when the band applies.
-    """
-    pos = np.asarray(states, dtype=float)[1:, :2]
-    out = {"obstacle": 0.0, "map": 0.0, "robot": 0.0}
-    rs = config.robot.safety_radius
-    if centres is not None and radii is not None and np.size(radii):
-        dist = np.linalg.norm(pos[None] - np.asarray(centres), axis=-1)
-        short = np.asarray(radii)[:, None] + rs - dist
-        out["obstacle"] = float(max(0.0, np.max(short)))
-    if config.mpc.map_bounds is not None:
-        (xmin, xmax), (ymin, ymax) = config.mpc.map_bounds
-        lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])
-        out["map"] = float(max(0.0, np.max(lo - pos), np.max(pos - hi)))
-    if isinstance(robots, HalfPlaneTerms) and robots.active.any():
-        short = robots.offset - np.einsum("snk,nk->sn", robots.normal, pos)
-        out["robot"] = float(max(0.0, np.max(short, where=robots.active, initial=0.0)))
-    elif isinstance(robots, RobotCircles) and robots.active.any():
-        dist = np.linalg.norm(pos[None] - robots.centres, axis=-1)
-        short = robots.radius - dist
-        out["robot"] = float(max(0.0, np.max(short, where=robots.active, initial=0.0)))
-    band = config.formation.band
-    if band is not None and formation is not None:
-        desired, their, valid = formation
-        dist = np.linalg.norm(pos[None] - np.asarray(their)[..., :2], axis=-1)
-        err = np.abs(dist - np.asarray(desired).reshape(-1, 1)) - band
-        active = np.asarray(valid, bool) & (config.formation.weight > 0)
-        out["formation"] = float(max(0.0, np.max(err, where=active, initial=0.0)))
-    return out
+    """Largest violation (m) of each true constraint class by a plan: ``truth.violations``
+    (the optional arguments default to none)."""
+    return violations(config, states, centres, radii, robots, formation)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,85 @@
+"""What one control step is given, gathered once for every controller.
+
+The obstacles predicted over the horizon and the ones given a slot, the neighbours' plans
+aligned to my prediction times and the formation neighbours' plans: ``gather`` builds them
+from a controller's memory (the plan it shared last, its formation neighbours) and what
+arrived this step, so the convex controller and the nonlinear reference see the same step.
+"""
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from sqp_formation.config import ControllerConfig
+from sqp_formation.messages import PlanMessage, align_many
+from sqp_formation.neighbours import NeighbourPlans
+
+
+class FormationTargets(NamedTuple):
+    """The formation neighbours' aligned plans at my prediction times k+1..k+N.
+
+    A tuple, so ``desired, states, valid = targets`` unpacks it.
+
+    Attributes
+    ----------
+    desired : (F,) desired distances d_ij (m)
+    states : (F, N, nx) the neighbours' predicted states at k+1..k+N (m, m, rad)
+    valid : (F, N) bool, which of them are backed by what the neighbours sent
+    """
+
+    desired: np.ndarray
+    states: np.ndarray
+    valid: np.ndarray
+
+
+@dataclass(frozen=True)
+class RobotCircles:
+    """True robot keep-out constraints ||p_n - centre|| >= radius where ``active``.
+
+    Attributes
+    ----------
+    centres : (C, N, 2) the neighbours' aligned positions at k+1..k+N (m)
+    active : (C, N) bool, the rows that constrain (valid samples given a slot)
+    radius : 2 r_safety (m)
+    """
+
+    centres: np.ndarray
+    active: np.ndarray
+    radius: float
+
+
+def formation_targets(
+    config: ControllerConfig,
+    neighbours: dict[int, float],
+    messages: Sequence[PlanMessage],
+    k: int,
+) -> FormationTargets | None:
+    """Align the formation neighbours' messages to my prediction times k+1..k+N.
+
+    Parameters
+    ----------
+    config : the configuration (horizon N, ``avoidance.interpolate``)
+    neighbours : sender id -> desired distance d_ij (m), as given to ``set_formation``
+    messages : the messages received this step (any sender)
+    k : my control step
+
+    Returns
+    -------
+    ``FormationTargets`` over the neighbours whose message arrived (sorted by id), or
+    None when there are no formation neighbours or no message from any of them.
+    """
+    if not neighbours:
+        return None
+    by_sender = {m.sender: m for m in messages if m.sender in neighbours}
+    if not by_sender:
+        return None
+    ids = sorted(by_sender)
+    N = config.mpc.horizon
+    states, valid = align_many([by_sender[j] for j in ids], k, N, config.avoidance.interpolate)
+    desired = np.array([neighbours[j] for j in ids], dtype=float)
+    return FormationTargets(desired, states[:, 1:], valid[:, 1:])
+
+
+__all__ = ["FormationTargets", "NeighbourPlans", "RobotCircles", "formation_targets"]

@@ -9,6 +9,14 @@ class ConfigError(SqpFormationError, ValueError):
     """A configuration or scenario value is missing, of the wrong type or out of range.
 
     The message starts with the dotted name of the offending field.
+
+    Parameters
+    ----------
+    field : str
+        Dotted name of the offending field (``"solver.eps_rel"``, ``"obstacles[0].radius"``);
+        kept as the attribute ``field`` so a caller can prefix the section it came from.
+    problem : str
+        What is wrong and, where it helps, what was expected; kept as ``problem``.
     """
 
     def __init__(self, field: str, problem: str):

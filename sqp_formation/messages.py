@@ -206,6 +206,11 @@ class PlanMessage:
     def from_bytes(cls, data: bytes | bytearray | memoryview) -> "PlanMessage":
         """Decode the wire format of the module docstring.
 
+        Parameters
+        ----------
+        data : bytes | bytearray | memoryview
+            One encoded message, exactly as ``to_bytes`` wrote it.
+
         Raises
         ------
         ValueError
@@ -350,8 +355,16 @@ def align_many(
     """``align`` for many messages at once: states (C, N+1, nx), valid (C, N+1).
 
     Messages sharing their step and indices (the usual case: one policy, all sent at
-    k-1) are aligned in one vectorised pass. All must have the same nx. ``columns=2``
-    aligns the positions only (no heading handling).
+    k-1) are aligned in one vectorised pass. All must have the same nx.
+
+    Parameters
+    ----------
+    messages : the C received plans (``PlanMessage``)
+    receiver_step : the receiver's control step k
+    horizon : the receiver's prediction horizon N (steps)
+    interpolate : fill the rows between samples (see ``align``)
+    columns : align only the first ``columns`` state columns (2: the positions, without
+        heading handling); None for all nx
     """
     k = integer("receiver_step", receiver_step, minimum=0)
     N = integer("horizon", horizon, minimum=1)

@@ -53,6 +53,7 @@ class NeighbourPlans:
 
     @property
     def count(self) -> int:
+        """Number C of neighbours."""
         return int(self.ids.size)
 
 
@@ -68,7 +69,22 @@ def gather_neighbours(
 ) -> NeighbourPlans:
     """Cull the received messages to the communication radius and align them.
 
-    Senders in ``always`` (formation neighbours) are kept whatever their distance.
+    Parameters
+    ----------
+    config : avoidance settings (``communication_radius``, ``mode``, ``interpolate``,
+        ``slots``); with no robot slots no neighbour is kept
+    my_id : my robot id; a message of mine among ``messages`` is ignored
+    my_position : (>= 2,) my measured position (x, y) in m
+    my_message : the plan I shared last step (aligned beside the neighbours' in buffered
+        mode), or None
+    messages : the ``PlanMessage`` objects received, as sent at earlier steps
+    step : my control step k, to which the plans are aligned
+    horizon : my prediction horizon N (steps)
+    always : sender ids kept whatever their distance (formation neighbours)
+
+    Returns
+    -------
+    NeighbourPlans at my prediction times k+1..k+N.
     """
     N = horizon
     r2 = config.communication_radius**2
@@ -105,8 +121,13 @@ def robot_halfplanes(
 
     Parameters
     ----------
+    config : avoidance settings (``mode``, ``right_hand_bias``, ``give_way``)
+    my_id : my robot id (the lower id of a pair goes first; ``give_way`` prices by id)
+    plans : the neighbours' aligned plans from ``gather_neighbours``
     linearisation_positions : (N, 2) my linearisation positions at k+1..k+N (m)
     safety_radius : r_safety (m); robot centres are kept 2 r_safety apart
+    slots : neighbour slots S in the QP; with more neighbours than slots the nearest fill
+        them at each predicted step
     """
     N = linearisation_positions.shape[0]
     C = plans.count

@@ -30,13 +30,14 @@ class Obstacle:
         positive("radius", self.radius)
 
     def at(self, dt: float) -> "Obstacle":
-        """The same obstacle ``dt`` seconds later."""
+        """The same obstacle ``dt`` seconds later (s), moved at its constant velocity."""
         p = np.add(self.position, np.multiply(self.velocity, dt))
         return Obstacle((float(p[0]), float(p[1])), self.radius, self.velocity)
 
 
 def obstacle_arrays(obstacles) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Stack obstacles into centres (K, 2), velocities (K, 2) and radii (K,)."""
+    """Stack ``obstacles`` (K ``Obstacle`` objects) into centres (K, 2) in m, velocities
+    (K, 2) in m/s and radii (K,) in m; anything but an ``Obstacle`` is a ConfigError."""
     obstacles = list(obstacles)
     if not obstacles:
         return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
@@ -49,5 +50,16 @@ def obstacle_arrays(obstacles) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def predict_centres(centres: np.ndarray, velocities: np.ndarray, times: np.ndarray) -> np.ndarray:
-    """Constant-velocity prediction: (K, 2), (K, 2), (T,) seconds ahead -> (K, T, 2)."""
+    """Constant-velocity prediction of obstacle centres.
+
+    Parameters
+    ----------
+    centres : (K, 2) centres now (m)
+    velocities : (K, 2) velocities (m/s)
+    times : (T,) times ahead (s)
+
+    Returns
+    -------
+    (K, T, 2) predicted centres (m).
+    """
     return centres[:, None, :] + velocities[:, None, :] * np.asarray(times)[None, :, None]

@@ -71,7 +71,18 @@ class QpsolversBackend:
         )
 
     def solve(self, warm_x, warm_y, hessian_changed: bool):
-        """Solve from scratch (no warm start) and check the solution like OSQP's."""
+        """Solve from scratch and check the solution like OSQP's.
+
+        Parameters
+        ----------
+        warm_x, warm_y : ignored (no warm start here); the arguments of
+            ``OSQPBackend.solve``
+        hessian_changed : ignored: every solve sets the solver up anew
+
+        Returns
+        -------
+        The ``check_solution`` result, as ``OSQPBackend.solve`` returns it.
+        """
         problem = self._problem()
         t0 = time.perf_counter()
         try:

@@ -50,4 +50,5 @@ class StepResult:
 
     @property
     def used_fallback(self) -> bool:
+        """True when the command came from the fallback, not from this step's QP."""
         return self.fallback is not None

@@ -17,6 +17,8 @@ class PatternBuilder:
 
     Parameters
     ----------
+    n_rows, n_cols : int
+        Shape of the matrix.
     upper_triangular : bool
         Mirror entries below the diagonal to the upper triangle (OSQP's layout for P).
     """

@@ -15,10 +15,14 @@ from linearize import AffineDynamics, GaussNewtonTerms
 
 @dataclass(frozen=True)
 class HalfPlaneTerms:
-    """normal . p_k >= offset for slots x stages k = 1..N where ``active``.
+    """Half-plane rows normal . p_k >= offset for S slots x stages k = 1..N.
 
-    Shapes: normal (S, N, 2), offset (S, N), active (S, N) bool; ``price`` (S, N) is a
-    factor on the rows' slack weight (None: 1 everywhere).
+    Attributes
+    ----------
+    normal : (S, N, 2) unit normals (world frame)
+    offset : (S, N) offsets (m)
+    active : (S, N) bool; inactive rows get infinite bounds (the pattern stays fixed)
+    price : (S, N) factor on the rows' slack weight, or None for 1 everywhere
     """
 
     normal: np.ndarray
@@ -36,8 +40,9 @@ class ConvexSubproblem:
     state0 : (nx,) measured state q(0|k)
     dynamics : affine model around the linearisation point, N stages
     input_lower, input_upper : (N, nu) input bounds, intersected with the trust region
-    goal : (nx,) goal state; heading_targets : (N+1,) goal heading unwrapped next to each
-        stage's linearisation heading (None for the single integrator)
+    goal : (nx,) goal state
+    heading_targets : (N+1,) goal heading (rad) unwrapped next to each stage's
+        linearisation heading (None for the single integrator)
     effort_reference : (nu,) the input Delta u_0 is measured against (its exact part)
     halfplanes : per constraint class ("obstacle", "robot")
     speed_normals, speed_bound : the polar robot's speed polygon, (N, 4, 2) and m/s

@@ -7,7 +7,10 @@ from sqp_formation.errors import ConfigError
 
 
 def finite_number(field: str, value) -> float:
-    """Return ``value`` as a float, or raise ConfigError naming ``field``."""
+    """Return ``value`` as a finite float, or raise ConfigError naming ``field``.
+
+    Booleans are rejected (``True`` is not a number here).
+    """
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ConfigError(field, f"expected a number, got {type(value).__name__} {value!r}")
     value = float(value)
@@ -17,6 +20,8 @@ def finite_number(field: str, value) -> float:
 
 
 def positive(field: str, value, allow_zero: bool = False) -> float:
+    """Return ``value`` as a float > 0 (>= 0 with ``allow_zero``), or raise ConfigError
+    naming ``field``."""
     value = finite_number(field, value)
     if value < 0.0 or (value == 0.0 and not allow_zero):
         bound = "non-negative" if allow_zero else "positive"
@@ -25,6 +30,8 @@ def positive(field: str, value, allow_zero: bool = False) -> float:
 
 
 def integer(field: str, value, minimum: int | None = None) -> int:
+    """Return ``value`` as an int (not a bool), at least ``minimum`` when given, or raise
+    ConfigError naming ``field``."""
     if isinstance(value, bool) or not isinstance(value, int):
         raise ConfigError(field, f"expected an integer, got {type(value).__name__} {value!r}")
     if minimum is not None and value < minimum:
@@ -33,6 +40,8 @@ def integer(field: str, value, minimum: int | None = None) -> int:
 
 
 def vector(field: str, value, length: int, nonneg: bool = False) -> tuple[float, ...]:
+    """Return ``value``, a sequence of ``length`` finite numbers (each >= 0 with ``nonneg``),
+    as a tuple of floats, or raise ConfigError naming ``field`` (or ``field[i]``)."""
     if isinstance(value, str) or not isinstance(value, Sequence):
         raise ConfigError(field, f"expected a list of {length} numbers, got {value!r}")
     if len(value) != length:
@@ -44,6 +53,8 @@ def vector(field: str, value, length: int, nonneg: bool = False) -> tuple[float,
 
 
 def choice(field: str, value, options: Sequence[str]) -> str:
+    """Return ``value`` if it is one of ``options``, or raise ConfigError naming ``field``
+    and listing the options."""
     if value not in options:
         raise ConfigError(field, f"must be one of {', '.join(map(repr, options))}, got {value!r}")
     return value

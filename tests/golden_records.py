@@ -6,12 +6,19 @@ received them, and for each robot step the fields of its ``StepResult``. A refac
 control step must reproduce them bit for bit (``tests/test_golden.py``);
 ``python -m tests.golden_records`` rewrites the stored records (only for a change that says,
 with numbers, why the closed loops move).
+
+Bit-identity holds for one platform: numpy's SIMD math (``arctan2``, ``hypot``) and BLAS
+differ in the last bits between CPUs and library versions. Each record stores the
+``platform()`` it was made on; on another platform the test compares within a tolerance.
 """
 
+import platform as _platform
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import osqp
+import scipy
 
 from sims.scenario import load_scenario
 from sims.simulator import simulate
@@ -93,12 +100,34 @@ def record(case: str) -> dict[str, np.ndarray]:
 
 
 def path(case: str) -> Path:
+    """The stored record of ``case``."""
     return DIRECTORY / f"{case}.npz"
+
+
+def platform() -> str:
+    """The libraries and CPU whose last bits a record depends on (numpy dispatches its
+    SIMD loops on the CPU's vector extensions at run time)."""
+    cpu, flags = _platform.processor() or "unknown", set()
+    try:
+        with open("/proc/cpuinfo") as info:
+            for line in info:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                elif line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    break
+    except OSError:
+        pass
+    vector = ",".join(f for f in ("sse4_2", "avx2", "fma", "avx512f") if f in flags)
+    return (
+        f"numpy {np.__version__} scipy {scipy.__version__} osqp {osqp.__version__} "
+        f"{_platform.machine()} {cpu} {vector}"
+    )
 
 
 if __name__ == "__main__":
     DIRECTORY.mkdir(exist_ok=True)
     for case in CASES:
         arrays = record(case)
-        np.savez_compressed(path(case), **arrays)
+        np.savez_compressed(path(case), platform=np.array(platform()), **arrays)
         print(case, {k: v.shape for k, v in arrays.items() if not k.endswith("_sizes")})

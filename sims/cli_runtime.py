@@ -7,9 +7,11 @@ clock). ``register`` adds them to the ``sqp-formation`` parser of ``sims.cli``.
 """
 
 import argparse
+import json
 from pathlib import Path
 
 from sqp_formation.errors import ConfigError
+from sqp_formation.runtime.faults import FaultConfig
 
 
 def register(subparsers) -> None:
@@ -102,13 +104,84 @@ def _run(args) -> int:
     from sims import cli
 
     if not args.async_:
+        if any(getattr(args, k) is not None for k in ("loss", "delay", "jitter")):
+            raise ConfigError("async", "--loss, --delay and --jitter need --async")
         return cli._run(args)
     return run_async(args)
 
 
+def _faults_from(args, seed: int = 0) -> FaultConfig:
+    """The ``--loss``, ``--delay``, ``--jitter`` options (percent as a fraction, ms) checked."""
+    loss = 0.0 if args.loss is None else args.loss
+    delay = 0.0 if args.delay is None else args.delay
+    jitter = 0.0 if args.jitter is None else args.jitter
+    if not 0.0 <= loss < 1.0:
+        raise ConfigError("loss", f"must be a probability in [0, 1), got {loss:g}")
+    if not delay >= 0.0:
+        raise ConfigError("delay", f"must be >= 0 ms, got {delay:g}")
+    if not jitter >= 0.0:
+        raise ConfigError("jitter", f"must be >= 0 ms, got {jitter:g}")
+    return FaultConfig(loss=loss, delay=delay / 1e3, jitter=jitter / 1e3, seed=int(seed))
+
+
+def _max_age(args) -> float | None:
+    age = getattr(args, "max_message_age", None)
+    if age is not None and not age > 0:
+        raise ConfigError("max-message-age", f"must be > 0 s, got {age:g}")
+    return age
+
+
+def print_runtime(m: dict) -> None:
+    """The runtime's lines after ``run``'s usual ones."""
+    from sims import cli
+
+    cli._print_run(m)
+    age, st = m["message_age_ms"], m["agent_step_time_ms"]
+    loss = m["realised_loss"]
+    print(
+        f"  runtime: deadline misses {m['deadline_misses']}, failed steps {m['failed_steps']}, "
+        f"agent step {st['median']:.2f} ms median ({st['p95']:.2f} p95, {st['max']:.2f} max), "
+        f"message age {age['median']:.0f} ms median ({age['p95']:.0f} p95, {age['max']:.0f} max)"
+    )
+    print(
+        f"  messages sent {m['messages_sent']}, delivered {m['messages_delivered']}, realised "
+        f"loss {'n/a' if loss is None else f'{100 * loss:.1f} %'}, robots reached "
+        f"{sum(m['robots_reached'])}/{m['robots']}, watchdog stops {m['watchdog_stops']}, "
+        f"wall time {m['wall_time_s']:.1f} s"
+    )
+
+
 def run_async(args) -> int:
     """``run SCENARIO --async``: the agents on a virtual clock, in-process transport."""
-    raise ConfigError("async", "not available yet")
+    from sims import cli
+    from sims.noise import ProcessNoise
+    from sims.world import run_virtual
+
+    if args.seeds != 1:
+        raise ConfigError("seeds", "--async runs one seed; use sqp-formation faults for tables")
+    faults = _faults_from(args, args.seed)
+    age = _max_age(args)
+    scenario = cli._load(args, robots=args.robots)
+    factory = cli._controller_factory(args.controller)
+    metrics, _, _ = run_virtual(
+        scenario,
+        faults,
+        seed=args.seed,
+        noise=ProcessNoise(args.noise, args.seed),
+        max_message_age=age,
+        factory=factory,
+    )
+    metrics["controller"] = args.controller
+    metrics["async"] = {
+        "loss": faults.loss,
+        "delay_ms": 1e3 * faults.delay,
+        "jitter_ms": 1e3 * faults.jitter,
+        "seed": args.seed,
+    }
+    print_runtime(metrics)
+    if args.json:
+        args.json.write_text(json.dumps(metrics, indent=2) + "\n")
+    return 0
 
 
 def _launch(args) -> int:

@@ -1,0 +1,372 @@
+"""One robot's real-time loop around a controller (``SQPController``, BVC or reference).
+
+Every period ΔT, on its own clock and at its own phase, the agent takes the latest measured
+state and the latest plan of each neighbour, steps the controller and publishes the command
+and its plan. Plans are aligned by their time stamps (``align.retime``), plans older than
+``max_message_age`` are dropped and a neighbour silent for longer is kept as an inflated
+obstacle at its last known position (``align.silent_obstacle``). An exception inside the
+controller is a failed step: the previous plan, shifted, is flown. A step that overruns its
+period is a deadline miss; in ``run`` a timer then publishes the previous plan's next input,
+so a period never goes without a command.
+"""
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sqp_formation.errors import ConfigError
+from sqp_formation.messages import PlanMessage, make_message
+from sqp_formation.obstacles import Obstacle
+from sqp_formation.runtime.align import retime, silent_obstacle
+from sqp_formation.runtime.wire import CommandMessage, StateMessage, topic
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Settings of the real-time loop.
+
+    Attributes
+    ----------
+    period : control period ΔT (s); the controller's sampling time
+    phase : offset of my ticks from the clock's origin (s), in [0, period)
+    max_message_age : plans older than this are not used (s)
+    silent_inflation_cap : most a silent neighbour's obstacle grows beyond r_safety (m)
+    plan_hold : a neighbour's plan is followed at most this long past its stamp (s); an
+        older plan is taken to stop there (``align.retime``), as a robot whose agent died
+        stops when the plant's command watchdog fires (0.5 s: the world's and the
+        Crazyflie's); 0 or None: no hold
+    """
+
+    period: float = 0.2
+    phase: float = 0.0
+    max_message_age: float = 1.0
+    silent_inflation_cap: float = 0.4
+    plan_hold: float | None = 0.5
+
+    def __post_init__(self):
+        for name in ("period", "max_message_age"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ConfigError(name, f"must be a positive number, got {value!r}")
+        if self.plan_hold is not None and not (
+            isinstance(self.plan_hold, int | float)
+            and math.isfinite(self.plan_hold)
+            and self.plan_hold >= 0
+        ):
+            raise ConfigError("plan_hold", f"must be None or a number >= 0, got {self.plan_hold!r}")
+        for name in ("phase", "silent_inflation_cap"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ConfigError(name, f"must be a number >= 0, got {value!r}")
+
+
+@dataclass
+class AgentStats:
+    """What an agent records (a mutable accumulator; ``to_dict`` for JSON).
+
+    Parameters
+    ----------
+    steps : controller steps taken
+    deadline_misses : steps that ended after their period
+    failed_steps : steps whose controller raised
+    fallbacks : steps the controller itself answered with its fallback
+    plans_sent : plan messages published
+    stale_dropped : neighbour plans found older than ``max_message_age`` (per step)
+    silent_steps : steps with at least one neighbour kept as a silent obstacle
+    step_times : wall time of each controller step (s)
+    solver_times : the solver's share of each successful step (s)
+    message_ages : age of every fresh neighbour plan used, at use (s)
+    failures : what each failed step raised (the first 20 are kept by ``to_dict``)
+    """
+
+    steps: int = 0
+    deadline_misses: int = 0
+    failed_steps: int = 0
+    fallbacks: int = 0
+    plans_sent: int = 0
+    stale_dropped: int = 0
+    silent_steps: int = 0
+    step_times: list[float] = field(default_factory=list)
+    solver_times: list[float] = field(default_factory=list)
+    message_ages: list[float] = field(default_factory=list)
+    failures: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        """The statistics as a JSON-ready dict (the field names as keys)."""
+        return {
+            "steps": self.steps,
+            "deadline_misses": self.deadline_misses,
+            "failed_steps": self.failed_steps,
+            "fallbacks": self.fallbacks,
+            "plans_sent": self.plans_sent,
+            "stale_dropped": self.stale_dropped,
+            "silent_steps": self.silent_steps,
+            "step_times": list(self.step_times),
+            "solver_times": list(self.solver_times),
+            "message_ages": list(self.message_ages),
+            "failures": self.failures[:20],
+        }
+
+
+@dataclass(frozen=True)
+class Neighbour:
+    """The newest plan heard from one neighbour.
+
+    Parameters
+    ----------
+    message : its plan
+    stamp : the plan's time stamp, its sender's clock (s)
+    """
+
+    message: PlanMessage
+    stamp: float
+
+
+class Agent:
+    """The real-time loop of robot ``robot`` in swarm ``swarm``.
+
+    Parameters
+    ----------
+    controller : object with ``step(state, obstacles, messages, k) -> StepResult`` and a
+        ``config`` (``ControllerConfig``)
+    transport : a ``Transport`` (in-process or Zenoh); its clock is the agent's clock
+    robot : my robot id
+    swarm : swarm name of the key expressions
+    neighbours : ids of the robots whose plans I listen to
+    config : ``AgentConfig``
+    obstacles : ``f(t) -> list[Obstacle]``, the known obstacles at my clock's time t (s);
+        none by default
+    """
+
+    def __init__(
+        self,
+        controller,
+        transport,
+        robot: int,
+        swarm: str,
+        neighbours: Sequence[int],
+        config: AgentConfig | None = None,
+        obstacles: Callable[[float], list[Obstacle]] | None = None,
+    ):
+        self.controller = controller
+        self.transport = transport
+        self.robot = int(robot)
+        self.swarm = swarm
+        self.config = config or AgentConfig(period=controller.config.mpc.dt)
+        self.neighbours = [int(j) for j in neighbours if int(j) != self.robot]
+        self.obstacles = obstacles or (lambda t: [])
+        c = controller.config
+        self._dt = c.mpc.dt
+        self._horizon = c.mpc.horizon
+        self._interpolate = c.avoidance.interpolate
+        self._policy = c.avoidance.policy
+        self._safety = c.robot.safety_radius
+        self._v_max = c.mpc.v_max
+        self._nu = int(getattr(controller, "nu", 3))
+        self._state_key = topic(swarm, "state", robot)
+        self._cmd_key = topic(swarm, "cmd", robot)
+        self._plan_key = topic(swarm, "plan", robot)
+        self._plan_keys = {j: topic(swarm, "plan", j) for j in self.neighbours}
+        transport.subscribe(self._state_key)
+        for key in self._plan_keys.values():
+            transport.subscribe(key)
+        self.heard: dict[int, Neighbour] = {}
+        self.stats = AgentStats()
+        self._last_plan: tuple[int, np.ndarray, np.ndarray] | None = None  # k, states, inputs
+        self._origin: float | None = None  # time of my step 0 (s)
+        self._lock = threading.Lock()
+        self.last_state: np.ndarray | None = None
+
+    # -- one step ----------------------------------------------------------------------
+    def tick_index(self, now: float) -> int:
+        """My control step k at time ``now`` (s): whole periods since my first tick."""
+        if self._origin is None:
+            return 0
+        return round((now - self._origin) / self.config.period)
+
+    def tick_time(self, k: int) -> float:
+        """Time (s) of my step ``k``."""
+        return (self._origin or 0.0) + k * self.config.period
+
+    def gather(self, now: float, k: int) -> tuple[list[PlanMessage], list[Obstacle]]:
+        """Fresh neighbour plans (retimed to my step ``k`` at ``now``) and silent ones as
+        obstacles."""
+        for j, key in self._plan_keys.items():
+            got = self.transport.latest(key)
+            if got is None:
+                continue
+            try:
+                message = PlanMessage.from_bytes(got[0])
+            except ValueError as err:
+                log.warning("robot %d: bad plan on %s: %s", self.robot, key, err)
+                continue
+            old = self.heard.get(j)
+            if old is None or message.time > old.stamp:
+                self.heard[j] = Neighbour(message, message.time)
+        fresh, silent = [], []
+        limit = self.config.max_message_age
+        hold = self.config.plan_hold or None
+        # held from one period before the hold: by my next step it would be too late
+        trigger = None if hold is None else max(hold - self.config.period, 0.0)
+        for j in self.neighbours:
+            n = self.heard.get(j)
+            if n is None:
+                continue
+            age = now - n.stamp
+            if age <= limit:
+                held = hold if trigger is not None and age > trigger else None
+                aligned = retime(
+                    n.message, now, k, self._dt, self._horizon, self._interpolate, held, True
+                )
+                if aligned is not None:
+                    fresh.append(aligned)
+                    self.stats.message_ages.append(age)
+                    continue
+            self.stats.stale_dropped += 1
+            silent.append(
+                silent_obstacle(
+                    n.message,
+                    age,
+                    self._safety,
+                    self._v_max,
+                    self.config.silent_inflation_cap,
+                    hold or 0.0,
+                    self._dt,
+                )
+            )
+        return fresh, silent
+
+    def step_once(self, now: float | None = None) -> np.ndarray | None:
+        """Read, step, publish at time ``now`` (s; the transport's clock by default).
+
+        Returns the command published (nu,), or None when no state has arrived yet.
+        """
+        now = self.transport.now() if now is None else now
+        got = self.transport.latest(self._state_key)
+        if got is None:
+            return None
+        try:
+            state = StateMessage.from_bytes(got[0]).state
+        except ValueError as err:
+            log.warning("robot %d: bad state: %s", self.robot, err)
+            return None
+        if self._origin is None:
+            self._origin = now
+        self.last_state = state
+        k = self.tick_index(now)
+        messages, silent = self.gather(now, k)
+        if silent:
+            self.stats.silent_steps += 1
+        obstacles = [*self.obstacles(now), *silent]
+        t0 = time.perf_counter()
+        try:
+            result = self.controller.step(state, obstacles, messages, k)
+            command = np.asarray(result.command, dtype=float)
+            if not np.all(np.isfinite(command)):
+                raise FloatingPointError("non-finite command")
+            states = np.asarray(result.plan_states, dtype=float)
+            inputs = np.asarray(result.plan_inputs, dtype=float)
+            if result.fallback is not None:
+                self.stats.fallbacks += 1
+            message = result.message
+            self.stats.solver_times.append(float(result.solver_time))
+        except Exception as err:  # a failed step, not a dead agent
+            self.stats.failed_steps += 1
+            self.stats.failures.append(f"step {k}: {type(err).__name__}: {err}")
+            log.warning("robot %d step %d failed: %s: %s", self.robot, k, type(err).__name__, err)
+            command, states, inputs = self._shifted(k, state)
+            message = None
+        elapsed = time.perf_counter() - t0
+        self.stats.step_times.append(elapsed)
+        self.stats.steps += 1
+        with self._lock:
+            self._last_plan = (k, states, inputs)
+        if message is None:
+            message = make_message(self._policy, self.robot, k, now, states, self._horizon)
+        stamped = PlanMessage(self.robot, k, now, message.indices, message.states)
+        self._publish_command(command, now)
+        self.transport.publish(self._plan_key, stamped.to_bytes())
+        self.stats.plans_sent += 1
+        return command
+
+    def _shifted(self, k: int, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The last plan shifted to step ``k``: command, states (N+1, nx), inputs (N, nu);
+        braking (zeros) once it is used up or when there is none."""
+        N = self._horizon
+        with self._lock:
+            last = self._last_plan
+        if last is None:
+            states = np.repeat(np.asarray(state, dtype=float)[None], N + 1, axis=0)
+            return np.zeros(self._nu), states, np.zeros((N, self._nu))
+        k0, states0, inputs0 = last
+        s = max(k - k0, 0)
+        inputs = np.zeros_like(inputs0)
+        if s < N:
+            inputs[: N - s] = inputs0[s:]
+        idx = np.minimum(np.arange(N + 1) + s, N)
+        states = states0[idx].copy()
+        states[0, : len(state)] = state
+        command = inputs[0].copy()
+        return command, states, inputs
+
+    def _publish_command(self, command: np.ndarray, now: float) -> None:
+        msg = CommandMessage(self.robot, now, np.asarray(command, dtype=float))
+        self.transport.publish(self._cmd_key, msg.to_bytes())
+
+    def publish_stop(self) -> None:
+        """Publish a zero command (the robot stops)."""
+        self._publish_command(np.zeros(self._nu), self.transport.now())
+
+    # -- the real-time loop ------------------------------------------------------------
+    def run(self, until: float, stop: threading.Event | None = None) -> AgentStats:
+        """Step every period at my phase on the transport's clock until ``until`` (s) or
+        ``stop`` is set; sleeps in between. A zero command is published on the way out."""
+        stop = stop or threading.Event()
+        period = self.config.period
+        now = self.transport.now()
+        # my ticks: phase + j * period on the clock, starting at the next one
+        next_tick = self.config.phase + period * math.ceil((now - self.config.phase) / period)
+        try:
+            while not stop.is_set():
+                now = self.transport.now()
+                if now >= until:
+                    break
+                if now < next_tick:
+                    stop.wait(min(next_tick - now, 0.05))
+                    continue
+                k_before = self.tick_index(next_tick)
+                timer = threading.Timer(
+                    max(next_tick + period - self.transport.now(), 0.0),
+                    self._deadline_fallback,
+                    args=(k_before + 1,),
+                )
+                timer.daemon = True
+                timer.start()
+                try:
+                    self.step_once(next_tick)
+                finally:
+                    timer.cancel()
+                done = self.transport.now()
+                if done > next_tick + period:
+                    self.stats.deadline_misses += 1
+                # the next tick still ahead of us (a miss skips the periods it overran)
+                next_tick += period * max(1, math.floor((done - next_tick) / period) + 1)
+        finally:
+            try:
+                self.publish_stop()
+            except Exception as err:  # the transport may be gone already
+                log.warning("robot %d: could not publish the stop: %s", self.robot, err)
+        return self.stats
+
+    def _deadline_fallback(self, k: int) -> None:
+        """The step is still running at the end of its period: fly the last plan shifted."""
+        state = self.last_state if self.last_state is not None else np.zeros(3)
+        command, _, _ = self._shifted(k, state)
+        self._publish_command(command, self.transport.now())

@@ -1,0 +1,306 @@
+"""The asynchronous runtime on the in-process transport (virtual clock): alignment by time
+stamps, stale drop, silent neighbours as obstacles, faults, failed steps, deadline misses."""
+
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sims.scenario import load_scenario
+from sims.world import make_controller, random_phases, run_virtual
+from sqp_formation.messages import PlanMessage
+from sqp_formation.runtime.agent import Agent, AgentConfig
+from sqp_formation.runtime.align import retime
+from sqp_formation.runtime.faults import FaultConfig
+from sqp_formation.runtime.transport import Inbox, InProcessNetwork, key_matches
+from sqp_formation.runtime.wire import CommandMessage, StateMessage, topic
+
+EXE = shutil.which("sqp-formation") or str(Path(sys.executable).with_name("sqp-formation"))
+
+
+def _line_plan(sender, step, stamp, dt, indices, velocity=(0.5, -0.25), origin=(1.0, 2.0)):
+    """A plan moving at a constant velocity: q(n) = origin + velocity * n dt, heading 0.3."""
+    n = np.asarray(indices)
+    xy = np.asarray(origin) + np.outer(n * dt, velocity)
+    states = np.column_stack([xy, np.full(n.size, 0.3)])
+    return PlanMessage(sender, step, stamp, n, states)
+
+
+def test_wire_round_trip_and_topics():
+    s = StateMessage(3, 12.5, np.array([1.0, -2.0, 0.5]))
+    back = StateMessage.from_bytes(s.to_bytes())
+    assert (back.robot, back.stamp) == (3, 12.5)
+    assert np.array_equal(back.state, s.state)
+    c = CommandMessage.from_bytes(CommandMessage(1, 2.0, np.array([0.3, 0.1, -0.2])).to_bytes())
+    assert np.array_equal(c.command, [0.3, 0.1, -0.2])
+    with pytest.raises(ValueError, match="bad magic"):
+        CommandMessage.from_bytes(s.to_bytes())
+    assert topic("sw", "plan", 4) == "sqp/sw/plan/4"
+    assert key_matches("sqp/sw/*/4", "sqp/sw/plan/4")
+    assert key_matches("sqp/**", "sqp/sw/plan/4")
+    assert not key_matches("sqp/sw/cmd/*", "sqp/sw/plan/4")
+
+
+@pytest.mark.parametrize("interpolate", [True, False])
+def test_retime_aligns_a_plan_by_its_time_stamp(interpolate):
+    dt, N = 0.2, 20
+    plan = _line_plan(1, 50, 10.0, dt, np.arange(N + 1))  # made at the sender's t = 10.0
+    now = 10.13  # my step 7 happens 0.13 s after the sender's step
+    out = retime(plan, now, 7, dt, N, interpolate)
+    assert out.step == 7 and out.time == 10.0
+    expected = np.array([1.0, 2.0]) + np.outer(0.13 + out.indices * dt, [0.5, -0.25])
+    np.testing.assert_allclose(out.states[:, :2], expected, atol=1e-12)
+    np.testing.assert_allclose(out.states[:, 2], 0.3)
+    # interpolated: every row inside the sender's span (it ends 0.13 s earlier than mine)
+    if interpolate:
+        assert out.indices.tolist() == list(range(N))
+
+
+def test_retime_of_a_sampled_plan_keeps_the_package_count():
+    dt, N = 0.2, 20
+    indices = np.array([0, 1, 2, 4, 8, 16])
+    plan = _line_plan(2, 9, 5.0, dt, indices)
+    out = retime(plan, 5.21, 3, dt, N, interpolate=False)
+    assert out.indices.tolist() == [0, 1, 3, 7, 15]  # n = i - 1.05 rounded, n >= 0
+    expected = np.array([1.0, 2.0]) + np.outer(0.21 + out.indices * dt, [0.5, -0.25])
+    np.testing.assert_allclose(out.states[:, :2], expected, atol=1e-12)
+
+
+def _agent_with_neighbour(max_age=1.0):
+    scenario = load_scenario("swap2")
+    net = InProcessNetwork()
+    ep = net.endpoint("agent/0")
+    agent = Agent(
+        make_controller(scenario, 0), ep, 0, "t", [1], AgentConfig(max_message_age=max_age)
+    )
+    other = net.endpoint("agent/1")
+    return scenario, net, agent, other
+
+
+def test_stale_plans_are_dropped_and_a_silent_neighbour_is_an_inflated_obstacle():
+    scenario, net, agent, other = _agent_with_neighbour(max_age=1.0)
+    cfg = scenario.controller
+    plan = _line_plan(1, 0, 0.0, cfg.mpc.dt, np.arange(cfg.mpc.horizon + 1))
+    other.publish(topic("t", "plan", 1), plan.to_bytes())
+    dt = cfg.mpc.dt
+    net.advance(0.1)
+    fresh, silent = agent.gather(0.1, 0)  # young: followed over my whole horizon
+    assert len(fresh) == 1 and not silent
+    line = np.array([1.0, 2.0]) + np.outer(0.1 + fresh[0].indices * dt, [0.5, -0.25])
+    np.testing.assert_allclose(fresh[0].states[:, :2], line, atol=1e-12)
+    net.advance(0.4)
+    fresh, silent = agent.gather(0.4, 2)  # older than hold - period: it stops at 0.5 s
+    assert len(fresh) == 1 and not silent
+    held = np.array([1.0, 2.0]) + 0.5 * np.array([0.5, -0.25])
+    np.testing.assert_allclose(fresh[0].states[0, :2], [1.2, 1.9], atol=1e-12)
+    np.testing.assert_allclose(fresh[0].states[1:, :2], np.tile(held, (cfg.mpc.horizon, 1)))
+    assert agent.stats.message_ages == pytest.approx([0.1, 0.4])
+    net.advance(1.5)
+    fresh, silent = agent.gather(1.5, 7)
+    assert not fresh and len(silent) == 1
+    assert agent.stats.stale_dropped == 1
+    ob = silent[0]
+    np.testing.assert_allclose(ob.position, held)  # where its plan stops it
+    inflation = min(cfg.mpc.v_max * 1.5, agent.config.silent_inflation_cap)
+    assert ob.radius == pytest.approx(cfg.robot.safety_radius + inflation)
+    # an older plan arriving late does not replace the newer one
+    other.publish(topic("t", "plan", 1), _line_plan(1, 0, -1.0, 0.2, [0]).to_bytes())
+    agent.gather(1.5, 7)
+    assert agent.heard[1].stamp == 0.0
+
+
+def test_inbox_delays_and_loses_reproducibly():
+    faults = FaultConfig(loss=0.0, delay=0.1, jitter=0.0, seed=3)
+    inbox = Inbox("me", faults)
+    inbox.push("sqp/s/plan/1", b"a", 0.0)
+    assert inbox.latest("sqp/s/plan/1", 0.05) is None
+    assert inbox.latest("sqp/s/plan/1", 0.1) == (b"a", 0.1)
+    # the state link is not faulted by default
+    inbox.push("sqp/s/state/1", b"s", 0.0)
+    assert inbox.latest("sqp/s/state/1", 0.0) == (b"s", 0.0)
+
+    def delivered(seed):
+        box = Inbox("me", FaultConfig(loss=0.3, seed=seed))
+        for i in range(2000):
+            box.push("sqp/s/plan/1", bytes([i % 256]), float(i))
+        return box.counts()[1]["sqp/s/plan/1"]
+
+    assert delivered(1) == delivered(1)
+    assert 0.65 < delivered(1) / 2000 < 0.75
+
+
+def test_random_phases_are_spread_and_seeded():
+    p = random_phases(4, 8, 0.2)
+    assert np.all((p >= 0) & (p < 0.2)) and np.unique(p).size == 8
+    assert np.array_equal(p, random_phases(4, 8, 0.2))
+    assert not np.array_equal(p, random_phases(5, 8, 0.2))
+
+
+def test_async_swap4_reaches_and_is_reproducible_under_faults():
+    scenario = load_scenario("swap4")
+    faults = FaultConfig(loss=0.3, delay=0.1, jitter=0.05)
+    a, _, agents = run_virtual(scenario, faults, seed=2)
+    b, _, _ = run_virtual(scenario, faults, seed=2)
+    assert a["reached"] and a["collisions"] == 0
+    assert a["mean_path_length_m"] == b["mean_path_length_m"]
+    assert a["messages_delivered"] == b["messages_delivered"]
+    assert 0.2 < a["realised_loss"] < 0.4
+    assert a["message_age_ms"]["median"] >= 100.0  # the 100 ms delay is in every age
+    assert len({ag.config.phase for ag in agents.values()}) == 4
+
+
+class _Raising:
+    """A controller that raises on every third step (an exception inside a solver)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.config = inner.config
+        self.nu = inner.nu
+        self.calls = 0
+
+    def step(self, state, obstacles, messages, k):
+        self.calls += 1
+        if self.calls % 3 == 0:
+            raise RuntimeError("injected solver exception")
+        return self.inner.step(state, obstacles, messages, k)
+
+    def set_formation(self, neighbours):
+        self.inner.set_formation(neighbours)
+
+
+def test_an_exception_in_a_step_is_a_failed_step_not_a_dead_agent():
+    from sqp_formation.controller import SQPController
+
+    def factory(cfg, goal, i):
+        return _Raising(SQPController(cfg, goal, i))
+
+    m, _, agents = run_virtual(load_scenario("swap4"), seed=1, factory=factory)
+    failed = sum(a.stats.failed_steps for a in agents.values())
+    assert failed == m["failed_steps"] > 0
+    assert m["failed_steps"] >= m["messages_sent"] // 3 - 4
+    assert m["reached"] and m["collisions"] == 0
+
+
+def test_a_killed_agent_is_avoided_and_a_restarted_one_reaches():
+    scenario = load_scenario("swap4")
+    m, world, _ = run_virtual(scenario, seed=0, kills={1: 4.0})
+    states = world.log().states
+    r = scenario.controller.robot.safety_radius
+    d = np.linalg.norm(states[:, :, None, :2] - states[:, None, :, :2], axis=3)
+    d[:, np.arange(4), np.arange(4)] = np.inf
+    assert m["watchdog_stops"] == 1
+    assert m["robots_reached"] == [True, False, True, True]
+    assert d.min() >= 2 * r - 0.01
+    # the dead robot does not move after the watchdog stopped it (0.5 s after the kill)
+    stop = round(4.6 / world.h)
+    np.testing.assert_allclose(states[stop:, 1, :2] - states[stop, 1, :2], 0.0)
+    m2, _, _ = run_virtual(scenario, seed=0, kills={1: 4.0}, restarts={1: 8.0})
+    assert m2["reached"] and m2["collisions"] == 0 and m2["agent_runs"] == 5
+
+
+class _Slow:
+    """Sleeps through one step, longer than its period."""
+
+    def __init__(self, inner, slow_call, sleep):
+        self.inner, self.config, self.nu = inner, inner.config, inner.nu
+        self.slow_call, self.sleep, self.calls, self.results = slow_call, sleep, 0, []
+
+    def step(self, state, obstacles, messages, k):
+        self.calls += 1
+        if self.calls == self.slow_call:
+            time.sleep(self.sleep)
+        res = self.inner.step(state, obstacles, messages, k)
+        self.results.append((k, res))
+        return res
+
+
+class _Recording:
+    """An in-process endpoint that keeps every command it publishes."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.commands: list[CommandMessage] = []
+
+    def publish(self, key, payload):
+        if "/cmd/" in key:
+            self.commands.append(CommandMessage.from_bytes(payload))
+        self.inner.publish(key, payload)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+def test_a_deadline_miss_flies_the_previous_plan_shifted():
+    scenario = load_scenario("swap2")
+    net = InProcessNetwork(clock=time.monotonic)
+    ep = _Recording(net.endpoint("agent/0"))
+    ctl = _Slow(make_controller(scenario, 0), slow_call=3, sleep=0.33)
+    agent = Agent(ctl, ep, 0, "t", [1], AgentConfig(period=0.2))
+    plant = net.endpoint("world")
+    start = np.array(scenario.robots[0].start)
+    plant.publish(topic("t", "state", 0), StateMessage(0, time.monotonic(), start).to_bytes())
+    stats = agent.run(until=time.monotonic() + 1.5)
+    assert stats.deadline_misses >= 1
+    k_prev, before = ctl.results[1]
+    # the commands published while step 3 overran: the step-2 plan's inputs, shifted
+    overrun = [c for c in ep.commands if c.stamp > agent.tick_time(k_prev + 1) + 0.19]
+    overrun = [c for c in overrun if c.stamp < agent.tick_time(k_prev + 1) + 0.33]
+    assert overrun, "no command was published during the overrun"
+    shifted = before.plan_inputs[2]
+    np.testing.assert_allclose(overrun[0].command, shifted)
+    assert np.array_equal(ep.commands[-1].command, np.zeros(3))  # stop on the way out
+
+
+@pytest.mark.parametrize(
+    ("extra", "field"),
+    [
+        (["--loss", "1.5"], "loss"),
+        (["--delay", "-1"], "delay"),
+        (["--jitter", "-3"], "jitter"),
+        (["--max-message-age", "0"], "max-message-age"),
+    ],
+)
+def test_run_async_bad_input_is_one_line_exit_2(extra, field):
+    out = subprocess.run(
+        [EXE, "run", "swap2", "--async", *extra], capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and field in lines[0], out.stderr
+
+
+def test_run_async_cli_prints_the_runtime_keys(tmp_path):
+    import json
+
+    path = tmp_path / "m.json"
+    out = subprocess.run(
+        [EXE, "run", "swap2", "--async", "--loss", "0.1", "--delay", "50", "--json", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    m = json.loads(path.read_text())
+    for key in (
+        "deadline_misses",
+        "message_age_ms",
+        "messages_sent",
+        "messages_delivered",
+        "realised_loss",
+        "agent_step_time_ms",
+        "wall_time_s",
+        "mean_path_length_m",
+    ):
+        assert key in m
+    assert m["reached"] and m["collisions"] == 0
+    assert "deadline misses" in out.stdout
+
+
+def test_threads_left_behind():
+    # the real-time loop's deadline timers are cancelled: no timer thread outlives a run
+    assert not [t for t in threading.enumerate() if isinstance(t, threading.Timer) and t.is_alive()]

@@ -1,49 +1,28 @@
 """One robot's convexified sequential-QP MPC.
 
-A control step, top to bottom (``SQPController.step``):
+A control step, top to bottom (``SQPController.step``), in three parts:
 
-1. the measured state and the neighbours' messages come in; the messages are aligned to
-   my prediction times (``_received``: ``neighbours.gather_neighbours`` and the formation
-   neighbours' plans);
-2. the linearisation point is the previous plan shifted one step, starting at the measured
-   state;
-3. ``linearize`` turns the nonlinear pieces — obstacle circles, robot half-planes, the
-   speed disk, the polar input costs and the formation cost — into affine or quadratic
-   pieces (``linearise``), written into the QP whose structure was fixed at setup;
-4. OSQP is updated with values only and warm-started from the previous solution shifted
-   (with ``SolverConfig.refine_eps_rel`` set, a QP it calls solved at its first
-   termination check goes on to a tighter tolerance: there the warm start passed a test
-   too loose to mean anything);
-5. the status and our own residual check decide whether the solution is used; otherwise the
-   documented fallback (previous plan shifted, then braking) gives the command;
-6. the command u_0 goes out, and my own plan is packed into the message I share.
+1. **gather**: the measured state and the neighbours' messages come in; the obstacles
+   are predicted over the horizon and the nearest given a slot, the messages are aligned
+   to my prediction times (``neighbours.gather_neighbours``, the formation neighbours'
+   plans);
+2. **drive**: the driver (``drivers``: real-time iteration or trust-region SQP, by
+   ``SQPConfig.mode``) linearises around the previous plan shifted one step, starting at
+   the measured state: every term of the convexified problem (``terms``: tracking, input
+   bounds or trust region, polar input costs, speed polygon, obstacle and robot
+   half-planes, formation) writes its values into a QP whose structure the terms fixed at
+   setup; OSQP is updated with values only, warm-started and solved; the status and our
+   own residual check decide whether the solution is used;
+3. **commit**: the plan (or the documented fallback: the previous plan shifted, then
+   braking) gives the command u_0, and my plan is packed into the message I share.
 
 The singularity at rest. In the thesis's inputs [v, phi, omega] the model (eq. 4.5) loses
 the phi column of its Jacobian at v = 0, so a QP linearised at rest cannot see that the
 velocity direction matters and a robot whose goal is beside or behind it would stall.
 Internally the controller therefore uses the world-frame velocity w = [a, b, omega]
 (``linearize.parametrisation``), in which eq. 4.5 is linear and has no singularity. The
-thesis's costs on phi, Delta v and Delta phi become Gauss–Newton terms; where the
-linearisation speed is below ``MPCConfig.speed_floor`` the direction of motion is undefined
-and the previous step's phi, relative to the heading, is kept (a robot that stops keeps its
-phi while it may turn; at rest phi = the last command's), and direction changes are scaled
-by the floor speed instead of 1/v. Commands and plans are reported in the thesis's inputs.
-
-In ``sqp.mode = "converged"`` the QPs form a trust-region SQP on the true merit (the
-nonlinear cost plus the QP's own slack penalties on the true violations): a step that does
-not lower it below the best plan so far — the linearisation point itself, flown from the
-measured state, to begin with — is rejected and the trust region halved. Its QPs also keep
-e . w >= 0 at the stages linearised at a crawl behind a faster one, the linearisation of
-v >= 0 (eq. 4.8d) along the held direction e: the Gauss–Newton terms see a velocity
-reversed along e only as a negative linearised speed, cheap, while in the thesis's inputs
-it is phi turned by pi, which R_eff's Delta phi weight (20) makes dear; without the row,
-plans arriving at a crawl reversed their tails and the SQP stalled up to +221 % above the
-reference's cost. Where the linearisation point itself reverses, the row's bound is its
-own e . w, so that it stays feasible inside any trust region. (The row used to hold at
-every stage: that made such QPs infeasible once the trust region had shrunk, and held
-a pentagon robot 31 % above the reference, ``compare pentagon --set formation.damping=0
---set sqp.crawl_cone=true``, step 42.) ``sqp.crawl_cone`` gives the real-time iteration
-the same protection.
+thesis's costs on phi, Delta v and Delta phi become Gauss–Newton terms
+(``terms.polar``); commands and plans are reported in the thesis's inputs.
 """
 
 import time
@@ -52,34 +31,22 @@ from dataclasses import replace
 
 import numpy as np
 
-from linearize import (
-    GaussNewtonGroups,
-    GaussNewtonTerms,
-    WorldVelocityKinematics,
-    circle_halfplanes,
-    linearize_dynamics,
-    polar_input_factors,
-    speed_polygon,
-    to_polar,
-    velocity_directions,
-)
-from linearize.angles import wrap_array
-from linearize.formation import distance_terms, heading_terms
+from linearize import WorldVelocityKinematics, linearize_dynamics, to_polar, velocity_directions
+from sqp_formation import truth
 from sqp_formation.config import ControllerConfig
 from sqp_formation.controller_base import ControllerBase
-from sqp_formation.messages import PlanMessage, align_many, make_message
+from sqp_formation.drivers import DRIVERS, Drive, TermSetup
+from sqp_formation.messages import PlanMessage, make_message
 from sqp_formation.model import input_bounds, make_model
 from sqp_formation.mpc_qp import MPCQuadraticProgram
-from sqp_formation.neighbours import (
-    NeighbourPlans,
-    no_robot_terms,
-    robot_halfplanes,
-)
-from sqp_formation.obstacles import Obstacle, obstacle_arrays, predict_centres
-from sqp_formation.osqp_backend import OSQPBackend
+from sqp_formation.neighbours import NeighbourPlans
+from sqp_formation.obstacles import Obstacle
+from sqp_formation.osqp_backend import OSQPBackend, QPSolution
+from sqp_formation.problem import StepInputs, gather
 from sqp_formation.results import StepResult
 from sqp_formation.status import SolveStatus
 from sqp_formation.subproblem import ConvexSubproblem, HalfPlaneTerms
+from sqp_formation.terms import LinearisationPoint, assemble, declare_all
 
 # 0-d float64 constants: numpy converts a Python float operand on every call, these it does not
 _ONE = np.array(1.0)
@@ -100,6 +67,9 @@ class SQPController(ControllerBase):
     ----------
     model : the true model (``PolarKinematics`` or ``SingleIntegrator``)
     u_min, u_max : (nu,) bounds of the model's inputs; every command lies within them
+    driver : the SQP driver chosen by ``SQPConfig.mode``
+    terms : the terms of the convexified problem, in QP order
+    qp : the QP whose structure the terms declared
     """
 
     def __init__(
@@ -113,64 +83,28 @@ class SQPController(ControllerBase):
         self.internal = WorldVelocityKinematics(mpc.dt) if self.polar else self.model
         self.nx, self.nu = self.model.nx, self.model.nu
         self.horizon = N = mpc.horizon
-        self.qp = MPCQuadraticProgram(
-            config,
-            self.nx,
-            self.nu,
-            {"obstacle": config.max_obstacles, "robot": config.avoidance.slots},
-            polar=self.polar,
-            formation_slots=config.formation.max_neighbours,
-            formation_band=config.formation.band is not None,
-        )
-        if backend is None and config.solver.backend != "osqp":
-            from sqp_formation.qpsolvers_backend import QpsolversBackend
-
-            self.backend = QpsolversBackend(self.qp, config.solver, config.solver.backend)
-        else:
-            self.backend = (backend or OSQPBackend)(self.qp, config.solver)
         self.u_min, self.u_max = input_bounds(config, self.nu)
         # bounds of the internal inputs: a, b within the speed disk's box, omega
         lo = -np.full(self.nu, mpc.v_max)
         if self.polar:
             lo[2] = -mpc.omega_max
         self._lo, self._hi = np.tile(lo, (N, 1)), np.tile(-lo, (N, 1))
-        trust = np.full(self.nu, np.inf)
-        if config.sqp.mode == "converged":
-            trust = config.sqp.trust_region * 2.0 * -lo
-        self._trust = trust
-        self._bounded_steps = bool(np.isfinite(trust).any())
-        self._converged_mode = config.sqp.mode == "converged"
-        self._trust_scale = 1.0
-        # which obstacle slots are used, by the number of obstacles given one (read-only)
-        self._obstacle_active = []
-        for used in range(config.max_obstacles + 1):
-            active = np.zeros((config.max_obstacles, N), dtype=bool)
-            active[:used] = True
-            active.setflags(write=False)
-            self._obstacle_active.append(active)
+        # the internal model is linear: its affine form never changes
+        dynamics = linearize_dynamics(self.internal, np.zeros((N, self.nx)), np.zeros((N, self.nu)))
+        setup = TermSetup(config, self.robot_id, self.nx, self.polar, dynamics, self._lo, self._hi)
+        self.driver = DRIVERS[config.sqp.mode](setup)
+        self.terms = self.driver.terms()
+        self.qp = MPCQuadraticProgram(config, self.nx, self.nu, declare_all(self.terms, self.polar))
+        if backend is None and config.solver.backend != "osqp":
+            from sqp_formation.qpsolvers_backend import QpsolversBackend
+
+            self.backend = QpsolversBackend(self.qp, config.solver, config.solver.backend)
+        else:
+            self.backend = (backend or OSQPBackend)(self.qp, config.solver)
         # configuration constants read every step (some are properties that build objects)
         self._policy = config.avoidance.policy
-        self._budget = config.sqp.iterations
-        self._robot_slots = config.avoidance.slots
-        self._map_box = None
-        if mpc.map_bounds is not None:
-            (xmin, xmax), (ymin, ymax) = mpc.map_bounds
-            self._map_box = (np.array([xmin, ymin]), np.array([xmax, ymax]))
-        self._times = mpc.dt * np.arange(1, N + 1)
         self._v_max = mpc.v_max
         self._robot_origin = config.solver.origin == "robot"
-        self._hold_check = config.sqp.hold_check and self.polar and not self._converged_mode
-        self.hold_restarts = 0  # steps linearised around holding still by the hold check
-        # the rest damping's Jacobian (2N, 1) of ones, when the QP has its group
-        self._rest_ones = None
-        if "rest_prox" in self.qp.gauss_newton_vars:
-            self._rest_ones = np.ones((2 * N, 1))
-            self._rest_ones.setflags(write=False)
-        self._keep_out = config.robot.safety_radius
-        # the internal model is linear: its affine form never changes
-        self._dynamics = linearize_dynamics(
-            self.internal, np.zeros((N, self.nx)), np.zeros((N, self.nu))
-        )
         self.set_goal(goal)
         self.reset()
 
@@ -193,6 +127,16 @@ class SQPController(ControllerBase):
             return None
         return self._states, self._model_inputs(self._states, self._inputs)
 
+    @property
+    def has_plan(self) -> bool:
+        """Whether a previous plan exists to shift."""
+        return self._states is not None
+
+    @property
+    def hold_restarts(self) -> int:
+        """Steps the hold check linearised around holding still (``SQPConfig.hold_check``)."""
+        return getattr(self.driver.hold_check, "restarts", 0)
+
     # -- the control step ----------------------------------------------------------------
     def step(
         self,
@@ -210,107 +154,18 @@ class SQPController(ControllerBase):
         t_start = time.perf_counter()
         state = self._check_state(state)
         k = self._k if k is None else int(k)
-        qp = self.qp
-        xbar, wbar = self._linearisation_point(state)
-        predicted, radii, slots, neighbours, formation = self._received(
-            state, obstacles, messages, k
-        )
-        warm = self._warm_start(xbar, wbar)
-        solution, iterations, sqp_iterations = None, 0, 0
-        solver_time = solve_time = 0.0
-        status = SolveStatus.UNSOLVED
-        recovered = False
-        merit = np.inf
-        self._trust_scale = 1.0
-        budget = self._budget
-        if slots.size == radii.size:  # every obstacle has a slot (slots is 0..K-1)
-            centres, slot_radii = predicted, radii
-        else:
-            centres, slot_radii = predicted[slots], radii[slots]
-        start = last_usable = None  # converged mode: the plan every iterate must beat
-        pending = None  # a subproblem already linearised around (xbar, wbar)
-        if self._hold_check and self._erratic(wbar):
-            pending = self.linearise(state, xbar, wbar, centres, slot_radii, neighbours, formation)
-            X0, W0 = self._flown(state, wbar)
-            xh, wh = self._linearisation_point(state, hold=True)
-            shifted = self._merit(X0, W0, centres, slot_radii, pending, formation)
-            if self._merit(xh, wh, centres, slot_radii, pending, formation) < shifted:
-                xbar, wbar = xh, wh  # holding still beats the shifted plan: start from there
-                warm = self._warm_start(xbar, wbar, cold=True)
-                pending = None
-                self.hold_restarts += 1
-        while sqp_iterations < budget:
-            if pending is None:
-                sub = self.linearise(state, xbar, wbar, centres, slot_radii, neighbours, formation)
-            else:
-                sub, pending = pending, None
-            if self._converged_mode and start is None:
-                # the linearisation point itself, flown from the measured state, is a plan
-                # too: an iterate is accepted only if it lowers the merit below it (the QP's
-                # model is blind to some true costs, e.g. reversing at a crawl flips phi by
-                # pi in the polar model but changes e . w only, and its solution can be
-                # worse than where it started)
-                start = self._flown(state, wbar)
-                merit = self._merit(*start, centres, slot_radii, sub, formation)
-            qp.write(sub)
-            result = self._solve(state, warm)
-            sqp_iterations += 1
-            iterations += result.iterations
-            solver_time += result.solver_time
-            solve_time += result.solve_time
-            status = result.status
-            if not status.usable:
-                if last_usable is None and not recovered and self._states is not None:
-                    # recovery: the shifted plan may sit where its own linearisation is
-                    # infeasible (e.g. inside a gap another robot claims); linearise once
-                    # more around holding still at the measured state, from a cold start
-                    # (converged mode: holding still is then the plan to beat)
-                    recovered, budget = True, budget + 1
-                    xbar, wbar = self._linearisation_point(state, hold=True)
-                    warm = self._warm_start(xbar, wbar, cold=True)
-                    start, merit = None, np.inf
-                    continue
-                break
-            X = result.x[qp.state_slice].reshape(-1, self.nx)
-            W = result.x[qp.input_slice].reshape(-1, self.nu)
-            if self._converged_mode:
-                # trust-region SQP on the true merit: a step that does not lower it is
-                # rejected and the trust region halved; an accepted one widens it again.
-                # The merit is that of the plan the robot would fly: the circumscribed
-                # speed polygon lets an iterate exceed v_max between its tangent points,
-                # and scoring the unclipped iterate accepted infeasible, too cheap plans
-                # that then blocked every later step (2 % above the reference on swap4).
-                W, X = self._clip_internal(W, X)
-                value = self._merit(X, W, centres, slot_radii, sub, formation)
-                last_usable = result
-                # a tie is accepted: at a fixed point the QP returns the plan it started
-                # from, and rejecting that would halve the trust region ten times
-                if value > merit + 1e-9 * max(1.0, abs(merit)):
-                    self._trust_scale *= 0.5
-                    if self._trust_scale < 1e-3:
-                        break
-                    continue
-                merit = min(merit, value)
-                self._trust_scale = min(1.0, 2.0 * self._trust_scale)
-            solution = result
-            if sqp_iterations >= budget:  # the last QP allowed: no convergence test needed
-                xbar, wbar = X, W
-                break
-            change = max(float(np.max(np.abs(W - wbar))), float(np.max(np.abs(X - xbar))))
-            xbar, wbar = X, W
-            warm = (result.x, result.y)
-            if change < self.config.sqp.tolerance:
-                break
+        gathered = gather(self, state, obstacles, messages, k)
+        xbar, wbar = self.start_point(state)
+        drive = self.driver.drive(self, state, gathered, xbar, wbar)
+        return self._commit(state, k, gathered, drive, t_start)
 
-        if solution is None and last_usable is not None:
-            # converged mode, no iterate beat the linearisation point: fly that plan
-            solution = last_usable
-            xbar, wbar = start
-        if solution is not None:
-            fallback = None
-            inputs, states = self._clip_internal(wbar, xbar.copy())
-            self._warm = (solution.x, solution.y)
-            status = solution.status
+    def _commit(self, state, k: int, gathered: StepInputs, drive: Drive, t_start: float):
+        """Keep the plan (or the fallback), send the command and the message."""
+        slack, multipliers = {}, {}
+        if drive.solution is not None:
+            fallback, states, inputs = None, drive.states, drive.inputs
+            self._warm = (drive.solution.x, drive.solution.y)
+            slack, multipliers = self._class_duals(drive.solution)
         else:
             fallback, states, inputs = self._fallback_plan(state)
             self._warm = None
@@ -322,24 +177,40 @@ class SQPController(ControllerBase):
         mpc = self.config.mpc
         self._sent = make_message(self._policy, self.robot_id, k, k * mpc.dt, states, self.horizon)
         self._k = k + 1
-        violations = self._violations(states, predicted, radii)
-        violations["robot"] = self._robot_violation(states)
+        violations = truth.violations(
+            self.config, states, gathered.predicted, gathered.radii, self._last_robot_terms
+        )
         return StepResult(
             command=command.copy(),
             plan_states=states.copy(),
             plan_inputs=model_inputs,
-            status=status,
+            status=drive.status,
             fallback=fallback,
-            qp_iterations=iterations,
-            sqp_iterations=sqp_iterations,
+            qp_iterations=drive.qp_iterations,
+            sqp_iterations=drive.sqp_iterations,
             step_time=time.perf_counter() - t_start,
-            solver_time=solver_time,
-            solve_time=solve_time,
+            solver_time=drive.solver_time,
+            solve_time=drive.solve_time,
             violations=violations,
-            recovered=recovered and solution is not None,
+            recovered=drive.recovered,
             message=self._sent,
-            neighbours=neighbours.count,
+            neighbours=gathered.neighbours.count,
+            slack=slack,
+            multipliers=multipliers,
+            infeasible_qps=drive.infeasible_qps,
         )
+
+    def _class_duals(self, solution: QPSolution) -> tuple[dict, dict]:
+        """Per constraint class: the summed slack (softened classes) and the largest
+        multiplier |y| of its rows in ``solution``."""
+        slack, multipliers = {}, {}
+        x, y = solution.x, solution.y
+        for name, (rows, slack_vars) in self.qp.class_rows.items():
+            if rows.size:
+                multipliers[name] = float(np.max(np.abs(y[rows])))
+            if slack_vars is not None and slack_vars.size:
+                slack[name] = float(np.sum(np.maximum(x[slack_vars], 0.0)))
+        return slack, multipliers
 
     def subproblem(
         self,
@@ -351,25 +222,24 @@ class SQPController(ControllerBase):
         """The first convex subproblem ``step`` would solve now (for inspection and tests)."""
         state = self._check_state(state)
         k = self._k if k is None else int(k)
-        xbar, wbar = self._linearisation_point(state)
-        predicted, radii, slots, neighbours, formation = self._received(
-            state, obstacles, messages, k
-        )
+        xbar, wbar = self.start_point(state)
+        return self.convexify(state, xbar, wbar, gather(self, state, obstacles, messages, k))
+
+    # -- the operations a driver uses (``drivers.Operations``) ---------------------------
+    def convexify(
+        self, state, xbar, wbar, gathered: StepInputs, trust_scale: float = 1.0
+    ) -> ConvexSubproblem:
+        """The convex subproblem linearised at (xbar (N+1, nx), wbar (N, nu))."""
         return self.linearise(
-            state, xbar, wbar, predicted[slots], radii[slots], neighbours, formation
+            state,
+            xbar,
+            wbar,
+            gathered.slot_centres,
+            gathered.slot_radii,
+            gathered.neighbours,
+            gathered.formation,
+            trust_scale,
         )
-
-    def _received(self, state, obstacles, messages, k):
-        """What the world and the neighbours gave this step, ready for ``linearise``.
-
-        Returns the obstacles' predicted centres (K, N, 2) and radii (K,), the indices of
-        those given a slot, the neighbours' aligned plans and the formation neighbours'.
-        """
-        centres, velocities, radii = obstacle_arrays(obstacles)
-        predicted = predict_centres(centres, velocities, self._times)  # (K, N, 2)
-        slots = self._nearest(state, centres, radii)
-        neighbours = self._neighbours(state, messages, k)
-        return predicted, radii, slots, neighbours, self._formation_plans(messages, k)
 
     def linearise(
         self,
@@ -380,230 +250,79 @@ class SQPController(ControllerBase):
         radii,
         neighbours: NeighbourPlans | None = None,
         formation=None,
+        trust_scale: float = 1.0,
     ) -> ConvexSubproblem:
         """The convex subproblem around (xbar (N+1, nx), wbar (N, nu) internal inputs).
 
         ``centres`` (S, N, 2) and ``radii`` (S,) are the obstacles given a slot, predicted
-        over the horizon; ``neighbours`` the aligned plans of the neighbours given a slot.
+        over the horizon; ``neighbours`` the aligned plans of the neighbours given a slot;
+        ``trust_scale`` the factor on the trust region (trust-region driver).
         """
-        mpc, N = self.config.mpc, self.horizon
-        reference = self._last_internal_reference(state)
-        if self._bounded_steps:
-            trust = self._trust * self._trust_scale
-            lower = np.minimum(np.maximum(self._lo, wbar - trust), self._hi)
-            upper = np.maximum(np.minimum(self._hi, wbar + trust), lower)
-        else:  # real-time iteration: the plain bounds, the same arrays every step
-            lower, upper = self._lo, self._hi
-        heading = normals = cone = forward = None
-        terms = {}
+        direction = speed = fast = None
         if self.polar:
-            # eq. 4.6 with the heading error wrapped to (-pi, pi]
-            heading = xbar[:, 2] - wrap_array(xbar[:, 2] - self.goal[2])
-            direction, speed_lin = velocity_directions(
-                wbar, xbar[:-1, 2], self._last_command[1], mpc.speed_floor
-            )
-            last_v, last_phi = self._last_command[0], self._last_command[1]
-            polar_terms = polar_input_factors(
-                wbar,
-                xbar[:-1, 2],
-                direction,
-                speed_lin,
-                last_speed=last_v,
-                last_phi=last_phi if last_v >= mpc.speed_floor else None,
-                phi_weight=mpc.input_weight[1],
-                dv_weight=mpc.effort_weight[0],
-                dphi_weight=mpc.effort_weight[1],
-            )
-            fast = speed_lin > mpc.speed_floor  # else the direction is held (a crawl)
-            if self._rest_ones is not None and not fast.all():
-                # a trust region where the shifted plan crawls: the phi terms' gradient
-                # there is 1 / speed_floor, a model only within about the floor
-                # (SQPConfig.rest_damping)
-                weight = np.repeat(np.where(fast, 0.0, self.config.sqp.rest_damping), 2)
-                terms["rest_prox"] = GaussNewtonTerms(
-                    self._rest_ones, -wbar[:, :2].reshape(-1), weight
-                )
-            # inscribed in real-time iteration (plans never too fast), circumscribed when
-            # iterated to convergence (exact at the fixed point), see ``speed_polygon``
-            normals, bound = speed_polygon(direction, mpc.v_max, outer=self._converged_mode)
-            if self._converged_mode or self.config.sqp.crawl_cone:
-                # crawling stages behind a faster one: no reversal against the held e
-                crawl = ~fast & np.logical_or.accumulate(fast)
-                if crawl.any() and self._converged_mode:
-                    # e . w >= 0 there, relaxed to the linearisation point where it reverses
-                    along = np.einsum("ij,ij->i", direction, wbar[:, :2])
-                    forward = np.where(crawl, np.minimum(along, 0.0), -bound)
-                elif crawl.any():
-                    cone = crawl
-        halfplanes = {}
-        S = self.config.max_obstacles
-        if S:
-            k = centres.shape[0]
-            if k:
-                hp = circle_halfplanes(
-                    xbar[None, 1:, :2], centres, (radii + self._keep_out)[:, None]
-                )
-            if k == S:  # every slot used: the arrays as they are
-                normal, offset = hp.normal, hp.offset
-            else:
-                normal = np.zeros((S, N, 2))
-                offset = np.zeros((S, N))
-                if k:
-                    normal[:k], offset[:k] = hp.normal, hp.offset
-            halfplanes["obstacle"] = HalfPlaneTerms(normal, offset, self._obstacle_active[k])
-        slots = self._robot_slots
-        if slots and neighbours is not None:
-            halfplanes["robot"] = robot_halfplanes(
-                self.config.avoidance,
-                self.robot_id,
-                neighbours,
-                xbar[1:, :2],
-                self._keep_out,
-                slots,
-            )
-            self._last_robot_terms = halfplanes["robot"]
-        elif slots:
-            halfplanes["robot"] = no_robot_terms(slots, N)
-        band = None
-        if formation is not None:
-            band = self._formation_terms(xbar, formation, terms)
-        if self.polar:  # the polar groups in factored form, the formation terms as they are
-            terms = GaussNewtonGroups(polar_terms, terms)
-        return ConvexSubproblem(
-            state0=state,
-            dynamics=self._dynamics,
-            input_lower=lower,
-            input_upper=upper,
+            floor = self.config.mpc.speed_floor
+            direction, speed = velocity_directions(wbar, xbar[:-1, 2], self._last_command[1], floor)
+            fast = speed > floor  # else the direction is held (a crawl)
+        point = LinearisationPoint(
+            state=state,
+            xbar=xbar,
+            wbar=wbar,
+            last_command=self._last_command,
             goal=self.goal,
-            heading_targets=heading,
-            effort_reference=reference,
-            halfplanes=halfplanes,
-            speed_normals=normals,
-            speed_bound=bound if self.polar else 0.0,
-            speed_forward=forward,
-            speed_cone=cone,
-            gauss_newton=terms,
-            formation_band=band,
+            centres=centres,
+            radii=radii,
+            neighbours=neighbours,
+            formation=formation,
+            trust_scale=trust_scale,
+            direction=direction,
+            speed=speed,
+            fast=fast,
         )
+        sub = assemble(self.terms, point)
+        self._last_robot_terms = sub.halfplanes.get("robot", self._last_robot_terms)
+        return sub
 
-    # -- formation (eq. 4.14) ----------------------------------------------------------
-    def _formation_plans(self, messages, k):
-        """Aligned plans of my formation neighbours: (desired (F,), states (F, N, nx),
-        valid (F, N)), or None without formation neighbours or messages from them."""
-        if not self._formation:
-            return None
-        by_sender = {m.sender: m for m in messages if m.sender in self._formation}
-        if not by_sender:
-            return None
-        ids = sorted(by_sender)
-        states, valid = align_many(
-            [by_sender[j] for j in ids], k, self.horizon, self.config.avoidance.interpolate
-        )
-        desired = np.array([self._formation[j] for j in ids])
-        return desired, states[:, 1:], valid[:, 1:]
-
-    def _formation_terms(self, xbar, formation, terms: dict):
-        """Add the formation Gauss–Newton terms to ``terms``; return the band rows."""
-        cfg, N = self.config.formation, self.horizon
-        F = cfg.max_neighbours
-        desired, states, valid = formation
-        C = desired.size
-        mine = np.broadcast_to(xbar[1:, :2], (F, N, 2)).reshape(-1, 2)
-        theirs = np.zeros((F, N, 2))
-        theirs[:C] = states[..., :2]
-        theirs[C:] = xbar[None, 1:, :2] + 1.0  # unused slots: any point, weight 0
-        weight = np.zeros((F, N))
-        weight[:C] = cfg.weight * valid
-        d = np.zeros((F, N))
-        d[:C] = desired[:, None]
-        dist = distance_terms(mine, theirs.reshape(-1, 2), d.ravel(), weight.ravel())
-        terms["form_dist"] = dist
-        if self.nx == 3:
-            head = np.zeros((F, N))
-            head[:C] = states[..., 2]
-            hweight = np.zeros((F, N))
-            hweight[:C] = cfg.heading_weight * valid
-            mine_head = np.broadcast_to(xbar[1:, 2], (F, N)).ravel()
-            terms["form_head"] = heading_terms(mine_head, head.ravel(), hweight.ravel())
-        if cfg.damping > 0 and C:
-            p = xbar[1:, :2].reshape(-1)
-            terms["form_damp"] = GaussNewtonTerms(
-                np.ones((p.size, 1)), -p, np.full(p.size, cfg.damping)
+    def solve_subproblem(self, sub: ConvexSubproblem, state, warm) -> QPSolution:
+        """Write ``sub`` into the QP and solve it from ``warm``; a back-end that raises
+        gives a failed solve (``SolveStatus.SOLVER_ERROR``), not a crashed loop."""
+        t0 = time.perf_counter()
+        try:
+            self.qp.write(sub)
+            return self._solve(state, warm)
+        except Exception:
+            qp = self.qp
+            return QPSolution(
+                status=SolveStatus.SOLVER_ERROR,
+                x=np.zeros(qp.n),
+                y=np.zeros(qp.m),
+                iterations=0,
+                solver_time=time.perf_counter() - t0,
+                solve_time=0.0,
+                primal_residual=np.inf,
             )
-        if cfg.band is None:
-            return None
-        eps = np.where(weight > 0, cfg.band, np.inf)
-        return dist.jacobian.reshape(F, N, 2), dist.constant.reshape(F, N), eps
 
-    # -- pieces of the step ----------------------------------------------------------------
-    def _merit(self, X, W, centres, radii, sub, formation) -> float:
-        """True nonlinear cost of a plan plus the QP's own slack penalties on its true
-        violations, row by row (l1 v + l2 v^2 per obstacle circle, robot half-plane, map
-        bound and formation band row at each step; hard classes with a large weight).
+    def iterate(self, result: QPSolution) -> tuple[np.ndarray, np.ndarray]:
+        """(states (N+1, nx), internal inputs (N, nu)) of a QP solution."""
+        qp = self.qp
+        X = result.x[qp.state_slice].reshape(-1, self.nx)
+        W = result.x[qp.input_slice].reshape(-1, self.nu)
+        return X, W
 
-        The converged mode's safeguard: Gauss–Newton SQP without it can drift (near the
-        goal the direction of motion is undefined and flips between iterations).
-        """
-        from sqp_formation.reference import nonlinear_cost
-
-        inputs = self._model_inputs(X, W)
-        value = nonlinear_cost(
+    def merit(self, X, W, gathered: StepInputs, sub: ConvexSubproblem) -> float:
+        """True cost of a plan plus the QP's slack prices on its true violations."""
+        return truth.merit(
             self.config,
             self.goal,
             X,
-            inputs,
+            self._model_inputs(X, W),
             self._last_command,
-            formation,
-            rest_speed=self.config.mpc.speed_floor,
+            gathered.slot_centres,
+            gathered.slot_radii,
+            sub.halfplanes.get("robot"),
+            gathered.formation,
         )
-        rel = self.config.relaxation
-        pos = X[1:, :2]
 
-        def penalty(v, r, price=None) -> float:  # v (..., N): violations per row and step
-            v = np.maximum(v, 0.0)
-            l1 = r.l1_weight if r.soft else 1e6
-            if r.soft and price is not None:  # the rows' own factor (avoidance.give_way)
-                l1 = l1 * price
-            return float((l1 * v).sum() + r.l2_weight * (v * v).sum())
-
-        if radii.size:
-            d = pos[None] - centres
-            value += penalty(
-                radii[:, None] + self._keep_out - np.hypot(d[..., 0], d[..., 1]), rel.obstacle
-            )
-        robots = sub.halfplanes.get("robot")
-        if robots is not None and robots.active.any():
-            short = robots.offset - np.einsum("snk,nk->sn", robots.normal, pos)
-            value += penalty(np.where(robots.active, short, 0.0), rel.robot, robots.price)
-        if self.config.mpc.map_bounds is not None:
-            (xmin, xmax), (ymin, ymax) = self.config.mpc.map_bounds
-            lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])
-            value += penalty(np.maximum(lo - pos, pos - hi).T, rel.map)
-        band = self.config.formation.band
-        if band is not None and formation is not None:
-            desired, theirs, valid = formation
-            d = pos[None] - theirs[..., :2]
-            err = np.abs(np.hypot(d[..., 0], d[..., 1]) - desired[:, None]) - band
-            value += penalty(np.where(valid, err, 0.0), rel.formation)
-        return float(value)
-
-    def _erratic(self, w: np.ndarray) -> bool:
-        """Whether the direction of motion of a plan (internal inputs (N, nu)) turns by more
-        than ``sqp.hold_check_turn`` rad between two consecutive stages that both move
-        faster than the speed floor."""
-        a, b = w[:, 0], w[:, 1]
-        fast = np.hypot(a, b) > self.config.mpc.speed_floor
-        both = fast[1:] & fast[:-1]
-        if not both.any():
-            return False
-        # the angle between consecutive velocities, without arctan2 of each
-        cross = a[:-1] * b[1:] - b[:-1] * a[1:]
-        dot = a[:-1] * a[1:] + b[:-1] * b[1:]
-        return bool(np.any(np.abs(np.arctan2(cross, dot))[both] > self.config.sqp.hold_check_turn))
-
-    def _linearisation_point(
-        self, state: np.ndarray, hold: bool = False
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def start_point(self, state: np.ndarray, hold: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Previous plan shifted one step and started at ``state``; hold still if none."""
         N = self.horizon
         if self._states is None or hold:
@@ -613,13 +332,9 @@ class SQPController(ControllerBase):
         xbar[0] = state
         return xbar, wbar
 
-    def _last_internal_reference(self, state: np.ndarray) -> np.ndarray:
-        """The exact part of Delta u_0's reference in the internal inputs."""
-        if self.polar:
-            return np.array([0.0, 0.0, self._last_command[2]])  # a, b: Gauss–Newton terms
-        return self._last_command
-
-    def _warm_start(self, xbar, wbar, cold: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    def warm_start(self, xbar, wbar, cold: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+        """(x, y) for the solver: the last solution shifted one stage (or zeros, cold),
+        with the linearisation point's states and inputs."""
         qp = self.qp
         if self._warm is None or cold:
             x, y = np.zeros(qp.n), None
@@ -630,6 +345,36 @@ class SQPController(ControllerBase):
         x[qp.input_slice] = wbar.ravel()
         return x, y
 
+    def flown(
+        self, state: np.ndarray, w: np.ndarray, reroll: bool
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(states, inputs) of the plan the robot would fly with internal inputs w from
+        ``state``: w clipped to the bounds, then rolled out."""
+        inputs, states = self.clip(w, self._rollout(state, w), reroll)
+        return states, inputs
+
+    def clip(
+        self, w: np.ndarray, states: np.ndarray, reroll: bool
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Inputs within their bounds and the speed disk, and the states they give.
+
+        OSQP is only accurate to its tolerance, and the circumscribed speed polygon lets
+        the plan exceed v_max slightly off its facet centres: with ``reroll``, where
+        clipping changes an input, the states are rolled out again (the internal model is
+        linear: a cumulative sum).
+        """
+        clipped = np.minimum(np.maximum(w, self._lo), self._hi)  # np.clip, without its overhead
+        if self.polar:
+            v_max = self._v_max
+            speed = np.hypot(clipped[:, 0], clipped[:, 1])
+            if speed.max() > v_max:  # else every scale below would be exactly 1
+                scale = np.minimum(_ONE, v_max / np.maximum(speed, _TINY_SPEED))
+                clipped[:, :2] *= scale[:, None]
+        if not reroll or np.array_equal(clipped, w):
+            return clipped, states
+        return clipped, self._rollout(states[0], clipped)
+
+    # -- pieces of the step ----------------------------------------------------------------
     def _model_inputs(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """Internal inputs (N, nu) -> the model's inputs, [v, phi, omega] for the polar robot."""
         if not self.polar:
@@ -649,12 +394,6 @@ class SQPController(ControllerBase):
             )
         return replace(result, x=result.x + offset)
 
-    def _flown(self, state: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(states, inputs) of the plan the robot would fly with internal inputs w from
-        ``state``: w clipped to the bounds, then rolled out."""
-        inputs, states = self._clip_internal(w, self._rollout(state, w))
-        return states, inputs
-
     def _rollout(self, state: np.ndarray, w: np.ndarray) -> np.ndarray:
         """States (N+1, nx) of internal inputs w (N, nu) flown from ``state`` (the internal
         model is linear: q_{n+1} = q_n + dt w_n)."""
@@ -662,26 +401,6 @@ class SQPController(ControllerBase):
         states[0] = state
         states[1:] = state + self.config.mpc.dt * np.cumsum(w, axis=0)
         return states
-
-    def _clip_internal(self, w: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Inputs within their bounds and the speed disk, and the states they give.
-
-        OSQP is only accurate to its tolerance, and in converged mode the circumscribed
-        speed polygon lets the plan exceed v_max slightly off its facet centres: there, where
-        clipping changes an input, the states are rolled out again (the internal model is
-        linear: a cumulative sum).
-        """
-        clipped = np.minimum(np.maximum(w, self._lo), self._hi)  # np.clip, without its overhead
-        if self.polar:
-            v_max = self._v_max
-            speed = np.hypot(clipped[:, 0], clipped[:, 1])
-            if speed.max() > v_max:  # else every scale below would be exactly 1
-                scale = np.minimum(_ONE, v_max / np.maximum(speed, _TINY_SPEED))
-                clipped[:, :2] *= scale[:, None]
-        if not self._converged_mode or np.array_equal(clipped, w):
-            # real-time iteration's inscribed polygon: clipping only trims solver tolerance
-            return clipped, states
-        return clipped, self._rollout(states[0], clipped)
 
     def _fallback_plan(self, state) -> tuple[str, np.ndarray, np.ndarray]:
         """Previous plan shifted one step, its tail braking; braking when none is left."""
@@ -697,30 +416,6 @@ class SQPController(ControllerBase):
         for n in range(N):
             states[n + 1] = self.internal.step(states[n], inputs[n])
         return kind, states, inputs
-
-    def _robot_violation(self, states) -> float:
-        """Largest violation (m) of the robot half-planes of the last QP by the plan."""
-        terms = self._last_robot_terms
-        if terms is None or not terms.active.any():
-            return 0.0
-        pos = states[None, 1:, :2]
-        short = terms.offset - np.einsum(
-            "snk,snk->sn", terms.normal, np.broadcast_to(pos, terms.normal.shape)
-        )
-        return float(max(0.0, np.max(short, where=terms.active, initial=0.0)))
-
-    def _violations(self, states, predicted, radii) -> dict[str, float]:
-        """Largest violation (m) of the true constraints by the plan, per class."""
-        out = {"obstacle": 0.0, "map": 0.0}
-        pos = states[1:, :2]
-        if radii.size:
-            diff = pos - predicted
-            reach = (radii + self._keep_out)[:, None]
-            out["obstacle"] = max(0.0, float((reach - np.hypot(diff[..., 0], diff[..., 1])).max()))
-        if self._map_box is not None:
-            lo, hi = self._map_box
-            out["map"] = max(0.0, float(np.maximum(lo - pos, pos - hi).max()))
-        return out
 
 
 __all__ = ["SQPController"]

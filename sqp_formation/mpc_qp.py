@@ -13,6 +13,7 @@ robot's phi, Delta v and Delta phi costs). Every block's entries are registered 
 step writes values only.
 """
 
+from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -42,6 +43,42 @@ so the values go to the solver as they are."""
 
 
 @dataclass(frozen=True)
+class GaussNewtonBlock:
+    """A group of Gauss–Newton residuals w_r (J_r . z[variables_r] + d_r)^2 declared by a term.
+
+    Attributes
+    ----------
+    name : the group's key in ``ConvexSubproblem.gauss_newton``
+    variables : ``f(states (N+1, nx), inputs (N, nu)) -> (R, k)`` indices into z of each
+        residual's k variables, from the QP's index arrays
+    """
+
+    name: str
+    variables: Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class QPStructure:
+    """The QP's blocks, as the terms of the convexified problem declare them at setup.
+
+    Attributes
+    ----------
+    halfplanes : constraint class -> slots (rows n . p_k >= b at every step k = 1..N)
+    polar : inputs are the polar robot's world velocity [a, b, omega]: the speed polygon
+        rows (4 per stage) and v^2 = a^2 + b^2 in the cost
+    gauss_newton : the Gauss–Newton groups, in the order their blocks are summed into P
+    formation_slots : formation neighbours F (the band rows are (2, F, N))
+    formation_band : add the band rows |d_ij - d_bar_ij| <= epsilon
+    """
+
+    halfplanes: dict[str, int]
+    polar: bool = False
+    gauss_newton: tuple[GaussNewtonBlock, ...] = ()
+    formation_slots: int = 0
+    formation_band: bool = False
+
+
+@dataclass(frozen=True)
 class HalfPlaneBlock:
     """Index maps of one class of half-plane constraints n . p_k >= b, k = 1..N.
 
@@ -65,14 +102,10 @@ class MPCQuadraticProgram:
 
     Parameters
     ----------
-    config : ControllerConfig
+    config : ControllerConfig (horizon, weights, map bounds, relaxation of each class)
     nx, nu : state and input dimensions of the model
-    halfplane_slots : number of slots per half-plane class, e.g. {"obstacle": 4}
-    polar : the inputs are the polar robot's world velocity [a, b, omega]
-        (``linearize.parametrisation``): adds the speed polygon and the Gauss–Newton costs
-    formation_slots : formation-neighbour slots: Gauss–Newton distance (and, polar,
-        heading) terms at every predicted step (eq. 4.14)
-    formation_band : add the band |d_ij - d_bar_ij| <= epsilon as constraint rows
+    structure : the blocks the terms declared (``QPStructure``); the QP knows nothing of
+        SQP modes, only of the blocks it is given
 
     Attributes
     ----------
@@ -81,22 +114,15 @@ class MPCQuadraticProgram:
     states : (N+1, nx) indices of the states in z; inputs : (N, nu)
     """
 
-    def __init__(
-        self,
-        config: ControllerConfig,
-        nx: int,
-        nu: int,
-        halfplane_slots: dict,
-        polar: bool = False,
-        formation_slots: int = 0,
-        formation_band: bool = False,
-    ):
+    def __init__(self, config: ControllerConfig, nx: int, nu: int, structure: QPStructure):
         mpc = config.mpc
         N = mpc.horizon
         self.config = config
+        self.structure = structure
         self.horizon, self.nx, self.nu = N, nx, nu
-        self.polar = polar
-        self.halfplane_slots = dict(halfplane_slots)
+        self.polar = polar = structure.polar
+        self.halfplane_slots = halfplane_slots = dict(structure.halfplanes)
+        formation_slots, formation_band = structure.formation_slots, structure.formation_band
 
         # -- variables ---------------------------------------------------------------
         n = 0
@@ -206,6 +232,17 @@ class MPCQuadraticProgram:
                 normal_index=self._a_index[f"hp_{name}"],
                 slack=block_vars[name],
             )
+        # constraint class -> (its rows, its slack variables or None when hard)
+        self.class_rows: dict[str, tuple[np.ndarray, np.ndarray | None]] = {
+            name: (block.rows.ravel(), None if block.slack is None else block.slack.ravel())
+            for name, block in self.blocks.items()
+        }
+        if self.has_map:
+            slack = None if self.map_slack is None else self.map_slack.ravel()
+            self.class_rows["map"] = (self.map_rows.ravel(), slack)
+        if self.band_rows is not None:
+            slack = None if self.band_slack is None else self.band_slack.ravel()
+            self.class_rows["formation"] = (self.band_rows.ravel(), slack)
 
         # -- constant entries of A -------------------------------------------------------
         data = self.A.data
@@ -272,16 +309,9 @@ class MPCQuadraticProgram:
                 slack_weights.append((var.ravel(), getattr(config.relaxation, name)))
         quad = [(v, rel) for v, rel in slack_weights if rel.l2_weight > 0]
         t_slack = [pattern.add(v, v) for v, _ in quad]
-        self.gauss_newton_vars = self._gauss_newton_groups() if self.polar else {}
-        if self.polar and config.sqp.rest_damping > 0 and config.sqp.mode == "rti":
-            self.gauss_newton_vars["rest_prox"] = U[:, :2].reshape(-1, 1)
-        if self.formation_slots:
-            pos = np.broadcast_to(X[None, 1:, :2], (self.formation_slots, N, 2))
-            self.gauss_newton_vars["form_dist"] = pos.reshape(-1, 2)
-            if nx == 3:
-                head = np.broadcast_to(X[None, 1:, 2:3], (self.formation_slots, N, 1))
-                self.gauss_newton_vars["form_head"] = head.reshape(-1, 1)
-            self.gauss_newton_vars["form_damp"] = X[1:, :2].reshape(-1, 1)
+        self.gauss_newton_vars = {
+            block.name: block.variables(X, U) for block in self.structure.gauss_newton
+        }
         t_gn = {
             name: (pattern.add(var[:, :, None], var[:, None, :]), var)
             for name, var in self.gauss_newton_vars.items()
@@ -445,17 +475,6 @@ class MPCQuadraticProgram:
         self._polar_out = (self._gn_hess[:h_end], self._gn_grad[:g_end])
         self._polar_weights = (None, None, None)  # (key, hess's, grad's) of the last weights
         self._polar_writer = True
-
-    def _gauss_newton_groups(self) -> dict[str, np.ndarray]:
-        """Variables of each Gauss–Newton residual (see ``linearize.polar_input_factors``)."""
-        U, X = self.inputs, self.states
-        prev = np.concatenate([[0], np.arange(self.horizon - 1)])  # row 0: Jacobian is zero
-        a_b_theta = np.column_stack([U[:, 0], U[:, 1], X[:-1, 2]])
-        return {
-            "phi": a_b_theta,
-            "dv": np.column_stack([U[:, 0], U[:, 1], U[prev, 0], U[prev, 1]]),
-            "dphi": np.column_stack([a_b_theta, a_b_theta[prev]]),
-        }
 
     def _build_shift_maps(self, block_vars: dict, block_rows: dict) -> None:
         """Index maps that shift a solution one stage forward (warm start)."""

@@ -13,8 +13,10 @@ from typing import NamedTuple
 import numpy as np
 
 from sqp_formation.config import ControllerConfig
+from sqp_formation.controller_base import ControllerBase
 from sqp_formation.messages import PlanMessage, align_many
 from sqp_formation.neighbours import NeighbourPlans
+from sqp_formation.obstacles import Obstacle, obstacle_arrays, predict_centres
 
 
 class FormationTargets(NamedTuple):
@@ -82,4 +84,74 @@ def formation_targets(
     return FormationTargets(desired, states[:, 1:], valid[:, 1:])
 
 
-__all__ = ["FormationTargets", "NeighbourPlans", "RobotCircles", "formation_targets"]
+@dataclass(frozen=True)
+class StepInputs:
+    """What one control step is given, aligned to my prediction times k+1..k+N.
+
+    Attributes
+    ----------
+    predicted : (K, N, 2) every obstacle's centre predicted at constant velocity (m)
+    radii : (K,) their radii r_obstacle (m), without r_safety
+    slots : (S,) int, sorted indices of the obstacles given a QP slot (all when K <= S)
+    neighbours : the neighbours within the communication radius (formation neighbours
+        always), aligned against the plan I shared last
+    formation : the formation neighbours' aligned plans, or None
+    """
+
+    predicted: np.ndarray
+    radii: np.ndarray
+    slots: np.ndarray
+    neighbours: NeighbourPlans
+    formation: FormationTargets | None
+
+    @property
+    def slot_centres(self) -> np.ndarray:
+        """(S, N, 2) predicted centres of the obstacles given a slot (m)."""
+        if self.slots.size == self.radii.size:  # every obstacle has a slot: 0..K-1
+            return self.predicted
+        return self.predicted[self.slots]
+
+    @property
+    def slot_radii(self) -> np.ndarray:
+        """(S,) radii of the obstacles given a slot (m)."""
+        if self.slots.size == self.radii.size:
+            return self.radii
+        return self.radii[self.slots]
+
+
+def gather(
+    controller: ControllerBase,
+    state: np.ndarray,
+    obstacles: Sequence[Obstacle],
+    messages: Sequence[PlanMessage],
+    k: int,
+) -> StepInputs:
+    """The obstacles, neighbours and formation targets of ``controller``'s step ``k``.
+
+    Parameters
+    ----------
+    controller : the controller whose step it is (its configuration, id, the plan it
+        shared last and its formation neighbours are read, nothing is changed)
+    state : (nx,) measured state (checked)
+    obstacles : the obstacles as seen now; moving ones are predicted at constant velocity
+    messages : the neighbours' messages as received (my own is ignored)
+    k : my control step
+    """
+    config = controller.config
+    centres, velocities, radii = obstacle_arrays(obstacles)
+    times = config.mpc.dt * np.arange(1, config.mpc.horizon + 1)
+    predicted = predict_centres(centres, velocities, times)  # (K, N, 2)
+    slots = controller._nearest(state, centres, radii)
+    neighbours = controller._neighbours(state, messages, k)
+    formation = formation_targets(config, controller._formation, messages, k)
+    return StepInputs(predicted, radii, slots, neighbours, formation)
+
+
+__all__ = [
+    "FormationTargets",
+    "NeighbourPlans",
+    "RobotCircles",
+    "StepInputs",
+    "formation_targets",
+    "gather",
+]

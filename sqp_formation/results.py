@@ -31,6 +31,13 @@ class StepResult:
         still at the measured state gave the solution
     message : the ``PlanMessage`` this robot shares after the step
     neighbours : neighbours constrained this step
+    slack : summed slack (m) of each softened constraint class ("obstacle", "robot",
+        "map", "formation") in the solution used; empty after a fallback
+    multipliers : largest multiplier |y| (the solver's dual) of each constraint class's
+        rows in the solution used, in cost units per m: an L1 penalty above a hard class's
+        largest multiplier reproduces the hard solution (exact penalty); empty after a
+        fallback
+    infeasible_qps : QPs of this step that the solver reported primal infeasible
     """
 
     command: np.ndarray
@@ -47,6 +54,9 @@ class StepResult:
     recovered: bool = False
     message: object = None
     neighbours: int = 0
+    slack: dict[str, float] = field(default_factory=dict)
+    multipliers: dict[str, float] = field(default_factory=dict)
+    infeasible_qps: int = 0
 
     @property
     def used_fallback(self) -> bool:

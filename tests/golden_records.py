@@ -32,6 +32,9 @@ CASES = {
     "swap4_full_N40": ("swap4", {"sharing": "full", "horizon": 40}),
     "pentagon": ("pentagon", {}),
     "circle8": ("circle", {"robots": 8}),
+    # the other drivers and strategies (``SQPConfig.mode``, ``hold_check``)
+    "swap4_converged": ("swap4", {"sqp": {"mode": "converged"}}),
+    "obstacle_hold_check": ("obstacle", {"sqp": {"hold_check": True}}),
 }
 STEP_FIELDS = ("command", "plan_states", "plan_inputs")
 STEP_SCALARS = ("qp_iterations", "sqp_iterations", "recovered", "neighbours")
@@ -41,6 +44,10 @@ def _scenario(case: str):
     name, options = CASES[case]
     options = dict(options)
     scenario = load_scenario(name, robots=options.pop("robots", None))
+    sqp = options.pop("sqp", None)
+    if sqp:
+        c = scenario.controller
+        scenario = replace(scenario, controller=replace(c, sqp=replace(c.sqp, **sqp)))
     scenario = scenario.with_overrides(**options) if options else scenario
     return replace(scenario, duration=STEPS * scenario.controller.mpc.dt)
 

@@ -89,7 +89,7 @@ def test_refine_continues_only_the_qps_that_stop_at_the_first_termination_check(
     for k in range(30):
         if k >= 3:
             ctl.qp.write(ctl.subproblem(q, obstacles))
-            warm = ctl._warm_start(*ctl._linearisation_point(q))
+            warm = ctl.warm_start(*ctl.start_point(q))
             a, b, best = (
                 OSQPBackend(ctl.qp, s).solve(warm[0].copy(), warm[1], True)
                 for s in (loose, refined, tight)
@@ -303,7 +303,7 @@ def _crawl_angles(cone: bool, goal, steps: int = 120):
     q, cosines = np.zeros(3), []
     for _ in range(steps):
         sub = ctl.subproblem(q)
-        _, wbar = ctl._linearisation_point(q)
+        _, wbar = ctl.start_point(q)
         fast = np.hypot(wbar[:, 0], wbar[:, 1]) > cfg.mpc.speed_floor
         crawl = ~fast & np.logical_or.accumulate(fast)
         r = ctl.step(q)
@@ -344,12 +344,11 @@ def test_converged_forward_row_keeps_a_reversed_linearisation_point_feasible():
     wbar = np.zeros((N, 3))
     wbar[:5, 0], wbar[5:, 0] = 0.5, -0.03
     xbar = ctl._rollout(state, wbar)
-    ctl._trust_scale = 1e-3
-    sub = ctl.linearise(state, xbar, wbar, np.zeros((0, N, 2)), np.zeros(0))
+    sub = ctl.linearise(state, xbar, wbar, np.zeros((0, N, 2)), np.zeros(0), trust_scale=1e-3)
     np.testing.assert_allclose(sub.speed_forward[5:], -0.03, atol=1e-12)
     assert np.all(sub.speed_forward[:5] < -0.5)  # free at the fast stages
     ctl.qp.write(sub)
-    result = ctl._solve(state, ctl._warm_start(xbar, wbar, cold=True))
+    result = ctl._solve(state, ctl.warm_start(xbar, wbar, cold=True))
     assert result.status.usable, result.status
     w = result.x[ctl.qp.input_slice].reshape(N, -1)
     assert np.all(w[5:, 0] >= -0.03 - 1e-3)  # no further back than the linearisation point
@@ -431,10 +430,17 @@ def test_rest_damping_weights_only_the_stages_below_the_speed_floor():
     np.testing.assert_array_equal(term.weight.reshape(N, 2)[:5], 0.0)
     np.testing.assert_array_equal(term.weight.reshape(N, 2)[5:], mu)
     np.testing.assert_allclose(term.value(wbar[:, :2].reshape(-1, 1)), 0.0, atol=1e-15)
-    wbar[5:, 0] = 0.5  # a plan that never crawls gets no such term
-    sub = ctl.linearise(state, ctl._rollout(state, wbar), wbar, np.zeros((0, N, 2)), np.zeros(0))
+    fast = wbar.copy()
+    fast[5:, 0] = 0.5  # a plan that never crawls gets no such term
+    sub = ctl.linearise(state, ctl._rollout(state, fast), fast, np.zeros((0, N, 2)), np.zeros(0))
     assert "rest_prox" not in sub.gauss_newton
-    off = SQPController(ControllerConfig(), (3.0, 0.0, 0.0))  # 0 by default: no term at all
+    # the same crawling plan: the default controller damps it, rest_damping = 0 has no term
+    default = SQPController(ControllerConfig(), (3.0, 0.0, 0.0))
+    assert default.config.sqp.rest_damping > 0.0
+    sub = default.linearise(state, xbar, wbar, np.zeros((0, N, 2)), np.zeros(0))
+    assert "rest_prox" in sub.gauss_newton
+    off = SQPController(ControllerConfig(sqp=SQPConfig(rest_damping=0.0)), (3.0, 0.0, 0.0))
+    assert "rest_prox" not in [block.name for block in off.qp.structure.gauss_newton]
     sub = off.linearise(state, xbar, wbar, np.zeros((0, N, 2)), np.zeros(0))
     assert "rest_prox" not in sub.gauss_newton
 
@@ -473,7 +479,7 @@ def test_refine_keeps_the_first_solution_when_the_continuation_runs_out_of_itera
     for _ in range(12):
         q = ctl.model.step(q, ctl.step(q, obstacles).command)
     ctl.qp.write(ctl.subproblem(q, obstacles))
-    warm = ctl._warm_start(*ctl._linearisation_point(q))
+    warm = ctl.warm_start(*ctl.start_point(q))
     loose = OSQPBackend(ctl.qp, SolverConfig(eps_abs=1e-7, max_iter=25, refine_eps_rel=0.0))
     capped = OSQPBackend(ctl.qp, SolverConfig(eps_abs=1e-7, max_iter=25, refine_eps_rel=1e-9))
     if public:

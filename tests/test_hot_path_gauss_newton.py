@@ -16,7 +16,9 @@ from linearize import (
 from linearize.angles import wrap_array
 from sqp_formation import ControllerConfig, MPCConfig
 from sqp_formation.config import FormationConfig
-from sqp_formation.mpc_qp import MPCQuadraticProgram
+from sqp_formation.mpc_qp import MPCQuadraticProgram, QPStructure
+from sqp_formation.terms.formation import formation_blocks
+from sqp_formation.terms.polar import polar_blocks
 
 
 def random_factors(rng, N: int, last_phi: float | None, weights=(0.7, 1.3, 0.4)):
@@ -33,9 +35,14 @@ def qp_for(horizon: int, formation_slots: int = 0) -> MPCQuadraticProgram:
         mpc=MPCConfig(horizon=horizon),
         formation=FormationConfig(max_neighbours=formation_slots),
     )
-    return MPCQuadraticProgram(
-        cfg, 3, 3, {"obstacle": 1, "robot": 2}, polar=True, formation_slots=formation_slots
+    blocks = polar_blocks() + (formation_blocks(formation_slots, 3) if formation_slots else ())
+    structure = QPStructure(
+        halfplanes={"obstacle": 1, "robot": 2},
+        polar=True,
+        gauss_newton=blocks,
+        formation_slots=formation_slots,
     )
+    return MPCQuadraticProgram(cfg, 3, 3, structure)
 
 
 def formation_terms(rng, F: int, N: int) -> dict[str, GaussNewtonTerms]:

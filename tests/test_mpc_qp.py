@@ -168,7 +168,7 @@ def test_in_place_update_equals_rebuild_from_scratch(mode):
     ctl, q, obs = drive(cfg, 10)
     sub = ctl.subproblem(q, obs)
     ctl.qp.write(sub)
-    fresh = MPCQuadraticProgram(cfg, ctl.nx, ctl.nu, ctl.qp.halfplane_slots, polar=ctl.polar)
+    fresh = MPCQuadraticProgram(cfg, ctl.nx, ctl.nu, ctl.qp.structure)
     fresh.write(sub)
     for name in ("q", "l", "u"):
         np.testing.assert_array_equal(getattr(ctl.qp, name), getattr(fresh, name))

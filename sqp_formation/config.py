@@ -1,7 +1,7 @@
 """Frozen configuration dataclasses; every value is checked once, on construction.
 
-Defaults are the thesis's Table 5.1. Errors name the field (``ConfigError``), so the
-scenario loader can prefix the section they came from.
+Defaults are the thesis's Table 5.1 where it has one; errors name the field
+(``ConfigError``). Every key: docs/configuration.md; why the defaults: docs/decisions.md.
 """
 
 import math
@@ -18,26 +18,20 @@ CONSTRAINT_CLASSES = ("obstacle", "map", "robot", "formation")
 
 @dataclass(frozen=True)
 class MPCConfig:
-    """Horizon, model and cost weights of one robot's MPC (thesis eqs. 4.5–4.9).
-
-    Weights are the diagonals for the polar model, state (x, y, theta) and input
-    (v, phi, omega). The single integrator uses the first two state weights and the speed
-    weight for both velocity components.
+    """Horizon, model, cost weights and bounds of one robot's MPC (thesis eqs. 4.5–4.9).
 
     Attributes
     ----------
     dt : sampling time Delta T (s)
     horizon : prediction horizon N (steps)
-    state_weight, terminal_weight : diagonals of Q and Q_f (eq. 4.6)
-    input_weight : diagonal of R (eq. 4.6)
-    effort_weight : diagonal of R_eff on Delta u (eq. 4.9), including Delta u_0 against
-        the last applied input
-    v_max : speed bound (m/s); omega_max : yaw-rate bound (rad/s). The velocity direction
-        phi relative to the heading is free (a quadrotor flies in any direction).
-    speed_floor : below this linearisation speed (m/s) the velocity direction is undefined;
-        the controller then keeps the previous phi and scales direction changes by this speed
-        (see ``sqp_formation.controller``)
-    map_bounds : ((x_min, x_max), (y_min, y_max)) in m, or None for no map constraint
+    model : ``"polar"`` (eq. 4.5) or ``"single_integrator"`` (eq. 4.1)
+    state_weight, terminal_weight : diagonals of Q, Q_f on the goal error (eq. 4.6)
+    input_weight : diagonal of R on (v, phi, omega), eq. 4.6
+    effort_weight : diagonal of R_eff on Delta u (eq. 4.9), u_0 against the last input
+    v_max : speed bound (m/s), eq. 4.8d
+    omega_max : yaw-rate bound (rad/s), eq. 4.8d; phi is free
+    speed_floor : linearisation speed (m/s) below which the direction phi is held
+    map_bounds : ((x_min, x_max), (y_min, y_max)) in m (eq. 4.8c), or None for none
     """
 
     dt: float = 0.2
@@ -75,7 +69,13 @@ class MPCConfig:
 
 @dataclass(frozen=True)
 class RobotGeometry:
-    """Robot radius and safety margin (m); r_safety = radius + safety_distance."""
+    """Robot radius and safety margin (m); r_safety = radius + safety_distance.
+
+    Attributes
+    ----------
+    radius : r_robot, the body's radius (m)
+    safety_distance : d_safety (m), the margin of eqs. 4.11a–4.13
+    """
 
     radius: float = 0.08
     safety_distance: float = 0.32
@@ -92,14 +92,13 @@ class RobotGeometry:
 
 @dataclass(frozen=True)
 class Relaxation:
-    """How one constraint class is enforced.
+    """How one constraint class is enforced: hard rows, or a penalised slack per row.
 
-    ``hard``: as a constraint. ``soft``: with a slack s >= 0 per constraint row, penalised
-    by ``l1_weight * s + l2_weight * s**2``. The L1 term is an exact penalty: when the hard
-    problem is feasible and the weight exceeds the constraint's multiplier, the soft
-    problem has the same solution. Where classes conflict the cheaper slack is spent: with
-    the robot rows' l1 above the obstacle rows' (5000 against 2000), ``narrow_passage``
-    cuts 6 mm into a wall.
+    Attributes
+    ----------
+    mode : ``"hard"`` or ``"soft"`` (a slack s >= 0 costing l1_weight s + l2_weight s^2)
+    l1_weight : cost per m of slack
+    l2_weight : cost per m^2 of slack
     """
 
     mode: str = "soft"
@@ -113,12 +112,21 @@ class Relaxation:
 
     @property
     def soft(self) -> bool:
+        """True when the class is soft (a penalised slack per row)."""
         return self.mode == "soft"
 
 
 @dataclass(frozen=True)
 class RelaxationConfig:
-    """Relaxation per constraint class."""
+    """A ``Relaxation`` per constraint class.
+
+    Attributes
+    ----------
+    obstacle : the obstacle half-planes (eq. 4.11a)
+    map : the map box (eq. 4.8c)
+    robot : the robot half-planes (eqs. 4.12, 4.13)
+    formation : the formation band (``FormationConfig.band``)
+    """
 
     obstacle: Relaxation = field(default_factory=Relaxation)
     map: Relaxation = field(default_factory=Relaxation)
@@ -135,40 +143,20 @@ class RelaxationConfig:
 
 @dataclass(frozen=True)
 class SolverConfig:
-    """QP solver settings (OSQP 1.x names) and our own acceptance check of its solution.
+    """QP solver settings (OSQP 1.x names) and our acceptance check of a solution.
 
-    ``backend`` is ``"osqp"`` (native: value updates, warm start) or any solver name that
-    qpsolvers finds installed (e.g. ``"clarabel"``), solved from scratch each time.
-
-    ``residual_tolerance`` is the largest constraint violation ||max(l - Az, Az - u, 0)||_inf
-    we accept from a solution OSQP calls solved (rows are in m, rad or m/s, so 1e-2 is 1 cm);
-    ``max_abs_value`` rejects finite garbage. The default accuracy (1e-3) is what a 5 Hz
-    control loop needs; tighten it for offline comparisons (``eps_rel = 1e-4``: 1.1-1.7
-    times the median OSQP time, swap4 p95 2.2 -> 7.0 ms).
-
-    ``refine_eps_rel`` (2e-4): a QP that OSQP calls solved at its first termination check
-    (25 ADMM iterations) resumes from its last iterate until ``eps_rel = refine_eps_rel``;
-    0 (or a value not below ``eps_rel``) turns this off. OSQP's relative criterion scales
-    with the data (||q|| is about 70 on ``swap4``, from the goal's coordinates), so late in
-    a run the warm start itself passes the first check at 1e-3 and the plan barely moves:
-    without the refinement ``compare swap4``'s worst sample is 19.5 % above the reference's
-    true cost. Those early stops are the cheap QPs; the ones that need more iterations keep
-    ``eps_rel``, where a plain ``eps_rel = 1e-4`` lengthens them too (a 4-seed slice of the
-    full grid took 2.48 times as long). An early stop is also an implicit damping (it
-    returns nearly the previous plan), so the refinement needs the crawl cone, the rest
-    damping (``SQPConfig``), a third of the formation damping (``FormationConfig``) and the
-    give-way price (``AvoidanceConfig``) beside it (README, "The nonlinear reference").
-
-    ``origin``: ``"world"`` solves the QP in world coordinates, ``"robot"`` in coordinates
-    centred on the robot's measured position (the same QP, shifted by value only). OSQP's
-    relative tolerances scale with the size of the data, so in world coordinates its accuracy
-    falls with the distance from the world's origin: with the scenario moved 100 m out,
-    ``narrow_passage`` no longer reaches (598 fallbacks: solutions fail the residual check)
-    and ``swap4`` falls back 58 times; 1000 m out ``obstacle`` and ``swap4`` fail too.
-    Centred on the robot the closed loop is the same at any offset (tested to 1e5 m). The
-    default stays ``"world"`` because every published result was measured with it (and the
-    formation scenarios, sensitive to the solver's accuracy, move: ``reconfigure`` ends
-    10 % off its shape with ``"robot"``).
+    Attributes
+    ----------
+    backend : ``"osqp"`` (warm-started updates) or a qpsolvers name, e.g. ``"clarabel"``
+    eps_abs, eps_rel : OSQP's absolute and relative termination tolerances
+    max_iter : OSQP's ADMM iteration limit per QP
+    polish : OSQP's solution polishing
+    adaptive_rho : OSQP's adaptive step size rho
+    time_limit : OSQP's time limit per solve (s); 0 for none
+    residual_tolerance : largest row violation accepted from a "solved" QP (row units)
+    max_abs_value : a solution with a larger entry is rejected
+    origin : QP coordinates: ``"world"``, or ``"robot"`` (centred on the robot)
+    refine_eps_rel : an early "solved" resumes to this ``eps_rel``; 0 turns it off
     """
 
     backend: str = "osqp"
@@ -201,57 +189,21 @@ class SolverConfig:
 
 @dataclass(frozen=True)
 class SQPConfig:
-    """Sequential convexification.
+    """Sequential convexification: one QP per step, or an SQP run to convergence.
 
-    ``mode="rti"``: one QP per control step (real-time iteration). ``mode="converged"``:
-    re-linearise around each QP solution until the largest change of a state or input is below
-    ``tolerance`` or ``max_iterations`` QPs were solved; each QP's inputs stay within
-    ``trust_region`` times the input range of the linearisation point.
-
-    ``crawl_cone`` (real-time iteration, polar robot; on by default): stages whose
-    linearisation speed is below ``MPCConfig.speed_floor`` behind a faster stage of the same
-    plan (a robot slowing down) keep their velocity within 67.5 degrees of the held
-    direction e: two facets of the speed polygon get one-sided bounds, a value change only.
-    The Gauss–Newton terms see a reversal along e at a crawl as a cheap negative speed; in
-    the thesis's inputs it is phi turned by pi (the converged mode's e . w >= 0 row,
-    eq. 4.8d, plays the same part). On ``compare pentagon``'s worst sample without it the
-    cone alone takes the real-time iteration from +52.9 % to +11.2 % above the reference's
-    true cost. Only on stages behind a faster one: a robot at rest must stay free to back
-    off (``narrow_passage`` deadlocks with a forward row at every stage).
-
-    ``rest_damping`` (real-time iteration, polar robot; 50 by default, 0 = off): a
-    Levenberg–Marquardt term ``rest_damping * ||(a_n, b_n) - (a_bar_n, b_bar_n)||^2`` (per
-    (m/s)^2 and stage) at every stage the shifted plan moves slower than
-    ``MPCConfig.speed_floor``. There the direction is held and the phi terms' gradient is
-    1 / speed_floor, a model only within about the floor of the shifted plan's velocity. A
-    QP solved accurately (``SolverConfig.refine_eps_rel``) leaves that region: it plans
-    bursts of speed inside a stop, the next plan is as erratic, and a robot that must turn
-    on the spot at its goal wanders around it. OSQP's early stops at 1e-3 hide this (they
-    return nearly the warm start). From rest to six goals with the refinement at 2e-4 and
-    the crawl cone, the largest distance from the goal after 12 s is 0.58-1.0 m on four of
-    them without the term; with 50, 1-2 mm on five and 0.59 m on (-1, 1, 3.0), which the
-    hold check settles with one restart; 200 settles all six but puts ``compare swap4``'s
-    worst sample at +8.3 % (100: +5.7 %, 50: +2.5 %).
-
-    ``hold_check`` (real-time iteration, polar robot; off by default): when the shifted plan
-    turns its direction of motion by more than ``hold_check_turn`` (rad) between two
-    consecutive stages faster than the speed floor, its true merit is compared with that of
-    holding still, and if holding still is cheaper the step linearises around holding
-    still (cold start). Without it a robot that must turn on the spot at its goal (by 2
-    rad or more) wanders around the goal at up to full speed: the Gauss–Newton phi terms
-    around an erratic plan charge a stop with that plan's phi changes, which the true cost
-    does not, and each QP plan is as erratic as the last (README, "Known defects"). Smooth
-    plans never trip it (the jump test costs about 10 us a step; the merit, 0.24 ms, is only
-    evaluated when it trips). Off by default. Measured with the defaults before the
-    refinement, on the full grid (6450 trials, 42 min either way) it costs the pentagon with
-    full sharing at N = 40 its reaches (104 of 150 against 147 of 150; the failures are
-    under process noise) and position sharing its few passes of the narrow passage (1 of
-    600 against 186), while the pentagon with exp2 (600 of 600 against 593), the narrow
-    passage with exp2 at N = 20 (149 against 142) and swap2 with position sharing at N = 40
-    (150 against 148) gain; and it moves the formation closed loops (``reconfigure``
-    arrives in 52.8 s instead of 35.0 s, 0.3 % off its shape instead of 4.7 %; with the
-    refinement, the cone and damping 100 but no rest damping it no longer reaches, 104
-    restarts).
+    Attributes
+    ----------
+    mode : ``"rti"`` (one QP per step) or ``"converged"`` (trust-region SQP)
+    max_iterations : converged mode: most QPs per step
+    tolerance : converged mode: stop when no state or input changes by more (its units)
+    trust_region : converged mode: input step limit, a fraction of the input range
+    crawl_cone : real-time iteration: keep slowing stages' velocity within 67.5 degrees
+        of the held direction (linearised v >= 0, eq. 4.8d)
+    hold_check : real-time iteration: linearise around holding still when that is cheaper
+        and the shifted plan turns sharply
+    hold_check_turn : the turn (rad) that trips the hold check
+    rest_damping : real-time iteration: weight per (m/s)^2 on velocity changes at stages
+        below ``speed_floor``; 0 turns it off
     """
 
     mode: str = "rti"
@@ -276,6 +228,7 @@ class SQPConfig:
 
     @property
     def iterations(self) -> int:
+        """QPs allowed per control step: 1 in real-time iteration, else ``max_iterations``."""
         return 1 if self.mode == "rti" else self.max_iterations
 
 
@@ -288,32 +241,16 @@ class AvoidanceConfig:
 
     Attributes
     ----------
-    sharing, rate, stride : what this robot shares each step (``SharingPolicy``):
-        ``"position"``, ``"full"``, ``"exponential"`` (rate R) or ``"uniform"`` (stride s)
-    mode : ``"buffered"``: both robots of a pair take the same separating line, the
-        perpendicular bisector of their two shared plans, and each keeps r_safety from it;
-        ``"one_sided"``: my plan keeps 2 r_safety from the neighbour's plan, the half-plane
-        oriented from my linearisation point; ``"priority"``: one-sided against neighbours
-        with a lower id only (they do not yield to me); ``"off"``: no robot constraints
-    interpolate : fill the predicted steps between a neighbour's samples by linear
-        interpolation (otherwise only steps that were sent are constrained, as in the thesis)
+    sharing : ``"position"`` (eq. 4.12), ``"full"`` (eq. 4.13), ``"exponential"`` or
+        ``"uniform"``
+    rate : exponential sharing's rate R (>= 2)
+    stride : uniform sharing's stride s (steps)
+    mode : ``"buffered"``, ``"one_sided"``, ``"priority"`` or ``"off"``
+    interpolate : fill the steps between a neighbour's samples (else skip them, the thesis)
     communication_radius : neighbours farther than this (m) are not constrained
-    max_neighbours : neighbour slots in the QP; at each predicted step the nearest
-        neighbours fill them
-    right_hand_bias : buffered mode: rotate each pair's separating line by this angle (rad)
-        so both pass on their right; breaks the symmetric standoffs of swaps early
-    give_way : my robot rows against a neighbour with a higher id (one that gives way to
-        me in a conflict) cost ``l1_weight / give_way``; rows against a lower id keep
-        ``l1_weight``. The same in the QP, the converged mode's merit and the reference.
-        A pair keeps apart only if at least one of the two keeps its half-plane; priced
-        alike, both can spend slack on the same line when a crossing leaves a robot little
-        room (swap4, full sharing, noise 2, seed 29, with the refinement: robot 2 planned
-        1.3 m into robot 0's side and robot 0 0.36 m into robot 2's, until they touched).
-        At 3 (the default; 1 prices every neighbour alike) the senior spends the slack and
-        the junior keeps its line, and the crossing resolves early
-        (``tests/test_neighbours.py``). A discount, not a premium, so that no robot row is
-        dearer than an obstacle row: with the junior's rows at 3 x 2000 the QP spent
-        obstacle slack instead (``narrow_passage`` clearance 0.290 m against 0.319 m)
+    max_neighbours : neighbour slots per predicted step in the QP (the nearest fill them)
+    right_hand_bias : buffered mode: rotation of the separating line (rad)
+    give_way : rows against a higher id cost ``l1_weight / give_way``
     """
 
     sharing: str = "exponential"
@@ -342,6 +279,7 @@ class AvoidanceConfig:
 
     @property
     def policy(self) -> SharingPolicy:
+        """The ``SharingPolicy`` of ``sharing``, ``rate`` and ``stride``."""
         return SharingPolicy(self.sharing, self.rate, self.stride)
 
     @property
@@ -356,21 +294,11 @@ class FormationConfig:
 
     Attributes
     ----------
-    weight : S0 on (||q_i - q_j|| - d_ij)^2 per neighbour and predicted step
-    heading_weight : S1 on the wrapped (theta_i - theta_j)^2 (polar robot)
-    damping : weight (per m^2 and step) on my predicted positions' change from the shifted
-        previous plan while I have formation neighbours. The neighbours' plans are one step
-        old, so a stiff formation cost alone makes the robots chase each other's stale
-        plans and oscillate; this proximal term damps that (a proximal Jacobi step).
-        Without it ``pentagon`` wanders (mean path 11.6 m instead of 7.6 m, 34 s to arrive).
-        It pulls real-time-iteration plans toward the previous one: with the refinement
-        (``SolverConfig.refine_eps_rel``) and the crawl cone, ``compare pentagon`` is up to
-        +10.2 % above the reference's true cost at 300 and +1.8 % at 100 (the default;
-        300 until the refinement was)
-    band : optional band |d_ij - d_bar_ij| <= band (m) as constraints, hard or soft per
-        ``relaxation.formation``; None for the cost alone
-    max_neighbours : formation-neighbour slots in the QP (the graph degree it can hold);
-        0 disables formation terms
+    weight : S0 on (||q_i - q_j|| - d_bar_ij)^2 per neighbour and step (per m^2)
+    heading_weight : S1 on the wrapped (theta_i - theta_j)^2 (per rad^2)
+    damping : proximal weight (per m^2 and step) on the change of planned positions
+    band : |d_ij - d_bar_ij| <= band (m) as constraints, or None for the cost alone
+    max_neighbours : formation-neighbour slots in the QP; 0 disables formation terms
     """
 
     weight: float = 3000.0
@@ -392,9 +320,16 @@ class FormationConfig:
 class ControllerConfig:
     """Everything one robot's convex MPC needs; fixed at setup.
 
-    ``max_obstacles`` is the number of obstacle slots in the QP: the nearest obstacles
-    fill them each step and unused slots get infinite bounds, so the sparsity pattern
-    never changes.
+    Attributes
+    ----------
+    mpc : horizon, model, weights, bounds (top level of a scenario's ``[controller]``)
+    robot : radius and safety distance
+    relaxation : hard or soft, per constraint class
+    solver : QP back-end, tolerances, acceptance check
+    sqp : real-time iteration or converged SQP
+    avoidance : sharing and reciprocal avoidance
+    formation : formation cost
+    max_obstacles : obstacle slots in the QP (the nearest obstacles fill them)
     """
 
     mpc: MPCConfig = field(default_factory=MPCConfig)

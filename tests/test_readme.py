@@ -1,0 +1,132 @@
+"""The README's promises: its Python example runs as written, its Quickstart's commands are
+Makefile targets, it stays short, and its links and those of docs/ lead somewhere.
+"""
+
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
+MAX_LINES = 250
+# Written concurrently by the runtime (issue 16) and Crazyflie (issue 17) work: a link to them
+# is not checked until they exist.
+PENDING = {ROOT / "docs" / "runtime.md", ROOT / "docs" / "crazyflie.md"}
+FENCE = re.compile(r"^```(?P<lang>\S*)\n(?P<body>.*?)^```$", re.MULTILINE | re.DOTALL)
+LINK = re.compile(r"!?\[[^\]]*\]\((?P<target>[^)\s]+)\)")
+HEADING = re.compile(r"^#{1,6} +(?P<text>.+?) *#*$", re.MULTILINE)
+
+
+def _blocks(text: str, lang: str) -> list[str]:
+    return [m["body"] for m in FENCE.finditer(text) if m["lang"] == lang]
+
+
+def _section(text: str, title: str) -> str:
+    match = re.search(rf"^## {re.escape(title)}\n(?P<body>.*?)(?=^## |\Z)", text, re.M | re.S)
+    assert match, f"README.md has no '## {title}' section"
+    return match["body"]
+
+
+def _slug(heading: str) -> str:
+    """GitHub's anchor for a heading: lower case, punctuation dropped, spaces to hyphens."""
+    text = re.sub(r"[`*]", "", heading).strip().lower()
+    return re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
+
+
+def _anchors(path: Path) -> set[str]:
+    text = FENCE.sub("", path.read_text(encoding="utf-8"))
+    anchors: set[str] = set()
+    for match in HEADING.finditer(text):
+        slug, n = _slug(match["text"]), 1
+        while slug in anchors:
+            slug, n = f"{_slug(match['text'])}-{n}", n + 1
+        anchors.add(slug)
+    return anchors
+
+
+def _documents() -> list[Path]:
+    return [README, *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def test_readme_is_short():
+    lines = README.read_text(encoding="utf-8").count("\n")
+    assert lines <= MAX_LINES, f"README.md has {lines} lines; move detail to docs/"
+
+
+def test_quickstart_is_make_demo_and_make_test_and_both_are_targets():
+    quickstart = _blocks(_section(README.read_text(encoding="utf-8"), "Quickstart"), "sh")
+    assert len(quickstart) == 1, "the Quickstart holds one sh block"
+    commands = [line.split("#")[0].strip() for line in quickstart[0].splitlines()]
+    assert [c for c in commands if c] == ["make demo", "make test"]
+    makefile = (ROOT / "Makefile").read_text(encoding="utf-8")
+    for target in ("demo", "test"):
+        assert re.search(rf"^{target}:", makefile, re.M), f"Makefile has no target {target}"
+
+
+def test_readme_has_a_python_example():
+    assert _blocks(README.read_text(encoding="utf-8"), "python")
+
+
+@pytest.mark.parametrize("index", range(len(_blocks(README.read_text("utf-8"), "python"))))
+def test_readme_python_example_runs_as_written(index, tmp_path, monkeypatch):
+    code = _blocks(README.read_text(encoding="utf-8"), "python")[index]
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, f"README.md python block {index + 1}", "exec"), {"__name__": "__main__"})
+
+
+@pytest.mark.parametrize("document", _documents(), ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_relative_links_lead_to_files_and_headings(document):
+    text = FENCE.sub("", document.read_text(encoding="utf-8"))
+    text = re.sub(r"`[^`\n]*`", "", text)  # links inside inline code are not links
+    broken = []
+    for match in LINK.finditer(text):
+        target = match["target"]
+        if re.match(r"[a-z]+:", target):
+            continue  # https:, mailto:
+        path_part, _, anchor = target.partition("#")
+        path = (document.parent / path_part).resolve() if path_part else document
+        if not path.exists():
+            if path not in PENDING:
+                broken.append(f"{target}: no such file")
+            continue
+        if anchor and path.suffix == ".md" and anchor not in _anchors(path):
+            broken.append(f"{target}: no heading with anchor #{anchor}")
+    assert not broken, f"{document.name}: broken links:\n" + "\n".join(broken)
+
+
+@pytest.mark.parametrize("document", _documents(), ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_tests_named_in_the_docs_exist(document):
+    """A figure's evidence is a test; ``tests/x.py::name`` or ``test_name`` must still exist."""
+    text = document.read_text(encoding="utf-8")
+    missing = []
+    for match in re.finditer(r"(tests/\w+\.py)(?:::(\w+))?|`(test_\w+)`", text):
+        path, name, bare = match.groups()
+        if bare:
+            sources = "".join(p.read_text("utf-8") for p in (ROOT / "tests").glob("*.py"))
+            found = re.search(rf"^\s*def {bare}\(", sources, re.M)
+        else:
+            file = ROOT / path
+            found = file.exists() and (
+                name is None or re.search(rf"^\s*def {name}\(", file.read_text("utf-8"), re.M)
+            )
+        if not found:
+            missing.append(match[0])
+    assert not missing, f"{document.name} names tests that do not exist: {missing}"
+
+
+@pytest.mark.parametrize(
+    ("heading", "slug"),
+    [
+        ("Formations (thesis §3.1–3.2, §4.7)", "formations-thesis-3132-47"),
+        ("QP coordinates (`solver.origin`)", "qp-coordinates-solverorigin"),
+        (
+            "The real-time iteration's accuracy settings",
+            "the-real-time-iterations-accuracy-settings",
+        ),
+        ("`relaxation.<class>.urgency` (removed)", "relaxationclassurgency-removed"),
+        ("`solver.refine_eps_rel`", "solverrefine_eps_rel"),
+    ],
+)
+def test_slugs_are_githubs(heading, slug):
+    assert _slug(heading) == slug

@@ -53,6 +53,20 @@ _ONE = np.array(1.0)
 _TINY_SPEED = np.array(1e-12)
 
 
+def _native_backend(name: str):
+    """The back-end factory ``f(qp, solver_config)`` for ``SolverConfig.backend``: our
+    persistent OSQP or PIQP back-ends, else qpsolvers' solver of that name."""
+    if name == "osqp":
+        return OSQPBackend
+    if name == "piqp":
+        from sqp_formation.piqp_backend import PIQPBackend
+
+        return PIQPBackend
+    from sqp_formation.qpsolvers_backend import QpsolversBackend
+
+    return lambda qp, settings: QpsolversBackend(qp, settings, name)
+
+
 class SQPController(ControllerBase):
     """Convexified MPC for one robot (thesis eq. 4.10, linearised each step).
 
@@ -61,7 +75,8 @@ class SQPController(ControllerBase):
     config : ControllerConfig, fixed for the controller's life
     goal : (nx,) goal state q_goal
     robot_id : this robot's id in the messages it sends
-    backend : optional QP back-end factory ``f(qp, solver_config)``; OSQP by default
+    backend : optional QP back-end factory ``f(qp, solver_config)``; by default the one
+        ``SolverConfig.backend`` names (``_native_backend``)
 
     Attributes
     ----------
@@ -95,12 +110,7 @@ class SQPController(ControllerBase):
         self.driver = DRIVERS[config.sqp.mode](setup)
         self.terms = self.driver.terms()
         self.qp = MPCQuadraticProgram(config, self.nx, self.nu, declare_all(self.terms, self.polar))
-        if backend is None and config.solver.backend != "osqp":
-            from sqp_formation.qpsolvers_backend import QpsolversBackend
-
-            self.backend = QpsolversBackend(self.qp, config.solver, config.solver.backend)
-        else:
-            self.backend = (backend or OSQPBackend)(self.qp, config.solver)
+        self.backend = (backend or _native_backend(config.solver.backend))(self.qp, config.solver)
         # configuration constants read every step (some are properties that build objects)
         self._policy = config.avoidance.policy
         self._v_max = mpc.v_max

@@ -136,6 +136,9 @@ def _parser() -> argparse.ArgumentParser:
     from sims import cli_runtime  # launch, agent, world, faults, run --async
 
     cli_runtime.register(sub)
+    from sims import cli_fly  # fly, virtual-crazyflie
+
+    cli_fly.register(sub)
     return p
 
 

@@ -40,7 +40,7 @@ def wrap_array(angle: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
 
 
 def wrap_float(angle: float) -> float:
-    """``wrap_angle`` for one Python float (hot paths): the same formula, bit for bit.
+    """``wrap_angle`` for one Python float ``angle`` (rad; hot paths): the same formula.
 
     Python's float ``%`` and ``np.mod`` both take fmod and move the result to the
     divisor's sign, so this equals ``wrap_angle(angle)`` exactly, without numpy's

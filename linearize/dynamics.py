@@ -9,7 +9,11 @@ import numpy as np
 class AffineDynamics:
     """q[n+1] ~= A[n] q[n] + B[n] u[n] + c[n] for n = 0..N-1.
 
-    Shapes: A (N, nx, nx), B (N, nx, nu), c (N, nx).
+    Attributes
+    ----------
+    A : (N, nx, nx) state Jacobians df/dq
+    B : (N, nx, nu) input Jacobians df/du
+    c : (N, nx) constants, so that the model is exact at the linearisation point
     """
 
     A: np.ndarray

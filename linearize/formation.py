@@ -42,7 +42,12 @@ def heading_terms(mine: np.ndarray, theirs: np.ndarray, weight: np.ndarray) -> G
 
     The wrapped error is theta - t with t = theta_bar - wrap(theta_bar - theirs), the
     neighbour's heading on the branch nearest my linearisation heading theta_bar.
-    Shapes: mine, theirs, weight (R,).
+
+    Parameters
+    ----------
+    mine : (R,) my linearisation headings theta_bar (rad)
+    theirs : (R,) the neighbours' headings at the same steps (rad)
+    weight : (R,) S1 per row (eq. 4.14)
     """
     target = mine - wrap_angle(mine - theirs)
     return GaussNewtonTerms(np.ones((mine.shape[0], 1)), -target, np.asarray(weight, float))

@@ -25,7 +25,11 @@ _MINUS_ONE = np.array(-1.0)  # 0-d: numpy converts a Python float operand on eve
 class GaussNewtonTerms:
     """R residuals r_i ~= J_i . z_i + d_i with weights w_i, each over k variables.
 
-    Shapes: jacobian (R, k), constant (R,), weight (R,).
+    Attributes
+    ----------
+    jacobian : (R, k) J, each row over its own k variables z_i
+    constant : (R,) d
+    weight : (R,) w
     """
 
     jacobian: np.ndarray
@@ -42,12 +46,12 @@ class GaussNewtonTerms:
         return 2.0 * (self.weight * self.constant)[:, None] * self.jacobian
 
     def value(self, z: np.ndarray) -> np.ndarray:
-        """(R,) linearised residuals at z (R, k)."""
+        """(R,) linearised residuals J_i . z_i + d_i at ``z`` (R, k)."""
         return np.einsum("rk,rk->r", self.jacobian, z) + self.constant
 
 
 def velocity_directions(w: np.ndarray, heading: np.ndarray, initial_phi: float, speed_floor: float):
-    """Unit direction (N, 2) and linearisation speed (N,) of world velocities w (N, >=2).
+    """Unit direction (N, 2) and linearisation speed (N,) of world velocities ``w`` (N, >=2).
 
     Below ``speed_floor`` the direction of motion is undefined; there the robot keeps the
     phi (direction relative to its heading, ``heading`` (N,) rad) of the previous stage —
@@ -144,7 +148,8 @@ def polar_input_factors(
 
     Parameters
     ----------
-    w_bar : (N, 3) linearisation inputs [a, b, omega]; theta_bar : (N,) headings theta_n
+    w_bar : (N, 3) linearisation inputs [a, b, omega]
+    theta_bar : (N,) linearisation headings theta_n (rad)
     direction, speed_lin : from ``velocity_directions``
     last_speed, last_phi : the applied input before this step (Delta u_0); ``last_phi``
         None when it is undefined (the robot was at rest), which drops Delta phi_0
@@ -199,8 +204,13 @@ def polar_input_factors(
 
 
 def polar_input_terms(*args, **kwargs) -> dict[str, GaussNewtonTerms]:
-    """``polar_input_factors(...)`` (the same parameters) expanded into its three groups
-    of ``GaussNewtonTerms``, ``"phi"``, ``"dv"`` and ``"dphi"``."""
+    """``polar_input_factors(...)`` expanded into its three groups of ``GaussNewtonTerms``,
+    ``"phi"``, ``"dv"`` and ``"dphi"``.
+
+    Parameters
+    ----------
+    *args, **kwargs : the parameters of ``polar_input_factors``, passed on unchanged
+    """
     return polar_input_factors(*args, **kwargs).groups()
 
 

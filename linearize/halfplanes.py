@@ -15,7 +15,10 @@ keeps solver tolerance (plans a few mm inside 2 r_safety) from counting as a con
 class HalfPlanes:
     """Constraints normal . p >= offset, for a batch.
 
-    Shapes: normal (..., 2) unit vectors, offset (...).
+    Attributes
+    ----------
+    normal : (..., 2) unit normals
+    offset : (...) offsets (m)
     """
 
     normal: np.ndarray

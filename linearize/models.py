@@ -19,8 +19,9 @@ class PolarKinematics:
 
     Parameters
     ----------
-    dt : float
-        Sampling time Delta T in seconds.
+    dt : sampling time Delta T (s)
+    nx, nu : state and input sizes (3, 3)
+    name : the model's name in ``MPCConfig.model``
     """
 
     dt: float
@@ -29,7 +30,17 @@ class PolarKinematics:
     name: str = "polar"
 
     def step(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Next state f(q, u), eq. 4.5; shapes (..., 3) and (..., 3) -> (..., 3)."""
+        """Next state f(q, u), eq. 4.5.
+
+        Parameters
+        ----------
+        q : (..., 3) states [x, y, theta]
+        u : (..., 3) inputs [v, phi, omega]
+
+        Returns
+        -------
+        (..., 3) the states one step ``dt`` later
+        """
         q = np.asarray(q, dtype=float)
         u = np.asarray(u, dtype=float)
         heading = q[..., 2] + u[..., 1]
@@ -46,6 +57,8 @@ class PolarKinematics:
 
         Parameters
         ----------
+        q : (..., 3) states [x, y, theta] to linearise at
+        u : (..., 3) inputs [v, phi, omega] to linearise at
         speed_floor : float
             The model is singular at v = 0: the phi column of B and the theta column of A
             are proportional to v and vanish. With ``speed_floor > 0`` those two columns are
@@ -74,7 +87,13 @@ class PolarKinematics:
         return A, B
 
     def velocity(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """World-frame velocity (m/s) of shape (..., 2)."""
+        """World-frame velocity (m/s) of shape (..., 2).
+
+        Parameters
+        ----------
+        q : (..., 3) states [x, y, theta]
+        u : (..., 3) inputs [v, phi, omega]
+        """
         heading = np.asarray(q)[..., 2] + np.asarray(u)[..., 1]
         v = np.asarray(u)[..., 0]
         return np.stack([v * np.cos(heading), v * np.sin(heading)], axis=-1)
@@ -102,14 +121,27 @@ class _Integrator:
 
 @dataclass(frozen=True)
 class SingleIntegrator(_Integrator):
-    """Single integrator, eq. 4.1: q = [x, y] (m), u = [u_x, u_y] (m/s), q+ = q + dt u."""
+    """Single integrator, eq. 4.1: q = [x, y] (m), u = [u_x, u_y] (m/s), q+ = q + dt u.
+
+    Parameters
+    ----------
+    dt : sampling time Delta T (s)
+    nx, nu : state and input sizes (2, 2)
+    name : the model's name in ``MPCConfig.model``
+    """
 
     nx: int = 2
     nu: int = 2
     name: str = "single_integrator"
 
     def velocity(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """World-frame velocity (m/s) of shape (..., 2)."""
+        """World-frame velocity (m/s) of shape (..., 2): the input ``u`` (..., 2) itself.
+
+        Parameters
+        ----------
+        q : (..., 2) states [x, y] (unused: the velocity does not depend on them)
+        u : (..., 2) inputs [u_x, u_y] (m/s)
+        """
         return np.asarray(u, dtype=float).copy()
 
 
@@ -119,6 +151,12 @@ class WorldVelocityKinematics(_Integrator):
 
     The convex controller's internal model for the polar robot (see
     ``linearize.parametrisation``): linear, so its Jacobians are constant.
+
+    Parameters
+    ----------
+    dt : sampling time Delta T (s)
+    nx, nu : state and input sizes (3, 3)
+    name : ``"world_velocity"``
     """
 
     nx: int = 3

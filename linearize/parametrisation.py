@@ -16,7 +16,13 @@ from linearize.angles import wrap_array
 
 
 def to_world_velocity(heading: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Polar input (..., 3) at heading (...,) -> world velocity input w (..., 3)."""
+    """Polar input ``u`` (..., 3) at ``heading`` (...,) -> world velocity input w (..., 3).
+
+    Parameters
+    ----------
+    heading : (...,) headings theta (rad)
+    u : (..., 3) polar inputs [v, phi, omega] (m/s, rad, rad/s)
+    """
     u = np.asarray(u, dtype=float)
     direction = np.asarray(heading) + u[..., 1]
     return np.stack(
@@ -25,10 +31,14 @@ def to_world_velocity(heading: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 
 def to_polar(heading: np.ndarray, w: np.ndarray, phi_at_rest: np.ndarray | float = 0.0):
-    """World velocity input w (..., 3) at heading (...,) -> polar input (..., 3).
+    """World velocity input ``w`` (..., 3) at ``heading`` (...,) -> polar input (..., 3).
 
-    Where the speed is below 1e-9 m/s the direction phi is undefined and
-    ``phi_at_rest`` is returned instead.
+    Parameters
+    ----------
+    heading : (...,) headings theta (rad)
+    w : (..., 3) world velocity inputs [a, b, omega] (m/s, m/s, rad/s)
+    phi_at_rest : phi (rad) returned where the speed is below 1e-9 m/s and the direction
+        is undefined
     """
     w = np.asarray(w, dtype=float)
     out = np.empty(w.shape)
@@ -61,7 +71,9 @@ def speed_polygon(direction: np.ndarray, v_max: float, sides: int = 8, outer: bo
     ----------
     direction : (N,) angle psi (rad) of the linearisation velocity per stage, or (N, 2)
         unit vectors
+    v_max : the speed disk's radius (m/s)
     sides : even number of polygon sides
+    outer : circumscribed (True) or inscribed (False), as above
 
     Returns
     -------

@@ -39,6 +39,12 @@ def project_into_cell(goal: np.ndarray, normals: np.ndarray, offsets: np.ndarray
     (two faces), whichever is feasible and nearest. Returns ``goal`` when K = 0; when the
     cell is empty (cannot happen for a robot inside its own cell) the least-violating
     candidate.
+
+    Parameters
+    ----------
+    goal : (2,) the point to project (m)
+    normals : (K, 2) the cell's face normals, pointing out of the cell
+    offsets : (K,) the faces' offsets (m): the cell is normals @ p <= offsets
     """
     if normals.shape[0] == 0:
         return goal.copy()
@@ -71,6 +77,9 @@ class BVCController(ControllerBase):
     ----------
     config : ControllerConfig (robot geometry, v_max, omega_max, dt, horizon for messages)
     goal : (nx,) goal state
+    robot_id : this robot's id in the messages it sends
+    backend : ignored (BVC solves no QP); accepted so that a factory can build any controller
+        with the same arguments
     stuck_steps : steps without progress on a face before the right-hand rule
     """
 
@@ -102,7 +111,20 @@ class BVCController(ControllerBase):
         self._sent: PlanMessage | None = None
 
     def cell(self, state, obstacles=(), messages=()) -> tuple[np.ndarray, np.ndarray]:
-        """The buffered Voronoi cell as half-planes normals (K, 2) . p <= offsets (K,)."""
+        """The buffered Voronoi cell as half-planes normals (K, 2) . p <= offsets (K,).
+
+        Parameters
+        ----------
+        state : (nx,) my measured state; its position (x, y) is the cell's site (m)
+        obstacles : ``Obstacle`` objects; each adds the half-plane tangent to its keep-out
+            circle (r_obstacle + r_safety) facing me
+        messages : the neighbours' ``PlanMessage`` objects; each within
+            ``communication_radius`` adds its buffered bisector (my own is skipped)
+
+        Returns
+        -------
+        normals, offsets : (K, 2) and (K,); K = 0 for an unconstrained robot
+        """
         p = np.asarray(state, dtype=float)[:2]
         rs = self.config.robot.safety_radius
         normals, offsets = [], []
@@ -136,7 +158,20 @@ class BVCController(ControllerBase):
         messages: Sequence[PlanMessage] = (),
         k: int | None = None,
     ) -> StepResult:
-        """Fly towards the goal projected into the buffered Voronoi cell."""
+        """Fly towards the goal projected into the buffered Voronoi cell.
+
+        Parameters
+        ----------
+        state : (nx,) measured state
+        obstacles : ``Obstacle`` objects as seen now
+        messages : the neighbours' ``PlanMessage`` objects as received (positions only)
+        k : control step; one more than the previous call's by default
+
+        Returns
+        -------
+        ``StepResult``: the command, a plan that holds the state this command reaches, and
+        the message to share (that state)
+        """
         t_start = time.perf_counter()
         state = self._check_state(state)
         k = self._k if k is None else int(k)

@@ -18,17 +18,27 @@ class ControllerBase:
     """Goal, formation neighbours and the checks on states and commands."""
 
     def set_goal(self, goal: Sequence[float]) -> None:
-        """Change the goal state (nx,)."""
+        """Change the goal state.
+
+        Parameters
+        ----------
+        goal : (nx,) goal state q_goal: (x, y, theta) in m, m, rad, or (x, y)
+        """
         goal = np.asarray(goal, dtype=float)
         if goal.shape != (self.nx,) or not np.all(np.isfinite(goal)):
             raise DimensionError(f"goal: expected {self.nx} finite numbers, got {goal!r}")
         self.goal = goal
 
     def set_formation(self, neighbours: dict[int, float]) -> None:
-        """Formation neighbours: sender id -> desired distance d_ij (m); {} for none.
+        """Set the formation neighbours.
 
         Formation neighbours are always communicated with and avoided, whatever the
         communication radius.
+
+        Parameters
+        ----------
+        neighbours : sender id -> desired distance d_bar_ij (m); {} for none; at most
+            ``formation.max_neighbours`` entries
         """
         F = self.config.formation.max_neighbours
         if len(neighbours) > F:

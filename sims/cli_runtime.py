@@ -8,6 +8,7 @@ clock). ``register`` adds them to the ``sqp-formation`` parser of ``sims.cli``.
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 from sqp_formation.errors import ConfigError
@@ -47,6 +48,10 @@ def register(subparsers) -> None:
     _zenoh_options(agent)
     agent.add_argument("--seed", type=int, default=0, help="seed of faults and phase")
     agent.add_argument("--stats", type=Path, help="write the agent's statistics as JSON")
+    agent.add_argument("--incarnation", type=int, default=0, help="restart count (phase seed)")
+    agent.add_argument(
+        "--start-timeout", type=float, default=60.0, help="wait this long for peers (s)"
+    )
     agent.set_defaults(func=_agent)
 
     world = subparsers.add_parser("world", help="run the simulated plant alone over Zenoh")
@@ -57,6 +62,11 @@ def register(subparsers) -> None:
     world.add_argument("--seed", type=int, default=0, help="noise seed")
     world.add_argument("--world-rate", dest="world_rate", type=float, default=50.0, help="Hz")
     world.add_argument("--json", type=Path, help="write the metrics as JSON")
+    world.add_argument("--hold", type=float, default=0.0, help="run at least this long (s)")
+    world.add_argument(
+        "--start-timeout", type=float, default=60.0, help="wait this long for the agents (s)"
+    )
+    world.add_argument("--quiet", action="store_true", help="print nothing")
     world.set_defaults(func=_world)
 
     faults = subparsers.add_parser(
@@ -92,6 +102,12 @@ def _fault_options(p: argparse.ArgumentParser) -> None:
 
 def _agent_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-message-age", type=float, help="drop plans older than this (s)")
+    p.add_argument(
+        "--async-margin",
+        type=float,
+        default=None,
+        help="added to the agents' safety distance (m), default 0.02",
+    )
 
 
 def _zenoh_options(p: argparse.ArgumentParser) -> None:
@@ -122,6 +138,15 @@ def _faults_from(args, seed: int = 0) -> FaultConfig:
     if not jitter >= 0.0:
         raise ConfigError("jitter", f"must be >= 0 ms, got {jitter:g}")
     return FaultConfig(loss=loss, delay=delay / 1e3, jitter=jitter / 1e3, seed=int(seed))
+
+
+def _margin(args) -> float:
+    from sims.world import ASYNC_MARGIN_M
+
+    margin = ASYNC_MARGIN_M if args.async_margin is None else args.async_margin
+    if not margin >= 0:
+        raise ConfigError("async-margin", f"must be >= 0 m, got {margin:g}")
+    return margin
 
 
 def _max_age(args) -> float | None:
@@ -170,8 +195,10 @@ def run_async(args) -> int:
         noise=ProcessNoise(args.noise, args.seed),
         max_message_age=age,
         factory=factory,
+        margin=_margin(args),
     )
     metrics["controller"] = args.controller
+    metrics["async_margin_m"] = _margin(args)
     metrics["async"] = {
         "loss": faults.loss,
         "delay_ms": 1e3 * faults.delay,
@@ -184,16 +211,409 @@ def run_async(args) -> int:
     return 0
 
 
-def _launch(args) -> int:
-    raise ConfigError("launch", "not available yet")
+def _scenario_argv(args) -> list[str]:
+    """The scenario options of ``args`` as a child process's command line."""
+    out = [args.scenario]
+    for flag, name in (
+        ("--robots", "robots"),
+        ("--horizon", "horizon"),
+        ("--sharing", "sharing"),
+        ("--rate", "rate"),
+        ("--stride", "stride"),
+        ("--avoidance", "avoidance"),
+        ("--alignment", "alignment"),
+        ("--solver", "solver"),
+    ):
+        value = getattr(args, name, None)
+        if value is not None:
+            out += [flag, str(value)]
+    if args.no_avoidance:
+        out.append("--no-avoidance")
+    for item in args.set:
+        out += ["--set", item]
+    return out
+
+
+def _fault_argv(args) -> list[str]:
+    out = []
+    for flag, name in (("--loss", "loss"), ("--delay", "delay"), ("--jitter", "jitter")):
+        if getattr(args, name) is not None:
+            out += [flag, repr(getattr(args, name))]
+    if args.max_message_age is not None:
+        out += ["--max-message-age", repr(args.max_message_age)]
+    if args.async_margin is not None:
+        out += ["--async-margin", repr(args.async_margin)]
+    return out
+
+
+def _stop_on_signals(stop) -> None:
+    """SIGTERM and SIGINT set ``stop`` (the loops end within a period, then close)."""
+    import signal
+
+    def handler(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def _check_id(scenario, robot: int, field: str) -> int:
+    M = len(scenario.robots)
+    if not 0 <= robot < M:
+        raise ConfigError(field, f"robot {robot} is not in {scenario.name} (ids 0..{M - 1})")
+    return robot
 
 
 def _agent(args) -> int:
-    raise ConfigError("agent", "not available yet")
+    """``sqp-formation agent --id I SCENARIO``: one robot's agent over Zenoh."""
+    import threading
+
+    import numpy as np
+
+    from sims import cli
+    from sims.world import agent_record, check_runtime_scenario, make_agent
+    from sqp_formation.runtime import zenoh_transport as zt
+
+    scenario = cli._load(args, robots=args.robots)
+    check_runtime_scenario(scenario)
+    robot = _check_id(scenario, args.id, "id")
+    faults = _faults_from(args, args.seed)
+    age = _max_age(args)
+    dt = scenario.controller.mpc.dt
+    M = len(scenario.robots)
+    phase = float(np.random.default_rng([args.seed, robot, args.incarnation]).uniform(0, dt))
+    stop = threading.Event()
+    _stop_on_signals(stop)
+    transport = zt.ZenohTransport(
+        f"agent/{robot}",
+        listen=[args.listen] if args.listen else None,
+        connect=args.connect,
+        faults=faults,
+    )
+    agent = None
+    try:
+        start_key, stop_key = (
+            zt.control_key(args.swarm, "start"),
+            zt.control_key(args.swarm, "stop"),
+        )
+        transport.subscribe(start_key)
+        transport.subscribe(stop_key)
+        agent = make_agent(
+            scenario, robot, transport, args.swarm, phase, 0.0, age, margin=_margin(args)
+        )
+        # a direct link to every other agent and to the world before saying I am up
+        if not transport.wait_peers(M, args.start_timeout, stop) and not stop.is_set():
+            raise ConfigError(
+                "connect",
+                f"robot {robot}: {transport.peers()} of {M} peers after {args.start_timeout:g} s",
+            )
+        transport.declare_alive(zt.alive_key(args.swarm, f"agent/{robot}"))
+        end = transport.now() + args.start_timeout
+        got = None
+        while got is None and not stop.is_set() and transport.now() < end:
+            got = transport.latest(start_key)
+            time.sleep(0.01)
+        if got is None:
+            if stop.is_set():
+                return 0
+            raise ConfigError("world", f"no start message after {args.start_timeout:g} s")
+        t0 = float(json.loads(got[0])["t0"])
+        obstacles = scenario.obstacles
+        agent.obstacles = lambda t: _obstacles_at(obstacles, t - t0)
+
+        def watch():
+            while not stop.wait(0.02):
+                if transport.latest(stop_key) is not None:
+                    stop.set()
+
+        threading.Thread(target=watch, daemon=True).start()
+        agent.run(until=t0 + scenario.duration + 5.0, stop=stop)
+    finally:
+        stop.set()
+        if agent is not None and args.stats is not None:
+            record = agent_record(agent)
+            record["phase"] = phase
+            args.stats.write_text(json.dumps(record) + "\n")
+        transport.close()
+    return 0
+
+
+def _obstacles_at(obstacles, t: float):
+    from sims.simulator import obstacles_at
+
+    return obstacles_at(obstacles, t)
 
 
 def _world(args) -> int:
-    raise ConfigError("world", "not available yet")
+    """``sqp-formation world SCENARIO``: the plant over Zenoh."""
+    import threading
+
+    from sims import cli
+    from sims.noise import ProcessNoise
+    from sims.world import check_runtime_scenario, world_process
+    from sqp_formation.runtime import zenoh_transport as zt
+
+    scenario = cli._load(args, robots=args.robots)
+    check_runtime_scenario(scenario)
+    noise = ProcessNoise(args.noise, args.seed)
+    stop = threading.Event()
+    _stop_on_signals(stop)
+    transport = zt.ZenohTransport(
+        "world", listen=[args.listen] if args.listen else None, connect=args.connect
+    )
+    try:
+        metrics = world_process(
+            scenario,
+            transport,
+            args.swarm,
+            args.world_rate,
+            noise,
+            hold_until=args.hold,
+            start_timeout=args.start_timeout,
+            stop=stop,
+        )
+    finally:
+        transport.close()
+    if metrics is None:
+        return 0
+    if args.json:
+        args.json.write_text(json.dumps(metrics, indent=2) + "\n")
+    if not args.quiet:
+        cli._print_run(metrics)
+    return 0
+
+
+def _parse_events(items: list[str], field: str, scenario) -> list[tuple[float, int]]:
+    """``ID@T`` items as (T, ID), checked."""
+    import math
+
+    out = []
+    for item in items:
+        robot, sep, at = item.partition("@")
+        try:
+            robot_id, t = int(robot), float(at)
+        except ValueError:
+            raise ConfigError(field, f"expected ID@T (robot id @ seconds), got {item!r}") from None
+        if not sep or not math.isfinite(t) or t < 0:
+            raise ConfigError(field, f"expected ID@T with T >= 0 s, got {item!r}")
+        out.append((t, _check_id(scenario, robot_id, field)))
+    return sorted(out)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _launch(args) -> int:
+    """``sqp-formation launch SCENARIO``: the world and one agent process per robot."""
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    from sims import cli
+    from sims.world import aggregate, check_runtime_scenario
+    from sqp_formation.runtime import zenoh_transport as zt
+
+    scenario = cli._load(args, robots=args.robots)
+    check_runtime_scenario(scenario)
+    _faults_from(args, args.seed)
+    _max_age(args)
+    _margin(args)
+    kills = _parse_events(args.kill, "kill", scenario)
+    restarts = _parse_events(args.restart, "restart", scenario)
+    for t, robot in restarts:
+        if not any(k == robot and tk < t for tk, k in kills):
+            raise ConfigError("restart", f"robot {robot} is not killed before {t:g} s")
+    if args.port is not None and not 0 < args.port < 65536:
+        raise ConfigError("port", f"must be a TCP port 1..65535, got {args.port}")
+    M = len(scenario.robots)
+    hub = f"tcp/127.0.0.1:{args.port or _free_port()}"
+    swarm = f"launch{os.getpid()}"
+    timeout = 60.0 + 3.0 * M
+    base = [sys.executable, "-m", "sims.cli"]
+    common = [*_scenario_argv(args), "--swarm", swarm, "--connect", hub]
+    tmp = tempfile.TemporaryDirectory(prefix="sqp-launch-")
+    folder = Path(tmp.name)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    procs: dict[str, subprocess.Popen] = {}
+    logs = []
+    killed: set[str] = set()
+    stats_files: list[Path] = []
+    incarnation = dict.fromkeys(range(M), 0)
+
+    def spawn(name: str, argv: list[str]) -> None:
+        out = open(folder / f"{name.replace('/', '-')}.log", "w")
+        logs.append(out)
+        procs[name] = subprocess.Popen(
+            argv, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )
+
+    def spawn_agent(robot: int) -> None:
+        n = incarnation[robot]
+        stats = folder / f"agent-{robot}-{n}.json"
+        stats_files.append(stats)
+        spawn(
+            f"agent/{robot}/{n}",
+            [
+                *base,
+                "agent",
+                *common,
+                "--id",
+                str(robot),
+                "--seed",
+                str(args.seed),
+                "--incarnation",
+                str(n),
+                "--stats",
+                str(stats),
+                "--start-timeout",
+                str(timeout),
+                *_fault_argv(args),
+            ],
+        )
+
+    hub_transport = zt.ZenohTransport("launcher", listen=[hub])
+    stop_key, start_key = zt.control_key(swarm, "stop"), zt.control_key(swarm, "start")
+    world_json = folder / "world.json"
+    failure = None
+    wall = time.perf_counter()
+    try:
+        hub_transport.subscribe(start_key)
+        hold = max((t for t, _ in restarts), default=-1.0) + 1.0 if restarts else 0.0
+        spawn(
+            "world",
+            [
+                *base,
+                "world",
+                *common,
+                "--noise",
+                str(args.noise),
+                "--seed",
+                str(args.seed),
+                "--json",
+                str(world_json),
+                "--hold",
+                str(hold),
+                "--quiet",
+                "--start-timeout",
+                str(timeout),
+            ],
+        )
+        for robot in range(M):
+            spawn_agent(robot)
+        end = time.monotonic() + timeout + 10.0
+        t0 = None
+        while t0 is None:
+            got = hub_transport.latest(start_key)
+            if got is not None:
+                t0 = float(json.loads(got[0])["t0"])
+                break
+            dead = [n for n, p in procs.items() if p.poll() is not None]
+            if dead:
+                failure = f"{dead[0]} exited before the start: {_tail(folder, dead[0])}"
+                break
+            if time.monotonic() > end:
+                failure = f"the processes did not connect within {timeout:g} s"
+                break
+            time.sleep(0.02)
+        schedule = sorted([(t, 0, r) for t, r in kills] + [(t, 1, r) for t, r in restarts])
+        while failure is None:
+            world = procs["world"]
+            if world.poll() is not None:
+                if world.returncode != 0:
+                    failure = (
+                        f"world exited with status {world.returncode}: {_tail(folder, 'world')}"
+                    )
+                break
+            now = hub_transport.now() - t0
+            while schedule and schedule[0][0] <= now:
+                _, kind, robot = schedule.pop(0)
+                name = f"agent/{robot}/{incarnation[robot]}"
+                if kind == 0:
+                    procs[name].kill()
+                    killed.add(name)
+                else:
+                    incarnation[robot] += 1
+                    spawn_agent(robot)
+            for name, p in procs.items():
+                if name != "world" and name not in killed and p.poll() not in (None, 0):
+                    failure = f"{name} exited with status {p.returncode}: {_tail(folder, name)}"
+            if failure is not None:
+                hub_transport.publish(stop_key, b"agent failed")
+            time.sleep(0.02)
+    except KeyboardInterrupt:
+        failure = "interrupted"
+    finally:
+        hub_transport.publish(stop_key, b"launcher done")
+        _reap(procs)
+        hub_transport.close()
+        for f in logs:
+            f.close()
+    wall_time = time.perf_counter() - wall
+    if failure is not None and not world_json.exists():
+        tmp.cleanup()
+        print(f"sqp-formation: error: launch: {failure}", file=sys.stderr)
+        return 1
+    world_metrics = json.loads(world_json.read_text())
+    records = [json.loads(f.read_text()) for f in stats_files if f.exists()]
+    tmp.cleanup()
+    metrics = aggregate(world_metrics, records, wall_time)
+    metrics["processes"] = 1 + M
+    metrics["pids"] = sorted(p.pid for p in procs.values())
+    metrics["kills"] = [{"robot": r, "t": t} for t, r in kills]
+    metrics["restarts"] = [{"robot": r, "t": t} for t, r in restarts]
+    metrics["async_margin_m"] = _margin(args)
+    metrics["launch"] = {
+        "loss": args.loss or 0.0,
+        "delay_ms": args.delay or 0.0,
+        "jitter_ms": args.jitter or 0.0,
+        "seed": args.seed,
+    }
+    print_runtime(metrics)
+    if args.json:
+        args.json.write_text(json.dumps(metrics, indent=2) + "\n")
+    if failure is not None:
+        print(f"sqp-formation: error: launch: {failure}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _tail(folder: Path, name: str) -> str:
+    """The last line a child wrote."""
+    path = folder / f"{name.replace('/', '-')}.log"
+    try:
+        lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    except OSError:
+        return "(no output)"
+    return lines[-1] if lines else "(no output)"
+
+
+def _reap(procs: dict, grace: float = 2.0) -> None:
+    """Wait up to ``grace`` s for every child to exit, then SIGTERM, then SIGKILL."""
+    import subprocess
+
+    end = time.monotonic() + grace
+    for p in procs.values():
+        try:
+            p.wait(timeout=max(end - time.monotonic(), 0.01))
+        except subprocess.TimeoutExpired:
+            pass
+    for sig in ("terminate", "kill"):
+        alive = [p for p in procs.values() if p.poll() is None]
+        if not alive:
+            return
+        for p in alive:
+            getattr(p, sig)()
+        for p in alive:
+            try:
+                p.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                pass
 
 
 def _faults(args) -> int:

@@ -41,6 +41,7 @@ from sqp_formation.runtime.wire import CommandMessage, StateMessage, topic
 log = logging.getLogger(__name__)
 
 WATCHDOG_S = 0.5  # a robot without a new command for this long is stopped (s)
+ASYNC_MARGIN_M = 0.02  # added to every agent's safety distance (docs/runtime.md)
 WORLD_RATE_HZ = 50.0
 
 
@@ -97,7 +98,24 @@ def formation_setup(scenario: Scenario) -> tuple[np.ndarray, list[dict], tuple]:
     return goals, [s.neighbours for s in slots], phases
 
 
-def make_controller(scenario: Scenario, robot: int, factory=None):
+def with_margin(scenario: Scenario, margin: float) -> Scenario:
+    """``scenario`` with ``margin`` (m) added to the robots' safety distance.
+
+    Parameters
+    ----------
+    scenario : the scenario
+    margin : extra safety distance (m), >= 0
+    """
+    if not (isinstance(margin, int | float) and math.isfinite(margin) and margin >= 0):
+        raise ConfigError("async-margin", f"must be a number >= 0 (m), got {margin!r}")
+    if margin == 0:
+        return scenario
+    c = scenario.controller
+    robot = replace(c.robot, safety_distance=c.robot.safety_distance + margin)
+    return replace(scenario, controller=replace(c, robot=robot))
+
+
+def make_controller(scenario: Scenario, robot: int, factory=None, margin: float = 0.0):
     """Robot ``robot``'s controller with its goal and formation neighbours.
 
     Parameters
@@ -105,7 +123,9 @@ def make_controller(scenario: Scenario, robot: int, factory=None):
     scenario : the scenario
     robot : robot id
     factory : ``f(config, goal, robot_id)``; ``SQPController`` by default
+    margin : added to the safety distance the controller keeps (m; ``with_margin``)
     """
+    scenario = with_margin(scenario, margin)
     if factory is None:
         from sqp_formation.controller import SQPController
 
@@ -126,6 +146,7 @@ def make_agent(
     t0: float,
     max_message_age: float | None = None,
     factory=None,
+    margin: float = ASYNC_MARGIN_M,
 ) -> Agent:
     """An ``Agent`` for robot ``robot`` of ``scenario`` on ``transport``.
 
@@ -139,6 +160,9 @@ def make_agent(
     t0 : the run's start on the transport's clock (s): obstacles move from there
     max_message_age : plans older than this are dropped (s); 1 s by default
     factory : controller class, ``SQPController`` by default
+    margin : added to the controller's safety distance (m): unsynchronised neighbours
+        plan from each other's plans up to a period old, and their buffered constraints
+        then overlap by up to about 2 cm (``docs/runtime.md``)
     """
     dt = scenario.controller.mpc.dt
     config = AgentConfig(period=dt, phase=phase % dt)
@@ -146,7 +170,7 @@ def make_agent(
         config = replace(config, max_message_age=max_message_age)
     obstacles = scenario.obstacles
     return Agent(
-        make_controller(scenario, robot, factory),
+        make_controller(scenario, robot, factory, margin),
         transport,
         robot,
         swarm,
@@ -282,6 +306,10 @@ class World:
         self.max_lag = max(self.max_lag, now - self.t)
         if stepped:
             self.publish()
+
+    def next_due(self) -> float:
+        """Clock time (s) of the next substep."""
+        return self.t0 + (self._n + 1) * self.h
 
     def _check_reached(self) -> None:
         if self.reached_at is None and self._reached(np.ones(self.M, dtype=bool)):
@@ -461,6 +489,7 @@ def run_virtual(
     restarts: dict[int, float] | None = None,
     rate: float = WORLD_RATE_HZ,
     swarm: str = "swarm",
+    margin: float = ASYNC_MARGIN_M,
 ) -> tuple[dict, World, dict[int, Agent]]:
     """The asynchronous run on a virtual clock, in one process.
 
@@ -476,6 +505,7 @@ def run_virtual(
     restarts : robot -> time (s) a new agent takes it over (a fresh controller)
     rate : the world's rate (Hz)
     swarm : swarm name of the key expressions
+    margin : added to every controller's safety distance (m; ``make_agent``)
 
     Returns
     -------
@@ -505,7 +535,7 @@ def run_virtual(
 
     def spawn(i: int, t: float, phase: float) -> None:
         ep = net.endpoint(f"agent/{i}/{incarnation[i]}", faults)
-        agents[i] = make_agent(scenario, i, ep, swarm, phase, 0.0, max_message_age, factory)
+        agents[i] = make_agent(scenario, i, ep, swarm, phase, 0.0, max_message_age, factory, margin)
         first = phase + dt * math.ceil((t - phase) / dt - 1e-9)
         heapq.heappush(queue, (first, AGENT, i, incarnation[i]))
 
@@ -546,60 +576,72 @@ def _hold(restarts: dict[int, float]) -> float:
     return max(restarts.values(), default=0.0) + 1.0 if restarts else 0.0
 
 
-def world_process(args, transport, log_json=None) -> dict:
-    """``sqp-formation world``: wait for every agent, start, run, publish the stop.
+def world_process(
+    scenario: Scenario,
+    transport,
+    swarm: str,
+    rate: float = WORLD_RATE_HZ,
+    noise: ProcessNoise | None = None,
+    hold_until: float = 0.0,
+    start_timeout: float = 60.0,
+    stop=None,
+) -> dict | None:
+    """The plant as its own process: wait for every agent, start, run, publish the stop.
 
     Parameters
     ----------
-    args : the parsed command line (scenario, swarm, noise, seed, world_rate, hold)
+    scenario : the scenario (no formation events)
     transport : an open ``ZenohTransport``
-    log_json : path to write the metrics to, or None
+    swarm : swarm name of the key expressions
+    rate : the world's rate (Hz)
+    noise : process noise
+    hold_until : see ``World``
+    start_timeout : how long to wait for the agents' liveliness tokens (s)
+    stop : a ``threading.Event`` that ends the run early (a signal), or None
+
+    Returns
+    -------
+    ``World.metrics()``, or None when stopped before the start. The start message
+    (``ctl/start``: JSON with ``t0`` on the shared clock) is published 0.3 s before t0 and
+    again every 0.2 s, for late and restarted agents; ``ctl/stop`` is published when the
+    run ends, however it ends.
     """
-    from sims import cli
+    import threading
+
     from sqp_formation.runtime import zenoh_transport as zt
 
-    scenario = cli._load(args, robots=args.robots)
     check_runtime_scenario(scenario)
-    noise = ProcessNoise(args.noise, args.seed)
-    world = World(
-        scenario,
-        transport,
-        args.swarm,
-        args.world_rate,
-        noise,
-        hold_until=getattr(args, "hold", 0.0) or 0.0,
-    )
+    stop = stop or threading.Event()
+    world = World(scenario, transport, swarm, rate, noise, hold_until=hold_until)
     M = len(scenario.robots)
-    swarm = args.swarm
+    stop_key, start_key = zt.control_key(swarm, "stop"), zt.control_key(swarm, "start")
+    transport.subscribe(stop_key)
     transport.declare_alive(zt.alive_key(swarm, "world"))
-    transport.subscribe(zt.control_key(swarm, "stop"))
     wanted = {zt.alive_key(swarm, f"agent/{i}") for i in range(M)}
-    if not transport.wait_alive(wanted, timeout=args.start_timeout):
-        missing = sorted(wanted - transport.alive())
-        raise ConfigError("world", f"agents not connected after {args.start_timeout} s: {missing}")
-    t0 = transport.now() + 0.3  # the start message has time to arrive before t0
-    start = json.dumps({"t0": t0, "robots": M}).encode()
-    start_key = zt.control_key(swarm, "start")
-    transport.publish(start_key, start)
-    while transport.now() < t0:
-        time.sleep(0.02)
-    world.start(t0)
-    last_start = t0
-    stop_key = zt.control_key(swarm, "stop")
     try:
-        while not world.done():
-            now = transport.now()
+        if not transport.wait_alive(wanted, timeout=start_timeout, stop=stop):
+            if stop.is_set():
+                return None
+            missing = sorted(k.rsplit("/", 2)[-1] for k in wanted - transport.alive())
+            raise ConfigError(
+                "world", f"agents {', '.join(missing)} not connected after {start_timeout:g} s"
+            )
+        t0 = transport.now() + 0.3  # the start message arrives before t0
+        start = json.dumps({"t0": t0, "robots": M}).encode()
+        transport.publish(start_key, start)
+        while transport.now() < t0 and not stop.is_set():
+            time.sleep(0.01)
+        world.start(t0)
+        last_start = t0
+        while not world.done() and not stop.is_set():
             if transport.latest(stop_key) is not None:
                 break
+            now = transport.now()
             world.advance(now)
-            if now - last_start >= 0.2:  # for late and restarted agents
+            if now - last_start >= 0.2:
                 transport.publish(start_key, start)
                 last_start = now
-            nxt = world.t0 + (world._n + 1) * world.h
-            time.sleep(max(nxt - transport.now(), 0.0))
+            time.sleep(max(world.next_due() - transport.now(), 0.0))
     finally:
         transport.publish(stop_key, b"world done")
-    metrics = world.metrics()
-    if log_json is not None:
-        log_json.write_text(json.dumps(metrics, indent=2) + "\n")
-    return metrics
+    return world.metrics()

@@ -15,12 +15,13 @@ import math
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from sqp_formation.errors import ConfigError
 from sqp_formation.messages import PlanMessage, make_message
+from sqp_formation.model import make_model
 from sqp_formation.obstacles import Obstacle
 from sqp_formation.runtime.align import retime, silent_obstacle
 from sqp_formation.runtime.wire import CommandMessage, StateMessage, topic
@@ -49,6 +50,7 @@ class AgentConfig:
     max_message_age: float = 1.0
     silent_inflation_cap: float = 0.4
     plan_hold: float | None = 0.5
+    predict_state: bool = True
 
     def __post_init__(self):
         for name in ("period", "max_message_age"):
@@ -183,6 +185,8 @@ class Agent:
         self._origin: float | None = None  # time of my step 0 (s)
         self._lock = threading.Lock()
         self.last_state: np.ndarray | None = None
+        self._last_command: np.ndarray | None = None
+        self._model = make_model(c)
 
     # -- one step ----------------------------------------------------------------------
     def tick_index(self, now: float) -> int:
@@ -253,10 +257,15 @@ class Agent:
         if got is None:
             return None
         try:
-            state = StateMessage.from_bytes(got[0]).state
+            measured = StateMessage.from_bytes(got[0])
         except ValueError as err:
             log.warning("robot %d: bad state: %s", self.robot, err)
             return None
+        state = measured.state
+        lag = now - measured.stamp
+        last = self._last_command
+        if self.config.predict_state and last is not None and 0 < lag < self.config.period:
+            state = replace(self._model, dt=lag).step(state, last)
         if self._origin is None:
             self._origin = now
         self.last_state = state
@@ -317,7 +326,9 @@ class Agent:
         return command, states, inputs
 
     def _publish_command(self, command: np.ndarray, now: float) -> None:
-        msg = CommandMessage(self.robot, now, np.asarray(command, dtype=float))
+        command = np.asarray(command, dtype=float)
+        self._last_command = command
+        msg = CommandMessage(self.robot, now, command)
         self.transport.publish(self._cmd_key, msg.to_bytes())
 
     def publish_stop(self) -> None:

@@ -178,8 +178,8 @@ def _fly(args) -> int:
                 flush=True,
             )
             flog = flight.fly()
-    finally:
-        plant.close(timeout=2.5)
+    finally:  # after a signal, do not wait for cflib's slow closing (it sent its zero setpoint)
+        plant.close(timeout=1.0 if flight is not None and flight.signal_at is not None else 2.5)
     end = flight.down_at or time.monotonic()
     log = _run_log(scenario, flog, controllers, goals, phases)
     from sims.metrics import run_metrics

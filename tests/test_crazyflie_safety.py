@@ -1,0 +1,165 @@
+"""The safety behaviours of ``sqp-formation fly`` against virtual Crazyflies (issue 17):
+Ctrl-C lands every drone, ``--estop`` (or a second Ctrl-C) stops them, an exception in the
+loop lands them, and the pre-flight checks refuse a misplaced drone or a low battery before
+anything takes off. Latencies are measured on the virtual side (both processes stamp with
+the system-wide ``time.monotonic()``) and printed, not asserted."""
+
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("cflib")
+
+from sims.virtual_crazyflie import DroneFaults, VirtualDroneSpec, VirtualSwarm
+from sqp_formation.crazyflie.cflib_adapter import CrazyflieSwarm
+from sqp_formation.crazyflie.flight import Flight, FlightConfig, RecordingController
+from tests.test_crazyflie_fly import swarm_file
+from tests.test_crazyflie_virtual import entries_for, free_udp_ports, wait_for
+
+pytestmark = pytest.mark.timeout(60)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def start_fly(tmp_path, path, *extra):
+    argv = [sys.executable, "-m", "sims.cli", "fly", "narrow_passage", "--crazyflies", str(path)]
+    argv += ["--cache", str(tmp_path / "cache"), *extra]
+    return subprocess.Popen(
+        argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+
+
+def interrupt_mid_flight(tmp_path, *extra, signals=1):
+    """Fly narrow_passage with two virtual drones, SIGINT the process 1 s into the mission
+    (``signals`` times, 0.3 s apart); returns the signal times, the virtual swarm, the exit
+    status and the time from the first signal to the exit (s)."""
+    ports = free_udp_ports(2)
+    path = swarm_file(tmp_path, "narrow_passage", ports)
+    vs = VirtualSwarm([VirtualDroneSpec(p) for p in ports]).start()
+    proc = start_fly(tmp_path, path, *extra)
+    try:
+        flying = wait_for(
+            lambda: all(d.first_velocity is not None for d in vs.drones), timeout=40.0
+        )
+        assert flying, proc.stderr.read() if proc.poll() is not None else "no setpoint"
+        time.sleep(1.0)
+        sent = []
+        for _ in range(signals):
+            sent.append(time.monotonic())
+            proc.send_signal(signal.SIGINT)
+            time.sleep(0.3)
+        code = proc.wait(timeout=15)
+        exited = time.monotonic() - sent[0]
+        wait_for(lambda: all(d.mode in ("landed", "locked") for d in vs.drones), timeout=3.0)
+        return sent, vs, code, exited, proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=5)
+        vs.close()
+
+
+def test_ctrl_c_lands_every_drone(tmp_path):
+    sent, vs, code, exited, stdout = interrupt_mid_flight(tmp_path)
+    latencies = [d.first_event("land", after=sent[0]) - sent[0] for d in vs.drones]
+    print(f"land after SIGINT: {[f'{1e3 * v:.1f} ms' for v in latencies]}, exit {exited:.2f} s")
+    assert code == 130
+    for d in vs.drones:
+        assert d.first_event("notify_stop", after=sent[0]) is not None
+        assert d.mode == "landed" and not d.crashed
+    assert "SIGINT" in stdout
+
+
+def test_ctrl_c_with_estop_stops_every_drone(tmp_path):
+    sent, vs, code, exited, _ = interrupt_mid_flight(tmp_path, "--estop")
+    latencies = [d.first_event("hl_stop", after=sent[0]) - sent[0] for d in vs.drones]
+    print(f"stop after SIGINT: {[f'{1e3 * v:.1f} ms' for v in latencies]}, exit {exited:.2f} s")
+    assert code == 130
+    for d in vs.drones:
+        assert d.first_event("land", after=sent[0]) is None
+        assert d.first_event("motors_off:hl_stop", after=sent[0]) is not None
+
+
+def test_a_second_ctrl_c_while_landing_stops_the_motors(tmp_path):
+    sent, vs, code, _, _ = interrupt_mid_flight(tmp_path, signals=2)
+    assert code == 130
+    for d in vs.drones:
+        land = d.first_event("land", after=sent[0])
+        stop = d.first_event("hl_stop", after=sent[1])
+        assert land is not None and stop is not None and land < stop
+
+
+@pytest.mark.parametrize(
+    ("faults", "match"),
+    [
+        (DroneFaults(estimate_offset=(1.0, 0.0)), r"cf1: position estimate .* is 1\.00 m from"),
+        (DroneFaults(battery=3.4), r"cf1: battery 3\.40 V below 3\.70 V"),
+    ],
+)
+def test_preflight_refuses_naming_the_drone_and_nothing_takes_off(tmp_path, faults, match):
+    ports = free_udp_ports(2)
+    path = swarm_file(tmp_path, "narrow_passage", ports)
+    specs = [VirtualDroneSpec(ports[0]), VirtualDroneSpec(ports[1], faults=faults)]
+    with VirtualSwarm(specs) as vs:
+        proc = start_fly(tmp_path, path)
+        try:
+            _, stderr = proc.communicate(timeout=40)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=5)
+        events = [k for d in vs.drones for _, k in d.events]
+    assert proc.returncode == 2
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and re.search(match, lines[0]), stderr
+    assert "cf0" not in lines[0]
+    assert "takeoff" not in events and "first_velocity" not in events
+
+
+class ExplodingAgent:
+    """An agent whose step raises (a bug in the loop, not a failed controller step)."""
+
+    def __init__(self, robot):
+        self.robot = robot
+        self.swarm = "test"
+        self.config = type("C", (), {"period": 0.2})()
+        self.controller = RecordingController(type("Ctl", (), {"u_max": np.ones(3)})())
+        self.obstacles = lambda t: []
+
+    def step_once(self, now):
+        raise RuntimeError("boom")
+
+
+class NullTransport:
+    def publish(self, key, payload):
+        pass
+
+
+def test_an_exception_in_the_loop_lands_every_drone_before_it_propagates(tmp_path):
+    ports = free_udp_ports(2)
+    vs = VirtualSwarm([VirtualDroneSpec(p, (2.0 * i, 0.0)) for i, p in enumerate(ports)]).start()
+    plant = CrazyflieSwarm(entries_for(ports), cache_dir=tmp_path / "cache")
+    network = type("Net", (), {"time": 0.0, "advance": lambda self, t: None})()
+    try:
+        plant.connect(timeout=5.0)
+        plant.start_logging()
+        config = FlightConfig(takeoff_duration=0.5, land_duration=0.5)
+        agents = [ExplodingAgent(i) for i in range(2)]
+        flight = Flight(
+            plant, agents, network, NullTransport(), config, lambda s, a: False, 10.0, 0.4
+        )
+        flight.preflight(np.array([[0.0, 0.0], [2.0, 0.0]]))
+        with pytest.raises(RuntimeError, match="boom"):
+            flight.fly()
+        assert wait_for(lambda: all(d.mode == "landed" for d in vs.drones))
+        for d in vs.drones:
+            assert d.first_event("land") is not None and not d.crashed
+        assert any("exception: RuntimeError: boom" in text for _, text in flight.events)
+    finally:
+        plant.close(timeout=3.0)
+        vs.close()

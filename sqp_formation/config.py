@@ -147,7 +147,7 @@ class SolverConfig:
 
     Attributes
     ----------
-    backend : ``"osqp"`` (warm-started updates) or a qpsolvers name, e.g. ``"clarabel"``
+    backend : ``"osqp"``, ``"piqp"`` (value updates) or a qpsolvers name, e.g. ``"clarabel"``
     eps_abs, eps_rel : OSQP's absolute and relative termination tolerances
     max_iter : OSQP's ADMM iteration limit per QP
     polish : OSQP's solution polishing

@@ -3,6 +3,7 @@ Makefile targets, it stays short, and its links and those of docs/ lead somewher
 """
 
 import re
+import shlex
 from pathlib import Path
 
 import pytest
@@ -73,6 +74,21 @@ def test_readme_python_example_runs_as_written(index, tmp_path, monkeypatch):
     code = _blocks(README.read_text(encoding="utf-8"), "python")[index]
     monkeypatch.chdir(tmp_path)
     exec(compile(code, f"README.md python block {index + 1}", "exec"), {"__name__": "__main__"})
+
+
+def test_readme_cli_transcripts_are_what_the_cli_prints(capsys):
+    """A ``$ sqp-formation ...`` block: the command, then exactly what it writes to stderr."""
+    from sims.cli import main
+
+    transcripts = [b for b in _blocks(README.read_text("utf-8"), "") if b.startswith("$ ")]
+    assert transcripts, "README.md shows no CLI transcript"
+    for block in transcripts:
+        command, *expected = block.rstrip("\n").split("\n")
+        argv = shlex.split(command.removeprefix("$ "))
+        assert argv[0] == "sqp-formation"
+        code = main(argv[1:])
+        assert code == 2, f"{command}: exit status {code}"
+        assert capsys.readouterr().err.splitlines() == expected
 
 
 @pytest.mark.parametrize("document", _documents(), ids=lambda p: p.relative_to(ROOT).as_posix())

@@ -36,6 +36,7 @@ from sqp_formation import truth
 from sqp_formation.config import ControllerConfig
 from sqp_formation.controller_base import ControllerBase
 from sqp_formation.drivers import DRIVERS, Drive, TermSetup
+from sqp_formation.drivers.base import Operations
 from sqp_formation.messages import PlanMessage, make_message
 from sqp_formation.model import input_bounds, make_model
 from sqp_formation.mpc_qp import MPCQuadraticProgram
@@ -67,7 +68,7 @@ def _native_backend(name: str):
     return lambda qp, settings: QpsolversBackend(qp, settings, name)
 
 
-class SQPController(ControllerBase):
+class SQPController(ControllerBase, Operations):
     """Convexified MPC for one robot (thesis eq. 4.10, linearised each step).
 
     Parameters
@@ -229,7 +230,8 @@ class SQPController(ControllerBase):
         messages: Sequence[PlanMessage] = (),
         k: int | None = None,
     ) -> ConvexSubproblem:
-        """The first convex subproblem ``step`` would solve now (for inspection and tests)."""
+        """The first convex subproblem ``step`` would solve now (for inspection and tests);
+        ``state``, ``obstacles``, ``messages`` and ``k`` as in ``step``."""
         state = self._check_state(state)
         k = self._k if k is None else int(k)
         xbar, wbar = self.start_point(state)
@@ -262,11 +264,18 @@ class SQPController(ControllerBase):
         formation=None,
         trust_scale: float = 1.0,
     ) -> ConvexSubproblem:
-        """The convex subproblem around (xbar (N+1, nx), wbar (N, nu) internal inputs).
+        """The convex subproblem around (``xbar`` (N+1, nx), ``wbar`` (N, nu) internal
+        inputs), the terms' values written at that point.
 
-        ``centres`` (S, N, 2) and ``radii`` (S,) are the obstacles given a slot, predicted
-        over the horizon; ``neighbours`` the aligned plans of the neighbours given a slot;
-        ``trust_scale`` the factor on the trust region (trust-region driver).
+        Parameters
+        ----------
+        state : (nx,) measured state
+        xbar, wbar : the linearisation point
+        centres, radii : (S, N, 2), (S,) the obstacles given a slot, predicted over the
+            horizon (m)
+        neighbours : the aligned plans of the neighbours given a slot, or None
+        formation : the formation neighbours' ``FormationTargets``, or None
+        trust_scale : factor on the trust region (trust-region driver)
         """
         direction = speed = fast = None
         if self.polar:

@@ -84,6 +84,9 @@ class HalfPlaneBlock:
 
     Attributes
     ----------
+    name : the constraint class ("obstacle", "robot")
+    slots : rows per predicted step
+    relaxation : the class's hard/soft setting and slack prices
     rows : (slots, N) constraint rows
     normal_index : (slots, N, 2) positions in A.data of the normal's x and y entries
     slack : (slots, N) slack variable indices, or None when hard
@@ -538,7 +541,8 @@ class MPCQuadraticProgram:
 
     # -- value writers: each control step ------------------------------------------------
     def write(self, sub) -> None:
-        """Copy a ``ConvexSubproblem`` into the value buffers (no allocation of structure)."""
+        """Copy the ``ConvexSubproblem`` ``sub`` into the value buffers (no allocation of
+        structure)."""
         self.write_initial_state(sub.state0)
         if sub.dynamics is not self._written_dynamics:  # a linear model is written once
             d = sub.dynamics
@@ -589,7 +593,8 @@ class MPCQuadraticProgram:
         forward: np.ndarray | None = None,
         cone: np.ndarray | None = None,
     ):
-        """Rows -bound <= normal . (a_n, b_n) <= bound; normals (N, 4, 2). Tighter rows at
+        """Rows -``bound`` <= normal . (a_n, b_n) <= ``bound`` (m/s); ``normals`` (N, 4, 2).
+        Tighter rows at
         some stages (see ``ConvexSubproblem``): ``forward`` (N,) the first pair's lower
         bounds (normal_0 . w >= forward); ``cone`` (N,) bool, normal_0 . w >= 0 and
         normal_3 . w <= 0 (the inscribed polygon's facets at +-22.5 degrees from e,
@@ -660,12 +665,13 @@ class MPCQuadraticProgram:
         np.multiply(polar.constants.take(constant), g_weight * factors.take(factor), out=grad)
 
     def write_initial_state(self, q0: np.ndarray) -> None:
-        """Equality q_0 = measured state (eq. 4.8a)."""
+        """Equality q_0 = ``q0``, the measured state (eq. 4.8a)."""
         self._init_l[...] = q0
         self._init_u[...] = q0
 
     def write_dynamics(self, A: np.ndarray, B: np.ndarray, c: np.ndarray) -> None:
-        """Rows q_{n+1} - A_n q_n - B_n u_n = c_n; shapes (N,nx,nx), (N,nx,nu), (N,nx)."""
+        """Rows q_{n+1} - A_n q_n - B_n u_n = c_n; ``A`` (N, nx, nx), ``B`` (N, nx, nu),
+        ``c`` (N, nx)."""
         data = self.A.data
         data[self._a_index["dyn_A"]] = -A
         data[self._a_index["dyn_B"]] = -B
@@ -673,7 +679,8 @@ class MPCQuadraticProgram:
         self.u[self.dyn_rows] = c
 
     def write_input_bounds(self, lower: np.ndarray, upper: np.ndarray) -> None:
-        """Input bounds, (N, nu) each (eq. 4.8d and the trust region)."""
+        """Input bounds ``lower`` <= u_n <= ``upper``, (N, nu) each (eq. 4.8d and the trust
+        region)."""
         self.l[self.input_rows] = lower
         self.u[self.input_rows] = upper
 
@@ -685,10 +692,12 @@ class MPCQuadraticProgram:
         active: np.ndarray,
         price: np.ndarray | None = None,
     ) -> None:
-        """Half-planes normal . p_k >= offset for slots x stages k = 1..N.
+        """Half-planes normal . p_k >= offset of class ``name``, slots x stages k = 1..N.
 
-        Shapes: normal (slots, N, 2), offset (slots, N), active (slots, N) bool; inactive
-        rows get an infinite lower bound and so constrain nothing.
+        Shapes: ``normal`` (slots, N, 2), ``offset`` (slots, N) m, ``active`` (slots, N)
+        bool; inactive rows get an infinite lower bound and so constrain nothing.
+        ``price`` (slots, N), when given, scales each soft row's L1 slack price (the
+        give-way price); None keeps the configured price.
         """
         block = self.blocks[name]
         self._written_halfplanes.pop(name, None)  # ``write`` records what it wrote
@@ -706,7 +715,8 @@ class MPCQuadraticProgram:
     def write_cost(
         self, goal: np.ndarray, heading_targets: np.ndarray | None, last_input: np.ndarray
     ) -> None:
-        """Linear cost terms: goal tracking (eq. 4.6) and Delta u_0 (eq. 4.9).
+        """Linear cost terms: tracking of ``goal`` (nx,) (eq. 4.6) and Delta u_0 against
+        ``last_input`` (nu,) (eq. 4.9).
 
         ``heading_targets`` (N+1,) is the goal heading unwrapped next to each stage's
         linearisation heading, so the quadratic penalises the wrapped error.
@@ -731,7 +741,7 @@ class MPCQuadraticProgram:
 
     @contextmanager
     def shifted(self, offset: np.ndarray):
-        """Inside the block q, l, u are those of the same QP in z' = z - offset:
+        """Inside the block q, l, u are those of the same QP in z' = z - ``offset`` (n,):
         q' = q + P offset, l' = l - A offset, u' = u - A offset (infinite bounds stay
         infinite); the buffers are restored afterwards."""
         saved = self.q.copy(), self.l.copy(), self.u.copy()
@@ -756,7 +766,7 @@ class MPCQuadraticProgram:
         return out
 
     def matvec(self, z: np.ndarray) -> np.ndarray:
-        """A z (m,) with the current values, without scipy's per-call overhead."""
+        """A ``z`` (m,) with the current values, without scipy's per-call overhead."""
         out = np.zeros(self.m)
         csc_matvec(self.m, self.n, self.A.indptr, self.A.indices, self.A.data, z, out)
         return out

@@ -59,35 +59,93 @@ class TermSetup:
 
 
 class Operations(Protocol):
-    """What the controller does for a driver (``SQPController`` implements it)."""
+    """What the controller does for a driver (``SQPController`` implements it).
+
+    Shapes: states (N+1, nx), internal inputs (N, nu) ([a, b, omega] for the polar robot),
+    x and y the QP's primal (n,) and dual (m,) vectors.
+
+    Attributes
+    ----------
+    has_plan : whether a previous plan exists to shift
+    """
 
     has_plan: bool
 
     def convexify(
-        self, state, xbar, wbar, inputs, trust_scale: float = 1.0
+        self, state, xbar, wbar, gathered, trust_scale: float = 1.0
     ) -> ConvexSubproblem:  # pragma: no cover - protocol
-        """The subproblem linearised at (xbar (N+1, nx), wbar (N, nu))."""
+        """The convex subproblem linearised at (``xbar``, ``wbar``).
+
+        Parameters
+        ----------
+        state : (nx,) measured state
+        xbar, wbar : the linearisation point's states and internal inputs
+        gathered : the step's ``problem.StepInputs`` (obstacles, neighbours, formation)
+        trust_scale : factor on the trust region (trust-region driver; 1 elsewhere)
+        """
 
     def solve_subproblem(self, sub, state, warm) -> QPSolution:  # pragma: no cover
-        """Write ``sub`` into the QP and solve it from ``warm``; a raise is a failed solve."""
+        """Write ``sub`` into the QP and solve it; a back-end that raises is a failed solve.
+
+        Parameters
+        ----------
+        sub : the ``ConvexSubproblem`` to solve
+        state : (nx,) measured state (the origin of the robot-centred coordinates)
+        warm : (x, y or None) to start the solver from
+        """
 
     def start_point(self, state, hold: bool = False):  # pragma: no cover
-        """The previous plan shifted one step from ``state`` (or holding still)."""
+        """(states, inputs): the previous plan shifted one step and started at ``state``.
+
+        Parameters
+        ----------
+        state : (nx,) measured state
+        hold : hold still at ``state`` instead (also when there is no plan)
+        """
 
     def warm_start(self, xbar, wbar, cold: bool = False):  # pragma: no cover
-        """(x, y) to start the solver from."""
+        """(x, y or None) to start the solver from: the last solution shifted one stage
+        with the linearisation point's states and inputs.
+
+        Parameters
+        ----------
+        xbar, wbar : the linearisation point's states and internal inputs
+        cold : start from zeros (and no dual) instead of the last solution
+        """
 
     def iterate(self, result: QPSolution):  # pragma: no cover
-        """(states (N+1, nx), internal inputs (N, nu)) of a QP solution."""
+        """(states, internal inputs) of the QP solution ``result``."""
 
     def clip(self, w, states, reroll: bool):  # pragma: no cover
-        """Inputs within their bounds and the states they give."""
+        """(inputs, states): ``w`` within the input bounds and the speed disk.
+
+        Parameters
+        ----------
+        w : internal inputs to clip
+        states : the states they give
+        reroll : roll the states out again where clipping changed an input
+        """
 
     def flown(self, state, w, reroll: bool):  # pragma: no cover
-        """(states, inputs) the robot would fly with inputs ``w`` from ``state``."""
+        """(states, inputs) the robot would fly with inputs ``w`` from ``state``.
 
-    def merit(self, states, inputs, gathered, sub) -> float:  # pragma: no cover
-        """True cost plus the slack prices of the true violations (``truth.merit``)."""
+        Parameters
+        ----------
+        state : (nx,) measured state
+        w : internal inputs, clipped before they are rolled out
+        reroll : as in ``clip``
+        """
+
+    def merit(self, X, W, gathered, sub) -> float:  # pragma: no cover
+        """True cost of the plan (``X``, ``W``) plus the QP's slack prices on its true
+        violations (``truth.merit``).
+
+        Parameters
+        ----------
+        X, W : the plan's states and internal inputs
+        gathered : the step's ``problem.StepInputs``
+        sub : the subproblem whose robot rows price the robot violations
+        """
 
 
 class Tally:
@@ -101,7 +159,13 @@ class Tally:
         self.infeasible_qps = 0
 
     def solve(self, ops: Operations, sub, state, warm) -> QPSolution:
-        """One QP, counted."""
+        """One QP solved by ``ops.solve_subproblem(sub, state, warm)``, counted.
+
+        Parameters
+        ----------
+        ops : the controller
+        sub, state, warm : as in ``Operations.solve_subproblem``
+        """
         result = ops.solve_subproblem(sub, state, warm)
         self.sqp_iterations += 1
         self.qp_iterations += result.iterations
@@ -140,7 +204,8 @@ class Drive:
 
     @classmethod
     def of(cls, tally: Tally, solution, states, inputs, status, recovered: bool) -> "Drive":
-        """A ``Drive`` with ``tally``'s counts."""
+        """A ``Drive`` of ``solution``, ``states``, ``inputs``, ``status`` and
+        ``recovered`` (the attributes of the same names) with ``tally``'s counts."""
         return cls(
             solution,
             states,

@@ -47,7 +47,15 @@ class RealTimeIteration:
     def drive(
         self, ops: Operations, state: np.ndarray, gathered, xbar: np.ndarray, wbar: np.ndarray
     ) -> Drive:
-        """Solve the step's QP (and, if it fails, the recovery's) from (xbar, wbar)."""
+        """Solve the step's QP (and, if it fails, the recovery's) from (xbar, wbar).
+
+        Parameters
+        ----------
+        ops : the controller (``Operations``)
+        state : (nx,) measured state
+        gathered : the step's ``problem.StepInputs``
+        xbar, wbar : the shifted plan's states (N+1, nx) and internal inputs (N, nu)
+        """
         tally = Tally()
         warm = ops.warm_start(xbar, wbar)
         xbar, wbar, warm, sub = self.hold_check.start(ops, state, gathered, xbar, wbar, warm)

@@ -15,26 +15,44 @@ class HoldStillRecovery:
     """
 
     def applies(self, ops: Operations, recovered: bool) -> bool:
-        """Whether to restart now."""
+        """Whether to restart now: not ``recovered`` yet this step and ``ops`` has a plan."""
         return not recovered and ops.has_plan
 
     def restart(self, ops: Operations, state: np.ndarray):
-        """(xbar, wbar, warm) of holding still at ``state``."""
+        """(xbar, wbar, warm) of holding still at ``state``, from ``ops``."""
         xbar, wbar = ops.start_point(state, hold=True)
         return xbar, wbar, ops.warm_start(xbar, wbar, cold=True)
 
 
 class NoHoldCheck:
-    """Linearise around the shifted plan as it is."""
+    """Linearise around the shifted plan as it is.
+
+    Attributes
+    ----------
+    restarts : steps linearised around holding still (always 0)
+    """
 
     restarts = 0
 
-    def start(self, ops, state, gathered, xbar, wbar, warm):
-        """(xbar, wbar, warm, None): no subproblem linearised yet."""
+    def start(self, ops: Operations, state, gathered, xbar, wbar, warm):
+        """Where the step's first QP linearises and starts from.
+
+        Parameters
+        ----------
+        ops : the controller
+        state : (nx,) measured state
+        gathered : the step's ``problem.StepInputs``
+        xbar, wbar : the shifted plan's states and internal inputs
+        warm : the warm start for them
+
+        Returns
+        -------
+        (xbar, wbar, warm, the subproblem already linearised there or None)
+        """
         return xbar, wbar, warm, None
 
 
-class HoldCheck:
+class HoldCheck(NoHoldCheck):
     """Linearise around holding still when the shifted plan is erratic and holding still
     has the lower true merit (``SQPConfig.hold_check``).
 
@@ -54,7 +72,8 @@ class HoldCheck:
         self.restarts = 0  # steps linearised around holding still
 
     def erratic(self, w: np.ndarray) -> bool:
-        """Whether internal inputs w (N, nu) turn by more than ``turn`` between fast stages."""
+        """Whether internal inputs ``w`` (N, nu) turn by more than ``turn`` between fast
+        stages."""
         a, b = w[:, 0], w[:, 1]
         fast = np.hypot(a, b) > self.speed_floor
         both = fast[1:] & fast[:-1]
@@ -66,7 +85,8 @@ class HoldCheck:
         return bool(np.any(np.abs(np.arctan2(cross, dot))[both] > self.turn))
 
     def start(self, ops: Operations, state, gathered, xbar, wbar, warm):
-        """(xbar, wbar, warm, the subproblem already linearised at them or None)."""
+        """Holding still instead of the shifted plan when that is erratic and holding
+        still has the lower merit."""
         if not self.erratic(wbar):
             return xbar, wbar, warm, None
         pending = ops.convexify(state, xbar, wbar, gathered)

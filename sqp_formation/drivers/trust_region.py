@@ -52,7 +52,15 @@ class TrustRegionSQP:
     def drive(
         self, ops: Operations, state: np.ndarray, gathered, xbar: np.ndarray, wbar: np.ndarray
     ) -> Drive:
-        """Iterate from (xbar, wbar); fly the best accepted iterate, else the start."""
+        """Iterate from (xbar, wbar); fly the best accepted iterate, else the start.
+
+        Parameters
+        ----------
+        ops : the controller (``Operations``)
+        state : (nx,) measured state
+        gathered : the step's ``problem.StepInputs``
+        xbar, wbar : the shifted plan's states (N+1, nx) and internal inputs (N, nu)
+        """
         tally = Tally()
         warm = ops.warm_start(xbar, wbar)
         budget, scale, recovered = self.max_iterations, 1.0, False

@@ -68,7 +68,12 @@ class SubproblemParts:
 
 
 class StructureBuilder:
-    """Collects the QP blocks the terms declare, in declaration order."""
+    """Collects the QP blocks the terms declare, in declaration order.
+
+    Parameters
+    ----------
+    polar : inputs are the polar robot's world velocity [a, b, omega]
+    """
 
     def __init__(self, polar: bool):
         self.polar = polar
@@ -78,15 +83,16 @@ class StructureBuilder:
         self.formation_band = False
 
     def add_halfplanes(self, name: str, slots: int) -> None:
-        """A class of ``slots`` half-plane rows at every predicted step."""
+        """A constraint class ``name`` with ``slots`` half-plane rows at every predicted
+        step."""
         self.halfplanes[name] = int(slots)
 
     def add_gauss_newton(self, blocks: Sequence[GaussNewtonBlock]) -> None:
-        """Gauss–Newton groups, summed into P in this order."""
+        """Gauss–Newton groups ``blocks``, summed into P in this order."""
         self.gauss_newton.extend(blocks)
 
     def add_formation(self, slots: int, band: bool) -> None:
-        """Formation-neighbour slots and whether the band rows exist."""
+        """``slots`` formation-neighbour slots, and the band rows if ``band``."""
         self.formation_slots, self.formation_band = int(slots), bool(band)
 
     def build(self) -> QPStructure:
@@ -109,15 +115,27 @@ class Term:
     """
 
     def declare(self, builder: StructureBuilder) -> None:
-        """Register this term's QP blocks with ``builder`` (default: none)."""
+        """Register this term's QP blocks (default: none).
+
+        Parameters
+        ----------
+        builder : collects the blocks of every term, at setup
+        """
 
     def contribute(self, point: LinearisationPoint, parts: SubproblemParts) -> None:
-        """Write this term's values at ``point`` into ``parts``."""
+        """Write this term's values into the subproblem.
+
+        Parameters
+        ----------
+        point : where the step linearises, and what the world gave it
+        parts : the subproblem's pieces, written in place
+        """
         raise NotImplementedError
 
 
 def declare_all(terms: Sequence[Term], polar: bool) -> QPStructure:
-    """The QP structure that ``terms`` declare, in their order."""
+    """The QP structure that ``terms`` declare, in their order (``polar``: inputs are the
+    polar robot's [a, b, omega])."""
     builder = StructureBuilder(polar)
     for term in terms:
         term.declare(builder)
@@ -125,7 +143,8 @@ def declare_all(terms: Sequence[Term], polar: bool) -> QPStructure:
 
 
 def assemble(terms: Sequence[Term], point: LinearisationPoint) -> ConvexSubproblem:
-    """The convex subproblem at ``point``: every term writes its part, in order."""
+    """The convex subproblem at ``point``: every term of ``terms`` writes its part, in
+    order."""
     parts = SubproblemParts()
     for term in terms:
         term.contribute(point, parts)

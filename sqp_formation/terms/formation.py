@@ -10,8 +10,9 @@ from sqp_formation.terms.base import LinearisationPoint, StructureBuilder, Subpr
 
 
 def formation_blocks(slots: int, nx: int) -> tuple[GaussNewtonBlock, ...]:
-    """Groups "form_dist" (my position against each slot's, F x N residuals), "form_head"
-    (headings, when nx = 3) and "form_damp" (a proximal term on my positions)."""
+    """Groups "form_dist" (my position against each of the ``slots`` formation slots',
+    F x N residuals), "form_head" (headings, when the state dimension ``nx`` is 3) and
+    "form_damp" (a proximal term on my positions)."""
 
     def positions(states, inputs):
         N = inputs.shape[0]

@@ -1,31 +1,71 @@
 """Control-step benchmark: closed-loop runs, all robot-steps timed.
 
-The control-step time is the wall time of ``SQPController.step`` (everything: shifting,
-linearising, writing values, OSQP, checks); the solver time is OSQP's own run time for
-that step (its update, i.e. the numeric refactorisation, plus its iterations). Both are
-measured in the same run, so their ratio is the Python overhead factor.
+The control-step time is the wall time of the controller's ``step`` (everything: gathering,
+linearising, writing values, the solver, checks, the epilogue); the solver time is the wall
+time inside the solver library's calls for that step (value update with its numeric
+refactorisation, warm start and iterations). Both are measured in the same run, so their
+ratio is the Python overhead factor. For the QP controller each step is also split into
+its phases (``StepResult.phases``): linearise, write, solve, check and the rest; "outside"
+is everything but the solver (step time minus solver time).
 """
 
+import os
 import platform
+import resource
 
 import numpy as np
 
-from sims.metrics import summary_stats
 from sims.scenario import Scenario
 from sims.simulator import simulate
+from sqp_formation.controller import SQPController
+
+PHASES = ("linearise", "write", "solve", "check", "rest")
+
+
+def time_stats(values_s) -> dict[str, float]:
+    """Median, mean, p95, p99 and max of times given in seconds, in milliseconds."""
+    v = 1e3 * np.asarray(values_s, dtype=float).ravel()
+    if v.size == 0:
+        return dict.fromkeys(("median", "mean", "p95", "p99", "max"), float("nan"))
+    p95, p99 = np.percentile(v, [95, 99])
+    return {
+        "median": float(np.median(v)),
+        "mean": float(np.mean(v)),
+        "p95": float(p95),
+        "p99": float(p99),
+        "max": float(np.max(v)),
+    }
 
 
 def bench_scenario(scenario: Scenario, repeats: int = 5) -> dict:
-    """Run ``scenario`` ``repeats`` times; statistics over every robot-step of all runs."""
-    step, solver = [], []
-    for _ in range(repeats):
-        log = simulate(scenario)
-        step.append(log.step_time.ravel())
-        solver.append(log.solver_time.ravel())
-    step_s, solver_s = np.concatenate(step), np.concatenate(solver)
-    st, so = summary_stats(step_s), summary_stats(solver_s)
-    import resource
+    """Run ``scenario`` ``repeats`` times; statistics over every robot-step of all runs.
 
+    Parameters
+    ----------
+    scenario : the scenario, with its controller configuration (horizon, solver)
+    repeats : closed-loop runs; their robot-steps are pooled
+    """
+    step, solver, phases = [], [], {name: [] for name in PHASES}
+
+    def factory(config, goal, robot_id):
+        controller = SQPController(config, goal, robot_id)
+        inner = controller.step
+
+        def timed_step(*args, **kwargs):
+            result = inner(*args, **kwargs)
+            step.append(result.step_time)
+            solver.append(result.solver_time)
+            for name in PHASES:
+                phases[name].append(result.phases.get(name, np.nan))
+            return result
+
+        controller.step = timed_step
+        return controller
+
+    for _ in range(repeats):
+        simulate(scenario, controller_factory=factory)
+    step_s, solver_s = np.array(step), np.array(solver)
+    st, so = time_stats(step_s), time_stats(solver_s)
     return {
         "scenario": scenario.name,
         "solver": scenario.controller.solver.backend,
@@ -35,14 +75,81 @@ def bench_scenario(scenario: Scenario, repeats: int = 5) -> dict:
         "samples": int(step_s.size),
         "step_time_ms": st,
         "solver_time_ms": so,
+        "outside_solver_ms": time_stats(step_s - solver_s),
+        "phases_ms": {name: time_stats(values) for name, values in phases.items()},
         "overhead_ratio_median": st["median"] / so["median"],
     }
 
 
+def table(rows: list[dict]) -> str:
+    """The terminal table: one line per setting, then its phases."""
+    head = (
+        f"{'scenario':<18}{'M':>4}{'N':>4}{'step med':>10}{'step p95':>10}{'step p99':>10}"
+        f"{'solver med':>11}{'solver p95':>11}{'outside':>9}{'ratio':>7}"
+        "   (ms per robot-step; outside = step - solver, median; ratio = step/solver medians)"
+    )
+    lines = [head]
+    for r in rows:
+        st, so = r["step_time_ms"], r["solver_time_ms"]
+        lines.append(
+            f"{r['scenario']:<18}{r['robots']:>4}{r['horizon']:>4}{st['median']:>10.3f}"
+            f"{st['p95']:>10.3f}{st['p99']:>10.3f}{so['median']:>11.3f}{so['p95']:>11.3f}"
+            f"{r['outside_solver_ms']['median']:>9.3f}{r['overhead_ratio_median']:>7.2f}"
+        )
+        parts = ", ".join(
+            f"{name} {p['median']:.3f}/{p['p95']:.3f}" for name, p in r["phases_ms"].items()
+        )
+        lines.append(f"{'':<26}phases median/p95: {parts}")
+    return "\n".join(lines)
+
+
+def markdown(rows: list[dict], info: dict) -> str:
+    """The tables of ``make bench`` (docs/benchmarks.md): steps, then phases."""
+    head = (
+        "| scenario | solver | M | N | step median (ms) | step p95 (ms) | step p99 (ms) "
+        "| solver median (ms) | solver p95 (ms) | outside solver median (ms) "
+        "| step / solver | peak memory (MB) |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+    )
+    lines = [
+        f"| {r['scenario']} | {r['solver']} | {r['robots']} | {r['horizon']} "
+        f"| {r['step_time_ms']['median']:.3f} | {r['step_time_ms']['p95']:.3f} "
+        f"| {r['step_time_ms']['p99']:.3f} "
+        f"| {r['solver_time_ms']['median']:.3f} | {r['solver_time_ms']['p95']:.3f} "
+        f"| {r['outside_solver_ms']['median']:.3f} "
+        f"| {r['overhead_ratio_median']:.2f} | {r['peak_memory_mb']:.0f} |"
+        for r in rows
+    ]
+    phase_head = (
+        "| scenario | solver | M | N | "
+        + " | ".join(f"{name} median / p95 (ms)" for name in PHASES)
+        + " |\n|---|---|---|---|"
+        + "---|" * len(PHASES)
+        + "\n"
+    )
+    phase_lines = [
+        f"| {r['scenario']} | {r['solver']} | {r['robots']} | {r['horizon']} | "
+        + " | ".join(
+            f"{r['phases_ms'][name]['median']:.3f} / {r['phases_ms'][name]['p95']:.3f}"
+            for name in PHASES
+        )
+        + " |"
+        for r in rows
+    ]
+    where = f"{info['processor']}, {info['cpus']} cores, Python {info['python']}"
+    return (
+        f"Measured on {where}.\n\n"
+        + head
+        + "\n".join(lines)
+        + "\n\nThe same steps by phase:\n\n"
+        + phase_head
+        + "\n".join(phase_lines)
+        + "\n"
+    )
+
+
 def machine() -> dict:
     """Where the numbers came from."""
-    import os
-
     cpu = platform.processor() or platform.machine()
     try:
         with open("/proc/cpuinfo") as f:

@@ -136,6 +136,9 @@ def _parser() -> argparse.ArgumentParser:
     from sims import cli_runtime  # launch, agent, world, faults, run --async
 
     cli_runtime.register(sub)
+    from sims import cli_tune  # tune
+
+    cli_tune.register(sub)
     from sims import cli_fly  # fly, virtual-crazyflie
 
     cli_fly.register(sub)
@@ -378,7 +381,7 @@ def _pct(x) -> str:
 
 
 def _bench(args) -> int:
-    from sims.bench import bench_scenario, machine
+    from sims.bench import bench_scenario, machine, markdown, table
 
     if args.repeats < 1:
         raise ConfigError("repeats", f"must be >= 1, got {args.repeats}")
@@ -389,24 +392,12 @@ def _bench(args) -> int:
         base = _load(args, robots=m)
         for n in horizons:
             settings.append(base.with_overrides(horizon=n))
-    rows = []
-    print(
-        f"{'scenario':<18}{'M':>4}{'N':>4}{'step med':>10}{'step p95':>10}{'osqp med':>10}"
-        f"{'osqp p95':>10}{'ratio':>7}   (ms per robot-step, ratio = step/osqp medians)"
-    )
-    for scenario in settings:
-        row = bench_scenario(scenario, repeats=args.repeats)
-        rows.append(row)
-        st, so = row["step_time_ms"], row["solver_time_ms"]
-        print(
-            f"{row['scenario']:<18}{row['robots']:>4}{row['horizon']:>4}{st['median']:>10.3f}"
-            f"{st['p95']:>10.3f}{so['median']:>10.3f}{so['p95']:>10.3f}"
-            f"{row['overhead_ratio_median']:>7.2f}"
-        )
+    rows = [bench_scenario(scenario, repeats=args.repeats) for scenario in settings]
+    print(table(rows))
     if args.json:
         args.json.write_text(json.dumps({"machine": machine(), "results": rows}, indent=2) + "\n")
     if args.markdown:
-        args.markdown.write_text(_markdown(rows, machine()))
+        args.markdown.write_text(markdown(rows, machine()))
     return 0
 
 
@@ -473,23 +464,6 @@ def _report(args) -> int:
     path = write_report(args.results, out)
     print(f"wrote {path}")
     return 0
-
-
-def _markdown(rows: list[dict], info: dict) -> str:
-    head = (
-        "| scenario | solver | M | N | step median (ms) | step p95 (ms) | solver median (ms) "
-        "| solver p95 (ms) | step / solver | peak memory (MB) |\n"
-        "|---|---|---|---|---|---|---|---|---|---|\n"
-    )
-    lines = [
-        f"| {r['scenario']} | {r['solver']} | {r['robots']} | {r['horizon']} "
-        f"| {r['step_time_ms']['median']:.3f} | {r['step_time_ms']['p95']:.3f} "
-        f"| {r['solver_time_ms']['median']:.3f} | {r['solver_time_ms']['p95']:.3f} "
-        f"| {r['overhead_ratio_median']:.2f} | {r['peak_memory_mb']:.0f} |"
-        for r in rows
-    ]
-    where = f"{info['processor']}, {info['cpus']} cores, Python {info['python']}"
-    return f"Measured on {where}.\n\n" + head + "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

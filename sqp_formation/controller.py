@@ -49,6 +49,8 @@ from sqp_formation.status import SolveStatus
 from sqp_formation.subproblem import ConvexSubproblem, HalfPlaneTerms
 from sqp_formation.terms import LinearisationPoint, assemble, declare_all
 
+# the step's phase clocks (s): linearise, write, back-end call
+_LINEARISE, _WRITE, _BACKEND = range(3)
 # 0-d float64 constants: numpy converts a Python float operand on every call, these it does not
 _ONE = np.array(1.0)
 _TINY_SPEED = np.array(1e-12)
@@ -116,6 +118,7 @@ class SQPController(ControllerBase, Operations):
         self._policy = config.avoidance.policy
         self._v_max = mpc.v_max
         self._robot_origin = config.solver.origin == "robot"
+        self._clock = np.zeros(3)  # per-step phase clocks (``_phases``)
         self.set_goal(goal)
         self.reset()
 
@@ -163,6 +166,7 @@ class SQPController(ControllerBase, Operations):
         is ignored). ``k`` defaults to one more than the previous call's.
         """
         t_start = time.perf_counter()
+        self._clock[:] = 0.0
         state = self._check_state(state)
         k = self._k if k is None else int(k)
         gathered = gather(self, state, obstacles, messages, k)
@@ -191,6 +195,7 @@ class SQPController(ControllerBase, Operations):
         violations = truth.violations(
             self.config, states, gathered.predicted, gathered.radii, self._last_robot_terms
         )
+        step_time = time.perf_counter() - t_start
         return StepResult(
             command=command.copy(),
             plan_states=states.copy(),
@@ -199,7 +204,7 @@ class SQPController(ControllerBase, Operations):
             fallback=fallback,
             qp_iterations=drive.qp_iterations,
             sqp_iterations=drive.sqp_iterations,
-            step_time=time.perf_counter() - t_start,
+            step_time=step_time,
             solver_time=drive.solver_time,
             solve_time=drive.solve_time,
             violations=violations,
@@ -209,7 +214,21 @@ class SQPController(ControllerBase, Operations):
             slack=slack,
             multipliers=multipliers,
             infeasible_qps=drive.infeasible_qps,
+            phases=self._phases(step_time, drive.solver_time),
         )
+
+    def _phases(self, step_time: float, solver_time: float) -> dict[str, float]:
+        """The step's wall time (s) by phase: linearise (the terms), write (values into
+        the QP), solve (inside the solver library), check (status and residual check, the
+        back-end's own bookkeeping), rest (gather, start point, driver logic, commit)."""
+        linearise, write, backend = self._clock.tolist()
+        return {
+            "linearise": linearise,
+            "write": write,
+            "solve": solver_time,
+            "check": max(backend - solver_time, 0.0),
+            "rest": max(step_time - linearise - write - backend, 0.0),
+        }
 
     def _class_duals(self, solution: QPSolution) -> tuple[dict, dict]:
         """Per constraint class: the summed slack (softened classes) and the largest
@@ -242,7 +261,8 @@ class SQPController(ControllerBase, Operations):
         self, state, xbar, wbar, gathered: StepInputs, trust_scale: float = 1.0
     ) -> ConvexSubproblem:
         """The convex subproblem linearised at (xbar (N+1, nx), wbar (N, nu))."""
-        return self.linearise(
+        t0 = time.perf_counter()
+        sub = self.linearise(
             state,
             xbar,
             wbar,
@@ -252,6 +272,8 @@ class SQPController(ControllerBase, Operations):
             gathered.formation,
             trust_scale,
         )
+        self._clock[_LINEARISE] += time.perf_counter() - t0
+        return sub
 
     def linearise(
         self,
@@ -307,7 +329,11 @@ class SQPController(ControllerBase, Operations):
         t0 = time.perf_counter()
         try:
             self.qp.write(sub)
-            return self._solve(state, warm)
+            t1 = time.perf_counter()
+            self._clock[_WRITE] += t1 - t0
+            result = self._solve(state, warm)
+            self._clock[_BACKEND] += time.perf_counter() - t1
+            return result
         except Exception:
             qp = self.qp
             return QPSolution(

@@ -38,6 +38,9 @@ class StepResult:
         largest multiplier reproduces the hard solution (exact penalty); empty after a
         fallback
     infeasible_qps : QPs of this step that the solver reported primal infeasible
+    phases : wall time (s) of the step by phase, for the QP controller "linearise",
+        "write", "solve", "check" and "rest" (they sum to ``step_time``); empty where a
+        controller does not measure them
     """
 
     command: np.ndarray
@@ -57,6 +60,7 @@ class StepResult:
     slack: dict[str, float] = field(default_factory=dict)
     multipliers: dict[str, float] = field(default_factory=dict)
     infeasible_qps: int = 0
+    phases: dict[str, float] = field(default_factory=dict)
 
     @property
     def used_fallback(self) -> bool:

@@ -120,10 +120,14 @@ def test_bench_prints_both_horizons_and_writes_json(tmp_path):
     data = json.loads((tmp_path / "b.json").read_text())
     assert [r["horizon"] for r in data["results"]] == [20, 40]
     for row in data["results"]:
-        assert {"median", "p95"} <= set(row["step_time_ms"]) and {"median", "p95"} <= set(
+        assert {"median", "p95", "p99"} <= set(row["step_time_ms"]) and {"median", "p95"} <= set(
             row["solver_time_ms"]
         )
-    assert "ratio" in out.stdout
+        phases = row["phases_ms"]
+        assert set(phases) == {"linearise", "write", "solve", "check", "rest"}
+        assert phases["solve"]["median"] == row["solver_time_ms"]["median"]
+        assert row["outside_solver_ms"]["median"] > 0.0
+    assert "ratio" in out.stdout and "phases median/p95" in out.stdout
 
 
 @pytest.mark.parametrize(

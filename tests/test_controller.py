@@ -489,3 +489,15 @@ def test_refine_keeps_the_first_solution_when_the_continuation_runs_out_of_itera
     assert a.status is SolveStatus.SOLVED and a.iterations == 25
     assert b.status is SolveStatus.SOLVED and b.iterations == 50  # it went on, and stopped
     np.testing.assert_array_equal(a.x, b.x)
+
+
+def test_step_phases_are_non_negative_and_sum_to_the_step_time():
+    ctl = SQPController(ControllerConfig(), (3.0, 0.0, 0.0))
+    q = np.zeros(3)
+    for _ in range(5):
+        r = ctl.step(q, [Obstacle((1.5, 0.05), 0.3)])
+        q = ctl.model.step(q, r.command)
+        assert set(r.phases) == {"linearise", "write", "solve", "check", "rest"}
+        assert all(v >= 0.0 for v in r.phases.values())
+        assert r.phases["solve"] == r.solver_time
+        assert sum(r.phases.values()) == pytest.approx(r.step_time, rel=1e-9, abs=1e-12)

@@ -71,6 +71,13 @@ def _row_block(A: sp.csc_matrix, rows: np.ndarray) -> tuple[sp.csc_matrix, np.nd
     return sp.csc_matrix((A.data[source], block.indices, block.indptr), shape=block.shape), source
 
 
+def _selector(indices: np.ndarray) -> slice | np.ndarray:
+    """A slice when ``indices`` are consecutive (a view, no gather), else the indices."""
+    if indices.size and np.array_equal(indices, np.arange(indices[0], indices[0] + indices.size)):
+        return slice(int(indices[0]), int(indices[0]) + indices.size)
+    return indices
+
+
 class PIQPBackend:
     """PIQP's sparse solver, split into PIQP's blocks once from the QP's fixed structure,
     set up at the first ``solve``, then sent values only.
@@ -132,7 +139,7 @@ class PIQPBackend:
         self._h_u = np.empty(self.inequality_rows.size)
         self._x_l = np.full(n, -INF)  # PIQP reads +-1e30 as infinite, as OSQP does
         self._x_u = np.full(n, INF)
-        self._y = np.zeros(m)
+        self._eq_select = _selector(self.equality_rows)
 
         self._solver = piqp.SparseSolver()
         piqp_settings = self._solver.settings
@@ -152,20 +159,22 @@ class PIQPBackend:
         """Copy the QP's current A, l and u into PIQP's blocks (through the setup maps)."""
         qp = self.qp
         data = qp.A.data
-        np.take(data, self._eq_source, out=self._A_eq.data)
-        np.take(data, self._g_source, out=self._G.data)
-        np.take(qp.l, self.equality_rows, out=self._b)
-        np.take(qp.l, self.inequality_rows, out=self._h_l)
-        np.take(qp.u, self.inequality_rows, out=self._h_u)
-        free = (self._h_l <= -INF) & (self._h_u >= INF)
+        data.take(self._eq_source, out=self._A_eq.data)
+        data.take(self._g_source, out=self._G.data)
+        self._b[:] = qp.l[self._eq_select]
+        h_l, h_u = self._h_l, self._h_u
+        qp.l.take(self.inequality_rows, out=h_l)
+        qp.u.take(self.inequality_rows, out=h_u)
+        free = h_l <= -INF
+        free &= h_u >= INF
         if free.any():
             # what PIQP itself does with such a row (0 in [-1, 1]), without its warning on
             # stderr at every update: the row's values zero, bounds -1 and 1
-            self._h_l[free] = -1.0
-            self._h_u[free] = 1.0
+            h_l[free] = -1.0
+            h_u[free] = 1.0
             self._G.data[free[self._G.indices]] = 0.0
-        self._x_l[self.bound_variables] = qp.l[self.bound_rows]
-        self._x_u[self.bound_variables] = qp.u[self.bound_rows]
+        self._x_l[self.bound_variables] = qp.l.take(self.bound_rows)
+        self._x_u[self.bound_variables] = qp.u.take(self.bound_rows)
 
     def solve(self, warm_x, warm_y, hessian_changed: bool) -> QPSolution:
         """Send the QP's current values, solve and check.
@@ -188,9 +197,9 @@ class PIQPBackend:
         qp = self.qp
         if qp.A.data.shape != (self._nnz_A,) or qp.P.data.shape != (self._nnz_P,):
             raise DimensionError("QP value buffers no longer match the pattern given to setup")
-        if not np.all(qp.A.data[self._bound_position] == 1.0):
+        if not (qp.A.data.take(self._bound_position) == 1.0).all():
             raise DimensionError("a variable-bound row of A no longer has coefficient 1")
-        if not np.array_equal(qp.l[self.equality_rows], qp.u[self.equality_rows]):
+        if not np.array_equal(qp.l[self._eq_select], qp.u[self._eq_select]):
             raise DimensionError("an initial-state or dynamics row is not an equality (l != u)")
         self._write_values()
         solver = self._solver
@@ -217,8 +226,8 @@ class PIQPBackend:
         wall = time.perf_counter() - t0
         result = solver.result
         info = result.info
-        y = self._y
-        y[self.equality_rows] = result.y
+        y = np.empty(qp.m)  # returned: a new array at every solve
+        y[self._eq_select] = result.y
         y[self.inequality_rows] = result.z_u - result.z_l
         variables = self.bound_variables
         y[self.bound_rows] = result.z_bu[variables] - result.z_bl[variables]
@@ -226,7 +235,7 @@ class PIQPBackend:
             qp,
             self.settings,
             result.x.copy(),
-            y.copy(),
+            y,
             map_status(status),
             int(info.iter),
             wall,

@@ -59,7 +59,7 @@ def _capture(name: str):
     return qps[0], log
 
 
-@pytest.fixture(scope="module", params=["swap4", "obstacle"])
+@pytest.fixture(scope="module", params=["swap4", "obstacle", "pentagon"])
 def captured(request):
     return _capture(request.param)
 

@@ -256,3 +256,20 @@ def test_swap4_flies_with_piqp_like_with_osqp():
     assert o["collisions"] == p["collisions"] == 0
     path = o["mean_path_length_m"]
     assert abs(p["mean_path_length_m"] - path) <= 0.02 * path
+
+
+def test_the_robot_centred_qp_gives_the_same_optimum(captured):
+    qp, log = captured
+    world, centred = PIQPBackend(qp, TIGHT), PIQPBackend(qp, TIGHT)
+    for values in log[::5]:
+        _load(qp, values)
+        reference = world.solve(None, None, hessian_changed=True)
+        offset = qp.origin_offset(qp.l[qp.init_rows[:2]])  # the measured position
+        with qp.shifted(offset):
+            shifted = centred.solve(None, None, hessian_changed=True)
+        assert shifted.status is SolveStatus.SOLVED
+        z = shifted.x + offset  # back in world coordinates
+        f_ref = _objective(qp, reference.x)
+        assert abs(_objective(qp, z) - f_ref) <= 1e-6 * max(1.0, abs(f_ref))
+        Az = qp.matvec(z)
+        assert max(0.0, float(np.max(np.maximum(qp.l - Az, Az - qp.u)))) <= 1e-6

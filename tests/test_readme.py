@@ -102,6 +102,8 @@ def test_relative_links_lead_to_files_and_headings(document):
             continue  # https:, mailto:
         path_part, _, anchor = target.partition("#")
         path = (document.parent / path_part).resolve() if path_part else document
+        if not path.is_relative_to(ROOT):
+            continue  # outside the repository (the thesis beside the checkout): not ours
         if not path.exists():
             if path not in PENDING:
                 broken.append(f"{target}: no such file")

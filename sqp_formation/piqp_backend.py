@@ -1,7 +1,8 @@
 """PIQP (0.7) behind the value-only update interface of ``OSQPBackend``.
 
 PIQP solves min 1/2 z'Pz + c'z s.t. A_eq z = b, h_l <= G z <= h_u, x_l <= z <= x_u. Our
-rows l <= A z <= u are split once, at setup, through index maps that never change:
+rows l <= A z <= u are split once, when the back-end is built, through index maps that
+never change:
 
 - equalities: the initial-state and dynamics rows, which are equalities by construction
   (other rows can have l == u at some steps only, e.g. the slack of an unused slot pinned
@@ -10,8 +11,9 @@ rows l <= A z <= u are split once, at setup, through index maps that never chang
   other such row bounds (the input bounds and slack >= 0);
 - two-sided inequalities: the rest.
 
-Each ``solve`` copies the current values into those blocks and calls PIQP's ``update``
-(same sparsity patterns, so no new symbolic factorisation). PIQP 0.7 has no warm start
+PIQP is set up at the first ``solve``, from the first values written; every later ``solve``
+copies the current values into those blocks and calls PIQP's ``update`` with the same
+sparsity patterns (explicit zeros kept). PIQP 0.7 has no warm start
 (an interior-point method starts from its own initial point): ``warm_x`` and ``warm_y``
 are accepted and ignored. The duals are returned in our row order with OSQP's signs
 (y > 0 on an active upper bound, y < 0 on an active lower one), and the solution goes
@@ -140,6 +142,8 @@ class PIQPBackend:
         self._x_l = np.full(n, -INF)  # PIQP reads +-1e30 as infinite, as OSQP does
         self._x_u = np.full(n, INF)
         self._eq_select = _selector(self.equality_rows)
+        self._free = np.zeros(self.inequality_rows.size, dtype=bool)
+        self._upper_free = np.zeros(self.inequality_rows.size, dtype=bool)
 
         self._solver = piqp.SparseSolver()
         piqp_settings = self._solver.settings
@@ -165,14 +169,16 @@ class PIQPBackend:
         h_l, h_u = self._h_l, self._h_u
         qp.l.take(self.inequality_rows, out=h_l)
         qp.u.take(self.inequality_rows, out=h_u)
-        free = h_l <= -INF
-        free &= h_u >= INF
+        free, upper_free = self._free, self._upper_free
+        np.less_equal(h_l, -INF, out=free)
+        np.greater_equal(h_u, INF, out=upper_free)
+        free &= upper_free
         if free.any():
             # what PIQP itself does with such a row (0 in [-1, 1]), without its warning on
             # stderr at every update: the row's values zero, bounds -1 and 1
             h_l[free] = -1.0
             h_u[free] = 1.0
-            self._G.data[free[self._G.indices]] = 0.0
+            np.putmask(self._G.data, free.take(self._G.indices), 0.0)
         self._x_l[self.bound_variables] = qp.l.take(self.bound_rows)
         self._x_u[self.bound_variables] = qp.u.take(self.bound_rows)
 
@@ -199,7 +205,7 @@ class PIQPBackend:
             raise DimensionError("QP value buffers no longer match the pattern given to setup")
         if not (qp.A.data.take(self._bound_position) == 1.0).all():
             raise DimensionError("a variable-bound row of A no longer has coefficient 1")
-        if not np.array_equal(qp.l[self._eq_select], qp.u[self._eq_select]):
+        if not (qp.l[self._eq_select] == qp.u[self._eq_select]).all():
             raise DimensionError("an initial-state or dynamics row is not an equality (l != u)")
         self._write_values()
         solver = self._solver

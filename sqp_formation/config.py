@@ -251,6 +251,9 @@ class AvoidanceConfig:
     max_neighbours : neighbour slots per predicted step in the QP (the nearest fill them)
     right_hand_bias : buffered mode: rotation of the separating line (rad)
     give_way : rows against a higher id cost ``l1_weight / give_way``
+    safety_layer : keep the applied command's first step in the buffered Voronoi cell
+        against every neighbour within reach (``sqp_formation.safety``: the guarantee and
+        its assumptions)
     """
 
     sharing: str = "exponential"
@@ -262,9 +265,12 @@ class AvoidanceConfig:
     max_neighbours: int = 4
     right_hand_bias: float = 0.2
     give_way: float = 3.0
+    safety_layer: bool = False
 
     def __post_init__(self):
         SharingPolicy(self.sharing, self.rate, self.stride)
+        if not isinstance(self.safety_layer, bool):
+            raise ConfigError("safety_layer", f"expected true or false, got {self.safety_layer!r}")
         choice("mode", self.mode, AVOIDANCE_MODES)
         if not isinstance(self.interpolate, bool):
             raise ConfigError("interpolate", f"expected true or false, got {self.interpolate!r}")

@@ -45,6 +45,7 @@ from sqp_formation.obstacles import Obstacle
 from sqp_formation.osqp_backend import OSQPBackend, QPSolution
 from sqp_formation.problem import StepInputs, gather
 from sqp_formation.results import StepResult
+from sqp_formation.safety import SafetyLayer
 from sqp_formation.status import SolveStatus
 from sqp_formation.subproblem import ConvexSubproblem, HalfPlaneTerms
 from sqp_formation.terms import LinearisationPoint, assemble, declare_all
@@ -88,6 +89,8 @@ class SQPController(ControllerBase, Operations):
     driver : the SQP driver chosen by ``SQPConfig.mode``
     terms : the terms of the convexified problem, in QP order
     qp : the QP whose structure the terms declared
+    safety : the safety layer on the applied command (``AvoidanceConfig.safety_layer``),
+        or None
     """
 
     def __init__(
@@ -119,6 +122,11 @@ class SQPController(ControllerBase, Operations):
         self._v_max = mpc.v_max
         self._robot_origin = config.solver.origin == "robot"
         self._clock = np.zeros(3)  # per-step phase clocks (``_phases``)
+        self.safety = (
+            SafetyLayer(self.robot_id, config.robot.safety_radius, mpc.dt, mpc.v_max)
+            if config.avoidance.safety_layer
+            else None
+        )
         self.set_goal(goal)
         self.reset()
 
@@ -184,6 +192,13 @@ class SQPController(ControllerBase, Operations):
         else:
             fallback, states, inputs = self._fallback_plan(state)
             self._warm = None
+        if self.safety is not None:
+            w0 = inputs[0, :2]
+            safe = self.safety.velocity(state[:2], w0, gathered.messages, k)
+            if safe is not w0:  # re-plan from the first input the robot will fly
+                inputs = inputs.copy()
+                inputs[0, :2] = safe
+                states = self._rollout(state, inputs)
         self._states, self._inputs = states, inputs
         model_inputs = self._model_inputs(states, inputs)
         command = self._safe_command(model_inputs[0])

@@ -96,6 +96,8 @@ class StepInputs:
     neighbours : the neighbours within the communication radius (formation neighbours
         always), aligned against the plan I shared last
     formation : the formation neighbours' aligned plans, or None
+    messages : every message received this step, as received (the safety layer reads
+        all of them, not only the slotted neighbours')
     """
 
     predicted: np.ndarray
@@ -103,6 +105,7 @@ class StepInputs:
     slots: np.ndarray
     neighbours: NeighbourPlans
     formation: FormationTargets | None
+    messages: Sequence[PlanMessage] = ()
 
     @property
     def slot_centres(self) -> np.ndarray:
@@ -144,7 +147,7 @@ def gather(
     slots = controller._nearest(state, centres, radii)
     neighbours = controller._neighbours(state, messages, k)
     formation = formation_targets(config, controller._formation, messages, k)
-    return StepInputs(predicted, radii, slots, neighbours, formation)
+    return StepInputs(predicted, radii, slots, neighbours, formation, messages)
 
 
 __all__ = [

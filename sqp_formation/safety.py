@@ -1,0 +1,161 @@
+"""Safety layer on the applied command: its first step kept in the buffered Voronoi cell.
+
+Every robot within reach of me in one period (both of us at v_max) adds the half-plane of
+its buffered Voronoi cell boundary, n . p <= n . (p_i + p_j) / 2 - r_safety with
+n = (p_j - p_i) / ||p_j - p_i||, taken from our positions at this step. If the applied
+command's next position p_i + dt w_0 leaves that cell, it is replaced by the cell's point
+nearest to it (``bvc.project_into_cell``), scaled back towards p_i to at most v_max dt
+(the cell is convex and holds p_i, so the scaled point stays in it). The robot's plan is
+rolled out again from the new first input, so the message it shares says where the
+applied command takes it.
+
+Guarantee (the BVC argument of Zhou et al. 2017). Assume (a) synchronous steps, (b) no
+process noise, (c) every robot runs this layer, and (d) each robot knows each neighbour's
+position at the current step exactly: a sharing policy whose samples include index 1 sent
+at the previous step (``full``, ``exponential``, ``uniform`` with stride 1), which with
+(a), (b) and the re-rolled plan is exactly where that neighbour is now. Then two robots at
+least 2 r_safety apart now are at least 2 r_safety apart after the step: each next
+position lies in its own buffered half of the bisector between the two current positions,
+and the two buffered halves are 2 r_safety apart. The guarantee is at the sample times
+(the thesis's constraint too), for pairs within reach; pairs out of reach cannot close a
+gap of 2 v_max dt + 2 r_safety in one step.
+
+Where (d) fails (``position`` sharing, a missing or late message) the neighbour's last
+known position is used with its half-plane moved towards me by v_max dt per step of age:
+conservative, but no longer the guarantee, as with noise, where the measured positions
+differ from the shared ones by the noise.
+"""
+
+import numpy as np
+
+from sqp_formation.bvc import project_into_cell
+
+
+def buffered_cell(
+    position: np.ndarray, neighbours: np.ndarray, margin: np.ndarray, safety_radius: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Half-planes ``normals @ p <= offsets`` of my buffered Voronoi cell.
+
+    Parameters
+    ----------
+    position : (2,) my position p_i (m)
+    neighbours : (C, 2) the neighbours' positions p_j at the same time (m)
+    margin : (C,) extra buffer per neighbour (m): 0 when p_j is known exactly
+    safety_radius : r_safety (m)
+
+    Returns
+    -------
+    normals, offsets : (C', 2), (C',) for the neighbours not at my position
+    """
+    gap = neighbours - position
+    dist = np.hypot(gap[:, 0], gap[:, 1])
+    keep = dist > 1e-9
+    normals = gap[keep] / dist[keep, None]
+    midpoints = 0.5 * (position + neighbours[keep])
+    offsets = np.einsum("ij,ij->i", normals, midpoints) - safety_radius - margin[keep]
+    return normals, offsets
+
+
+def safe_step(
+    position: np.ndarray,
+    velocity: np.ndarray,
+    normals: np.ndarray,
+    offsets: np.ndarray,
+    dt: float,
+    v_max: float,
+) -> np.ndarray:
+    """The velocity (2,) whose step ``dt`` stays in the cell: ``velocity`` itself when its
+    next position ``position + dt velocity`` is in it, else the projection's, at most
+    ``v_max`` (m/s).
+
+    Parameters
+    ----------
+    position : (2,) my position (m)
+    velocity : (2,) the planned world velocity (m/s)
+    normals, offsets : the cell (``buffered_cell``)
+    dt : the period (s)
+    v_max : speed bound (m/s)
+    """
+    target = position + dt * velocity
+    if normals.shape[0] == 0 or np.all(normals @ target <= offsets):
+        return velocity
+    move = project_into_cell(target, normals, offsets) - position
+    length = float(np.hypot(move[0], move[1]))
+    reach = v_max * dt
+    if length > reach:
+        move *= reach / length
+    return move / dt
+
+
+class SafetyLayer:
+    """The safety layer of one robot (``AvoidanceConfig.safety_layer``).
+
+    Parameters
+    ----------
+    robot_id : my id (my own message is skipped)
+    safety_radius : r_safety (m)
+    dt : the period (s)
+    v_max : speed bound (m/s), mine and every neighbour's
+
+    Attributes
+    ----------
+    interventions : steps whose command the layer changed
+    """
+
+    def __init__(self, robot_id: int, safety_radius: float, dt: float, v_max: float):
+        self.robot_id = int(robot_id)
+        self.safety_radius, self.dt, self.v_max = float(safety_radius), float(dt), float(v_max)
+        self.reach = 2.0 * self.v_max * self.dt + 2.0 * self.safety_radius
+        self.interventions = 0
+
+    def neighbours(self, messages, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The senders' positions (C, 2) at my step ``k`` and their margins (C,) (m).
+
+        A message sent at step s with sample index k - s holds that position exactly
+        (margin 0); otherwise its latest sample at or before k is used, with margin v_max
+        dt per step between that sample's time and k.
+
+        Parameters
+        ----------
+        messages : the ``PlanMessage`` objects received this step (mine is skipped)
+        k : my control step
+        """
+        positions, margins = [], []
+        for m in messages:
+            if m.sender == self.robot_id:
+                continue
+            times = m.step + np.asarray(m.indices)
+            before = np.flatnonzero(times <= k)
+            i = int(before[-1]) if before.size else 0
+            positions.append(m.states[i, :2])
+            margins.append(self.v_max * self.dt * max(k - int(times[i]), 0))
+        if not positions:
+            return np.zeros((0, 2)), np.zeros(0)
+        return np.array(positions, dtype=float), np.array(margins)
+
+    def velocity(self, position: np.ndarray, velocity: np.ndarray, messages, k: int):
+        """The world velocity (2,) to fly now: ``velocity`` kept in my buffered cell
+        against the neighbours within reach.
+
+        Parameters
+        ----------
+        position : (2,) my measured position (m)
+        velocity : (2,) the planned world velocity (m/s)
+        messages : the messages received this step
+        k : my control step
+        """
+        others, margin = self.neighbours(messages, k)
+        if others.shape[0] == 0:
+            return velocity
+        gap = others - position
+        near = np.hypot(gap[:, 0], gap[:, 1]) <= self.reach + margin
+        if not near.any():
+            return velocity
+        normals, offsets = buffered_cell(position, others[near], margin[near], self.safety_radius)
+        safe = safe_step(position, velocity, normals, offsets, self.dt, self.v_max)
+        if safe is not velocity:
+            self.interventions += 1
+        return safe
+
+
+__all__ = ["SafetyLayer", "buffered_cell", "safe_step"]

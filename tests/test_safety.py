@@ -1,0 +1,117 @@
+"""The safety layer's guarantee (``sqp_formation.safety``): synchronous, noise-free, exact
+positions, every robot layered: a pair at least 2 r_safety apart stays so after a step."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sims.metrics import separation_metrics
+from sims.scenario import load_scenario
+from sims.simulator import simulate
+from sqp_formation.config import AvoidanceConfig, ControllerConfig
+from sqp_formation.errors import ConfigError
+from sqp_formation.messages import PlanMessage
+from sqp_formation.safety import SafetyLayer, buffered_cell, safe_step
+
+R_SAFETY, DT, V_MAX = 0.4, 0.2, 1.0
+
+
+def _crowd(rng: np.random.Generator, count: int) -> np.ndarray:
+    """``count`` positions pairwise at least 2 r_safety apart, in a square sized to be
+    crowded (the robots reach each other within one step)."""
+    side = 0.9 * np.sqrt(count)
+    points: list[np.ndarray] = []
+    while len(points) < count:
+        p = rng.uniform(0.0, side, 2)
+        if all(np.hypot(*(p - q)) >= 2 * R_SAFETY for q in points):
+            points.append(p)
+    return np.array(points)
+
+
+@st.composite
+def crowds(draw):
+    """A crowd of 3-10 robots and their planned velocities (within v_max), from a seed."""
+    count = draw(st.integers(3, 10))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    positions = _crowd(rng, count)
+    angles = rng.uniform(-np.pi, np.pi, count)
+    speeds = V_MAX * np.sqrt(rng.uniform(0.0, 1.0, count))
+    speeds[rng.uniform(size=count) < 0.5] = V_MAX  # half of them at full speed
+    velocities = speeds[:, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    return positions, velocities
+
+
+def _messages(positions: np.ndarray, k: int) -> list[PlanMessage]:
+    """What every robot shared at k - 1: samples 0 and 1, the latter where it is now."""
+    return [
+        PlanMessage(j, k - 1, (k - 1) * DT, np.array([0, 1]), np.stack([p - 0.01, p]))
+        for j, p in enumerate(positions)
+    ]
+
+
+def _fly(layers, positions, planned, messages, k) -> np.ndarray:
+    """Every robot's layered velocity for one synchronous step."""
+    pairs = zip(layers, positions, planned, strict=True)
+    return np.array([layer.velocity(p, v, messages, k) for layer, p, v in pairs])
+
+
+@settings(max_examples=300, deadline=None)
+@given(crowds())
+def test_one_synchronous_step_keeps_every_pair_at_least_two_safety_radii_apart(crowd):
+    positions, planned = crowd
+    k = 7
+    messages = _messages(positions, k)
+    layers = [SafetyLayer(i, R_SAFETY, DT, V_MAX) for i in range(len(positions))]
+    flown = _fly(layers, positions, planned, messages, k)
+    assert np.all(np.hypot(flown[:, 0], flown[:, 1]) <= V_MAX + 1e-12)
+    after = positions + DT * flown
+    gaps = np.hypot(*(after[:, None] - after[None]).transpose(2, 0, 1))
+    gaps[np.diag_indices(len(after))] = np.inf
+    assert gaps.min() >= 2 * R_SAFETY - 1e-9
+
+
+def test_without_the_layer_the_same_kind_of_step_can_breach_the_distance():
+    # two robots 0.85 m apart flying at each other: unlayered they end 0.45 m apart
+    positions = np.array([[0.0, 0.0], [0.85, 0.0]])
+    planned = np.array([[V_MAX, 0.0], [-V_MAX, 0.0]])
+    after = positions + DT * planned
+    assert np.hypot(*(after[0] - after[1])) < 2 * R_SAFETY
+    layers = [SafetyLayer(i, R_SAFETY, DT, V_MAX) for i in range(2)]
+    messages = _messages(positions, 3)
+    flown = _fly(layers, positions, planned, messages, 3)
+    after = positions + DT * flown
+    assert np.hypot(*(after[0] - after[1])) == pytest.approx(2 * R_SAFETY, abs=1e-12)
+    assert all(lay.interventions == 1 for lay in layers)
+
+
+def test_a_step_inside_the_cell_is_returned_unchanged():
+    normals, offsets = buffered_cell(np.zeros(2), np.array([[2.0, 0.0]]), np.zeros(1), R_SAFETY)
+    v = np.array([0.3, 0.4])
+    assert safe_step(np.zeros(2), v, normals, offsets, DT, V_MAX) is v
+
+
+def test_an_old_sample_is_used_with_a_margin_of_v_max_dt_per_step():
+    layer = SafetyLayer(0, R_SAFETY, DT, V_MAX)
+    old = PlanMessage(1, 2, 0.4, np.array([0]), np.array([[1.0, 0.0]]))  # position sharing
+    positions, margins = layer.neighbours([old], 5)
+    np.testing.assert_array_equal(positions, [[1.0, 0.0]])
+    np.testing.assert_allclose(margins, [3 * V_MAX * DT])
+
+
+def test_safety_layer_must_be_a_boolean():
+    with pytest.raises(ConfigError, match="safety_layer"):
+        AvoidanceConfig(safety_layer="yes")
+
+
+def test_circle_of_eight_with_the_layer_has_no_safety_intrusion():
+    scenario = load_scenario("circle", robots=8)
+    c = scenario.controller
+    layered = replace(c, avoidance=replace(c.avoidance, safety_layer=True))
+    assert isinstance(layered, ControllerConfig)
+    log = simulate(replace(scenario, controller=layered))
+    separation = separation_metrics(log)
+    assert log.reached_step is not None
+    assert separation["collisions"] == 0 and separation["safety_intrusions"] == 0

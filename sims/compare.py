@@ -7,9 +7,9 @@ command — is handed unchanged to three solvers: the convex controller in real-
 iteration (one QP, the scenario's solver settings), the convex controller iterated to
 convergence (``CONVERGED``, its QPs solved by Clarabel), and the nonlinear reference
 (SLSQP). Each solution is scored on the *true* nonlinear cost
-(``reference.nonlinear_cost``, phi blended into the previous stage's below the speed
-floor, where it is undefined) and the true constraints (``reference.constraint_violation``,
-with the reference's own constraint set), and the largest distance between the convex and
+(``truth.nonlinear_cost``, phi blended into the previous stage's below the speed floor,
+where it is undefined) and the true constraints (``truth.violations``, with the
+reference's own constraint set), and the largest distance between the convex and
 the reference predicted positions is recorded.
 
 (b) Closed loop: the whole scenario with each controller.
@@ -23,9 +23,10 @@ import numpy as np
 from sims.metrics import run_metrics
 from sims.scenario import Scenario
 from sims.simulator import obstacles_at, simulate
+from sqp_formation import truth
 from sqp_formation.config import SQPConfig
 from sqp_formation.controller import SQPController
-from sqp_formation.reference import ReferenceController, constraint_violation, nonlinear_cost
+from sqp_formation.reference import ReferenceController
 
 CONVERGED = SQPConfig(mode="converged", max_iterations=50, tolerance=1e-6, trust_region=0.5)
 CONVERGED_SOLVER = {"backend": "clarabel", "eps_abs": 1e-8, "eps_rel": 1e-8}
@@ -102,7 +103,7 @@ def _probe(driver, probes, k, state, obstacles, messages) -> dict:
         result = ctl.step(state, obstacles, messages, k)
         plans[name] = result
         last = driver._last_command
-        cost = nonlinear_cost(
+        cost = truth.nonlinear_cost(
             cfg,
             driver.goal,
             result.plan_states,
@@ -111,7 +112,7 @@ def _probe(driver, probes, k, state, obstacles, messages) -> dict:
             problem.formation,
             rest_speed=cfg.mpc.speed_floor,
         )
-        viol = constraint_violation(
+        viol = truth.violations(
             cfg, result.plan_states, problem.centres, problem.radii, problem.robots
         )
         row[name] = {

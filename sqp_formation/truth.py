@@ -11,8 +11,8 @@ the costs 4.6, 4.9 and 4.14 and the constraints 4.8c, 4.11a, 4.12/4.13):
   on the true violations, row by row; the converged SQP accepts a step only if it lowers
   it.
 
-The pieces of the cost (``_Cost``, ``_make_cost``, ``_cost_terms``) also give the NLP its
-analytic gradient.
+The pieces of the cost (``Cost``, ``make_cost``, ``cost_terms``) also give the reference's
+NLP its value and analytic gradient.
 """
 
 from collections.abc import Sequence
@@ -32,29 +32,57 @@ HARD_WEIGHT = 1e6
 
 # -- the true cost (eqs. 4.6, 4.9, 4.14) --------------------------------------------------------
 @dataclass(frozen=True)
-class _Cost:
-    """Weights and references of the true cost; shapes as in ``_cost_terms``."""
+class Cost:
+    """Weights and references of the true cost of one step (eqs. 4.6, 4.9, 4.14).
+
+    Attributes
+    ----------
+    polar : the polar model (heading wrapped, phi wrapped); False: single integrator
+    goal : (nx,) goal state
+    W : (N+1, nx) state weights, Q for n < N and Q_f for n = N
+    R : (nu,) input weights
+    E : (N, nu) effort weights R_eff per Delta u_n (the Delta phi_0 weight 0 when dropped)
+    last : (nu,) the last applied command u_{-1}
+    theirs : (F, N, 2) formation neighbours' positions at k+1..k+N (m), or None
+    theirs_heading : (F, N) their headings (rad), or None
+    desired : (F, 1) desired distances d_ij (m), or None
+    S0 : (F, N) distance weight where the neighbour's sample is valid, else 0; or None
+    S1 : (F, N) heading weight where valid, else 0 (polar model); or None
+    """
 
     polar: bool
-    goal: np.ndarray  # (nx,)
-    W: np.ndarray  # (N+1, nx) Q for n < N, Q_f for n = N
-    R: np.ndarray  # (nu,)
-    E: np.ndarray  # (N, nu) R_eff per Delta u_n (Delta phi_0 weight 0 when dropped)
-    last: np.ndarray  # (nu,) last applied command u_{-1}
-    theirs: np.ndarray | None  # (F, N, 2) neighbour positions at k+1..k+N
-    theirs_heading: np.ndarray | None  # (F, N)
-    desired: np.ndarray | None  # (F, 1)
-    S0: np.ndarray | None  # (F, N) S0 where valid, else 0
-    S1: np.ndarray | None  # (F, N) S1 where valid, else 0 (polar)
+    goal: np.ndarray
+    W: np.ndarray
+    R: np.ndarray
+    E: np.ndarray
+    last: np.ndarray
+    theirs: np.ndarray | None
+    theirs_heading: np.ndarray | None
+    desired: np.ndarray | None
+    S0: np.ndarray | None
+    S1: np.ndarray | None
 
 
-def _make_cost(
+def make_cost(
     config: ControllerConfig,
     goal: Sequence[float],
     last_command: Sequence[float],
     formation: FormationTargets | tuple | None,
-) -> _Cost:
-    """The weights of the true cost for one step (goal (nx,), last command (nu,))."""
+) -> Cost:
+    """The weights of the true cost for one step.
+
+    Parameters
+    ----------
+    config : the configuration (weights, horizon N, speed floor, formation weights)
+    goal : (nx,) goal state; nx = 3 means the polar model
+    last_command : (nu,) the command applied before this step (u_{-1})
+    formation : ``FormationTargets`` (or the triple ``(desired, states, valid)``) of the
+        formation neighbours, or None for no formation cost
+
+    Returns
+    -------
+    The ``Cost`` that ``cost_terms`` evaluates.
+    """
     mpc, N = config.mpc, config.mpc.horizon
     goal = np.asarray(goal, dtype=float)
     last = np.asarray(last_command, dtype=float)
@@ -84,7 +112,7 @@ def _make_cost(
         if polar:
             heading = states[..., 2]
             S1 = config.formation.heading_weight * valid
-    return _Cost(
+    return Cost(
         polar,
         goal,
         np.vstack([np.tile(w, (N, 1)), wf]),
@@ -99,12 +127,21 @@ def _make_cost(
     )
 
 
-def _cost_terms(c: _Cost, X: np.ndarray, U: np.ndarray, gradient: bool = True):
-    """True cost of states X (N+1, nx) and inputs U (N, nu) -> (value, dX, dU).
+def cost_terms(c: Cost, X: np.ndarray, U: np.ndarray, gradient: bool = True):
+    """True cost of a plan and its gradient.
 
-    The gradients (N+1, nx) and (N, nu) are None when ``gradient`` is False. The
-    derivative of ``wrap`` is taken as 1 (it is, except on its jumps at +-pi, where the
-    squared terms have a kink).
+    Parameters
+    ----------
+    c : the step's ``Cost`` (``make_cost``)
+    X : (N+1, nx) states q_0..q_N
+    U : (N, nu) the model's inputs u_0..u_{N-1}
+    gradient : also return the gradients
+
+    Returns
+    -------
+    (value, dX, dU): the cost and its gradients (N+1, nx) and (N, nu), None when
+    ``gradient`` is False. The derivative of ``wrap`` is taken as 1 (it is, except on its
+    jumps at +-pi, where the squared terms have a kink).
     """
     err = X - c.goal
     if c.polar:
@@ -214,7 +251,7 @@ def nonlinear_cost(
         )
     if nx == 3 and rest_speed > 0:
         U = _direction_at_low_speed(U, last, rest_speed)
-    return _cost_terms(_make_cost(config, goal, last, formation), X, U, gradient=False)[0]
+    return cost_terms(make_cost(config, goal, last, formation), X, U, gradient=False)[0]
 
 
 # -- the true constraints, as shortfalls per row and step -----------------------------------
@@ -251,9 +288,18 @@ def _band_excess(band: float, pos: np.ndarray, formation) -> np.ndarray:
 
 
 def slack_weight(relaxation: Relaxation, price: np.ndarray | None = None):
-    """The l1 weight of a violated row of a class (per m): ``l1_weight`` for a soft class,
-    times the rows' own factor ``price`` (``avoidance.give_way``) when given; the merit's
-    ``HARD_WEIGHT`` for a hard one. Its l2 weight is ``relaxation.l2_weight``."""
+    """The l1 weight of a violated row of a class (per m).
+
+    Parameters
+    ----------
+    relaxation : the class's relaxation: a soft class's rows cost ``l1_weight`` (and
+        ``l2_weight`` per m^2), a hard class's the merit's ``HARD_WEIGHT``
+    price : the rows' own factor on ``l1_weight`` (``avoidance.give_way``), or None
+
+    Returns
+    -------
+    The weight: a float, or an array shaped like ``price``.
+    """
     if not relaxation.soft:
         return HARD_WEIGHT
     if price is None:
@@ -271,9 +317,9 @@ def _penalty(v: np.ndarray, relaxation: Relaxation, price: np.ndarray | None = N
 def violations(
     config: ControllerConfig,
     states: np.ndarray,
-    centres: np.ndarray | None,
-    radii: np.ndarray | None,
-    robots: HalfPlaneTerms | RobotCircles | None,
+    centres: np.ndarray | None = None,
+    radii: np.ndarray | None = None,
+    robots: HalfPlaneTerms | RobotCircles | None = None,
     formation: FormationTargets | tuple | None = None,
 ) -> dict[str, float]:
     """Largest violation (m) of each true constraint class by a plan, at steps 1..N.
@@ -282,11 +328,12 @@ def violations(
     ----------
     config : the configuration (r_safety, map bounds, formation band)
     states : (N+1, nx) plan states q_0..q_N
-    centres : (K, N, 2) obstacle centres predicted at k+1..k+N, or None for no obstacle
-    radii : (K,) obstacle radii (m), without r_safety (added here)
+    centres : (K, N, 2) obstacle centres predicted at k+1..k+N, or None (the default) for
+        no obstacle
+    radii : (K,) obstacle radii (m), without r_safety (added here); None for no obstacle
     robots : the robot rows: ``HalfPlaneTerms`` (the QP's, e.g. a subproblem's
         ``halfplanes["robot"]``), ``RobotCircles`` (the reference's one-sided circles), or
-        None for none
+        None (the default) for none
     formation : ``FormationTargets`` for the band |d - d_ij| <= band, over its valid
         samples (with ``formation.weight > 0``); only when ``config.formation.band`` is set
 
@@ -367,4 +414,13 @@ def merit(
     return float(value)
 
 
-__all__ = ["HARD_WEIGHT", "merit", "nonlinear_cost", "slack_weight", "violations"]
+__all__ = [
+    "HARD_WEIGHT",
+    "Cost",
+    "cost_terms",
+    "make_cost",
+    "merit",
+    "nonlinear_cost",
+    "slack_weight",
+    "violations",
+]

@@ -1,6 +1,8 @@
 """The nonlinear reference controller: derivatives, agreement with the convex controller at
 its fixed point, closed loop past an obstacle, and the fallback."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -22,23 +24,23 @@ from sqp_formation import (
 )
 from sqp_formation.config import AvoidanceConfig, FormationConfig
 from sqp_formation.errors import ConfigError
-from sqp_formation.messages import make_message
+from sqp_formation.messages import align_many, make_message
 from sqp_formation.model import make_model
 from sqp_formation.reference import (
-    _NLP,
     FormationTargets,
     ReferenceController,
     RobotCircles,
     StepProblem,
-    _build_rows,
-    _cost_terms,
-    _make_cost,
-    _SingleShootingNLP,
     constraint_violation,
     formation_targets,
     nonlinear_cost,
 )
+from sqp_formation.reference.nlp import NLP
+from sqp_formation.reference.rows import build_rows
+from sqp_formation.reference.transcriptions import MultipleShooting, SingleShooting
 from sqp_formation.subproblem import HalfPlaneTerms
+from sqp_formation.truth import cost_terms, make_cost
+from sqp_formation.truth import merit as truth_merit
 
 CONVERGED = ControllerConfig(
     sqp=SQPConfig(mode="converged", max_iterations=50, tolerance=1e-6),
@@ -58,7 +60,7 @@ def central_difference(f, z: np.ndarray) -> np.ndarray:
 
 
 # -- derivatives --------------------------------------------------------------------------
-def random_nlp(model: str, seed: int, single: bool = False) -> tuple[_NLP, np.ndarray]:
+def random_nlp(model: str, seed: int, single: bool = False) -> tuple[NLP, np.ndarray]:
     """An NLP with every kind of row (obstacles, robot half-planes or circles, map soft or
     hard, formation band) and the formation cost, and a random point z."""
     rng = np.random.default_rng(seed)
@@ -96,9 +98,9 @@ def random_nlp(model: str, seed: int, single: bool = False) -> tuple[_NLP, np.nd
         their[..., 2] = rng.uniform(-1, 1, (2, N))
     formation = FormationTargets(np.array([0.7, 1.1]), their, rng.random((2, N)) > 0.2)
     problem = StepProblem(centres, radii, robots, formation, None)
-    cost = _make_cost(cfg, goal, last, formation)
-    rows = _build_rows(cfg, problem, state, nu, hard_map_rows=single)
-    nlp = (_SingleShootingNLP if single else _NLP)(cfg, make_model(cfg), state, cost, rows)
+    cost = make_cost(cfg, goal, last, formation)
+    rows = build_rows(cfg, problem, state, nu, hard_map_rows=single)
+    nlp = (SingleShooting if single else MultipleShooting)(cfg, make_model(cfg), state, cost, rows)
     X = np.vstack([state, state + rng.uniform(-0.6, 0.6, (N, nx))])
     U = rng.uniform(-0.8, 0.8, (N, nu))
     if polar:
@@ -133,6 +135,115 @@ def test_gradient_and_jacobians_match_central_differences(model, seed, single):
     )
 
 
+def _flown_plan(cfg, seed: int):
+    """A polar plan rolled out from random inputs within the bounds (speeds at or above
+    the speed floor), so that every row the NLP drops is out of reach; and the problem of
+    every soft class (obstacles, priced robot half-planes, map, formation band) around it."""
+    rng = np.random.default_rng(seed)
+    N = cfg.mpc.horizon
+    state = np.array([0.0, 0.0, rng.uniform(-1, 1)])
+    U = np.column_stack(
+        [
+            rng.uniform(cfg.mpc.speed_floor, cfg.mpc.v_max, N),
+            rng.uniform(-1, 1, N),
+            rng.uniform(-0.5, 0.5, N),
+        ]
+    )
+    X = np.vstack([state, np.zeros((N, 3))])
+    for n in range(N):
+        X[n + 1] = make_model(cfg).step(X[n], U[n])
+    P = X[1:, :2]
+    centres = P[None] + rng.normal(scale=0.2, size=(2, N, 2))  # near the path
+    normal = rng.normal(size=(2, N, 2))
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    offset = np.einsum("snk,nk->sn", normal, P) + rng.uniform(-0.1, 0.1, (2, N))
+    robots = HalfPlaneTerms(normal, offset, rng.random((2, N)) > 0.3, rng.uniform(0.2, 1.0, (2, N)))
+    their = np.zeros((1, N, 3))
+    their[0, :, :2] = P + rng.normal(scale=0.5, size=(N, 2))
+    formation = FormationTargets(np.array([0.4]), their, rng.random((1, N)) > 0.2)
+    radii = np.array([0.1, 0.2])
+    return state, X, U, centres, radii, robots, formation
+
+
+def _soft_config(map_bounds):
+    soft = Relaxation("soft", l1_weight=30.0, l2_weight=20.0)
+    return ControllerConfig(
+        mpc=MPCConfig(horizon=12, map_bounds=map_bounds),
+        relaxation=RelaxationConfig(obstacle=soft, map=soft, robot=soft, formation=soft),
+        formation=FormationConfig(band=0.05, max_neighbours=1),
+    )
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_rows_violations_and_slack_prices_are_the_truths(seed):
+    """One truth: on a plan within reach, the NLP's rows fall short by exactly
+    ``truth.violations`` per class, and its objective at the least feasible slacks is
+    ``truth.merit`` (cost + each row's violation priced by ``truth.slack_weight``)."""
+    cfg = _soft_config(((-0.3, 0.6), (-0.4, 0.5)))
+    state, X, U, centres, radii, robots, formation = _flown_plan(cfg, seed)
+    goal, last = np.array([2.0, 1.0, 0.5]), np.array([0.3, 0.1, 0.0])
+    model, N = make_model(cfg), cfg.mpc.horizon
+    cost = make_cost(cfg, goal, last, formation)
+    no_obstacle = (np.zeros((0, N, 2)), np.zeros(0))
+    truth = constraint_violation(cfg, X, centres, radii, robots, formation)
+    assert min(truth.values()) > 0  # every class is violated somewhere
+    for name, (c, r, rob, form, map_bounds) in {
+        "obstacle": (centres, radii, None, None, None),
+        "robot": (*no_obstacle, robots, None, None),
+        "formation": (*no_obstacle, None, formation, None),
+        "map": (*no_obstacle, None, None, cfg.mpc.map_bounds),
+    }.items():
+        one = replace(cfg, mpc=replace(cfg.mpc, map_bounds=map_bounds))
+        if name != "formation":
+            one = replace(one, formation=replace(one.formation, band=None))
+        rows = build_rows(one, StepProblem(c, r, rob, form, None), state, 3)
+        nlp = SingleShooting(one, model, state, cost, rows)
+        z = nlp.pack(X, U)
+        z[nlp.nU :] = 0.0
+        shortfall = max(0.0, -float(nlp.inequalities(z).min()))
+        assert shortfall == pytest.approx(truth[name], rel=1e-12, abs=1e-15), name
+    problem = StepProblem(centres, radii, robots, formation, None)
+    for nlp_class in (MultipleShooting, SingleShooting):
+        rows = build_rows(cfg, problem, state, 3, hard_map_rows=nlp_class is SingleShooting)
+        nlp = nlp_class(cfg, model, state, cost, rows)
+        merit = truth_merit(cfg, goal, X, U, last, centres, radii, robots, formation)
+        assert nlp.objective(nlp.pack(X, U)) == pytest.approx(merit, rel=1e-12)
+
+
+def test_blas_threads_are_limited_during_a_solve_and_restored_after():
+    from threadpoolctl import threadpool_info
+
+    from sqp_formation.reference.solve import blas_threads
+
+    def counts():
+        return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+
+    before = counts()
+    assert before  # numpy's and scipy's OpenBLAS
+    with blas_threads(1):
+        assert counts() == [1] * len(before)
+    assert counts() == before
+    with blas_threads(None):
+        assert counts() == before
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"solver": "cvxpy"}, "solver"),
+        ({"maxiter": 0}, "maxiter"),
+        ({"maxiter": 2.5}, "maxiter"),
+        ({"ftol": -1.0}, "ftol"),
+        ({"ftol": float("nan")}, "ftol"),
+        ({"blas_threads": 0}, "blas_threads"),
+        ({"transcription": "collocation"}, "transcription"),
+    ],
+)
+def test_bad_solver_settings_name_the_field(kwargs, field):
+    with pytest.raises(ConfigError, match=field):
+        ReferenceController(ControllerConfig(), (1.0, 0.0, 0.0), **kwargs)
+
+
 @pytest.mark.parametrize("model", ["polar", "single_integrator"])
 def test_single_shooting_rollout_and_state_jacobian(model):
     nlp, z = random_nlp(model, 5, single=True)
@@ -141,7 +252,7 @@ def test_single_shooting_rollout_and_state_jacobian(model):
     np.testing.assert_allclose(X[1:], model_.step(X[:-1], U), atol=1e-12)  # eq. 4.5 exactly
 
     def states(u):
-        return nlp._rollout(u.reshape(U.shape))[0].ravel()
+        return nlp.rollout(u.reshape(U.shape))[0].ravel()
 
     J = nlp.state_jacobian(U).reshape(X.size, U.size)
     np.testing.assert_allclose(J, central_difference(states, U.ravel()), rtol=1e-6, atol=1e-8)
@@ -150,18 +261,18 @@ def test_single_shooting_rollout_and_state_jacobian(model):
 def test_cost_gradient_includes_q0_and_matches_nonlinear_cost():
     nlp, z = random_nlp("polar", 4)
     X, U, s = nlp.unpack(z)
-    value, dX, dU = _cost_terms(nlp.cost, X, U)
+    value, dX, dU = cost_terms(nlp.cost, X, U)
     f = nlp.objective(z) - float(nlp.rows.l1 @ s + nlp.rows.l2 @ (s * s))
     assert value == pytest.approx(f, rel=1e-12)
 
     # the state gradient by rows, the measured state included
     def of_x(x):
-        return _cost_terms(nlp.cost, x.reshape(X.shape), U, gradient=False)[0]
+        return cost_terms(nlp.cost, x.reshape(X.shape), U, gradient=False)[0]
 
     np.testing.assert_allclose(dX.ravel(), central_difference(of_x, X.ravel()), atol=1e-5)
 
     def of_u(u):
-        return _cost_terms(nlp.cost, X, u.reshape(U.shape), gradient=False)[0]
+        return cost_terms(nlp.cost, X, u.reshape(U.shape), gradient=False)[0]
 
     np.testing.assert_allclose(dU.ravel(), central_difference(of_u, U.ravel()), atol=1e-5)
 
@@ -331,17 +442,22 @@ def test_ipopt_needs_cyipopt():
         assert r.status.usable
 
 
-def test_formation_targets_align_like_the_convex_controller():
+def test_formation_targets_are_the_aligned_messages_of_the_neighbours_that_sent():
     cfg = ControllerConfig(formation=FormationConfig(max_neighbours=2))
     N = cfg.mpc.horizon
     plan = np.zeros((N + 1, 3))
     plan[:, 0] = np.linspace(1.0, 2.0, N + 1)
     plan[:, 2] = np.linspace(3.0, 3.3, N + 1)
     messages = [make_message(cfg.avoidance.policy, 1, 4, 0.8, plan, N)]
-    convex = SQPController(cfg, (0.0, 0.0, 0.0))
-    convex.set_formation({1: 1.5, 2: 1.0})
     ours = formation_targets(cfg, {1: 1.5, 2: 1.0}, messages, 5)
-    theirs = convex._formation_plans(messages, 5)
+    states, valid = align_many(messages, 5, N, cfg.avoidance.interpolate)
+    np.testing.assert_array_equal(ours.desired, [1.5])  # robot 2 sent nothing
+    np.testing.assert_array_equal(ours.states, states[:, 1:])  # at k+1..k+N
+    np.testing.assert_array_equal(ours.valid, valid[:, 1:])
+    assert ours.valid[0, 0] and not ours.valid[0, -1]  # the plan ends at step 4 + N
+    ref = ReferenceController(cfg, (0.0, 0.0, 0.0))
+    ref.set_formation({1: 1.5, 2: 1.0})
+    theirs = ref.problem(np.zeros(3), (), messages, 5).formation
     for a, b in zip(ours, theirs, strict=True):
         np.testing.assert_array_equal(a, b)
 
@@ -443,8 +559,6 @@ def _plain(scenario):
     written for. With
     the defaults' driver, the obstacle run's step-2 sample (accelerating from rest) ends
     the converged mode's trust region at +0.107 % (README, "Known defects")."""
-    from dataclasses import replace
-
     c = scenario.controller
     c = replace(
         c,
@@ -475,8 +589,6 @@ def test_converged_convex_matches_the_reference_when_robots_arrive_at_a_crawl():
     at a crawl): the QP alone reverses a slow tail, which in the thesis's inputs turns phi
     by pi; with the linearised v >= 0 row and the shifted plan as the merit to beat, the
     converged controller is within 1 % of the reference (it was up to +221 % above)."""
-    from dataclasses import replace
-
     from sims.compare import open_loop
 
     scenario = _plain(load_scenario("pentagon"))

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import osqp
 
+from sqp_formation import _compiled
 from sqp_formation.config import SolverConfig
 from sqp_formation.errors import DimensionError
 from sqp_formation.mpc_qp import INF, MPCQuadraticProgram
@@ -39,7 +40,12 @@ _STATUS_BY_VALUE = {int(osqp_status): ours for osqp_status, ours in _STATUS.item
 
 
 def map_status(status_val: int) -> SolveStatus:
-    """OSQP's integer status -> SolveStatus (unknown values are UNSOLVED)."""
+    """OSQP's integer status -> SolveStatus (unknown values are UNSOLVED).
+
+    Parameters
+    ----------
+    status_val : OSQP's ``info.status_val``
+    """
     return _STATUS_BY_VALUE.get(int(status_val), SolveStatus.UNSOLVED)
 
 
@@ -69,7 +75,13 @@ class QPSolution:
 
 
 class OSQPBackend:
-    """Set up once from the QP's fixed structure; each ``solve`` sends values only."""
+    """Set up once from the QP's fixed structure; each ``solve`` sends values only.
+
+    Parameters
+    ----------
+    qp : the QP whose pattern is fixed; its value buffers are read at each ``solve``
+    settings : tolerances, iteration and time limits, polishing, refinement
+    """
 
     name = "osqp"
 
@@ -94,10 +106,9 @@ class OSQPBackend:
             warm_starting=True,
             **({"time_limit": settings.time_limit} if settings.time_limit > 0 else {}),
         )
-        # the compiled solver behind osqp.OSQP (osqp-python 1.x); None -> public API only
-        ext = getattr(self._solver, "_solver", None)
-        needed = ("update_data_vec", "update_data_mat", "warm_start", "solve", "info")
-        self._ext = ext if ext is not None and all(hasattr(ext, a) for a in needed) else None
+        # the compiled solver behind osqp.OSQP (a private API, see _compiled); None -> the
+        # public methods
+        self._ext = _compiled.osqp_extension(self._solver)
         self._first_check = int(self._solver.settings.check_termination)
         self._refine = 0 < settings.refine_eps_rel < settings.eps_rel
         if float(self._solver.constant("OSQP_INFTY")) != INF:
@@ -108,7 +119,8 @@ class OSQPBackend:
 
         Parameters
         ----------
-        warm_x : (n,) primal warm start; warm_y : (m,) dual warm start or None (zeros)
+        warm_x : (n,) primal warm start
+        warm_y : (m,) dual warm start, or None for zeros
         hessian_changed : also send P's values (formation terms rewrite them)
         """
         qp = self.qp
@@ -190,7 +202,18 @@ class OSQPBackend:
 
 
 def check_solution(qp, settings, x, y, status, iterations, solver_time, solve_time):
-    """Apply our own acceptance test to a back-end's answer and build a QPSolution."""
+    """Apply our own acceptance test to a back-end's answer and build a QPSolution.
+
+    Parameters
+    ----------
+    qp : the QP that was solved (its bounds and ``matvec``)
+    settings : ``residual_tolerance`` and ``max_abs_value`` of the check
+    x, y : the back-end's primal (n,) and dual (m,) vectors, or None
+    status : the back-end's status, mapped to a ``SolveStatus``
+    iterations : the back-end's iterations
+    solver_time : wall time inside the back-end's calls (s)
+    solve_time : the back-end's self-reported time (s)
+    """
     x = np.asarray(x, dtype=float) if x is not None else np.full(qp.n, np.nan)
     y = np.asarray(y, dtype=float) if y is not None else np.zeros(qp.m)
     residual = np.inf

@@ -38,6 +38,12 @@ def register(subparsers) -> None:
     fly.add_argument("--connect-timeout", type=float, default=5.0, help="per swarm (s)")
     fly.add_argument("--setpoint-rate", type=float, default=20.0, help="setpoints per s (>= 10)")
     fly.add_argument(
+        "--velocity-gain",
+        type=float,
+        default=1.0,
+        help="K in v_cmd + K (v_cmd - v_measured), 0 for v_cmd alone",
+    )
+    fly.add_argument(
         "--estop", action="store_true", help="Ctrl-C stops the motors instead of landing"
     )
     fly.add_argument("--cache", type=Path, help=f"cflib TOC cache (default {DEFAULT_CACHE})")
@@ -91,6 +97,7 @@ def _fly(args) -> int:
     from sqp_formation.crazyflie.flight import Flight, FlightConfig, RecordingController
     from sqp_formation.crazyflie.swarm_file import check_covers, load_swarm_file
     from sqp_formation.runtime.agent import Agent, AgentConfig
+    from sqp_formation.runtime.faults import FaultConfig
     from sqp_formation.runtime.transport import InProcessNetwork
 
     logging.getLogger("cflib").setLevel(logging.CRITICAL)  # its link errors are ours to report
@@ -109,6 +116,7 @@ def _fly(args) -> int:
         min_battery=args.min_battery,
         start_tolerance=args.start_tolerance,
         setpoint_rate=args.setpoint_rate,
+        velocity_gain=args.velocity_gain,
     )
     if args.connect_timeout is None or not args.connect_timeout > 0:
         raise ConfigError("connect-timeout", f"must be > 0 s, got {args.connect_timeout}")
@@ -141,10 +149,15 @@ def _fly(args) -> int:
             phases.append(FormationPhase(0.0, plan.edges, plan.lengths))
         network = InProcessNetwork()
         period = cfg.mpc.dt
+        # plans arrive half a period late: every agent steps on its neighbours' plans of the
+        # previous step, as in the synchronous simulation (thesis Algorithm 1); delivered at
+        # once, the agents stepped later in a tick would see this tick's plans of the earlier
+        # ones, and pentagon then never settles (measured: 60 s, 14 intrusions)
+        previous_step = FaultConfig(delay=period / 2)
         agents = [
             Agent(
                 controllers[i],
-                network.endpoint(f"agent{i}"),
+                network.endpoint(f"agent{i}", previous_step),
                 i,
                 "fly",
                 [j for j in range(M) if j != i],
@@ -289,6 +302,7 @@ def _flight_summary(flight, flog, plant, end: float, safety_radius: float) -> di
 
     return {
         "outcome": flog.outcome,
+        "origin_monotonic_s": float(origin),
         "signal_at_s": rel(flight.signal_at),
         "land_sent_at_s": rel(flight.land_sent_at),
         "estop_sent_at_s": rel(flight.estop_sent_at),

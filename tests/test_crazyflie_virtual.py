@@ -77,7 +77,7 @@ def test_cflib_connects_and_logs_the_state_at_50_hz(one_drone):
     _swarm, plant = one_drone
     assert wait_for(lambda: plant.log_packets(0) >= 30)
     rows = plant.log_since(0, 0.0)
-    x, y, z, _yaw, vbat, _ = plant.state(0)
+    x, y, z, _yaw, vbat = plant.state(0)[:5]
     assert (x, y, z) == pytest.approx((1.0, 2.0, 0.0))
     assert vbat == pytest.approx(4.1, abs=1e-6)
     # the drone's own time stamps (ms) of consecutive packets: one every 20 ms = 50 Hz
@@ -106,9 +106,8 @@ def test_a_yaw_rate_of_0_3_rad_per_s_arrives_as_17_2_degrees_per_s(one_drone):
     swarm, plant = one_drone
     assert wait_for(lambda: plant.state(0) is not None)
     flight = Flight(plant, [], None, None, FlightConfig(), lambda s, a: False, 10.0, 0.4)
-    flight._commands[0] = np.array([0.0, 0.0, 0.3])  # v, phi, omega: turn on the spot
-    flight._streaming[0] = True
-    flight._stream(time.monotonic())
+    flight.set_command(0, (1.0, 2.0, math.pi / 2), [0.0, 0.0, 0.3])  # v, phi, omega
+    flight.send_setpoints(time.monotonic())
     assert wait_for(lambda: swarm.drones[0].last_raw_setpoint is not None)
     kind, vx, vy, _vz, yaw_rate = swarm.drones[0].last_raw_setpoint
     assert kind == 8  # velocity-world (protocol version 12)

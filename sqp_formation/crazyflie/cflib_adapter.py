@@ -2,10 +2,11 @@
 
 ``CrazyflieSwarm`` connects the drones of a swarm file in parallel (cflib's ``Swarm`` with a
 ``CachedCfFactory``, under a timeout cflib's own ``open_link`` lacks), streams one log block
-per drone (``stateEstimate.x/y/z``, ``stateEstimate.yaw`` in degrees and ``pm.vbat``, every
-20 ms by default) and sends what ``sqp_formation.crazyflie.flight`` decides: velocity-world
-setpoints (m/s, yaw rate in degrees/s), notify-setpoint-stop, high-level take-off, land and
-stop. It implements the plant interface ``flight.Plant``; it makes no decision itself.
+per drone (``stateEstimate.x/y/z``, ``stateEstimate.yaw`` in degrees and
+``stateEstimate.vx/vy``, every 20 ms by default; ``pm.vbat`` in a second block every
+100 ms) and sends what ``sqp_formation.crazyflie.flight`` decides: velocity-world setpoints
+(m/s, yaw rate in degrees/s), notify-setpoint-stop, high-level take-off, land and stop. It
+implements the plant interface ``flight.Plant``; it makes no decision itself.
 """
 
 import logging
@@ -29,8 +30,11 @@ LOG_VARIABLES = (
     "stateEstimate.y",
     "stateEstimate.z",
     "stateEstimate.yaw",
-    "pm.vbat",
+    "stateEstimate.vx",
+    "stateEstimate.vy",
 )
+BATTERY_VARIABLES = ("pm.vbat",)
+BATTERY_PERIOD_MS = 100
 _drivers_lock = threading.Lock()
 _drivers_ready = False
 
@@ -78,28 +82,38 @@ class DroneLink:
         self.scf = scf
         self.cf = scf.cf
         self._lock = threading.Lock()
-        self._latest: tuple[float, ...] | None = None  # x, y, z, yaw_deg, vbat, stamp
+        self._latest: tuple[float, ...] | None = None  # x, y, z, yaw_deg, vbat, stamp, vx, vy
+        self._vbat: float | None = None
         self.log_packets = 0
         self.first_log: float | None = None
         self.lost_reason: str | None = None
         self.history: list[tuple[float, float, float, float, float]] = []  # t, x, y, z, yaw
         self.logconf: LogConfig | None = None
+        self.battery_conf: LogConfig | None = None
         self.cf.connection_lost.add_callback(self._connection_lost)
 
     def _connection_lost(self, uri, message) -> None:
         self.lost_reason = str(message).splitlines()[0] if message else "connection lost"
 
+    def _on_battery(self, timestamp, data, logconf) -> None:
+        with self._lock:
+            self._vbat = float(data["pm.vbat"])
+
     def _on_log(self, timestamp, data, logconf) -> None:
         now = time.monotonic()
-        row = (
-            float(data["stateEstimate.x"]),
-            float(data["stateEstimate.y"]),
-            float(data["stateEstimate.z"]),
-            float(data["stateEstimate.yaw"]),
-            float(data["pm.vbat"]),
-            now,
-        )
         with self._lock:
+            if self._vbat is None:  # not before the battery is known: pre-flight needs it
+                return
+            row = (
+                float(data["stateEstimate.x"]),
+                float(data["stateEstimate.y"]),
+                float(data["stateEstimate.z"]),
+                float(data["stateEstimate.yaw"]),
+                self._vbat,
+                now,
+                float(data["stateEstimate.vx"]),
+                float(data["stateEstimate.vy"]),
+            )
             self._latest = row
             self.log_packets += 1
             if self.first_log is None:
@@ -107,7 +121,8 @@ class DroneLink:
             self.history.append((now, row[0], row[1], row[2], row[3]))
 
     def latest(self) -> tuple[float, ...] | None:
-        """(x, y, z (m), yaw (deg), vbat (V), stamp (monotonic s)) of the newest log packet."""
+        """(x, y, z (m), yaw (deg), vbat (V), stamp (monotonic s), vx, vy (m/s)) of the newest
+        log packet (vbat from the newest battery packet)."""
         with self._lock:
             return self._latest
 
@@ -190,8 +205,20 @@ class CrazyflieSwarm:
         return next(link for link in self.links if link.scf is scf)
 
     def start_logging(self) -> None:
-        """Start the state log block on every drone (``LOG_VARIABLES``, ``log_period_ms``)."""
+        """Start the state log block on every drone (``LOG_VARIABLES``, ``log_period_ms``)
+        and the battery block (``BATTERY_VARIABLES``, ``BATTERY_PERIOD_MS``)."""
         for link in self.links:
+            battery = LogConfig(name="sqp_battery", period_in_ms=BATTERY_PERIOD_MS)
+            for name in BATTERY_VARIABLES:
+                battery.add_variable(name, "float")
+            link.cf.log.add_config(battery)
+            if not battery.valid:
+                raise ConnectError(
+                    f"{link.entry.name}: the log block {BATTERY_VARIABLES} is invalid"
+                )
+            battery.data_received_cb.add_callback(link._on_battery)
+            battery.start()
+            link.battery_conf = battery
             conf = LogConfig(name="sqp_state", period_in_ms=self.log_period_ms)
             for name in LOG_VARIABLES:
                 conf.add_variable(name, "float")
@@ -225,7 +252,8 @@ class CrazyflieSwarm:
         return len(self.links)
 
     def state(self, i: int) -> tuple[float, ...] | None:
-        """Newest logged state of drone ``i``: x, y, z (m), yaw (deg), vbat (V), stamp (s)."""
+        """Newest logged state of drone ``i``: x, y, z (m), yaw (deg), vbat (V), stamp (s),
+        vx, vy (m/s)."""
         return self.links[i].latest()
 
     def lost(self, i: int) -> str | None:

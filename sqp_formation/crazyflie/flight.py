@@ -65,7 +65,8 @@ class Plant(Protocol):
         """Number of drones."""
 
     def state(self, i: int) -> tuple[float, ...] | None:
-        """Newest state of drone ``i``: x, y, z (m), yaw (deg), vbat (V), stamp (monotonic s)."""
+        """Newest state of drone ``i``: x, y, z (m), yaw (deg), vbat (V), stamp (monotonic s),
+        vx, vy (m/s)."""
 
     def lost(self, i: int) -> str | None:
         """Why the link reported drone ``i`` lost, or None."""
@@ -105,6 +106,8 @@ class FlightConfig:
     start_tolerance : pre-flight: most a position estimate may be off its start (m)
     max_state_age : a drone whose newest state is older is lost (s)
     setpoint_rate : velocity setpoints per second and drone (Hz), >= 10
+    velocity_gain : K of the horizontal setpoint v_cmd + K (v_cmd - v_measured): it
+        shortens the drones' velocity lag to about tau / (1 + K); 0 sends v_cmd alone
     height_gain : vertical velocity per metre of height error (1/s)
     max_climb : bound of that vertical velocity (m/s)
     keep_clear : after a drone is lost the others keep clear of it this long, then land (s)
@@ -120,6 +123,7 @@ class FlightConfig:
     start_tolerance: float = 0.3
     max_state_age: float = 0.3
     setpoint_rate: float = 20.0
+    velocity_gain: float = 1.0
     height_gain: float = 1.5
     max_climb: float = 0.3
     keep_clear: float = 2.5
@@ -143,7 +147,7 @@ class FlightConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ConfigError(name, f"must be a positive number, got {value!r}")
-        for name in ("keep_clear", "lag", "settle"):
+        for name in ("keep_clear", "lag", "settle", "velocity_gain"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ConfigError(name, f"must be a number >= 0, got {value!r}")
@@ -272,7 +276,7 @@ class Flight:
         M = len(plant)
         self.records = [DroneRecord() for _ in range(M)]
         self._lock = threading.Lock()
-        self._commands = [np.zeros(0)] * M
+        self._setpoints = [(0.0, 0.0, 0.0)] * M  # world vx, vy (m/s), yaw rate (rad/s)
         self._streaming = np.zeros(M, dtype=bool)
         self._lost = np.zeros(M, dtype=bool)
         self._lost_obstacles: dict[int, Obstacle] = {}
@@ -355,7 +359,7 @@ class Flight:
             if s is None:
                 problems.append(f"{name}: no state logged within {cfg.state_timeout:g} s")
                 continue
-            x, y, _, _, vbat, _ = s
+            x, y, vbat = s[0], s[1], s[4]
             if vbat < cfg.min_battery:
                 problems.append(f"{name}: battery {vbat:.2f} V below {cfg.min_battery:.2f} V")
             off = math.hypot(x - starts[i][0], y - starts[i][1])
@@ -476,6 +480,22 @@ class Flight:
         """The lost drones as obstacles (their drift discs)."""
         return list(self._lost_obstacles.values())
 
+    def set_command(self, i: int, state, command) -> None:
+        """Stream ``command`` (the model's input, (v, phi, omega) or (u_x, u_y)) to drone
+        ``i`` from now on, as the world velocity it means at ``state`` (x, y, theta): fixed
+        over the step, as the model (eq. 4.5) holds the direction theta_k + phi. A lost
+        drone is not streamed to again."""
+        vx, vy, omega = command_to_world_velocity(state, command)
+        with self._lock:
+            if not self._lost[i]:
+                self._setpoints[i] = (vx, vy, omega)
+                self._streaming[i] = True
+
+    def send_setpoints(self, now: float) -> None:
+        """One round of the stream at ``now`` (monotonic s): check the state ages, then send
+        every streamed drone its velocity-world setpoint with the height hold."""
+        self._stream(now)
+
     def _stream(self, now: float) -> None:
         self._check_ages(now)
         cfg = self.config
@@ -483,19 +503,18 @@ class Flight:
             with self._lock:
                 if not self._streaming[i]:
                     continue
-                command = self._commands[i]
+                vx, vy, omega = self._setpoints[i]
             s = self.plant.state(i)
             if s is None:
                 continue
-            x, y, z, yaw_deg = s[0], s[1], s[2], s[3]
-            theta = yaw_to_theta(yaw_deg)
-            if command.size:
-                vx, vy, omega = command_to_world_velocity((x, y, theta), command)
-            else:
-                vx = vy = omega = 0.0
+            z = s[2]
             vz = float(np.clip(cfg.height_gain * (cfg.height - z), -cfg.max_climb, cfg.max_climb))
+            sent_x, sent_y = vx, vy
+            if cfg.velocity_gain and len(s) >= 8:
+                sent_x += cfg.velocity_gain * (vx - s[6])
+                sent_y += cfg.velocity_gain * (vy - s[7])
             try:
-                self.plant.send_velocity(i, vx, vy, vz, yaw_rate_to_firmware(omega))
+                self.plant.send_velocity(i, sent_x, sent_y, vz, yaw_rate_to_firmware(omega))
             except Exception as err:
                 log.warning("%s: setpoint failed: %s", self.plant.names[i], err)
                 continue
@@ -626,10 +645,7 @@ class Flight:
                     command = np.zeros(_input_size(agent))
                 commands.append(command)
                 results.append(agent.controller.last)
-                with self._lock:
-                    if not self._lost[i]:
-                        self._commands[i] = command
-                        self._streaming[i] = True
+                self.set_command(i, states[i], command)
             flog.commands.append(np.array(commands))
             flog.results.append(results)
             k += 1

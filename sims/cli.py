@@ -57,6 +57,11 @@ def _scenario_options(p: argparse.ArgumentParser, names: str, horizons: bool = F
     )
 
 
+def _random_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--density", type=float, help="random: m^2 per robot (default 4)")
+    p.add_argument("--obstacles", type=int, help="random: static obstacles (default 0)")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="sqp-formation", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -64,14 +69,17 @@ def _parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="simulate a scenario in closed loop")
     _scenario_options(run, names)
-    run.add_argument("--robots", type=int, help="robot count of the circle scenario")
+    run.add_argument("--robots", type=int, help="robot count of circle and random")
+    _random_options(run)
     run.add_argument(
         "--controller",
         default="qp",
         help="qp (convex, default), reference (nonlinear SLSQP) or bvc (baseline)",
     )
     run.add_argument("--noise", type=int, default=0, help="process noise level 0, 1 or 2")
-    run.add_argument("--seed", type=int, default=0, help="noise seed (first of --seeds)")
+    run.add_argument(
+        "--seed", type=int, default=0, help="noise seed, and random's instance (first of --seeds)"
+    )
     run.add_argument("--seeds", type=int, default=1, help="Monte Carlo runs, seeds seed..")
     run.add_argument("--plot", type=Path, help="write snapshot panels to this PNG")
     run.add_argument("--distance-plot", type=Path, help="write distances over time to this PNG")
@@ -98,8 +106,9 @@ def _parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="time the control step on a scenario")
     _scenario_options(bench, names, horizons=True)
     bench.add_argument(
-        "--robots", type=_int_list, help="robot counts of the circle scenario, e.g. 8,16,32"
+        "--robots", type=_int_list, help="robot counts of circle and random, e.g. 8,16,32"
     )
+    _random_options(bench)
     bench.add_argument("--repeats", type=int, default=5, help="closed-loop runs per setting")
     bench.add_argument("--json", type=Path, help="write the results as JSON")
     bench.add_argument("--markdown", type=Path, help="write the results as a markdown table")
@@ -169,8 +178,11 @@ def main(argv=None) -> int:
         return 2
 
 
-def _load(args, robots=None, horizon=None):
-    scenario = load_scenario(args.scenario, robots=robots).with_settings(args.set)
+def _load(args, robots=None, horizon=None, instance=None):
+    family = {key: getattr(args, key, None) for key in ("density", "obstacles")}
+    if args.scenario == "random":
+        family["seed"] = instance
+    scenario = load_scenario(args.scenario, robots=robots, **family).with_settings(args.set)
     mode = "off" if args.no_avoidance else args.avoidance
     interpolate = None if args.alignment is None else args.alignment == "interpolate"
     if args.solver is not None:
@@ -193,12 +205,16 @@ def _run(args) -> int:
 
     if args.seeds < 1:
         raise ConfigError("seeds", f"must be >= 1, got {args.seeds}")
-    scenario = _load(args, robots=args.robots)
+    seeds = [args.seed + i for i in range(args.seeds)]
+    if args.scenario == "random":  # one instance per seed
+        scenarios = [_load(args, robots=args.robots, instance=seed) for seed in seeds]
+    else:
+        scenarios = [_load(args, robots=args.robots)] * len(seeds)
     factory = _controller_factory(args.controller)
-    noises = [ProcessNoise(args.noise, args.seed + i) for i in range(args.seeds)]
     runs, first_log = [], None
     logs = []
-    for noise in noises:
+    for seed, scenario in zip(seeds, scenarios, strict=True):
+        noise = ProcessNoise(args.noise, seed)
         log = simulate(scenario, controller_factory=factory, noise=noise)
         metrics = run_metrics(log, scenario.controller.mpc.input_weight)
         metrics["controller"] = args.controller

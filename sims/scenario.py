@@ -155,7 +155,7 @@ class Scenario:
 
 def builtin_names() -> list[str]:
     """Names of the scenarios shipped with the package (files and generated ones)."""
-    return sorted([p.stem for p in SCENARIO_DIR.glob("*.toml")] + list(GENERATED))
+    return sorted([p.stem for p in SCENARIO_DIR.glob("*.toml")] + [*GENERATED, "random"])
 
 
 def circle_scenario(robots: int = 8, seed: int = 0) -> Scenario:
@@ -192,6 +192,93 @@ def circle_scenario(robots: int = 8, seed: int = 0) -> Scenario:
     )
 
 
+RANDOM_SPACING = 1.0  # m between any two starts, and between any two goals
+_RANDOM_ATTEMPTS = 200  # rejection-sampling rounds before a density counts as too high
+
+
+def _scatter(rng: np.random.Generator, count: int, side: float, spacing: float, what: str):
+    """``count`` points uniform in [0, side]^2, pairwise at least ``spacing`` apart
+    (vectorised dart throwing: each round draws a batch and keeps the darts that fit)."""
+    points = np.zeros((0, 2))
+    for _ in range(_RANDOM_ATTEMPTS):
+        if len(points) == count:
+            return points
+        for p in rng.uniform(0.0, side, (4 * count, 2)):
+            if len(points) == count:
+                break
+            if len(points) == 0 or np.min(np.hypot(*(points - p).T)) >= spacing:
+                points = np.vstack([points, p])
+    if len(points) < count:
+        raise ConfigError(
+            "density",
+            f"too high to place {count} {what} {spacing} m apart in a {side:.2f} m square "
+            f"(placed {len(points)}); give a larger --density",
+        )
+    return points
+
+
+def random_scenario(
+    robots: int = 8, density: float = 4.0, seed: int = 0, obstacles: int = 0
+) -> Scenario:
+    """Random start-to-goal transitions (Luis et al. 2020's benchmark, in 2-D).
+
+    Parameters
+    ----------
+    robots : robot count M (>= 1)
+    density : square metres per robot (> 0): starts and goals are uniform in the square of
+        area M x density, each set pairwise at least 1.0 m apart
+    seed : the instance; the same seed gives the same scenario
+    obstacles : static circular obstacles K (>= 0), radius 0.3-0.6 m, placed uniformly
+        where they keep every start and goal 0.2 m outside their keep-out circle
+
+    Headings are uniform in (-pi, pi], start and goal alike.
+    """
+    from sqp_formation.validation import integer
+
+    M = integer("robots", robots, minimum=1)
+    K = integer("obstacles", obstacles, minimum=0)
+    if isinstance(density, bool) or not isinstance(density, int | float) or not density > 0:
+        raise ConfigError("density", f"must be a positive number (m^2 per robot), got {density!r}")
+    seed = integer("seed", seed, minimum=0)
+    rng = np.random.default_rng(seed)
+    side = math.sqrt(M * density)
+    starts = _scatter(rng, M, side, RANDOM_SPACING, "starts")
+    goals = _scatter(rng, M, side, RANDOM_SPACING, "goals")
+    headings = rng.uniform(-math.pi, math.pi, (2, M))
+    controller = ControllerConfig()
+    keep_out = controller.robot.safety_radius + 0.2
+    ends = np.vstack([starts, goals])
+    placed: list[Obstacle] = []
+    for _ in range(_RANDOM_ATTEMPTS * max(K, 1)):
+        if len(placed) == K:
+            break
+        centre, radius = rng.uniform(0.0, side, 2), float(rng.uniform(0.3, 0.6))
+        if np.min(np.hypot(*(ends - centre).T)) < radius + keep_out:
+            continue
+        if any(math.dist(centre, o.position) < radius + o.radius for o in placed):
+            continue
+        placed.append(Obstacle((float(centre[0]), float(centre[1])), radius))
+    if len(placed) < K:
+        raise ConfigError("obstacles", f"could place only {len(placed)} of {K} obstacles")
+    specs = [
+        RobotSpec((*map(float, s), float(hs)), (*map(float, g), float(hg)))
+        for s, g, hs, hg in zip(starts, goals, headings[0], headings[1], strict=True)
+    ]
+    _check_geometry(specs, placed, controller)
+    longest = float(np.max(np.hypot(*(goals - starts).T)))
+    return Scenario(
+        name="random",
+        description=(
+            f"{M} robots, random starts and goals at {density:g} m^2 per robot "
+            f"({side:.2f} m square), {K} obstacles, seed {seed}"
+        ),
+        robots=tuple(specs),
+        obstacles=tuple(placed),
+        controller=controller,
+        duration=longest / 0.4 + 20.0,
+    )
+
+
 def pentagon_scenario(seed: int = 0, dropout: bool = False) -> Scenario:
     """Five robots from seeded random starts in [-5, -2] x [-1.5, 1.5] (at least 0.9 m
     apart) form a regular pentagon with 1.5 m edges centred at (4, 0) (thesis Fig. 5.6);
@@ -222,16 +309,30 @@ GENERATED = {
 }
 
 
-def load_scenario(name_or_path: str, robots: int | None = None) -> Scenario:
+def load_scenario(
+    name_or_path: str,
+    robots: int | None = None,
+    density: float | None = None,
+    seed: int | None = None,
+    obstacles: int | None = None,
+) -> Scenario:
     """Load a built-in scenario by name, or a scenario file by path.
 
-    ``robots`` is the robot count of a generated scenario (``circle``); other scenarios
-    reject it.
+    ``robots`` is the robot count of a generated scenario (``circle``, ``random``);
+    ``density`` (m^2 per robot), ``seed`` (the instance) and ``obstacles`` (count) are
+    ``random``'s. Other scenarios reject them.
     """
+    family = {"density": density, "seed": seed, "obstacles": obstacles}
+    if name_or_path == "random":
+        given = {k: v for k, v in family.items() if v is not None}
+        return random_scenario(8 if robots is None else robots, **given)
+    for key, value in family.items():
+        if value is not None:
+            raise ConfigError(key, "only the random scenario takes it")
     if name_or_path == "circle":
         return circle_scenario(8 if robots is None else robots)
     if robots is not None:
-        raise ConfigError("robots", "only circle takes a robot count")
+        raise ConfigError("robots", "only circle and random take a robot count")
     if name_or_path in GENERATED:
         return GENERATED[name_or_path]()
     path = Path(name_or_path)

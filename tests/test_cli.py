@@ -134,6 +134,9 @@ def test_bench_prints_both_horizons_and_writes_json(tmp_path):
     ("args", "field"),
     [
         (["run", "circle", "--robots", "0"], "robots"),
+        (["run", "random", "--robots", "0"], "robots"),
+        (["run", "random", "--density", "-1"], "density"),
+        (["run", "random", "--robots", "50", "--density", "0.5"], "density"),
         (["run", "swap2", "--robots", "3"], "robots"),
         (["run", "swap2", "--sharing", "gossip"], "controller.avoidance.sharing"),
         (["run", "swap2", "--sharing", "exponential", "--rate", "1"], "controller.avoidance.rate"),

@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 
 from sims.scenario import builtin_names, load_scenario, parse_scenario
@@ -163,3 +164,55 @@ def test_settings_set_the_named_fields_and_leave_the_rest():
 def test_bad_settings_name_the_key(text, pattern):
     with pytest.raises(ConfigError, match=pattern):
         load_scenario("swap4").with_settings([text])
+
+
+def test_random_scenario_is_deterministic_in_its_seed_and_spaced():
+    from sims.scenario import RANDOM_SPACING, load_scenario
+
+    a = load_scenario("random", robots=16, seed=5)
+    b = load_scenario("random", robots=16, seed=5)
+    c = load_scenario("random", robots=16, seed=6)
+    assert a == b and a != c
+    starts = np.array([r.start[:2] for r in a.robots])
+    goals = np.array([r.goal[:2] for r in a.robots])
+    side = np.sqrt(16 * 4.0)
+    for points in (starts, goals):
+        gaps = np.hypot(*(points[:, None] - points[None]).transpose(2, 0, 1))
+        gaps[np.diag_indices(16)] = np.inf
+        assert gaps.min() >= RANDOM_SPACING
+        assert points.min() >= 0.0 and points.max() <= side
+
+
+def test_random_scenario_places_its_obstacles_clear_of_starts_and_goals():
+    from sims.scenario import load_scenario
+
+    s = load_scenario("random", robots=6, density=6.0, seed=1, obstacles=3)
+    assert len(s.obstacles) == 3
+    keep_out = s.controller.robot.safety_radius
+    for r in s.robots:
+        for o in s.obstacles:
+            for p in (r.start, r.goal):
+                assert np.hypot(p[0] - o.position[0], p[1] - o.position[1]) > o.radius + keep_out
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"robots": 0}, "robots"),
+        ({"density": -1.0}, "density"),
+        ({"robots": 50, "density": 0.5}, "density"),
+        ({"obstacles": -1}, "obstacles"),
+    ],
+)
+def test_random_scenario_rejects_bad_input_naming_the_field(kwargs, field):
+    from sims.scenario import load_scenario
+
+    with pytest.raises(ConfigError, match=field):
+        load_scenario("random", **kwargs)
+
+
+def test_only_random_takes_a_density():
+    from sims.scenario import load_scenario
+
+    with pytest.raises(ConfigError, match="density"):
+        load_scenario("swap4", density=3.0)

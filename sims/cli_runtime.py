@@ -37,6 +37,7 @@ def register(subparsers) -> None:
     launch.add_argument("--seed", type=int, default=0, help="seed of noise, faults and phases")
     launch.add_argument("--json", type=Path, help="write the metrics as JSON")
     launch.add_argument("--port", type=int, help="first TCP port (default: free ports)")
+    launch.add_argument("--trace", type=Path, help="write the true trajectory (.npz)")
     launch.set_defaults(func=_launch)
 
     agent = subparsers.add_parser("agent", help="run one robot's agent alone over Zenoh")
@@ -67,6 +68,7 @@ def register(subparsers) -> None:
         "--start-timeout", type=float, default=60.0, help="wait this long for the agents (s)"
     )
     world.add_argument("--quiet", action="store_true", help="print nothing")
+    world.add_argument("--trace", type=Path, help="write the true trajectory (.npz)")
     world.set_defaults(func=_world)
 
     faults = subparsers.add_parser(
@@ -371,6 +373,7 @@ def _world(args) -> int:
             hold_until=args.hold,
             start_timeout=args.start_timeout,
             stop=stop,
+            trace=args.trace,
         )
     finally:
         transport.close()
@@ -616,5 +619,154 @@ def _reap(procs: dict, grace: float = 2.0) -> None:
                 pass
 
 
+def _number_list(text: str, field: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ConfigError(field, f"expected numbers separated by commas, got {text!r}") from None
+    if not values:
+        raise ConfigError(field, "expected at least one number")
+    return values
+
+
+def fault_trial(scenario_name: str, loss: float, delay_ms: float, jitter_ms: float, seed: int):
+    """One run of the fault table: the metrics of ``run --async`` with these faults.
+
+    Parameters
+    ----------
+    scenario_name : built-in scenario name or file
+    loss : message loss probability
+    delay_ms : fixed delay (ms)
+    jitter_ms : jitter (ms)
+    seed : seed of the phases and the faults
+    """
+    from sims.scenario import load_scenario
+    from sims.world import run_virtual
+
+    faults = FaultConfig(loss=loss, delay=delay_ms / 1e3, jitter=jitter_ms / 1e3, seed=seed)
+    m, _, _ = run_virtual(load_scenario(scenario_name), faults, seed=seed)
+    keep = (
+        "reached",
+        "collisions",
+        "min_separation_m",
+        "safety_intrusions",
+        "travel_time_s",
+        "mean_path_length_m",
+        "realised_loss",
+        "message_age_ms",
+        "fallbacks",
+        "wall_time_s",
+    )
+    return {
+        "scenario": scenario_name,
+        "loss": loss,
+        "delay_ms": delay_ms,
+        "seed": seed,
+        **{k: m[k] for k in keep},
+    }
+
+
+def fault_table(rows: list[dict]) -> list[dict]:
+    """Per (scenario, loss, delay) cell: runs, reached, collisions, min separation,
+    intrusions and mean travel time of the reached runs.
+
+    Parameters
+    ----------
+    rows : ``fault_trial`` results
+    """
+    import numpy as np
+
+    cells: dict = {}
+    for r in rows:
+        cells.setdefault((r["scenario"], r["loss"], r["delay_ms"]), []).append(r)
+    out = []
+    for (name, loss, delay), runs in cells.items():
+        times = [r["travel_time_s"] for r in runs if r["reached"]]
+        seps = [r["min_separation_m"] for r in runs if r["min_separation_m"] is not None]
+        out.append(
+            {
+                "scenario": name,
+                "loss": loss,
+                "delay_ms": delay,
+                "runs": len(runs),
+                "reached": sum(bool(r["reached"]) for r in runs),
+                "collisions": sum(r["collisions"] for r in runs),
+                "min_separation_m": min(seps) if seps else None,
+                "safety_intrusions": sum(r["safety_intrusions"] for r in runs),
+                "mean_travel_time_s": float(np.mean(times)) if times else None,
+            }
+        )
+    return out
+
+
+def fault_markdown(cells: list[dict]) -> str:
+    """The fault table as markdown.
+
+    Parameters
+    ----------
+    cells : ``fault_table`` rows
+    """
+    head = (
+        "| scenario | loss | delay (ms) | reached | collisions | min separation (m) "
+        "| safety intrusions | mean travel time (s) |\n|---|---|---|---|---|---|---|---|\n"
+    )
+    lines = []
+    for c in cells:
+        sep = "n/a" if c["min_separation_m"] is None else f"{c['min_separation_m']:.3f}"
+        tt = "n/a" if c["mean_travel_time_s"] is None else f"{c['mean_travel_time_s']:.2f}"
+        lines.append(
+            f"| {c['scenario']} | {100 * c['loss']:.0f} % | {c['delay_ms']:.0f} "
+            f"| {c['reached']}/{c['runs']} | {c['collisions']} | {sep} "
+            f"| {c['safety_intrusions']} | {tt} |"
+        )
+    return head + "\n".join(lines) + "\n"
+
+
 def _faults(args) -> int:
-    raise ConfigError("faults", "not available yet")
+    """``sqp-formation faults``: the fault table from the in-process transport."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from sims.scenario import load_scenario
+    from sims.world import check_runtime_scenario
+
+    names = [n.strip() for n in args.scenarios.split(",") if n.strip()]
+    if not names:
+        raise ConfigError("scenarios", "expected scenario names separated by commas")
+    for name in names:
+        check_runtime_scenario(load_scenario(name))
+    losses = [v / 100.0 for v in _number_list(args.losses, "loss")]
+    delays = _number_list(args.delays, "delay")
+    for loss in losses:
+        if not 0 <= loss < 1:
+            raise ConfigError("loss", f"must be percentages in [0, 100), got {100 * loss:g}")
+    for delay in delays:
+        if not delay >= 0:
+            raise ConfigError("delay", f"must be >= 0 ms, got {delay:g}")
+    if not args.jitter >= 0:
+        raise ConfigError("jitter", f"must be >= 0 ms, got {args.jitter:g}")
+    if args.seeds < 1:
+        raise ConfigError("seeds", f"must be >= 1, got {args.seeds}")
+    if args.workers < 1:
+        raise ConfigError("workers", f"must be >= 1, got {args.workers}")
+    jobs = [
+        (name, loss, delay, args.jitter, seed)
+        for name in names
+        for loss in losses
+        for delay in delays
+        for seed in range(args.seeds)
+    ]
+    wall = time.perf_counter()
+    if args.workers == 1:
+        rows = [fault_trial(*job) for job in jobs]
+    else:
+        with ProcessPoolExecutor(args.workers) as pool:
+            rows = list(pool.map(fault_trial, *zip(*jobs, strict=True)))
+    cells = fault_table(rows)
+    text = fault_markdown(cells)
+    print(text, end="")
+    print(f"{len(rows)} runs in {time.perf_counter() - wall:.0f} s")
+    if args.json:
+        args.json.write_text(json.dumps({"cells": cells, "runs": rows}, indent=2) + "\n")
+    if args.markdown:
+        args.markdown.write_text(text)
+    return 0

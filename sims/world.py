@@ -384,6 +384,18 @@ class World:
             formation=self.phases,
         )
 
+    def save_trace(self, path) -> None:
+        """Write the recorded run to ``path`` (``.npz``: times, states, commands, goals).
+
+        Parameters
+        ----------
+        path : file to write
+        """
+        log = self.log()
+        np.savez_compressed(
+            path, times=log.times, states=log.states, commands=log.commands, goals=log.goals
+        )
+
     def metrics(self) -> dict:
         """The keys of ``sqp-formation run`` from the true states, plus the world's own.
 
@@ -529,30 +541,32 @@ def run_virtual(
     phases = random_phases(seed, M + len(restarts), dt)
     agents: dict[int, Agent] = {}
     records: list[dict] = []
-    queue: list[tuple[float, int, int, int]] = []  # time, order, kind, robot
+    queue: list[tuple[float, int, int, int, int]] = []  # time, kind, who, tag, tick
+    phase_of: dict[int, float] = {}
     EVENT, WORLD, AGENT = 0, 1, 2
     incarnation = {i: 0 for i in range(M)}
 
     def spawn(i: int, t: float, phase: float) -> None:
         ep = net.endpoint(f"agent/{i}/{incarnation[i]}", faults)
         agents[i] = make_agent(scenario, i, ep, swarm, phase, 0.0, max_message_age, factory, margin)
-        first = phase + dt * math.ceil((t - phase) / dt - 1e-9)
-        heapq.heappush(queue, (first, AGENT, i, incarnation[i]))
+        phase_of[i] = phase
+        j = math.ceil((t - phase) / dt - 1e-9)
+        heapq.heappush(queue, (phase + j * dt, AGENT, i, incarnation[i], j))
 
     world.start(0.0)
     for i in range(M):
         spawn(i, 0.0, float(phases[i]))
     for n, (i, t) in enumerate(sorted(kills.items())):
-        heapq.heappush(queue, (t, EVENT, -1 - i, n))
+        heapq.heappush(queue, (t, EVENT, -1 - i, n, 0))
     for n, (i, t) in enumerate(sorted(restarts.items())):
-        heapq.heappush(queue, (t, EVENT, M + i, M + n))
-    heapq.heappush(queue, (world.h, WORLD, 0, 1))
+        heapq.heappush(queue, (t, EVENT, M + i, M + n, 0))
+    heapq.heappush(queue, (world.h, WORLD, 0, 1, 0))
     while queue and not world.done():
-        t, kind, who, tag = heapq.heappop(queue)
+        t, kind, who, tag, j = heapq.heappop(queue)
         net.advance(max(t, net.time))
         if kind == WORLD:
             world.advance(t)
-            heapq.heappush(queue, ((tag + 1) * world.h, WORLD, 0, tag + 1))
+            heapq.heappush(queue, ((tag + 1) * world.h, WORLD, 0, tag + 1, 0))
         elif kind == EVENT and who < 0:  # kill
             i = -1 - who
             if i in agents:
@@ -566,7 +580,7 @@ def run_virtual(
             spawn(i, t, float(phases[tag]))
         elif who in agents and tag == incarnation[who]:
             agents[who].step_once(t)
-            heapq.heappush(queue, (t + dt, AGENT, who, tag))
+            heapq.heappush(queue, (phase_of[who] + (j + 1) * dt, AGENT, who, tag, j + 1))
     records.extend(agent_record(a) for a in agents.values())
     return aggregate(world.metrics(), records, time.perf_counter() - wall), world, agents
 
@@ -585,6 +599,7 @@ def world_process(
     hold_until: float = 0.0,
     start_timeout: float = 60.0,
     stop=None,
+    trace=None,
 ) -> dict | None:
     """The plant as its own process: wait for every agent, start, run, publish the stop.
 
@@ -598,6 +613,7 @@ def world_process(
     hold_until : see ``World``
     start_timeout : how long to wait for the agents' liveliness tokens (s)
     stop : a ``threading.Event`` that ends the run early (a signal), or None
+    trace : path to write the true trajectory to (``World.save_trace``), or None
 
     Returns
     -------
@@ -644,4 +660,6 @@ def world_process(
             time.sleep(max(world.next_due() - transport.now(), 0.0))
     finally:
         transport.publish(stop_key, b"world done")
+    if trace is not None:
+        world.save_trace(trace)
     return world.metrics()

@@ -15,7 +15,8 @@ from sqp_formation.obstacles import Obstacle
 
 def _sample(indices: np.ndarray, states: np.ndarray, p: np.ndarray) -> np.ndarray:
     """The plan at fractional sender indices ``p`` (P,), linear between samples (and
-    extrapolated along the end segments); the heading along the shorter turn."""
+    extrapolated along the end segments); the heading along the shorter turn, on the
+    branch of the earlier sample (never wrapped: the controller compares raw headings)."""
     values = states.copy()
     polar = states.shape[1] == 3
     if polar:
@@ -26,8 +27,9 @@ def _sample(indices: np.ndarray, states: np.ndarray, p: np.ndarray) -> np.ndarra
     left, right = indices[seg], indices[seg + 1]
     w = ((p - left) / (right - left))[:, None]
     out = values[seg] * (1.0 - w) + values[seg + 1] * w
-    if polar:
-        out[:, HEADING_COLUMN] = np.angle(np.exp(1j * out[:, HEADING_COLUMN]))
+    if polar:  # on the branch of the earlier sample, as ``messages.align`` does
+        h = HEADING_COLUMN
+        out[:, h] += states[seg, h] - values[seg, h]
     return out
 
 

@@ -65,7 +65,7 @@ def check_endpoint(field: str, endpoint: str) -> str:
 def make_config(
     listen: Iterable[str],
     connect: Iterable[str],
-    connect_timeout: float = 5.0,
+    connect_timeout: float = 3.0,
     lease_ms: int = 1000,
 ) -> zenoh.Config:
     """A peer-mode session configuration: loopback or given endpoints, no multicast.
@@ -111,7 +111,7 @@ class ZenohTransport:
         connect: Iterable[str] = (),
         faults: FaultConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
-        connect_timeout: float = 5.0,
+        connect_timeout: float = 3.0,
     ):
         listen = [check_endpoint("listen", e) for e in (listen or [DEFAULT_LISTEN])]
         connect = [check_endpoint("connect", e) for e in connect]

@@ -2,7 +2,23 @@
 
 import numpy as np
 
-from sims.run_log import RunLog
+from sims.run_log import QP_CLASSES, RunLog
+
+#: the true constraint classes of the per-class metrics (``constraint_metrics``)
+CONSTRAINT_CLASSES = (*QP_CLASSES, "speed")
+#: a robot-step "used slack" of a class when that class's summed slack exceeds this (m):
+#: OSQP's tolerances (eps 1e-3) leave slack of a few micrometres in unconstrained steps
+SLACK_USED_M = 1e-4
+#: the per-class keys of ``constraint_metrics`` (also the sweep's columns, prefixed by
+#: the class)
+CLASS_KEYS = (
+    "violation_max_mm",
+    "violation_p95_mm",
+    "slack_steps",
+    "slack_sum_m",
+    "multiplier_max",
+    "multiplier_p99",
+)
 
 
 def summary_stats(values_s: np.ndarray) -> dict[str, float]:
@@ -64,6 +80,7 @@ def run_metrics(log: RunLog, input_weight) -> dict:
     out["stalled_at_s"] = None if log.stalled_step is None else float(log.times[log.stalled_step])
     out["noise"] = int(log.noise_level)
     out["seed"] = int(log.seed)
+    out.update(constraint_metrics(log))
     if log.obstacle_radii.size:
         d = np.linalg.norm(pos[:, :, None, :] - log.obstacle_centres[:, None, :, :], axis=3)
         gap = d - log.obstacle_radii[None, None, :] - log.robot_radius
@@ -116,6 +133,8 @@ def summarise_runs(runs: list[dict]) -> dict:
         "collisions": sum(r["collisions"] for r in runs),
         "safety_intrusions": sum(r["safety_intrusions"] for r in runs),
         "fallbacks": sum(r["fallbacks"] for r in runs),
+        "infeasible_qps": sum(r.get("infeasible_qps") or 0 for r in runs),
+        "worst_violation_mm": max((r.get("worst_violation_mm") or 0.0) for r in runs),
         "deadlocks": sum(bool(r["deadlock"]) for r in runs),
         "mean_path_length_m": stats("mean_path_length_m"),
         "travel_time_s": stats("travel_time_s"),
@@ -184,4 +203,145 @@ def formation_metrics(log: RunLog) -> dict:
         e = e[~np.isnan(e)]
         out["formation_rms_error_m"] = float(np.sqrt(np.mean(e**2)))
         out["formation_max_error_m"] = float(e.max())
+    return out
+
+
+def true_violations(log: RunLog) -> dict[str, np.ndarray | None]:
+    """Violation (m) of every true constraint class at every robot-step of a run.
+
+    From the logged true states (and, for the speed, the applied commands): ``obstacle``
+    max_k (r_k + r_safety - ||p - c_k||), ``robot`` 2 r_safety - (distance to the nearest
+    other robot still in the run), ``map`` the distance outside the map box, ``formation``
+    max over the robot's edges in force of |d_ij - d_bar_ij| - band, ``speed`` the applied
+    speed above v_max; each clipped at 0.
+
+    Parameters
+    ----------
+    log : the run; its ``active`` robots are the robot-steps counted
+
+    Returns
+    -------
+    class -> (S,) violations (m) over the active robot-steps (states t = 0..T; commands
+    t = 0..T-1 for the speed), or None when the run has no such constraint (no obstacle,
+    one robot, no map, no formation band, v_max unknown).
+    """
+    pos = log.states[:, :, :2]  # (T+1, M, 2)
+    T1, M = pos.shape[:2]
+    active = np.ones((T1, M), bool) if log.active is None else np.asarray(log.active, bool)
+    out: dict[str, np.ndarray | None] = dict.fromkeys(CONSTRAINT_CLASSES)
+    if log.obstacle_radii.size:
+        d = np.linalg.norm(pos[:, :, None, :] - log.obstacle_centres[:, None, :, :], axis=3)
+        reach = log.obstacle_radii[None, None, :] + log.safety_radius
+        out["obstacle"] = np.maximum((reach - d).max(axis=2), 0.0)[active]
+    if M > 1:
+        d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=3)
+        d[:, np.arange(M), np.arange(M)] = np.inf
+        d[~active[:, :, None] | ~active[:, None, :]] = np.inf
+        nearest = d.min(axis=2)
+        out["robot"] = np.maximum(2 * log.safety_radius - nearest, 0.0)[active]
+    if log.map_bounds is not None:
+        (xmin, xmax), (ymin, ymax) = log.map_bounds
+        lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])
+        excess = np.maximum(lo - pos, pos - hi).max(axis=2)
+        out["map"] = np.maximum(excess, 0.0)[active]
+    if log.formation_band is not None and log.formation:
+        lengths, desired, phase = edge_errors(log)
+        excess = np.abs(lengths - desired) - log.formation_band  # (T+1, E), NaN: no edge
+        worst = np.zeros((T1, M))
+        for t in range(T1):
+            edges = log.formation[phase[t]].edges
+            for e, (a, b) in enumerate(edges):
+                if np.isfinite(excess[t, e]):
+                    worst[t, a] = max(worst[t, a], excess[t, e])
+                    worst[t, b] = max(worst[t, b], excess[t, e])
+        out["formation"] = np.maximum(worst, 0.0)[active]
+    if log.v_max is not None and log.commands.shape[0]:
+        u = log.commands
+        speed = np.linalg.norm(u, axis=2) if u.shape[2] == 2 else np.abs(u[:, :, 0])
+        out["speed"] = np.maximum(speed - log.v_max, 0.0)[active[:-1][: u.shape[0]]]
+    return out
+
+
+def constraint_metrics(log: RunLog) -> dict:
+    """Per-class violations of the true constraints, slack use and multipliers of a run.
+
+    Parameters
+    ----------
+    log : the run (``true_violations`` for the violations; its ``slack``,
+        ``multipliers`` and ``infeasible_qps`` for the rest, when recorded)
+
+    Returns
+    -------
+    ``constraints``: class -> {``mode`` (hard / soft; the speed bound is always hard),
+    ``violation_max_mm`` and ``violation_p95_mm`` over the active robot-steps (mm; mm/s
+    for the speed; None when the run has no such constraint), ``slack_steps``
+    (robot-steps whose summed slack of the class exceeds ``SLACK_USED_M``),
+    ``slack_sum_m`` (the summed slack over all robot-steps), ``multiplier_max`` and
+    ``multiplier_p99`` (of the largest |y| of the class's rows per robot-step, over the
+    robot-steps whose QP had rows of the class)}; ``worst_violation_mm``, the largest
+    violation (mm) over the position classes (all but the speed); ``infeasible_qps``,
+    the QPs reported primal infeasible (None when not recorded).
+    """
+    viol = true_violations(log)
+    modes = dict(zip(QP_CLASSES, log.relaxation_modes or (None,) * 4, strict=True))
+    modes["speed"] = "hard"
+    classes = {}
+    for c, name in enumerate(CONSTRAINT_CLASSES):
+        v = viol[name]
+        entry = {
+            "mode": modes[name],
+            "violation_max_mm": None if v is None or not v.size else float(1e3 * v.max()),
+            "violation_p95_mm": None
+            if v is None or not v.size
+            else float(1e3 * np.percentile(v, 95)),
+            "slack_steps": None,
+            "slack_sum_m": None,
+            "multiplier_max": None,
+            "multiplier_p99": None,
+        }
+        if name in QP_CLASSES and log.slack is not None:
+            s = log.slack[..., c]
+            if modes[name] == "soft" and np.isfinite(s).any():
+                entry["slack_steps"] = int(np.sum(s > SLACK_USED_M))
+                entry["slack_sum_m"] = float(np.nansum(s))
+            y = log.multipliers[..., c]
+            y = y[np.isfinite(y)]
+            if y.size:
+                entry["multiplier_max"] = float(y.max())
+                entry["multiplier_p99"] = float(np.percentile(y, 99))
+        classes[name] = entry
+    worst = [
+        e["violation_max_mm"]
+        for name, e in classes.items()
+        if name != "speed" and e["violation_max_mm"] is not None
+    ]
+    return {
+        "constraints": classes,
+        "worst_violation_mm": max(worst, default=0.0),
+        "infeasible_qps": None if log.infeasible_qps is None else int(log.infeasible_qps.sum()),
+    }
+
+
+def flat_constraint_metrics(metrics: dict) -> dict:
+    """The per-class entries of ``constraint_metrics`` (inside ``run_metrics``) as flat
+    columns ``<class>_<key>`` (the sweep's), plus ``worst_violation_mm`` and
+    ``infeasible_qps``.
+
+    Parameters
+    ----------
+    metrics : a dict holding ``constraint_metrics``'s keys (``run_metrics``' output)
+
+    Returns
+    -------
+    column -> value (None where the run has no such value)
+    """
+    out = {}
+    for name in CONSTRAINT_CLASSES:
+        entry = metrics["constraints"][name]
+        for key in CLASS_KEYS:
+            if name == "speed" and not key.startswith("violation"):
+                continue
+            out[f"{name}_{key}"] = entry[key]
+    out["worst_violation_mm"] = metrics["worst_violation_mm"]
+    out["infeasible_qps"] = metrics["infeasible_qps"]
     return out

@@ -4,6 +4,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: the controller's softenable constraint classes, the last axis of ``RunLog.slack`` and
+#: ``RunLog.multipliers`` (``StepResult.slack`` / ``StepResult.multipliers`` keys)
+QP_CLASSES = ("obstacle", "robot", "map", "formation")
+
 
 @dataclass(frozen=True)
 class FormationPhase:
@@ -43,6 +47,18 @@ class RunLog:
     formation : the formation graph's phases (a new one at every event)
     stalled_step : index into ``times`` where an unreached run was ended for lack of
         progress (``simulate(stall_timeout_s=...)``), or None
+    slack : (T, M, 4) summed slack (m) of each class of ``QP_CLASSES`` in the solution a
+        robot used (``StepResult.slack``); NaN where the class is hard or absent, after a
+        fallback and for robots that did not run; None when not recorded
+    multipliers : (T, M, 4) largest multiplier |y| of each class's rows in the solution
+        used (``StepResult.multipliers``, cost units per m); NaN likewise; None when not
+        recorded
+    infeasible_qps : (T, M) QPs of the step reported primal infeasible; None when not
+        recorded
+    relaxation_modes : ``"hard"`` or ``"soft"`` per class of ``QP_CLASSES``, or None
+    v_max : the speed bound (m/s) the commands must respect, or None when unknown
+    formation_band : ``FormationConfig.band`` (m), or None when the band is not a
+        constraint
     step_time, solver_time are flattened over the robot-steps that ran (removed robots
     do not run)
     """
@@ -73,6 +89,12 @@ class RunLog:
     active: np.ndarray | None = None
     formation: tuple[FormationPhase, ...] = ()
     stalled_step: int | None = None
+    slack: np.ndarray | None = None
+    multipliers: np.ndarray | None = None
+    infeasible_qps: np.ndarray | None = None
+    relaxation_modes: tuple[str, ...] | None = None
+    v_max: float | None = None
+    formation_band: float | None = None
 
     @property
     def n_robots(self) -> int:

@@ -6,7 +6,7 @@ import numpy as np
 
 from sims.formation_spec import FormationPlan, plan_formation
 from sims.noise import ProcessNoise
-from sims.run_log import FormationPhase, RunLog
+from sims.run_log import QP_CLASSES, FormationPhase, RunLog
 from sims.scenario import Scenario
 from sqp_formation.controller import SQPController
 from sqp_formation.model import make_model
@@ -65,6 +65,9 @@ def simulate(
     solver_time = np.full((steps, M), np.nan)
     fallbacks = np.zeros((steps, M), dtype=bool)
     statuses = np.full((steps, M), "", dtype=object)
+    slack = np.full((steps, M, len(QP_CLASSES)), np.nan)
+    multipliers = np.full((steps, M, len(QP_CLASSES)), np.nan)
+    infeasible = np.zeros((steps, M), dtype=int)
     active = np.ones((steps + 1, M), dtype=bool)
     centres0, velocities, radii = obstacle_arrays(scenario.obstacles)
     phases: list[FormationPhase] = []
@@ -114,6 +117,8 @@ def simulate(
             solver_time[k, i] = res.solver_time
             fallbacks[k, i] = res.used_fallback
             statuses[k, i] = res.status.value
+            _record_classes(res, slack[k, i], multipliers[k, i])
+            infeasible[k, i] = getattr(res, "infeasible_qps", 0)
             if res.message is not None:
                 sent.append(res.message)
                 packages, message_bytes = res.message.packages, res.message.nbytes
@@ -159,7 +164,24 @@ def simulate(
         active=active[: T + 1],
         formation=tuple(phases),
         stalled_step=stalled_step,
+        slack=slack[:T],
+        multipliers=multipliers[:T],
+        infeasible_qps=infeasible[:T],
+        relaxation_modes=tuple(getattr(cfg.relaxation, c).mode for c in QP_CLASSES),
+        v_max=cfg.mpc.v_max,
+        formation_band=cfg.formation.band,
     )
+
+
+def _record_classes(res, slack_row: np.ndarray, multiplier_row: np.ndarray) -> None:
+    """Write a step's per-class slack and multipliers (``QP_CLASSES`` order) into the log's
+    rows (4,), leaving NaN where the result has no value."""
+    slack, multipliers = getattr(res, "slack", {}), getattr(res, "multipliers", {})
+    for c, name in enumerate(QP_CLASSES):
+        if name in slack:
+            slack_row[c] = slack[name]
+        if name in multipliers:
+            multiplier_row[c] = multipliers[name]
 
 
 def _goal_distance(states: np.ndarray, goals: np.ndarray, active) -> float:

@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sims.sweep_spec import Sweep, Trial, parse_method
+from sims.metrics import CLASS_KEYS, CONSTRAINT_CLASSES
+from sims.sweep_spec import Sweep, Trial, load_trial_scenario, parse_method
 from sqp_formation.errors import ConfigError
 
 STALL_TIMEOUT_S = 20.0  # an unreached trial (no formation) ends this long without progress
@@ -33,6 +34,7 @@ COLUMN_TYPES: dict[str, type] = {
     "horizon": int,
     "noise": int,
     "seed": int,
+    "settings": str,
     "status": str,
     "error": str,
     "reached": bool,
@@ -54,11 +56,20 @@ COLUMN_TYPES: dict[str, type] = {
     "robots": int,
     "steps": int,
     "formation_rms_error_m": float,
+    "worst_violation_mm": float,
+    "infeasible_qps": int,
+    **{
+        f"{name}_{key}": int if key == "slack_steps" else float
+        for name in CONSTRAINT_CLASSES
+        for key in CLASS_KEYS
+        if name != "speed" or key.startswith("violation")
+    },
     "wall_time_s": float,
     "worker": str,
 }
 COLUMNS = tuple(COLUMN_TYPES)
-KEY_COLUMNS = COLUMNS[:6]  # what identifies a trial
+#: what identifies a trial (with ``settings``, which is empty in a sweep without ``set``)
+KEY_COLUMNS = ("trial_id", "scenario", "method", "horizon", "noise", "seed")
 
 
 def run_trial(trial: Trial) -> dict:
@@ -77,13 +88,12 @@ def run_trial(trial: Trial) -> dict:
 
 
 def _simulate(trial: Trial) -> dict:
-    from sims.metrics import run_metrics
+    from sims.metrics import flat_constraint_metrics, run_metrics
     from sims.noise import ProcessNoise
-    from sims.scenario import load_scenario
     from sims.simulator import simulate
 
     method = parse_method(trial.method)
-    scenario = load_scenario(trial.scenario)
+    scenario = load_trial_scenario(trial.scenario).with_settings(trial.assignments)
     factory = None
     if method.controller == "bvc":
         from sqp_formation.bvc import BVCController
@@ -124,11 +134,12 @@ def _simulate(trial: Trial) -> dict:
         "robots": m["robots"],
         "steps": m["steps"],
         "formation_rms_error_m": m.get("formation_rms_error_m"),
+        **flat_constraint_metrics(m),
     }
 
 
 def _key(trial: Trial) -> dict:
-    return {"trial_id": trial.trial_id, **asdict(trial)}
+    return {**asdict(trial), "trial_id": trial.trial_id, "settings": trial.settings_text}
 
 
 def _one_line(err: BaseException) -> str:

@@ -11,11 +11,20 @@ Cartesian product::
     noise = [0, 1]                          # process-noise levels (sims.noise)
     seeds = 10                              # seeds first_seed .. first_seed + 9
     first_seed = 0                          # optional
+    set = { "relaxation.robot.l1_weight" = [200, 2000], "relaxation.robot.mode" = ["soft"] }
+
+``set`` (optional) is a settings axis: any controller key that ``--set`` accepts, each with
+a list of values, in the Cartesian product with the other axes (one value is a one-value
+list). The grid's own axes keep their keys: ``horizon`` and ``avoidance.sharing`` /
+``rate`` / ``stride`` belong to ``horizons`` and ``methods``. ``circleM`` (e.g.
+``circle16``) is the generated circle scenario with M robots.
 
 Trials that several grids share run once. Every error names the field
-(``grid[1].methods``) and is raised before any trial runs.
+(``grid[1].methods``, ``grid[0].set.relaxation.robot.l1_weight``) and is raised before
+any trial runs.
 """
 
+import itertools
 import re
 import tomllib
 from dataclasses import dataclass
@@ -36,7 +45,10 @@ METHODS = {
     "bvc": "Buffered Voronoi Cell baseline (no prediction, no messages)",
 }
 _SAMPLED = re.compile(r"^(exp|uniform)(\d+)$")
-_GRID_KEYS = ("scenarios", "methods", "horizons", "noise", "seeds", "first_seed")
+_GRID_KEYS = ("scenarios", "methods", "horizons", "noise", "seeds", "first_seed", "set")
+_CIRCLE = re.compile(r"^circle(\d+)$")
+#: settings the grid's axes own (``horizons``, ``methods``)
+_AXIS_KEYS = ("horizon", "avoidance.sharing", "avoidance.rate", "avoidance.stride")
 
 
 @dataclass(frozen=True)
@@ -76,19 +88,71 @@ def parse_method(name: str, where: str = "method") -> Method:
     )
 
 
+def setting_text(value) -> str:
+    """A setting's value as ``--set`` reads it back (TOML; a string bare when it reads back
+    as itself, e.g. ``hard``).
+
+    Parameters
+    ----------
+    value : a TOML scalar (bool, int, float or str)
+    """
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    text = str(value)
+    try:
+        tomllib.loads(f"v = {text}")
+    except tomllib.TOMLDecodeError:
+        return text
+    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
 @dataclass(frozen=True, order=True)
 class Trial:
-    """One closed-loop run of the sweep: the unit that is run, recorded and resumed."""
+    """One closed-loop run of the sweep: the unit that is run, recorded and resumed.
+
+    ``settings`` are ``(key, value text)`` pairs given to ``Scenario.with_settings`` (the
+    grid's ``set`` axis), sorted by key; empty without one.
+    """
 
     scenario: str
     method: str
     horizon: int  # 0 for a method without prediction (bvc)
     noise: int
     seed: int
+    settings: tuple[tuple[str, str], ...] = ()
 
     @property
     def trial_id(self) -> str:
-        return f"{self.scenario}|{self.method}|N{self.horizon}|noise{self.noise}|seed{self.seed}"
+        base = f"{self.scenario}|{self.method}|N{self.horizon}|noise{self.noise}|seed{self.seed}"
+        return f"{base}|{self.settings_text}" if self.settings else base
+
+    @property
+    def settings_text(self) -> str:
+        """The settings as ``key=value`` joined by ``;`` (the results' ``settings`` column)."""
+        return ";".join(f"{k}={v}" for k, v in self.settings)
+
+    @property
+    def assignments(self) -> list[str]:
+        """The settings as ``--set`` arguments, ``KEY=VALUE``."""
+        return [f"{k}={v}" for k, v in self.settings]
+
+
+def load_trial_scenario(name: str):
+    """The scenario of a trial: a built-in name, a file, or ``circleM`` (the circle with M
+    robots).
+
+    Parameters
+    ----------
+    name : the grid's scenario entry
+    """
+    from sims.scenario import load_scenario
+
+    match = _CIRCLE.match(name)
+    if match and not Path(name).is_file():
+        return load_scenario("circle", robots=int(match.group(1)))
+    return load_scenario(name)
 
 
 @dataclass(frozen=True)
@@ -101,6 +165,15 @@ class Grid:
     noise: tuple[int, ...]
     seeds: int
     first_seed: int = 0
+    settings: tuple[tuple[str, tuple[str, ...]], ...] = ()  # (key, value texts), by key
+
+    def setting_combinations(self) -> list[tuple[tuple[str, str], ...]]:
+        """Every combination of the ``set`` axis, as ``Trial.settings``."""
+        keys = [k for k, _ in self.settings]
+        return [
+            tuple(zip(keys, combo, strict=True))
+            for combo in itertools.product(*(values for _, values in self.settings))
+        ]
 
     def trials(self) -> list[Trial]:
         out = []
@@ -108,9 +181,10 @@ class Grid:
             for name in self.methods:
                 method = parse_method(name)
                 for horizon in self.horizons if method.has_horizon else (0,):
-                    for level in self.noise:
-                        for seed in range(self.first_seed, self.first_seed + self.seeds):
-                            out.append(Trial(scenario, name, horizon, level, seed))
+                    for settings in self.setting_combinations():
+                        for level in self.noise:
+                            for seed in range(self.first_seed, self.first_seed + self.seeds):
+                                out.append(Trial(scenario, name, horizon, level, seed, settings))
         return out
 
 
@@ -180,10 +254,11 @@ def parse_grid(table: dict, where: str = "grid") -> Grid:
     scenarios = _list(table, "scenarios", str, where)
     known = set(builtin_names())
     for s in scenarios:
-        if s not in known and not Path(s).is_file():
+        if s not in known and not Path(s).is_file() and not _CIRCLE.match(s):
             raise ConfigError(
                 f"{where}.scenarios",
-                f"unknown scenario {s!r} (built-in: {', '.join(sorted(known))}, or a file)",
+                f"unknown scenario {s!r} (built-in: {', '.join(sorted(known))}, circleM "
+                "for M robots on the circle, or a file)",
             )
     methods = _list(table, "methods", str, where)
     for m in methods:
@@ -199,7 +274,53 @@ def parse_grid(table: dict, where: str = "grid") -> Grid:
         raise ConfigError(f"{where}.noise", f"each must be one of {list(LEVELS)}, got {noise}")
     seeds = _integer(table, "seeds", where, minimum=1)
     first = _integer(table, "first_seed", where, minimum=0) if "first_seed" in table else 0
-    return Grid(scenarios, methods, horizons, noise, seeds, first)
+    settings = parse_settings(table["set"], scenarios, f"{where}.set") if "set" in table else ()
+    return Grid(scenarios, methods, horizons, noise, seeds, first, settings)
+
+
+def parse_settings(table, scenarios, where: str = "set", separator: str = ".") -> tuple:
+    """Validate a settings axis ``{KEY: [values]}`` against every scenario it applies to.
+
+    Each value is applied alone with ``Scenario.with_settings`` to each scenario, so an
+    unknown key or a bad value is found here, before any trial runs.
+
+    Parameters
+    ----------
+    table : key (as ``--set`` names it) -> a value or a non-empty list of values
+    scenarios : the grid's scenarios (names or files)
+    where : the field's name in errors
+    separator : between ``where`` and the key in errors (``"."``, or ``" "`` for a flag)
+
+    Returns
+    -------
+    ``((key, (value texts, ...)), ...)`` sorted by key, duplicates dropped.
+    """
+    if not isinstance(table, dict) or not table:
+        raise ConfigError(where, f"expected a table of KEY = [values], got {table!r}")
+    loaded = [load_trial_scenario(s) for s in scenarios]
+    out = []
+    for key in sorted(table):
+        field = f"{where}{separator}{key}"
+        if key in _AXIS_KEYS:
+            raise ConfigError(field, "is a grid axis: use horizons / methods")
+        values = table[key]
+        if not isinstance(values, list):
+            values = [values]
+        if not values:
+            raise ConfigError(field, "empty list of values")
+        texts = []
+        for value in values:
+            if isinstance(value, list | dict):
+                raise ConfigError(field, f"expected a list of scalar values, got {value!r}")
+            text = setting_text(value)
+            for scenario in loaded:
+                try:
+                    scenario.with_settings([f"{key}={text}"])
+                except ConfigError as err:
+                    raise ConfigError(field, f"value {text}: {err.problem}") from None
+            texts.append(text)
+        out.append((key, tuple(dict.fromkeys(texts))))
+    return tuple(out)
 
 
 def _list(table: dict, key: str, kind: type, where: str) -> tuple:

@@ -245,7 +245,99 @@ def test_dask_local_cluster_gives_the_same_rows_as_local_processes(tmp_path):
     assert _rows(remote)[0].keys() == set(COLUMNS)
 
 
-def test_unreachable_scheduler_is_a_one_line_error(capsys):
+def test_unreachable_scheduler_is_a_one_line_error(tmp_path, capsys):
     argv = ["sweep", "--scenarios", "swap2", "--methods", "full", "--horizons", "10"]
+    argv += ["--results", str(tmp_path / "r.csv")]
     assert main([*argv, "--scheduler", "tcp://127.0.0.1:9"]) == 2
     assert "scheduler" in capsys.readouterr().err
+
+
+# -- the settings axis (issue 19) ------------------------------------------------------------
+SET_GRID = {
+    "scenarios": ["swap2"],
+    "methods": ["exp2"],
+    "horizons": [10],
+    "noise": [0],
+    "seeds": 1,
+    "set": {"relaxation.robot.l1_weight": [200, 20000], "relaxation.robot.mode": ["hard", "soft"]},
+}
+
+
+def test_set_axis_is_a_cartesian_product_recorded_in_each_row(tmp_path):
+    sweep = parse_sweep({"grid": [SET_GRID]})
+    trials = sweep.trials()
+    assert len(trials) == 4 and len({t.trial_id for t in trials}) == 4
+    settings = {t.settings for t in trials}
+    assert (("relaxation.robot.l1_weight", "200"), ("relaxation.robot.mode", "hard")) in settings
+    results = tmp_path / "r.csv"
+    out = run_sweep(sweep, results, workers=2, progress=False)
+    assert (out.ran, out.failed) == (4, 0)
+    rows = {r["settings"]: r for r in _rows(results)}
+    assert set(rows) == {t.settings_text for t in trials}
+    hard = rows["relaxation.robot.l1_weight=200;relaxation.robot.mode=hard"]
+    soft = rows["relaxation.robot.l1_weight=200;relaxation.robot.mode=soft"]
+    assert hard["robot_slack_steps"] == "" and soft["robot_slack_steps"] != ""  # hard: none
+    assert float(soft["robot_multiplier_max"]) <= 200 * 1.5  # a soft row's y is its price
+    assert run_sweep(sweep, results, workers=2, progress=False).ran == 0  # resumed: nothing
+    # the same values as --set gives one run
+    from sims.metrics import run_metrics
+    from sims.scenario import load_scenario
+    from sims.simulator import simulate
+
+    scenario = load_scenario("swap2").with_settings(
+        ["relaxation.robot.l1_weight=200", "relaxation.robot.mode=soft"]
+    )
+    m = run_metrics(simulate(scenario.with_horizon(10)), scenario.controller.mpc.input_weight)
+    assert float(soft["mean_path_length_m"]) == pytest.approx(m["mean_path_length_m"], rel=1e-5)
+
+
+def test_a_sweep_without_set_keeps_its_trial_ids():
+    assert parse_sweep(SMALL).trials()[0].trial_id == "swap2|exp2|N10|noise0|seed0"
+
+
+@pytest.mark.parametrize(
+    ("setting", "field"),
+    [
+        ('{ "nosuch.key" = [1] }', "grid[0].set.nosuch.key"),
+        ('{ "relaxation.robot.l1_weight" = [200, -1] }', "grid[0].set.relaxation.robot.l1_weight"),
+        ('{ "relaxation.robot.mode" = ["maybe"] }', "grid[0].set.relaxation.robot.mode"),
+        ('{ "relaxation.robot.mode" = [] }', "grid[0].set.relaxation.robot.mode"),
+        ('{ "horizon" = [10] }', "grid[0].set.horizon"),
+        ('"relaxation.robot.mode"', "grid[0].set"),
+    ],
+)
+def test_bad_setting_is_one_line_exit_2_before_any_trial(tmp_path, capsys, setting, field):
+    path = tmp_path / "bad.toml"
+    path.write_text(
+        '[[grid]]\nscenarios = ["swap2"]\nmethods = ["exp2"]\nhorizons = [10]\nnoise = [0]\n'
+        f"seeds = 1\nset = {setting}\n"
+    )
+    results = tmp_path / "r.csv"
+    assert main(["sweep", str(path), "--results", str(results)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and field in err
+    assert not results.exists()
+
+
+def test_dask_runs_a_set_axis_as_local_processes_do(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    sweep = parse_sweep({"grid": [{**SET_GRID, "set": {"relaxation.robot.l1_weight": [200]}}]})
+    local = tmp_path / "local.csv"
+    run_sweep(sweep, local, workers=1, progress=False)
+    with distributed.LocalCluster(
+        host="127.0.0.1", n_workers=1, threads_per_worker=1, dashboard_address=None
+    ) as cluster:
+        remote = tmp_path / "dask.csv"
+        out = run_sweep(sweep, remote, scheduler=cluster.scheduler_address, progress=False)
+    assert (out.ran, out.failed) == (1, 0)
+    key = ("settings", "mean_path_length_m", "robot_violation_max_mm", "robot_slack_sum_m")
+    assert [tuple(r[k] for k in key) for r in _rows(local)] == [
+        tuple(r[k] for k in key) for r in _rows(remote)
+    ]
+
+
+def test_circle_with_m_robots_is_a_scenario_name():
+    grid = {k: v for k, v in SET_GRID.items() if k != "set"}
+    sweep = parse_sweep({"grid": [{**grid, "scenarios": ["circle3"]}]})
+    assert sweep.trials()[0].scenario == "circle3"
+    assert sweep_mod.load_trial_scenario("circle3").robots.__len__() == 3

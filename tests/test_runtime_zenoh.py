@@ -1,0 +1,228 @@
+"""The runtime over real Zenoh on 127.0.0.1: real processes, wall clock, no mocks.
+
+Every process a test starts is reaped in ``finally``; the tests check by pid that none is
+left behind.
+"""
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+
+from sqp_formation.runtime.wire import topic  # noqa: E402
+from sqp_formation.runtime.zenoh_transport import ZenohTransport, control_key  # noqa: E402
+
+EXE = shutil.which("sqp-formation") or str(Path(sys.executable).with_name("sqp-formation"))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def _children_of(pid: int) -> list[int]:
+    """Pids whose parent is ``pid`` (from /proc)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(entry.name))
+    return out
+
+
+def _run(args, timeout=240):
+    p = subprocess.Popen([EXE, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = p.communicate(timeout=timeout)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    return p.returncode, out, err
+
+
+def test_two_transports_exchange_latest_only_and_close():
+    port = _free_port()
+    hub = ZenohTransport("a", listen=[f"tcp/127.0.0.1:{port}"])
+    other = ZenohTransport("b", connect=[f"tcp/127.0.0.1:{port}"])
+    try:
+        key = topic("t", "plan", 1)
+        hub.subscribe(key)
+        hub.declare_alive("sqp/t/alive/a")
+        assert other.wait_alive({"sqp/t/alive/a"}, timeout=10)
+        assert other.wait_peers(1, timeout=10)
+        deadline = time.monotonic() + 10
+        got = None
+        i = 0
+        while got is None or got[0] != bytes([9]):  # the first ones may precede the match
+            i = min(i + 1, 9)
+            other.publish(key, bytes([i]))
+            time.sleep(0.02)
+            got = hub.latest(key)
+            assert time.monotonic() < deadline, "no message over Zenoh within 10 s"
+        assert got[1] <= hub.now()
+        hub.close()  # its liveliness token goes with the session
+        hub.close()  # idempotent
+        end = time.monotonic() + 10
+        while "sqp/t/alive/a" in other.alive() and time.monotonic() < end:
+            time.sleep(0.02)
+        assert "sqp/t/alive/a" not in other.alive()
+    finally:
+        other.close()
+        hub.close()
+
+
+def test_launch_swap2_over_zenoh_reaches_and_leaves_no_process(tmp_path):
+    path = tmp_path / "m.json"
+    code, out, err = _run(["launch", "swap2", "--json", str(path)])
+    assert code == 0, err
+    m = json.loads(path.read_text())
+    assert m["reached"] and m["collisions"] == 0
+    assert m["processes"] == 3 and len(m["pids"]) == 3
+    assert all(_gone(pid) for pid in m["pids"])
+    for key in (
+        "deadline_misses",
+        "message_age_ms",
+        "messages_sent",
+        "messages_delivered",
+        "realised_loss",
+        "agent_step_time_ms",
+        "wall_time_s",
+    ):
+        assert key in m
+    assert m["messages_delivered"] > 0 and m["realised_loss"] == 0.0
+    assert m["message_age_ms"]["max"] < 1000.0
+    assert "deadline misses" in out
+
+
+def test_launch_with_loss_over_zenoh_counts_the_drops(tmp_path):
+    path = tmp_path / "m.json"
+    code, _, err = _run(["launch", "swap2", "--loss", "0.3", "--delay", "50", "--json", str(path)])
+    assert code == 0, err
+    m = json.loads(path.read_text())
+    assert m["collisions"] == 0
+    assert 0.1 < m["realised_loss"] < 0.5
+    assert m["message_age_ms"]["median"] >= 50.0
+
+
+@pytest.mark.parametrize(
+    ("extra", "field"),
+    [
+        (["--loss", "1.5"], "loss"),
+        (["--delay", "-1"], "delay"),
+        (["--kill", "9@1"], "kill"),
+        (["--kill", "1@x"], "kill"),
+        (["--restart", "1@3"], "restart"),
+    ],
+)
+def test_launch_bad_input_is_one_line_exit_2(extra, field):
+    code, _, err = _run(["launch", "swap4", *extra], timeout=60)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"sqp-formation: error: {field}"), err
+
+
+def test_agent_with_an_unreachable_connect_is_one_line_exit_2():
+    port = _free_port()  # nobody listens there
+    code, _, err = _run(["agent", "--id", "0", "swap4", "--connect", f"tcp/127.0.0.1:{port}"], 60)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "connect" in lines[0], err
+
+
+def test_sigint_stops_every_process_of_a_launch():
+    """Ctrl-C during a run: every robot gets a zero command, every process exits, none left."""
+    p = subprocess.Popen(
+        [EXE, "launch", "swap4"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    children: list[int] = []
+    try:
+        # wait until the world and the four agents run (their processes exist), then
+        # until the run has started (the launcher prints nothing before the end)
+        deadline = time.monotonic() + 120
+        while len(children) < 5 and time.monotonic() < deadline:
+            children = _children_of(p.pid)
+            time.sleep(0.2)
+        assert len(children) == 5, "the launcher did not start 5 processes"
+        time.sleep(8.0)  # mid-run (starting takes a few seconds on a loaded machine)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=30)
+        assert p.returncode != 0
+        assert "interrupted" in err
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    end = time.monotonic() + 5
+    while not all(_gone(c) for c in children) and time.monotonic() < end:
+        time.sleep(0.05)
+    assert all(_gone(c) for c in children), "a child outlived the launcher"
+
+
+@pytest.mark.slow
+def test_launch_swap4_kill_and_restart_over_zenoh(tmp_path):
+    path = tmp_path / "m.json"
+    code, _, err = _run(
+        ["launch", "swap4", "--kill", "1@4.0", "--restart", "1@8.0", "--json", str(path)], 300
+    )
+    assert code == 0, err
+    m = json.loads(path.read_text())
+    assert m["reached"] and m["collisions"] == 0
+    assert m["watchdog_stops"] >= 1 and m["agent_runs"] == 4  # the killed one wrote nothing
+    assert all(_gone(pid) for pid in m["pids"])
+
+
+def test_stop_message_ends_a_standalone_agent():
+    """An agent run alone waits for its peers; a SIGTERM ends it cleanly (status 0)."""
+    port = _free_port()
+    hub = ZenohTransport("hub", listen=[f"tcp/127.0.0.1:{port}"])
+    p = subprocess.Popen(
+        [
+            EXE,
+            "agent",
+            "--id",
+            "0",
+            "swap2",
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+            "--swarm",
+            "solo",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert hub.wait_peers(1, timeout=60)
+        hub.publish(control_key("solo", "stop"), b"stop")
+        time.sleep(0.5)
+        p.send_signal(signal.SIGTERM)
+        p.communicate(timeout=10)
+        assert p.returncode == 0
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+        hub.close()

@@ -71,6 +71,22 @@ def _native_backend(name: str):
     return lambda qp, settings: QpsolversBackend(qp, settings, name)
 
 
+def _dual_maps(qp: MPCQuadraticProgram) -> tuple:
+    """Index maps of ``_class_duals``: the classes with rows, their rows concatenated and
+    each class's first position; the same for the softened classes' slack variables."""
+    with_rows = [(name, r) for name, (r, _) in qp.class_rows.items() if r.size]
+    with_slack = [(name, v) for name, (_, v) in qp.class_rows.items() if v is not None and v.size]
+
+    def concatenated(pairs):
+        if not pairs:
+            return (), np.zeros(0, int), np.zeros(0, int)
+        sizes = [index.size for _, index in pairs]
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.intp)
+        return tuple(n for n, _ in pairs), np.concatenate([i for _, i in pairs]), starts
+
+    return (*concatenated(with_rows), *concatenated(with_slack))
+
+
 class SQPController(ControllerBase, Operations):
     """Convexified MPC for one robot (thesis eq. 4.10, linearised each step).
 
@@ -122,6 +138,7 @@ class SQPController(ControllerBase, Operations):
         self._v_max = mpc.v_max
         self._robot_origin = config.solver.origin == "robot"
         self._clock = np.zeros(3)  # per-step phase clocks (``_phases``)
+        self._duals = _dual_maps(self.qp)
         self.safety = (
             SafetyLayer(self.robot_id, config.robot.safety_radius, mpc.dt, mpc.v_max)
             if config.avoidance.safety_layer
@@ -247,14 +264,15 @@ class SQPController(ControllerBase, Operations):
 
     def _class_duals(self, solution: QPSolution) -> tuple[dict, dict]:
         """Per constraint class: the summed slack (softened classes) and the largest
-        multiplier |y| of its rows in ``solution``."""
-        slack, multipliers = {}, {}
-        x, y = solution.x, solution.y
-        for name, (rows, slack_vars) in self.qp.class_rows.items():
-            if rows.size:
-                multipliers[name] = float(np.max(np.abs(y[rows])))
-            if slack_vars is not None and slack_vars.size:
-                slack[name] = float(np.sum(np.maximum(x[slack_vars], 0.0)))
+        multiplier |y| of its rows in ``solution`` (one gather per kind, fixed at setup)."""
+        dual_names, dual_rows, dual_starts, slack_names, slack_vars, slack_starts = self._duals
+        multipliers = slack = {}
+        if dual_names:
+            largest = np.maximum.reduceat(np.abs(solution.y[dual_rows]), dual_starts)
+            multipliers = dict(zip(dual_names, largest.tolist(), strict=True))
+        if slack_names:
+            used = np.add.reduceat(np.maximum(solution.x[slack_vars], 0.0), slack_starts)
+            slack = dict(zip(slack_names, used.tolist(), strict=True))
         return slack, multipliers
 
     def subproblem(

@@ -501,3 +501,36 @@ def test_step_phases_are_non_negative_and_sum_to_the_step_time():
         assert all(v >= 0.0 for v in r.phases.values())
         assert r.phases["solve"] == r.solver_time
         assert sum(r.phases.values()) == pytest.approx(r.step_time, rel=1e-9, abs=1e-12)
+
+
+def test_slack_and_multipliers_per_class_are_those_of_the_solution_used():
+    scenario = load_scenario("swap4")
+    recorded = []
+
+    def factory(config, goal, robot_id):
+        ctl = SQPController(config, goal, robot_id)
+        inner = ctl.step
+
+        def step(*args, **kwargs):
+            result = inner(*args, **kwargs)
+            recorded.append((ctl, result, ctl._warm))
+            return result
+
+        ctl.step = step
+        return ctl
+
+    simulate(replace(scenario, duration=3.0), controller_factory=factory)
+    used = 0
+    for ctl, result, warm in recorded:
+        if result.fallback is not None:
+            assert result.slack == {} and result.multipliers == {}
+            continue
+        used += 1
+        x, y = warm
+        for name, (rows, slack) in ctl.qp.class_rows.items():
+            assert result.multipliers[name] == float(np.max(np.abs(y[rows])))
+            if slack is not None:
+                expected = float(np.sum(np.maximum(x[slack], 0.0)))
+                assert result.slack[name] == pytest.approx(expected, rel=1e-12, abs=1e-15)
+        assert set(result.multipliers) == {"obstacle", "robot"}
+    assert used > 0 and any(r.multipliers["robot"] > 0 for _, r, _ in recorded)

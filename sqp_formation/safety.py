@@ -120,18 +120,21 @@ class SafetyLayer:
         messages : the ``PlanMessage`` objects received this step (mine is skipped)
         k : my control step
         """
-        positions, margins = [], []
+        groups: dict = {}  # messages sent at the same step with the same indices
         for m in messages:
-            if m.sender == self.robot_id:
-                continue
-            times = m.step + np.asarray(m.indices)
+            if m.sender != self.robot_id:
+                groups.setdefault((m.step, m.indices.tobytes()), []).append(m)
+        if not groups:
+            return np.zeros((0, 2)), np.zeros(0)
+        positions, margins = [], []
+        for group in groups.values():
+            times = group[0].step + np.asarray(group[0].indices)
             before = np.flatnonzero(times <= k)
             i = int(before[-1]) if before.size else 0
-            positions.append(m.states[i, :2])
-            margins.append(self.v_max * self.dt * max(k - int(times[i]), 0))
-        if not positions:
-            return np.zeros((0, 2)), np.zeros(0)
-        return np.array(positions, dtype=float), np.array(margins)
+            positions.append(np.array([m.states[i, :2] for m in group], dtype=float))
+            age = max(k - int(times[i]), 0)
+            margins.append(np.full(len(group), self.v_max * self.dt * age))
+        return np.concatenate(positions), np.concatenate(margins)
 
     def velocity(self, position: np.ndarray, velocity: np.ndarray, messages, k: int):
         """The world velocity (2,) to fly now: ``velocity`` kept in my buffered cell

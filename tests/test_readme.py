@@ -2,6 +2,7 @@
 Makefile targets, it stays short, and its links and those of docs/ lead somewhere.
 """
 
+import json
 import re
 import shlex
 from pathlib import Path
@@ -89,6 +90,59 @@ def test_readme_cli_transcripts_are_what_the_cli_prints(capsys):
         code = main(argv[1:])
         assert code == 2, f"{command}: exit status {code}"
         assert capsys.readouterr().err.splitlines() == expected
+
+
+SHORT_FORMATION_RUN = """
+name = "short"
+duration = 0.6
+[[robots]]
+start = [-6.0, 0.2, 0.0]
+goal = [6.0, 0.0, 0.0]
+[[robots]]
+start = [-6.5, -1.2, 0.0]
+goal = [6.0, 1.0, 0.0]
+[[robots]]
+start = [-5.2, 1.4, 0.0]
+goal = [6.0, -1.0, 0.0]
+[[obstacles]]
+position = [0.0, 0.3]
+radius = 0.6
+[formation]
+shape = "triangle"
+scale = 2.0
+goal = [6.0, 0.0]
+"""
+
+
+def _table_keys(path: Path, title: str) -> set[str]:
+    """The backticked names in the first cells of the table under ``## title``."""
+    text = path.read_text(encoding="utf-8")
+    section = re.search(rf"^## {re.escape(title)}\n(.*?)(?=^## |\Z)", text, re.M | re.S)
+    assert section, f"{path.name} has no '## {title}' section"
+    rows = [line.split("|")[1] for line in section[1].splitlines() if line.startswith("| `")]
+    return {key for cell in rows for key in re.findall(r"`([a-z_0-9]+)`", cell)}
+
+
+def test_cli_doc_lists_every_key_of_run_json(tmp_path, capsys):
+    from sims.cli import main
+
+    scenario, out = tmp_path / "short.toml", tmp_path / "short.json"
+    scenario.write_text(SHORT_FORMATION_RUN, encoding="utf-8")
+    assert main(["run", str(scenario), "--json", str(out)]) == 0
+    capsys.readouterr()
+    keys = set(json.loads(out.read_text(encoding="utf-8")))
+    documented = _table_keys(ROOT / "docs" / "cli.md", "Output (`--json`)")
+    assert keys - documented == set(), "docs/cli.md's Output table lacks these keys"
+    assert documented - keys == set(), "docs/cli.md documents keys run --json no longer has"
+
+
+def test_experiments_doc_lists_the_sweep_columns():
+    from sims.sweep import COLUMNS
+
+    text = (ROOT / "docs" / "experiments.md").read_text(encoding="utf-8")
+    listed = re.search(r"Row columns: (.*?) \(", text, re.S)
+    assert listed, "docs/experiments.md has no 'Row columns:' list"
+    assert tuple(re.findall(r"`(\w+)`", listed[1])) == COLUMNS
 
 
 @pytest.mark.parametrize("document", _documents(), ids=lambda p: p.relative_to(ROOT).as_posix())

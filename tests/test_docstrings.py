@@ -25,31 +25,15 @@ import sqp_formation
 
 PACKAGES = (sqp_formation, linearize)
 
-# TEMPORARY (issue 15): names in files others are rewriting (the OSQP back-end, truth, the
-# runtime's agent) whose docstrings do not pass yet; /work/notes/docstring-failures.md lists
-# them by file. Only names in files the docs helper may not edit belong here; the lead
-# empties it.
+# TEMPORARY (issue 15): names in files others are rewriting (the runtime's agent) whose
+# docstrings do not pass yet; /work/notes/docstring-failures.md lists them by file. Only
+# names in files the docs helper may not edit belong here; the lead empties it.
 # Entries are "module.qualname" (no docstring) or "module.qualname(parameter)"; a module
 # that fails to import is "module: import failed".
 KNOWN_MISSING: frozenset[str] = frozenset(
     {
-        # sqp_formation/osqp_backend.py
-        "sqp_formation.osqp_backend.OSQPBackend(qp)",
-        "sqp_formation.osqp_backend.OSQPBackend(settings)",
-        "sqp_formation.osqp_backend.OSQPBackend.solve(warm_y)",
-        "sqp_formation.osqp_backend.check_solution(iterations)",
-        "sqp_formation.osqp_backend.check_solution(qp)",
-        "sqp_formation.osqp_backend.check_solution(settings)",
-        "sqp_formation.osqp_backend.check_solution(solve_time)",
-        "sqp_formation.osqp_backend.check_solution(solver_time)",
-        "sqp_formation.osqp_backend.check_solution(status)",
-        "sqp_formation.osqp_backend.check_solution(x)",
-        "sqp_formation.osqp_backend.check_solution(y)",
-        "sqp_formation.osqp_backend.map_status(status_val)",
         # sqp_formation/runtime/agent.py
         "sqp_formation.runtime.agent.AgentConfig(predict_state)",
-        # sqp_formation/truth.py
-        "sqp_formation.truth.slack_weight(relaxation)",
     }
 )
 

@@ -21,21 +21,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from linearize.gauss_newton import POLAR_GROUPS
+from sqp_formation._compiled import csc_matvec, csr_matvec
 from sqp_formation.config import ControllerConfig, Relaxation
 from sqp_formation.errors import DimensionError
 from sqp_formation.sparse_pattern import PatternBuilder
-
-try:  # scipy's compiled mat-vecs; the public ``A @ z`` adds ~10 us of checks per call
-    from scipy.sparse._sparsetools import csc_matvec, csr_matvec
-except ImportError:  # pragma: no cover - private module moved
-
-    def csc_matvec(m, n, indptr, indices, data, z, out):
-        out += np.bincount(indices, data * np.repeat(z, np.diff(indptr)), minlength=m)
-
-    def csr_matvec(m, n, indptr, indices, data, z, out):
-        rows = np.repeat(np.arange(m), np.diff(indptr))
-        out += np.bincount(rows, data * z[indices], minlength=m)
-
 
 INF = 1e30
 """Infinite bound, OSQP's own (OSQP_INFTY): every bound is written already within +-INF,

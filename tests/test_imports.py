@@ -204,7 +204,7 @@ def test_the_checks_catch_a_planted_cycle_and_an_upward_import(tmp_path):
 
 # files still importing another package's private module, each waiting for its owner to
 # switch to sqp_formation._compiled (notes/requests.md); the lead empties it
-PENDING_PRIVATE = frozenset({"sqp_formation/mpc_qp.py"})
+PENDING_PRIVATE: frozenset[str] = frozenset()
 
 
 def _private_imports() -> dict[str, list[str]]:

@@ -116,6 +116,12 @@ def _zenoh_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--listen", help="Zenoh listen endpoint, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="peer or hub")
     p.add_argument("--swarm", default="swarm", help="swarm name in the key expressions")
+    p.add_argument(
+        "--clock",
+        choices=["monotonic", "wall"],
+        default="monotonic",
+        help="time stamps: monotonic (one machine) or wall (synchronised machines)",
+    )
 
 
 def _run(args) -> int:
@@ -291,6 +297,7 @@ def _agent(args) -> int:
         listen=[args.listen] if args.listen else None,
         connect=args.connect,
         faults=faults,
+        clock=_clock(args),
     )
     agent = None
     try:
@@ -340,6 +347,10 @@ def _agent(args) -> int:
     return 0
 
 
+def _clock(args):
+    return time.time if args.clock == "wall" else time.monotonic
+
+
 def _obstacles_at(obstacles, t: float):
     from sims.simulator import obstacles_at
 
@@ -361,7 +372,10 @@ def _world(args) -> int:
     stop = threading.Event()
     _stop_on_signals(stop)
     transport = zt.ZenohTransport(
-        "world", listen=[args.listen] if args.listen else None, connect=args.connect
+        "world",
+        listen=[args.listen] if args.listen else None,
+        connect=args.connect,
+        clock=_clock(args),
     )
     try:
         metrics = world_process(

@@ -28,6 +28,8 @@ from sqp_formation.runtime.wire import CommandMessage, StateMessage, topic
 
 log = logging.getLogger(__name__)
 
+HOLD_AFTER_PERIODS = 1.5  # a neighbour's plan is overdue this many periods after the last
+
 
 @dataclass(frozen=True)
 class AgentConfig:
@@ -39,10 +41,12 @@ class AgentConfig:
     phase : offset of my ticks from the clock's origin (s), in [0, period)
     max_message_age : plans older than this are not used (s)
     silent_inflation_cap : most a silent neighbour's obstacle grows beyond r_safety (m)
-    plan_hold : a neighbour's plan is followed at most this long past its stamp (s); an
-        older plan is taken to stop there (``align.retime``), as a robot whose agent died
-        stops when the plant's command watchdog fires (0.5 s: the world's and the
-        Crazyflie's); 0 or None: no hold
+    plan_hold : once a neighbour's next plan is overdue (none delivered for 1.5 periods),
+        its last plan is followed only up to stamp + ``plan_hold`` (s) and held there
+        (``align.retime``), as a robot whose agent died stops when the plant's command
+        watchdog fires (0.5 s: the world's and the Crazyflie's); 0 or None: no hold
+    predict_state : advance the measured state from its stamp to the step's time with the
+        command last published (the one the plant was flying meanwhile)
     """
 
     period: float = 0.2
@@ -125,10 +129,12 @@ class Neighbour:
     ----------
     message : its plan
     stamp : the plan's time stamp, its sender's clock (s)
+    delivered : when it was delivered, my clock (s)
     """
 
     message: PlanMessage
     stamp: float
+    delivered: float = -math.inf
 
 
 class Agent:
@@ -213,19 +219,21 @@ class Agent:
                 continue
             old = self.heard.get(j)
             if old is None or message.time > old.stamp:
-                self.heard[j] = Neighbour(message, message.time)
+                self.heard[j] = Neighbour(message, message.time, got[1])
         fresh, silent = [], []
         limit = self.config.max_message_age
         hold = self.config.plan_hold or None
-        # held from one period before the hold: by my next step it would be too late
-        trigger = None if hold is None else max(hold - self.config.period, 0.0)
+        # a neighbour whose next plan is overdue may have died: it then stops where its
+        # plan puts it at stamp + hold (its plant's watchdog); a late but regular stream of
+        # plans (a delay) is followed as it is
+        overdue = HOLD_AFTER_PERIODS * self.config.period
         for j in self.neighbours:
             n = self.heard.get(j)
             if n is None:
                 continue
             age = now - n.stamp
             if age <= limit:
-                held = hold if trigger is not None and age > trigger else None
+                held = hold if hold is not None and now - n.delivered > overdue else None
                 aligned = retime(
                     n.message, now, k, self._dt, self._horizon, self._interpolate, held, True
                 )

@@ -21,11 +21,11 @@ from collections.abc import Sequence
 import numpy as np
 
 from linearize.angles import wrap_angle
+from sqp_formation import truth
 from sqp_formation.config import ControllerConfig
 from sqp_formation.controller_base import ControllerBase
-from sqp_formation.messages import PlanMessage, SharingPolicy, make_message
-from sqp_formation.model import input_bounds, make_model
-from sqp_formation.obstacles import Obstacle, obstacle_arrays
+from sqp_formation.messages import PlanMessage, SharingPolicy
+from sqp_formation.obstacles import Obstacle, obstacle_arrays, predict_centres
 from sqp_formation.results import StepResult
 from sqp_formation.status import SolveStatus
 
@@ -70,6 +70,12 @@ def project_into_cell(goal: np.ndarray, normals: np.ndarray, offsets: np.ndarray
     return points[feasible][np.argmin(dist)]
 
 
+def _predicted(obstacles, horizon: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The obstacles' centres (K, N, 2) predicted at k+1..k+N and their radii (K,)."""
+    centres, velocities, radii = obstacle_arrays(obstacles)
+    return predict_centres(centres, velocities, dt * np.arange(1, horizon + 1)), radii
+
+
 class BVCController(ControllerBase):
     """The BVC baseline with the controller interface of ``SQPController``.
 
@@ -91,24 +97,15 @@ class BVCController(ControllerBase):
         backend=None,
         stuck_steps: int = 3,
     ):
-        self.config = config
-        self.robot_id = int(robot_id)
-        self.model = make_model(config)
-        self.polar = config.mpc.model == "polar"
-        self.nx, self.nu = self.model.nx, self.model.nu
-        self.horizon = config.mpc.horizon
-        self.u_min, self.u_max = input_bounds(config, self.nu)
+        self._setup(config, robot_id)
         self.stuck_steps = int(stuck_steps)
         self.set_goal(goal)
         self.reset()
 
     def reset(self) -> None:
-        """Forget the last command, the deadlock counter and the step."""
-        self._last_command = np.zeros(self.nu)
+        """Forget the plan, the last command, the deadlock counter and the step."""
+        super().reset()
         self._stuck = 0
-        self._k = 0
-        self._formation: dict[int, float] = {}
-        self._sent: PlanMessage | None = None
 
     def cell(self, state, obstacles=(), messages=()) -> tuple[np.ndarray, np.ndarray]:
         """The buffered Voronoi cell as half-planes normals (K, 2) . p <= offsets (K,).
@@ -213,10 +210,10 @@ class BVCController(ControllerBase):
         plan = np.tile(state, (self.horizon + 1, 1))
         plan[1:] = self.model.step(state, command)  # where this command takes it, held
         inputs = np.tile(command, (self.horizon, 1))
+        self._states, self._inputs = plan, inputs
         # share where this command puts me at k+1: the neighbours read it at k+1, so the
         # cells they build then are from where I am, not from where I was
-        self._sent = make_message(_POSITION, self.robot_id, k, k * dt, plan[1:], self.horizon - 1)
-        self._k = k + 1
+        self._send(_POSITION, k, plan[1:], self.horizon - 1)
         return StepResult(
             command=command.copy(),
             plan_states=plan,
@@ -228,7 +225,9 @@ class BVCController(ControllerBase):
             step_time=time.perf_counter() - t_start,
             solver_time=solve_time,
             solve_time=solve_time,
-            violations={"obstacle": 0.0, "map": 0.0, "robot": 0.0},
+            violations=truth.violations(
+                self.config, plan, *_predicted(obstacles, self.horizon, dt)
+            ),
             message=self._sent,
             neighbours=int(normals.shape[0]),
         )

@@ -31,14 +31,13 @@ from dataclasses import replace
 
 import numpy as np
 
-from linearize import WorldVelocityKinematics, linearize_dynamics, to_polar, velocity_directions
+from linearize import linearize_dynamics, to_polar, velocity_directions
 from sqp_formation import truth
 from sqp_formation.config import ControllerConfig
 from sqp_formation.controller_base import ControllerBase
 from sqp_formation.drivers import DRIVERS, Drive, TermSetup
 from sqp_formation.drivers.base import Operations
-from sqp_formation.messages import PlanMessage, make_message
-from sqp_formation.model import input_bounds, make_model
+from sqp_formation.messages import PlanMessage
 from sqp_formation.mpc_qp import MPCQuadraticProgram
 from sqp_formation.neighbours import NeighbourPlans
 from sqp_formation.obstacles import Obstacle
@@ -112,15 +111,8 @@ class SQPController(ControllerBase, Operations):
     def __init__(
         self, config: ControllerConfig, goal: Sequence[float], robot_id: int = 0, backend=None
     ):
-        self.config = config
-        self.robot_id = int(robot_id)
-        mpc = config.mpc
-        self.model = make_model(config)
-        self.polar = mpc.model == "polar"
-        self.internal = WorldVelocityKinematics(mpc.dt) if self.polar else self.model
-        self.nx, self.nu = self.model.nx, self.model.nu
-        self.horizon = N = mpc.horizon
-        self.u_min, self.u_max = input_bounds(config, self.nu)
+        self._setup(config, robot_id)
+        mpc, N = config.mpc, self.horizon
         # bounds of the internal inputs: a, b within the speed disk's box, omega
         lo = -np.full(self.nu, mpc.v_max)
         if self.polar:
@@ -149,22 +141,11 @@ class SQPController(ControllerBase, Operations):
 
     # -- state -----------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget the plan, the warm start and the last applied input."""
-        self._states: np.ndarray | None = None  # (N+1, nx)
-        self._inputs: np.ndarray | None = None  # (N, nu), internal parametrisation
+        """Forget the plan (its inputs internal), the warm start, the last applied input,
+        the message, the step count, the formation neighbours and the last robot rows."""
+        super().reset()
         self._warm: tuple[np.ndarray, np.ndarray] | None = None
-        self._last_command = np.zeros(self.nu)
-        self._sent: PlanMessage | None = None
         self._last_robot_terms: HalfPlaneTerms | None = None
-        self._k = 0
-        self._formation: dict[int, float] = {}
-
-    @property
-    def plan(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """The current plan: states (N+1, nx) and the model's inputs (N, nu), or None."""
-        if self._states is None:
-            return None
-        return self._states, self._model_inputs(self._states, self._inputs)
 
     @property
     def has_plan(self) -> bool:
@@ -221,9 +202,7 @@ class SQPController(ControllerBase, Operations):
         command = self._safe_command(model_inputs[0])
         model_inputs[0] = command
         self._last_command = command
-        mpc = self.config.mpc
-        self._sent = make_message(self._policy, self.robot_id, k, k * mpc.dt, states, self.horizon)
-        self._k = k + 1
+        self._send(self._policy, k, states, self.horizon)
         violations = truth.violations(
             self.config, states, gathered.predicted, gathered.radii, self._last_robot_terms
         )
@@ -481,19 +460,9 @@ class SQPController(ControllerBase, Operations):
         return states
 
     def _fallback_plan(self, state) -> tuple[str, np.ndarray, np.ndarray]:
-        """Previous plan shifted one step, its tail braking; braking when none is left."""
-        N = self.horizon
-        if self._inputs is None:
-            inputs = np.zeros((N, self.nu))
-            kind = "brake"
-        else:
-            inputs = np.concatenate([self._inputs[1:], np.zeros((1, self.nu))])
-            kind = "shifted_plan" if np.any(inputs) else "brake"
-        states = np.empty((N + 1, self.nx))  # re-predicted from the measured state
-        states[0] = state
-        for n in range(N):
-            states[n + 1] = self.internal.step(states[n], inputs[n])
-        return kind, states, inputs
+        """Previous plan shifted one step, its tail braking; braking when none is left
+        (``ControllerBase._braking_plan``)."""
+        return self._braking_plan(state, self._inputs)
 
 
 __all__ = ["SQPController"]

@@ -1,21 +1,71 @@
-"""What every per-robot controller here shares: goal, formation neighbours, input checks.
+"""What every per-robot controller here shares: set-up, plan memory, goal, formation
+neighbours, the checks on states and commands, the braking fallback and the message.
 
-``SQPController`` (convex) and ``ReferenceController`` (nonlinear) both derive from it, so
-the simulator and ``compare`` can drive either. A subclass sets ``config``, ``robot_id``,
-``nx``, ``nu``, ``polar``, ``u_min``, ``u_max``, ``horizon``, ``_last_command``, ``_sent``
-and ``_formation``.
+``SQPController`` (convex), ``ReferenceController`` (nonlinear) and ``BVCController``
+(baseline) derive from it, so the simulator, ``compare`` and the runtime drive any of them.
+A subclass calls ``_setup`` first and extends ``reset``.
 """
 
 from collections.abc import Sequence
 
 import numpy as np
 
+from linearize import WorldVelocityKinematics
+from sqp_formation.config import ControllerConfig
 from sqp_formation.errors import ConfigError, DimensionError
+from sqp_formation.messages import PlanMessage, SharingPolicy, make_message
+from sqp_formation.model import input_bounds, make_model
 from sqp_formation.neighbours import NeighbourPlans, gather_neighbours
 
 
 class ControllerBase:
-    """Goal, formation neighbours and the checks on states and commands."""
+    """Set-up, plan memory, goal, formation neighbours, checks, fallback and message.
+
+    Attributes
+    ----------
+    config : ControllerConfig, fixed for the controller's life
+    robot_id : this robot's id in the messages it sends
+    model : the true model (``PolarKinematics`` or ``SingleIntegrator``)
+    polar : the model is the thesis's polar robot (eq. 4.5)
+    internal : the linear model in the world-velocity inputs [a, b, omega] (polar robot;
+        else the model itself), in which plans are re-predicted
+    nx, nu, horizon : state and input dimensions, the horizon N
+    u_min, u_max : (nu,) bounds of the model's inputs; every command lies within them
+    """
+
+    def _setup(self, config: ControllerConfig, robot_id: int) -> None:
+        """Fill in the attributes every controller has (called first by ``__init__``)."""
+        self.config = config
+        self.robot_id = int(robot_id)
+        mpc = config.mpc
+        self.model = make_model(config)
+        self.polar = mpc.model == "polar"
+        self.internal = WorldVelocityKinematics(mpc.dt) if self.polar else self.model
+        self.nx, self.nu = self.model.nx, self.model.nu
+        self.horizon = mpc.horizon
+        self.u_min, self.u_max = input_bounds(config, self.nu)
+
+    def reset(self) -> None:
+        """Forget the plan, the last applied input, the message sent, the step count and
+        the formation neighbours."""
+        self._states: np.ndarray | None = None  # (N+1, nx)
+        self._inputs: np.ndarray | None = None  # (N, nu), as the subclass keeps them
+        self._last_command = np.zeros(self.nu)
+        self._sent: PlanMessage | None = None
+        self._k = 0
+        self._formation: dict[int, float] = {}
+
+    @property
+    def plan(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The current plan: states (N+1, nx) and the model's inputs (N, nu), or None."""
+        if self._states is None:
+            return None
+        return self._states, self._model_inputs(self._states, self._inputs)
+
+    def _model_inputs(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """The plan's inputs (N, nu) as the model's inputs (a copy); a subclass that keeps
+        other inputs converts them."""
+        return inputs.copy()
 
     def set_goal(self, goal: Sequence[float]) -> None:
         """Change the goal state.
@@ -85,6 +135,34 @@ class ControllerBase:
             self.horizon,
             always=self._formation,
         )
+
+    def _braking_plan(self, state, previous: np.ndarray | None):
+        """The fallback: ``previous`` internal inputs (N, nu) shifted one step with a
+        braking tail, re-predicted from the measured ``state``; braking when none is left.
+
+        Returns (kind ``"shifted_plan"`` or ``"brake"``, states (N+1, nx), internal inputs
+        (N, nu)).
+        """
+        N = self.horizon
+        if previous is None:
+            inputs = np.zeros((N, self.nu))
+            kind = "brake"
+        else:
+            inputs = np.concatenate([previous[1:], np.zeros((1, self.nu))])
+            kind = "shifted_plan" if np.any(inputs) else "brake"
+        states = np.empty((N + 1, self.nx))  # re-predicted from the measured state
+        states[0] = state
+        for n in range(N):
+            states[n + 1] = self.internal.step(states[n], inputs[n])
+        return kind, states, inputs
+
+    def _send(self, policy: SharingPolicy, k: int, states: np.ndarray, horizon: int):
+        """Pack the plan ``states`` of step ``k`` into the message I share (``horizon``
+        predicted steps under ``policy``) and count the step."""
+        dt = self.config.mpc.dt
+        self._sent = make_message(policy, self.robot_id, k, k * dt, states, horizon)
+        self._k = k + 1
+        return self._sent
 
     def _safe_command(self, u: np.ndarray) -> np.ndarray:
         """Clip to the input bounds; a non-finite command becomes braking."""

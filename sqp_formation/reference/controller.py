@@ -14,13 +14,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from linearize import WorldVelocityKinematics, to_polar, to_world_velocity
+from linearize import to_polar, to_world_velocity
 from linearize.angles import wrap_angle
 from sqp_formation.config import ControllerConfig
 from sqp_formation.controller_base import ControllerBase
 from sqp_formation.errors import ConfigError
-from sqp_formation.messages import PlanMessage, make_message
-from sqp_formation.model import input_bounds, make_model
+from sqp_formation.messages import PlanMessage
 from sqp_formation.obstacles import Obstacle
 from sqp_formation.problem import StepInputs, gather
 from sqp_formation.results import StepResult
@@ -80,36 +79,11 @@ class ReferenceController(ControllerBase):
             raise ConfigError(
                 "transcription", f"must be one of {tuple(NLP_CLASSES)}, got {transcription!r}"
             )
-        self.config = config
-        self.robot_id = int(robot_id)
+        self._setup(config, robot_id)
         self.settings = settings
         self.transcription = transcription
-        mpc = config.mpc
-        self.model = make_model(config)
-        self.polar = mpc.model == "polar"
-        self.internal = WorldVelocityKinematics(mpc.dt) if self.polar else self.model
-        self.nx, self.nu = self.model.nx, self.model.nu
-        self.horizon = mpc.horizon
-        self.u_min, self.u_max = input_bounds(config, self.nu)
         self.set_goal(goal)
         self.reset()
-
-    # -- state -----------------------------------------------------------------------------
-    def reset(self) -> None:
-        """Forget the plan, the warm start and the last applied input."""
-        self._states: np.ndarray | None = None  # (N+1, nx)
-        self._inputs: np.ndarray | None = None  # (N, nu), the model's inputs
-        self._last_command = np.zeros(self.nu)
-        self._sent: PlanMessage | None = None
-        self._k = 0
-        self._formation: dict[int, float] = {}
-
-    @property
-    def plan(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """The current plan: states (N+1, nx) and the model's inputs (N, nu), or None."""
-        if self._states is None:
-            return None
-        return self._states, self._inputs.copy()
 
     # -- the control step ------------------------------------------------------------------
     def problem(
@@ -179,11 +153,7 @@ class ReferenceController(ControllerBase):
         inputs[0] = command
         self._states, self._inputs = states, inputs
         self._last_command = command
-        mpc = self.config.mpc
-        self._sent = make_message(
-            self.config.avoidance.policy, self.robot_id, k, k * mpc.dt, states, self.horizon
-        )
-        self._k = k + 1
+        self._send(self.config.avoidance.policy, k, states, self.horizon)
         violated = violations(
             self.config,
             states,
@@ -248,20 +218,10 @@ class ReferenceController(ControllerBase):
         """``SQPController``'s fallback: the previous plan's internal inputs shifted one
         step with a braking tail, re-predicted from the measured state; braking when none
         is left. Returns (kind, states (N+1, nx), the model's inputs (N, nu))."""
-        N = self.horizon
-        if self._inputs is None:
-            internal = np.zeros((N, self.nu))
-            kind = "brake"
-        else:
-            previous = self._inputs
-            if self.polar:  # the controller keeps world velocities, not (v, phi)
-                previous = to_world_velocity(self._states[:-1, 2], previous)
-            internal = np.concatenate([previous[1:], np.zeros((1, self.nu))])
-            kind = "shifted_plan" if np.any(internal) else "brake"
-        states = np.empty((N + 1, self.nx))
-        states[0] = state
-        for n in range(N):
-            states[n + 1] = self.internal.step(states[n], internal[n])
+        previous = self._inputs
+        if previous is not None and self.polar:  # the convex one keeps world velocities
+            previous = to_world_velocity(self._states[:-1, 2], previous)
+        kind, states, internal = self._braking_plan(state, previous)
         if self.polar:
             return kind, states, to_polar(states[:-1, 2], internal, self._last_command[1])
         return kind, states, internal

@@ -40,8 +40,9 @@ def register(subparsers) -> None:
     fly.add_argument(
         "--velocity-gain",
         type=float,
-        default=1.0,
-        help="K in v_cmd + K (v_cmd - v_measured), 0 for v_cmd alone",
+        default=1.5,
+        help="K in v_cmd + K (v_cmd - v_measured), 0 for v_cmd alone (tuned on the virtual "
+        "drones' 0.1 s lag; start real drones lower)",
     )
     fly.add_argument(
         "--estop", action="store_true", help="Ctrl-C stops the motors instead of landing"

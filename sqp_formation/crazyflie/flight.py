@@ -123,7 +123,7 @@ class FlightConfig:
     start_tolerance: float = 0.3
     max_state_age: float = 0.3
     setpoint_rate: float = 20.0
-    velocity_gain: float = 1.0
+    velocity_gain: float = 1.5
     height_gain: float = 1.5
     max_climb: float = 0.3
     keep_clear: float = 2.5
@@ -278,6 +278,7 @@ class Flight:
         self._lock = threading.Lock()
         self._setpoints = [(0.0, 0.0, 0.0)] * M  # world vx, vy (m/s), yaw rate (rad/s)
         self._streaming = np.zeros(M, dtype=bool)
+        self._fresh = np.zeros(M, dtype=bool)  # a new command not sent yet
         self._lost = np.zeros(M, dtype=bool)
         self._lost_obstacles: dict[int, Obstacle] = {}
         self._request: str | None = None  # "land" or "estop"
@@ -400,13 +401,17 @@ class Flight:
                 self._handle_request(request, reason)
                 continue
             now = time.monotonic()
-            if now < next_send:
-                continue
-            next_send = max(next_send + period, now)
-            if request is None:
-                self._stream(now)
-            else:
-                self._check_ages(now)
+            with self._lock:
+                fresh = np.flatnonzero(self._fresh)
+                self._fresh[:] = False
+            if now >= next_send:
+                next_send = max(next_send + period, now)
+                if request is None:
+                    self._stream(now)
+                else:
+                    self._check_ages(now)
+            elif request is None and fresh.size:  # a new command goes out at once
+                self._stream(now, only=fresh)
 
     def _handle_request(self, request: str, reason: str) -> None:
         M = len(self.plant)
@@ -490,16 +495,18 @@ class Flight:
             if not self._lost[i]:
                 self._setpoints[i] = (vx, vy, omega)
                 self._streaming[i] = True
+                self._fresh[i] = True
+        self._wake.set()
 
     def send_setpoints(self, now: float) -> None:
         """One round of the stream at ``now`` (monotonic s): check the state ages, then send
         every streamed drone its velocity-world setpoint with the height hold."""
         self._stream(now)
 
-    def _stream(self, now: float) -> None:
+    def _stream(self, now: float, only=None) -> None:
         self._check_ages(now)
         cfg = self.config
-        for i in range(len(self.plant)):
+        for i in range(len(self.plant)) if only is None else only:
             with self._lock:
                 if not self._streaming[i]:
                     continue
@@ -611,7 +618,7 @@ class Flight:
             for i in range(M):
                 s = self.plant.state(i)
                 if s is not None:
-                    states[i] = (s[0], s[1], yaw_to_theta(s[3]))
+                    states[i] = self._measured(i, now)
                     heights[i] = s[2]
             active = ~self._lost.copy()
             flog.times.append(rel)
@@ -645,13 +652,23 @@ class Flight:
                     command = np.zeros(_input_size(agent))
                 commands.append(command)
                 results.append(agent.controller.last)
-                self.set_command(i, states[i], command)
+                self.set_command(i, states[i], command)  # sent at once by the commander
             flog.commands.append(np.array(commands))
             flog.results.append(results)
             k += 1
             late = time.monotonic() - (origin + k * dt)
             if late > 0:  # a step overran the period: skip the ticks it ate
                 k += math.ceil(late / dt)
+
+    def _measured(self, i: int, at: float) -> np.ndarray | None:
+        """Drone ``i``'s newest logged state moved on to ``at`` (monotonic s) by its logged
+        velocity (at most ``max_state_age`` ahead): (x, y, theta), or None."""
+        s = self.plant.state(i)
+        if s is None:
+            return None
+        vx, vy = (s[6], s[7]) if len(s) >= 8 else (0.0, 0.0)
+        ahead = min(max(at - s[5], 0.0), self.config.max_state_age)
+        return np.array([s[0] + ahead * vx, s[1] + ahead * vy, yaw_to_theta(s[3])])
 
     def _wake_wait(self, seconds: float) -> bool:
         """Sleep ``seconds`` unless land or stop is requested (then True)."""

@@ -132,7 +132,13 @@ class SQPController(ControllerBase, Operations):
         self._clock = np.zeros(3)  # per-step phase clocks (``_phases``)
         self._duals = _dual_maps(self.qp)
         self.safety = (
-            SafetyLayer(self.robot_id, config.robot.safety_radius, mpc.dt, mpc.v_max)
+            SafetyLayer(
+                self.robot_id,
+                config.robot.safety_radius,
+                mpc.dt,
+                mpc.v_max,
+                config.avoidance.right_hand_bias,
+            )
             if config.avoidance.safety_layer
             else None
         )

@@ -15,10 +15,11 @@ position at the current step exactly: a sharing policy whose samples include ind
 at the previous step (``full``, ``exponential``, ``uniform`` with stride 1), which with
 (a), (b) and the re-rolled plan is exactly where that neighbour is now. Then two robots at
 least 2 r_safety apart now are at least 2 r_safety apart after the step: each next
-position lies in its own buffered half of the bisector between the two current positions,
-and the two buffered halves are 2 r_safety apart. The guarantee is at the sample times
-(the thesis's constraint too), for pairs within reach; pairs out of reach cannot close a
-gap of 2 v_max dt + 2 r_safety in one step.
+position lies in its own buffered half of one common line through the midpoint of the
+two current positions (the bisector, or the same line rotated for both by the right-hand
+bias), and the two buffered halves are 2 r_safety apart. The guarantee is at the sample
+times (the thesis's constraint too), for pairs within reach; pairs out of reach cannot
+close a gap of 2 v_max dt + 2 r_safety in one step.
 
 Where (d) fails (``position`` sharing, a missing or late message) the neighbour's last
 known position is used with its half-plane moved towards me by v_max dt per step of age:
@@ -32,9 +33,19 @@ from sqp_formation.bvc import project_into_cell
 
 
 def buffered_cell(
-    position: np.ndarray, neighbours: np.ndarray, margin: np.ndarray, safety_radius: float
+    position: np.ndarray,
+    neighbours: np.ndarray,
+    margin: np.ndarray,
+    safety_radius: float,
+    bias: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Half-planes ``normals @ p <= offsets`` of my buffered Voronoi cell.
+
+    Each boundary is a line through the midpoint of p_i and p_j; with ``bias`` its normal
+    is rotated counter-clockwise by that angle (both robots of a pair rotate the same
+    line: each passes the other on its right, as the QP's buffered rows do), but never so
+    far that the line comes closer than r_safety to either robot's current position:
+    (d / 2) cos(bias) >= r_safety, d = ||p_j - p_i||, so standing still stays feasible.
 
     Parameters
     ----------
@@ -42,6 +53,7 @@ def buffered_cell(
     neighbours : (C, 2) the neighbours' positions p_j at the same time (m)
     margin : (C,) extra buffer per neighbour (m): 0 when p_j is known exactly
     safety_radius : r_safety (m)
+    bias : rotation of every boundary (rad), |bias| < pi / 2
 
     Returns
     -------
@@ -50,7 +62,17 @@ def buffered_cell(
     gap = neighbours - position
     dist = np.hypot(gap[:, 0], gap[:, 1])
     keep = dist > 1e-9
-    normals = gap[keep] / dist[keep, None]
+    dist = dist[keep]
+    normals = gap[keep] / dist[:, None]
+    if bias:
+        # the largest rotation up to |bias| that keeps both robots r_safety from the line
+        limit = np.arccos(np.minimum(1.0, 2.0 * safety_radius / dist))
+        angle = np.sign(bias) * np.minimum(abs(bias), limit)
+        c, s = np.cos(angle), np.sin(angle)
+        normals = np.stack(
+            [c * normals[:, 0] - s * normals[:, 1], s * normals[:, 0] + c * normals[:, 1]],
+            axis=1,
+        )
     midpoints = 0.5 * (position + neighbours[keep])
     offsets = np.einsum("ij,ij->i", normals, midpoints) - safety_radius - margin[keep]
     return normals, offsets
@@ -96,14 +118,18 @@ class SafetyLayer:
     safety_radius : r_safety (m)
     dt : the period (s)
     v_max : speed bound (m/s), mine and every neighbour's
+    bias : rotation of the cell's boundaries (rad; ``buffered_cell``)
 
     Attributes
     ----------
     interventions : steps whose command the layer changed
     """
 
-    def __init__(self, robot_id: int, safety_radius: float, dt: float, v_max: float):
+    def __init__(
+        self, robot_id: int, safety_radius: float, dt: float, v_max: float, bias: float = 0.0
+    ):
         self.robot_id = int(robot_id)
+        self.bias = float(bias)
         self.safety_radius, self.dt, self.v_max = float(safety_radius), float(dt), float(v_max)
         self.reach = 2.0 * self.v_max * self.dt + 2.0 * self.safety_radius
         self.interventions = 0
@@ -154,7 +180,9 @@ class SafetyLayer:
         near = np.hypot(gap[:, 0], gap[:, 1]) <= self.reach + margin
         if not near.any():
             return velocity
-        normals, offsets = buffered_cell(position, others[near], margin[near], self.safety_radius)
+        normals, offsets = buffered_cell(
+            position, others[near], margin[near], self.safety_radius, self.bias
+        )
         safe = safe_step(position, velocity, normals, offsets, self.dt, self.v_max)
         if safe is not velocity:
             self.interventions += 1

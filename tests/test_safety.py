@@ -59,12 +59,12 @@ def _fly(layers, positions, planned, messages, k) -> np.ndarray:
 
 
 @settings(max_examples=300, deadline=None)
-@given(crowds())
-def test_one_synchronous_step_keeps_every_pair_at_least_two_safety_radii_apart(crowd):
+@given(crowds(), st.sampled_from([0.0, 0.2, -0.5]))
+def test_one_synchronous_step_keeps_every_pair_at_least_two_safety_radii_apart(crowd, bias):
     positions, planned = crowd
     k = 7
     messages = _messages(positions, k)
-    layers = [SafetyLayer(i, R_SAFETY, DT, V_MAX) for i in range(len(positions))]
+    layers = [SafetyLayer(i, R_SAFETY, DT, V_MAX, bias) for i in range(len(positions))]
     flown = _fly(layers, positions, planned, messages, k)
     assert np.all(np.hypot(flown[:, 0], flown[:, 1]) <= V_MAX + 1e-12)
     after = positions + DT * flown
@@ -115,3 +115,12 @@ def test_circle_of_eight_with_the_layer_has_no_safety_intrusion():
     separation = separation_metrics(log)
     assert log.reached_step is not None
     assert separation["collisions"] == 0 and separation["safety_intrusions"] == 0
+
+
+def test_the_biased_boundary_leaves_both_robots_where_they_stand_feasible():
+    for d in (0.8, 0.81, 0.9, 2.0):
+        here, there = np.zeros(2), np.array([d, 0.0])
+        mine = buffered_cell(here, there[None], np.zeros(1), R_SAFETY, bias=0.4)
+        theirs = buffered_cell(there, here[None], np.zeros(1), R_SAFETY, bias=0.4)
+        assert mine[0] @ here <= mine[1][0] + 1e-12 and theirs[0] @ there <= theirs[1][0] + 1e-12
+        np.testing.assert_array_equal(mine[0], -theirs[0])  # one common line

@@ -25,17 +25,11 @@ import sqp_formation
 
 PACKAGES = (sqp_formation, linearize)
 
-# TEMPORARY (issue 15): names in files others are rewriting (the runtime's agent) whose
-# docstrings do not pass yet; /work/notes/docstring-failures.md lists them by file. Only
-# names in files the docs helper may not edit belong here; the lead empties it.
-# Entries are "module.qualname" (no docstring) or "module.qualname(parameter)"; a module
-# that fails to import is "module: import failed".
-KNOWN_MISSING: frozenset[str] = frozenset(
-    {
-        # sqp_formation/runtime/agent.py
-        "sqp_formation.runtime.agent.AgentConfig(predict_state)",
-    }
-)
+# Names whose docstrings may stay incomplete for a while (a file being rewritten by someone
+# else); empty now, and test_known_missing_is_empty says so. Entries are "module.qualname"
+# (no docstring) or "module.qualname(parameter)"; a module that fails to import is
+# "module: import failed".
+KNOWN_MISSING: frozenset[str] = frozenset()
 
 
 def _public_modules(problems: list[str]):

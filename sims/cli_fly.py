@@ -444,7 +444,13 @@ def _virtual(args) -> int:
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        swarm.start()
+        try:
+            swarm.start()
+        except OSError as err:
+            last = args.port + args.count - 1
+            raise ConfigError(
+                "port", f"cannot bind {args.host}:{args.port}..{last}: {err.strerror}"
+            ) from None
         last = args.port + args.count - 1
         print(
             f"serving {args.count} virtual Crazyflies on udp://{args.host}:{args.port}"

@@ -1,8 +1,10 @@
 """The virtual Crazyflie against real cflib over its ``udp://`` driver, the swarm file, the
 units, and the ``fly`` command's one-line refusals of bad input (issue 17)."""
 
+import json
 import math
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -253,3 +255,41 @@ def test_fly_refuses_an_unreachable_port_in_one_line(tmp_path):
     assert out.returncode == 2, out.stderr
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and "could not connect cfA" in lines[0] and "cfB" in lines[0]
+
+
+def test_virtual_crazyflie_command_serves_answers_and_reports_on_sigint(tmp_path):
+    base = free_udp_ports(1)[0]
+    report = tmp_path / "virtual.json"
+    argv = [sys.executable, "-m", "sims.cli", "virtual-crazyflie", "--count", "2"]
+    argv += ["--port", str(base), "--json", str(report), "--battery", "1@3.5"]
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        assert "serving 2 virtual Crazyflies" in proc.stdout.readline()
+        plant = CrazyflieSwarm(entries_for([base, base + 1]), cache_dir=tmp_path / "cache")
+        try:
+            plant.connect(timeout=5.0)
+            plant.start_logging()
+            assert wait_for(lambda: plant.state(1) is not None)
+            assert plant.state(1)[4] == pytest.approx(3.5, abs=1e-6)
+        finally:
+            plant.close(timeout=3.0)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=5)
+    drones = json.loads(report.read_text())["drones"]
+    assert [d["port"] for d in drones] == [base, base + 1]
+    assert drones[1]["battery_v"] == pytest.approx(3.5)
+
+
+def test_virtual_crazyflie_refuses_a_port_in_use_in_one_line():
+    taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    taken.bind(("127.0.0.1", 0))
+    try:
+        out = run_cli("virtual-crazyflie", "--count", "1", "--port", str(taken.getsockname()[1]))
+    finally:
+        taken.close()
+    assert out.returncode == 2
+    assert len(out.stderr.strip().splitlines()) == 1 and "port: cannot bind" in out.stderr

@@ -192,6 +192,9 @@ def _fly(args) -> int:
                 flush=True,
             )
             flog = flight.fly()
+    except KeyboardInterrupt:  # before the flight's own handler was installed: nothing flew
+        print("sqp-formation: interrupted before take-off", file=sys.stderr)
+        return 130
     finally:  # after a signal, do not wait for cflib's slow closing (it sent its zero setpoint)
         plant.close(timeout=1.0 if flight is not None and flight.signal_at is not None else 2.5)
     end = flight.down_at or time.monotonic()

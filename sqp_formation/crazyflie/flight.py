@@ -533,6 +533,8 @@ class Flight:
     def takeoff(self) -> None:
         """High-level take-off of every drone; waits until all are near the height."""
         cfg = self.config
+        if self._request is not None:  # interrupted before the take-off: nothing takes off
+            return
         for i in range(len(self.plant)):
             self.plant.takeoff(i, cfg.height, cfg.takeoff_duration)
         self._event(f"take-off to {cfg.height:g} m sent to all")

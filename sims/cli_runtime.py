@@ -494,6 +494,12 @@ def _launch(args) -> int:
             ],
         )
 
+    import signal
+
+    def interrupt(signum, frame):  # SIGTERM like Ctrl-C: stop, reap, report
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
     hub_transport = zt.ZenohTransport("launcher", listen=[hub])
     stop_key, start_key = zt.control_key(swarm, "stop"), zt.control_key(swarm, "start")
     world_json = folder / "world.json"
@@ -571,6 +577,7 @@ def _launch(args) -> int:
         hub_transport.close()
         for f in logs:
             f.close()
+        signal.signal(signal.SIGTERM, previous)
     wall_time = time.perf_counter() - wall
     if failure is not None and not world_json.exists():
         tmp.cleanup()

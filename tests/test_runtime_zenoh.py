@@ -152,8 +152,11 @@ def test_agent_with_an_unreachable_connect_is_one_line_exit_2():
     assert len(lines) == 1 and "connect" in lines[0], err
 
 
-def test_sigint_stops_every_process_of_a_launch():
-    """Ctrl-C during a run: every robot gets a zero command, every process exits, none left."""
+@pytest.mark.parametrize(
+    "sig", [signal.SIGINT, pytest.param(signal.SIGTERM, marks=pytest.mark.slow)]
+)
+def test_a_signal_stops_every_process_of_a_launch(sig):
+    """Ctrl-C (or SIGTERM) during a run: every process exits, none is left."""
     p = subprocess.Popen(
         [EXE, "launch", "swap4"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
@@ -167,7 +170,7 @@ def test_sigint_stops_every_process_of_a_launch():
             time.sleep(0.2)
         assert len(children) == 5, "the launcher did not start 5 processes"
         time.sleep(8.0)  # mid-run (starting takes a few seconds on a loaded machine)
-        p.send_signal(signal.SIGINT)
+        p.send_signal(sig)
         _, err = p.communicate(timeout=30)
         assert p.returncode != 0
         assert "interrupted" in err

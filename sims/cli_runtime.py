@@ -105,6 +105,13 @@ def _fault_options(p: argparse.ArgumentParser) -> None:
 def _agent_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-message-age", type=float, help="drop plans older than this (s)")
     p.add_argument(
+        "--fail-every",
+        type=int,
+        default=0,
+        metavar="N",
+        help="fault injection: every N-th controller step raises (0: never)",
+    )
+    p.add_argument(
         "--async-margin",
         type=float,
         default=None,
@@ -157,6 +164,12 @@ def _margin(args) -> float:
     return margin
 
 
+def _fail_every(args) -> int:
+    if args.fail_every < 0:
+        raise ConfigError("fail-every", f"must be >= 0, got {args.fail_every}")
+    return args.fail_every
+
+
 def _max_age(args) -> float | None:
     age = getattr(args, "max_message_age", None)
     if age is not None and not age > 0:
@@ -204,6 +217,7 @@ def run_async(args) -> int:
         max_message_age=age,
         factory=factory,
         margin=_margin(args),
+        fail_every=_fail_every(args),
     )
     metrics["controller"] = args.controller
     metrics["async_margin_m"] = _margin(args)
@@ -251,6 +265,8 @@ def _fault_argv(args) -> list[str]:
         out += ["--max-message-age", repr(args.max_message_age)]
     if args.async_margin is not None:
         out += ["--async-margin", repr(args.async_margin)]
+    if args.fail_every:
+        out += ["--fail-every", str(args.fail_every)]
     return out
 
 
@@ -308,7 +324,15 @@ def _agent(args) -> int:
         transport.subscribe(start_key)
         transport.subscribe(stop_key)
         agent = make_agent(
-            scenario, robot, transport, args.swarm, phase, 0.0, age, margin=_margin(args)
+            scenario,
+            robot,
+            transport,
+            args.swarm,
+            phase,
+            0.0,
+            age,
+            margin=_margin(args),
+            fail_every=_fail_every(args),
         )
         # a direct link to every other agent and to the world before saying I am up
         if not transport.wait_peers(M, args.start_timeout, stop) and not stop.is_set():
@@ -441,6 +465,7 @@ def _launch(args) -> int:
     _faults_from(args, args.seed)
     _max_age(args)
     _margin(args)
+    _fail_every(args)
     kills = _parse_events(args.kill, "kill", scenario)
     restarts = _parse_events(args.restart, "restart", scenario)
     for t, robot in restarts:

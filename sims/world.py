@@ -137,6 +137,40 @@ def make_controller(scenario: Scenario, robot: int, factory=None, margin: float 
     return controller
 
 
+class InjectedFailures:
+    """A controller whose every ``every``-th step raises, as a solver that throws would.
+
+    Parameters
+    ----------
+    inner : the controller wrapped (its ``config``, ``nu``, ``set_goal``, ``set_formation``
+        and ``formation`` are passed through)
+    every : raise on steps every, 2 every, ...; 0 never
+    """
+
+    def __init__(self, inner, every: int):
+        self.inner = inner
+        self.every = int(every)
+        self.calls = 0
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def step(self, state, obstacles, messages, k):
+        """The inner controller's step, or a ``RuntimeError`` on every ``every``-th call.
+
+        Parameters
+        ----------
+        state : measured state (nx,)
+        obstacles : obstacles now
+        messages : neighbours' plans
+        k : my control step
+        """
+        self.calls += 1
+        if self.every and self.calls % self.every == 0:
+            raise RuntimeError(f"injected failure (step call {self.calls})")
+        return self.inner.step(state, obstacles, messages, k)
+
+
 def make_agent(
     scenario: Scenario,
     robot: int,
@@ -147,6 +181,7 @@ def make_agent(
     max_message_age: float | None = None,
     factory=None,
     margin: float = ASYNC_MARGIN_M,
+    fail_every: int = 0,
 ) -> Agent:
     """An ``Agent`` for robot ``robot`` of ``scenario`` on ``transport``.
 
@@ -163,14 +198,18 @@ def make_agent(
     margin : added to the controller's safety distance (m): unsynchronised neighbours
         plan from each other's plans up to a period old, and their buffered constraints
         then overlap by up to about 2 cm (``docs/runtime.md``)
+    fail_every : make every ``fail_every``-th controller step raise (``InjectedFailures``)
     """
     dt = scenario.controller.mpc.dt
     config = AgentConfig(period=dt, phase=phase % dt)
     if max_message_age is not None:
         config = replace(config, max_message_age=max_message_age)
     obstacles = scenario.obstacles
+    controller = make_controller(scenario, robot, factory, margin)
+    if fail_every:
+        controller = InjectedFailures(controller, fail_every)
     return Agent(
-        make_controller(scenario, robot, factory, margin),
+        controller,
         transport,
         robot,
         swarm,
@@ -502,6 +541,7 @@ def run_virtual(
     rate: float = WORLD_RATE_HZ,
     swarm: str = "swarm",
     margin: float = ASYNC_MARGIN_M,
+    fail_every: int = 0,
 ) -> tuple[dict, World, dict[int, Agent]]:
     """The asynchronous run on a virtual clock, in one process.
 
@@ -518,6 +558,7 @@ def run_virtual(
     rate : the world's rate (Hz)
     swarm : swarm name of the key expressions
     margin : added to every controller's safety distance (m; ``make_agent``)
+    fail_every : every ``fail_every``-th step of every controller raises (0: never)
 
     Returns
     -------

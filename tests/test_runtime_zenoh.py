@@ -127,6 +127,15 @@ def test_launch_with_loss_over_zenoh_counts_the_drops(tmp_path):
     assert m["message_age_ms"]["median"] >= 50.0
 
 
+def test_injected_controller_exceptions_over_zenoh_are_failed_steps_not_crashes(tmp_path):
+    path = tmp_path / "m.json"
+    code, _, err = _run(["launch", "swap2", "--fail-every", "4", "--json", str(path)])
+    assert code == 0, err  # no agent crashed (a crash stops the launch with status 1)
+    m = json.loads(path.read_text())
+    assert m["failed_steps"] >= m["messages_sent"] // 4 - 2 > 0
+    assert m["reached"] and m["collisions"] == 0
+
+
 @pytest.mark.parametrize(
     ("extra", "field"),
     [
@@ -135,6 +144,7 @@ def test_launch_with_loss_over_zenoh_counts_the_drops(tmp_path):
         (["--kill", "9@1"], "kill"),
         (["--kill", "1@x"], "kill"),
         (["--restart", "1@3"], "restart"),
+        (["--fail-every", "-1"], "fail-every"),
     ],
 )
 def test_launch_bad_input_is_one_line_exit_2(extra, field):

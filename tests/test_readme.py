@@ -5,6 +5,7 @@ Makefile targets, it stays short, and its links and those of docs/ lead somewher
 import json
 import re
 import shlex
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -64,6 +65,12 @@ def test_quickstart_is_make_demo_and_make_test_and_both_are_targets():
     makefile = (ROOT / "Makefile").read_text(encoding="utf-8")
     for target in ("demo", "test"):
         assert re.search(rf"^{target}:", makefile, re.M), f"Makefile has no target {target}"
+
+
+def test_readme_install_table_names_every_extra():
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text("utf-8"))["project"]
+    named = set(re.findall(r"'\.\[(\w+)\]'", _section(README.read_text("utf-8"), "Install")))
+    assert named == set(extras["optional-dependencies"]), "README's Install table and pyproject"
 
 
 def test_readme_has_a_python_example():

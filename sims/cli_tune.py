@@ -153,7 +153,12 @@ def run_tune(args) -> int:
         f"tune: {outcome.total} trials ({outcome.skipped} already done, {outcome.ran} run now, "
         f"{outcome.failed} failed) in {outcome.wall_time_s:.1f} s -> {results}"
     )
-    print(text_table(report.overall))
+    if report.uniform:
+        print(text_table(report.overall))
+    else:  # a sweep file's settings ran on different scenarios: compare within each
+        for sc, summaries in report.per_scenario.items():
+            print(f"{sc}:")
+            print(text_table(summaries))
     print("(* on the Pareto front over worst violation, travel time and success; mm, s, ms)")
     print(recommendation_text(report))
     print(f"wrote {path}" + ("" if args.no_plot else f" and {out / 'pareto.png'}"))

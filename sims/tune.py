@@ -155,7 +155,10 @@ class SettingSummary:
 
     @property
     def label(self) -> str:
-        """The setting without the ``relaxation.`` prefix, ``, `` between keys."""
+        """The setting without the ``relaxation.`` prefix, ``, `` between keys;
+        ``(defaults)`` for none."""
+        if not self.settings:
+            return "(defaults)"
         return ", ".join(p.removeprefix("relaxation.") for p in self.settings.split(";"))
 
 
@@ -267,16 +270,23 @@ class TuneReport:
     Attributes
     ----------
     overall : per setting, over every scenario, in the sweep's setting order
-    per_scenario : scenario -> per setting
-    recommended : the setting ``RULE`` picked, or None
+    per_scenario : scenario -> per setting the sweep runs on it
+    per_noise : (scenario, noise level) -> per setting
+    recommended : the setting ``RULE`` picked over all scenarios, or None
+    recommended_per_scenario : scenario -> the setting ``RULE`` picked there, or None
     tolerance_mm : the rule's tolerance
+    uniform : every setting ran on the same scenarios and noise levels (so ``overall``
+        compares like with like; a sweep file's grids may not)
     missing : trials of the sweep not in the results file
     """
 
     overall: list[SettingSummary]
     per_scenario: dict[str, list[SettingSummary]]
+    per_noise: dict[tuple[str, int], list[SettingSummary]]
     recommended: SettingSummary | None
+    recommended_per_scenario: dict[str, SettingSummary | None]
     tolerance_mm: float
+    uniform: bool = True
     missing: int = 0
 
     @property
@@ -285,12 +295,24 @@ class TuneReport:
         return RULE.format(tolerance=self.tolerance_mm)
 
 
+def _summaries(groups: dict, keys: Sequence, order: Sequence[str]) -> list[SettingSummary]:
+    """One summary per setting of ``order`` that has rows under any of ``keys``, the
+    front marked."""
+    out = []
+    for s in order:
+        rows = [r for k in keys for r in groups.get((*k, s), [])]
+        if rows:
+            out.append(SettingSummary(s, summarise_setting(rows)))
+    pareto_front(out)
+    return out
+
+
 def build_report(sweep: Sweep, rows: Sequence[dict], tolerance_mm: float) -> TuneReport:
     """Summaries per setting of the rows that belong to ``sweep`` (others are ignored).
 
     Parameters
     ----------
-    sweep : the tune's sweep (``tune_sweep``)
+    sweep : the tune's sweep (``tune_sweep``, or a sweep file with ``set`` axes)
     rows : typed rows of the results CSV (the last row of a trial counts)
     tolerance_mm : the recommendation rule's tolerance (mm)
     """
@@ -298,29 +320,31 @@ def build_report(sweep: Sweep, rows: Sequence[dict], tolerance_mm: float) -> Tun
     by_id = {r["trial_id"]: r for r in rows}
     order = list(dict.fromkeys(t.settings_text for t in trials))
     scenarios = list(dict.fromkeys(t.scenario for t in trials))
-    groups: dict[tuple[str, str], list[dict]] = {}
+    cells = list(dict.fromkeys((t.scenario, t.noise) for t in trials))
+    groups: dict[tuple[str, int, str], list[dict]] = {}
+    covered: dict[str, set] = {}
     missing = 0
     for t in trials:
+        covered.setdefault(t.settings_text, set()).add((t.scenario, t.noise))
         row = by_id.get(t.trial_id)
         if row is None:
             missing += 1
             continue
-        groups.setdefault((t.scenario, t.settings_text), []).append(row)
-    overall = [
-        SettingSummary(
-            s, summarise_setting([r for sc in scenarios for r in groups.get((sc, s), [])])
-        )
-        for s in order
-    ]
-    pareto_front(overall)
-    per_scenario = {}
-    for sc in scenarios:
-        per_scenario[sc] = [
-            SettingSummary(s, summarise_setting(groups.get((sc, s), []))) for s in order
-        ]
-        pareto_front(per_scenario[sc])
+        groups.setdefault((t.scenario, t.noise, t.settings_text), []).append(row)
+    overall = _summaries(groups, cells, order)
+    per_scenario = {
+        sc: _summaries(groups, [c for c in cells if c[0] == sc], order) for sc in scenarios
+    }
+    per_noise = {c: _summaries(groups, [c], order) for c in cells}
     return TuneReport(
-        overall, per_scenario, recommend(overall, tolerance_mm), tolerance_mm, missing
+        overall=overall,
+        per_scenario=per_scenario,
+        per_noise=per_noise,
+        recommended=recommend(overall, tolerance_mm),
+        recommended_per_scenario={sc: recommend(v, tolerance_mm) for sc, v in per_scenario.items()},
+        tolerance_mm=tolerance_mm,
+        uniform=len({frozenset(v) for v in covered.values()}) <= 1,
+        missing=missing,
     )
 
 
@@ -348,8 +372,9 @@ def text_table(summaries: Sequence[SettingSummary]) -> str:
     summaries : the settings to list
     """
     classes = [c for c in _classes_present(summaries) if c != "speed"]
+    width = min(70, max([len("setting"), *(len(s.label) for s in summaries)]) + 1)
     head = (
-        f"{'':2}{'#':>3} {'setting':<44}{'reached':>9}{'coll':>5}{'intr':>6}{'worst':>8}"
+        f"{'':2}{'#':>3} {'setting':<{width}}{'reached':>9}{'coll':>5}{'intr':>6}{'worst':>8}"
         + "".join(f"{c[:5] + ' max':>11}" for c in classes)
         + f"{'infeas':>7}{'fallb':>6}{'time s':>8}{'path m':>8}{'step ms':>9}{'p95':>7}"
     )
@@ -357,7 +382,7 @@ def text_table(summaries: Sequence[SettingSummary]) -> str:
     for i, s in enumerate(summaries, 1):
         v = s.values
         lines.append(
-            f"{'*' if s.on_front else ' ':2}{i:>3} {s.label[:43]:<44}"
+            f"{'*' if s.on_front else ' ':2}{i:>3} {s.label[: width - 1]:<{width}}"
             f"{v['reached']:>4}/{v['runs']:<4}{v['collisions']:>5}{v['intrusions']:>6}"
             f"{_f(v['worst_mm']):>8}"
             + "".join(f"{_f(v[f'{c}_max_mm']):>11}" for c in classes)
@@ -399,28 +424,78 @@ def markdown_table(summaries: Sequence[SettingSummary]) -> str:
     return "\n".join(lines)
 
 
+def _pick_text(pick: SettingSummary | None, summaries: Sequence[SettingSummary]) -> str:
+    if pick is None:
+        return "none of the settings meets the rule (see the front)"
+    v = pick.values
+    return (
+        f"#{summaries.index(pick) + 1} {pick.label or '(defaults)'} (travel time "
+        f"{_f(v['travel_time_s'], 2)} s, worst violation {_f(v['worst_mm'])} mm, "
+        f"{v['reached']}/{v['runs']} reached)"
+    )
+
+
 def recommendation_text(report: TuneReport) -> str:
-    """Two lines: the rule, and the setting it picks (or that none qualifies).
+    """The rule, and the setting it picks (or that none qualifies): over all scenarios
+    when every setting ran on the same ones, else per scenario.
 
     Parameters
     ----------
     report : the tune's report
     """
-    head = f"recommendation rule: {report.rule}"
-    rec = report.recommended
-    if rec is None:
-        return head + "\nrecommended: none of the settings meets the rule (see the front)"
-    v = rec.values
-    number = report.overall.index(rec) + 1
-    return (
-        head + f"\nrecommended: #{number} {rec.label} (travel time {_f(v['travel_time_s'], 2)} s, "
-        f"worst violation {_f(v['worst_mm'])} mm, {v['reached']}/{v['runs']} reached)"
-    )
+    lines = [f"recommendation rule: {report.rule}"]
+    if report.uniform:
+        lines.append(f"recommended: {_pick_text(report.recommended, report.overall)}")
+    if not report.uniform or len(report.per_scenario) > 1:
+        for sc, pick in report.recommended_per_scenario.items():
+            lines.append(f"recommended for {sc}: {_pick_text(pick, report.per_scenario[sc])}")
+    return "\n".join(lines)
+
+
+def _panel(ax, summaries: Sequence[SettingSummary], tolerance_mm: float, title: str):
+    """One scatter of settings: travel time against worst violation, the front ringed."""
+    pts = []
+    for i, s in enumerate(summaries, 1):
+        v = s.values
+        if v["travel_time_s"] is None:
+            continue
+        pts.append((v["travel_time_s"], v["worst_mm"] or 0.0, v["success"], s.on_front, i))
+    sc = None
+    if pts:
+        x, y, c, front, idx = (np.array(a) for a in zip(*pts, strict=True))
+        sc = ax.scatter(x, y, c=c, cmap="viridis", vmin=0, vmax=1, s=50, zorder=3)
+        if front.any():
+            order = np.argsort(x[front])
+            ax.plot(x[front][order], y[front][order], "r--", lw=1, zorder=2)
+            ax.scatter(
+                x[front],
+                y[front],
+                s=160,
+                facecolors="none",
+                edgecolors="r",
+                zorder=4,
+                label="Pareto front",
+            )
+        for xi, yi, i in zip(x, y, idx, strict=True):
+            ax.annotate(
+                str(int(i)), (xi, yi), textcoords="offset points", xytext=(5, 3), fontsize=8
+            )
+    ax.axhline(tolerance_mm, color="grey", lw=0.8, ls=":", label="tolerance")
+    ax.set_yscale("symlog", linthresh=1.0)
+    top = max([tolerance_mm, *(p[1] for p in pts)])
+    ax.set_ylim(0.0, 3.0 * top)
+    ax.set_xlabel("mean travel time of reached runs (s)")
+    ax.set_ylabel("worst violation (mm)")
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, alpha=0.3)
+    return sc
 
 
 def plot_front(report: TuneReport, path: Path) -> None:
     """Scatter of the settings: mean travel time against worst violation, success as
-    colour, the Pareto front ringed and joined, each point numbered as in the table.
+    colour, the Pareto front ringed and joined, each point numbered as in its table; one
+    panel over all scenarios, or one per scenario when the settings ran on different
+    scenarios.
 
     Parameters
     ----------
@@ -432,42 +507,24 @@ def plot_front(report: TuneReport, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.5, 5))
-    pts = []
-    for i, s in enumerate(report.overall, 1):
-        v = s.values
-        if v["travel_time_s"] is None:
-            continue
-        pts.append((v["travel_time_s"], v["worst_mm"] or 0.0, v["success"], s.on_front, i))
-    if pts:
-        x, y, c, front, idx = (np.array(a) for a in zip(*pts, strict=True))
-        sc = ax.scatter(x, y, c=c, cmap="viridis", vmin=0, vmax=1, s=60, zorder=3)
-        fig.colorbar(sc, ax=ax, label="success rate (reached / runs)")
-        if front.any():
-            order = np.argsort(x[front])
-            ax.plot(x[front][order], y[front][order], "r--", lw=1, zorder=2)
-            ax.scatter(
-                x[front],
-                y[front],
-                s=180,
-                facecolors="none",
-                edgecolors="r",
-                zorder=4,
-                label="Pareto front",
-            )
-            ax.legend(loc="best")
-        for xi, yi, i in zip(x, y, idx, strict=True):
-            ax.annotate(str(int(i)), (xi, yi), textcoords="offset points", xytext=(6, 4))
-    ax.axhline(report.tolerance_mm, color="grey", lw=0.8, ls=":", label="tolerance")
-    ax.set_yscale("symlog", linthresh=1.0)
-    top = max([report.tolerance_mm, *(p[1] for p in pts)])
-    ax.set_ylim(0.0, 3.0 * top)
-    ax.set_xlabel("mean travel time of reached runs (s)")
-    ax.set_ylabel("worst true-constraint violation (mm)")
-    ax.set_title("settings: travel time against worst violation (numbers as in the table)")
-    ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    panels = [("all scenarios", report.overall)] if report.uniform else []
+    if not report.uniform or len(report.per_scenario) > 1:
+        panels += list(report.per_scenario.items())
+    cols = min(3, len(panels))
+    rows = math.ceil(len(panels) / cols)
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(5.2 * cols, 4.2 * rows), squeeze=False, layout="constrained"
+    )
+    sc = None
+    for ax, (title, summaries) in zip(axes.flat, panels, strict=False):
+        sc = _panel(ax, summaries, report.tolerance_mm, title) or sc
+    for ax in list(axes.flat)[len(panels) :]:
+        ax.set_visible(False)
+    if sc is not None:
+        fig.colorbar(sc, ax=axes, label="success rate (reached / runs)", shrink=0.8)
+    axes.flat[0].legend(loc="upper right", fontsize=8)
+    fig.suptitle("settings: travel time against worst true-constraint violation")
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
@@ -495,15 +552,17 @@ def write_report(report: TuneReport, out: Path, results: Path, plot: bool = True
         "Violations are of the true constraints, from the logged true states (mm; max of "
         "the runs' max / max of the runs' p95). y: the largest multiplier |y| of a class's "
         "rows (cost per m): a hard class's max is the l1 weight above which a soft class "
-        "reproduces the hard solution.",
-        "",
-        "## All scenarios",
-        "",
-        markdown_table(report.overall),
+        "reproduces the hard solution. An empty setting is the scenario's defaults.",
         "",
     ]
+    if report.uniform:
+        md += ["## All scenarios", "", markdown_table(report.overall), ""]
     for sc, rows in report.per_scenario.items():
         md += [f"## {sc}", "", markdown_table(rows), ""]
+        noises = [n for (s, n) in report.per_noise if s == sc]
+        if len(noises) > 1:
+            for n in noises:
+                md += [f"### {sc}, noise {n}", "", markdown_table(report.per_noise[sc, n]), ""]
     md += ["## Recommendation", "", *recommendation_text(report).splitlines(), ""]
     if plot:
         plot_front(report, out / "pareto.png")
@@ -512,15 +571,19 @@ def write_report(report: TuneReport, out: Path, results: Path, plot: bool = True
     path.write_text("\n".join(md))
     data = {
         "rule": report.rule,
+        "uniform": report.uniform,
         "recommended": None if report.recommended is None else report.recommended.settings,
-        "missing": report.missing,
-        "overall": [
-            {"settings": s.settings, "on_front": s.on_front, **s.values} for s in report.overall
-        ],
-        "per_scenario": {
-            sc: [{"settings": s.settings, "on_front": s.on_front, **s.values} for s in rows]
-            for sc, rows in report.per_scenario.items()
+        "recommended_per_scenario": {
+            sc: None if pick is None else pick.settings
+            for sc, pick in report.recommended_per_scenario.items()
         },
+        "missing": report.missing,
+        "overall": [_entry(s) for s in report.overall],
+        "per_scenario": {sc: [_entry(s) for s in v] for sc, v in report.per_scenario.items()},
+        "per_noise": [
+            {"scenario": sc, "noise": n, "settings": [_entry(s) for s in v]}
+            for (sc, n), v in report.per_noise.items()
+        ],
     }
     (out / "tune.json").write_text(json.dumps(data, indent=2) + "\n")
     return path

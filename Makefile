@@ -2,7 +2,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test lint bench experiments experiments-quick check-core clean
+.PHONY: demo test lint bench experiments experiments-quick check-core clean relaxation
 
 $(BIN)/sqp-formation: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -44,6 +44,14 @@ experiments-quick: $(BIN)/sqp-formation
 	rm -f out/experiments/quick.csv
 	$(BIN)/sqp-formation sweep quick --results out/experiments/quick.csv
 	$(BIN)/sqp-formation report out/experiments/quick.csv --out out/experiments/quick
+
+# The built-in relaxation sweep (sims/sweeps/relaxation.toml, issue 19; docs/tuning.md):
+# hard / soft per class x l1 x l2 on swap4, narrow_passage, obstacle, pentagon, circle16,
+# with its tune report (table, Pareto front, plot) in out/relaxation. Resumable: run it
+# again after an interruption; delete out/relaxation/relaxation.csv to start over.
+relaxation: $(BIN)/sqp-formation
+	$(BIN)/sqp-formation tune --sweep relaxation --results out/relaxation/relaxation.csv \
+		--out out/relaxation
 
 # The controller alone (issue 15): `pip install .` without extras into a fresh venv, then a
 # closed loop that must run without matplotlib, cvxpy or qpsolvers, and the CLI's `run`.

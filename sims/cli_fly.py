@@ -51,6 +51,20 @@ def register(subparsers) -> None:
     fly.add_argument("--duration", type=float, help="time limit after take-off (s)")
     fly.add_argument("--json", type=Path, help="write the metrics as JSON")
     fly.add_argument("--plot", type=Path, help="write the logged tracks to this PNG")
+    fly.add_argument(
+        "--bridge",
+        action="store_true",
+        help="no agents here: be the plant of `sqp-formation agent` processes over Zenoh",
+    )
+    fly.add_argument("--listen", help="with --bridge: Zenoh listen endpoint")
+    fly.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    fly.add_argument("--swarm", default="swarm", help="with --bridge: swarm name")
+    fly.add_argument(
+        "--clock", choices=["monotonic", "wall"], default="monotonic", help="with --bridge"
+    )
+    fly.add_argument(
+        "--start-timeout", type=float, default=60.0, help="with --bridge: wait for the agents (s)"
+    )
     fly.set_defaults(func=_fly)
 
     virtual = subparsers.add_parser(
@@ -134,6 +148,7 @@ def _fly(args) -> int:
     cfg = scenario.controller
     starts = np.array([r.start for r in scenario.robots], dtype=float)
     goals = np.array([r.goal for r in scenario.robots], dtype=float)
+    bridge = _bridge_transport(args) if args.bridge else None
     plant = CrazyflieSwarm(entries, cache_dir=args.cache or DEFAULT_CACHE / "cflib")
     flight = flog = None
     try:
@@ -143,7 +158,12 @@ def _fly(args) -> int:
             time.sleep(config.settle)
         controllers = [RecordingController(SQPController(cfg, g, i)) for i, g in enumerate(goals)]
         phases = []
-        if scenario.formation is not None:
+        if args.bridge:  # the remote agents set their goals from the scenario's starts
+            from sims.world import formation_setup
+
+            goals, _, phases = formation_setup(scenario)
+            phases = list(phases)
+        elif scenario.formation is not None:
             measured = np.array([plant.state(i)[:2] for i in range(M)])
             plan = plan_formation(scenario.formation, measured, np.arange(M))
             goals = _apply_formation(plan, [c.controller for c in controllers], goals, scenario)
@@ -191,12 +211,18 @@ def _fly(args) -> int:
                 f"{config.height:g} m",
                 flush=True,
             )
-            flog = flight.fly()
+            if bridge is not None:
+                flight.wait_for_agents(bridge, args.swarm, args.start_timeout)
+                flog = flight.fly(lambda flog: flight.bridge(flog, bridge, args.swarm, period))
+            else:
+                flog = flight.fly()
     except KeyboardInterrupt:  # before the flight's own handler was installed: nothing flew
         print("sqp-formation: interrupted before take-off", file=sys.stderr)
         return 130
     finally:  # after a signal, do not wait for cflib's slow closing (it sent its zero setpoint)
         plant.close(timeout=1.0 if flight is not None and flight.signal_at is not None else 2.5)
+        if bridge is not None:
+            bridge.close()
     end = flight.down_at or time.monotonic()
     log = _run_log(scenario, flog, controllers, goals, phases)
     from sims.metrics import run_metrics
@@ -217,6 +243,15 @@ def _fly(args) -> int:
 
             plots.plot_snapshots(log, str(args.plot))
     return 130 if flog.outcome in ("estop",) or flight.signal_at is not None else 0
+
+
+def _bridge_transport(args):
+    """``fly --bridge``'s Zenoh session, opened first so the agents can join early."""
+    from sqp_formation.runtime.zenoh_transport import ZenohTransport
+
+    clock = time.time if args.clock == "wall" else time.monotonic
+    listen = [args.listen] if args.listen else None
+    return ZenohTransport("world", listen=listen, connect=args.connect, clock=clock)
 
 
 def _run_log(scenario, flog, controllers, goals, phases):

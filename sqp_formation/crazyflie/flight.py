@@ -26,6 +26,7 @@ Safety rules.
   every drone lands.
 """
 
+import json
 import logging
 import math
 import signal
@@ -46,7 +47,7 @@ from sqp_formation.crazyflie.units import (
 )
 from sqp_formation.errors import ConfigError
 from sqp_formation.obstacles import Obstacle
-from sqp_formation.runtime.wire import StateMessage, topic
+from sqp_formation.runtime.wire import CommandMessage, StateMessage, topic
 
 log = logging.getLogger(__name__)
 
@@ -553,8 +554,13 @@ class Flight:
         ]
         raise PreflightError(f"take-off failed: {', '.join(low)} below {0.9 * cfg.height:.2f} m")
 
-    def fly(self) -> FlightLog:
+    def fly(self, mission: Callable | None = None) -> FlightLog:
         """Take off, run the mission and land; every path out lands (or stops) the drones.
+
+        Parameters
+        ----------
+        mission : ``f(flog)`` that flies the mission after the take-off; by default the
+            agents of this flight stepped here (``bridge`` is the other one)
 
         The commander thread must not be running yet. Exceptions of the loop are re-raised
         once the drones are down.
@@ -566,7 +572,7 @@ class Flight:
         try:
             self.takeoff()
             if self._request is None:
-                self._loop(flog)
+                (mission or self._loop)(flog)
         except BaseException as err:  # land first, then let it propagate
             error = err
             self.request_land(f"exception: {type(err).__name__}: {err}")
@@ -661,6 +667,137 @@ class Flight:
             late = time.monotonic() - (origin + k * dt)
             if late > 0:  # a step overran the period: skip the ticks it ate
                 k += math.ceil(late / dt)
+
+    def bridge(
+        self,
+        flog: FlightLog,
+        transport,
+        swarm: str,
+        period: float,
+        rate: float = 50.0,
+        start_timeout: float = 60.0,
+        command_timeout: float = 0.5,
+    ) -> None:
+        """The mission with the agents elsewhere (``sqp-formation agent``, over Zenoh): this
+        process is their plant, as ``sqp-formation world`` is in simulation.
+
+        It publishes ``sqp/<swarm>/ctl/start`` (``t0`` on the transport's clock, 0.3 s
+        ahead, repeated every 0.2 s), then at ``rate`` publishes each drone's logged state on
+        ``sqp/<swarm>/state/<i>`` and streams the newest command of ``sqp/<swarm>/cmd/<i>``;
+        a command older than ``command_timeout`` (s) is replaced by a stop (zero velocity).
+        The drones land at the goal, at the time limit, on a signal, or as soon as one is
+        lost (the remote agents cannot be told where it drifts). ``sqp/<swarm>/ctl/stop``
+        is published however it ends. Records the states every ``period`` (s) in ``flog``.
+        Call ``wait_for_agents`` before the take-off.
+
+        Parameters
+        ----------
+        flog : the flight log to fill
+        transport : an open ``runtime.zenoh_transport.ZenohTransport``
+        swarm : the swarm name of the key expressions
+        period : the agents' control period (s)
+        rate : how often states are published (Hz)
+        start_timeout : unused (``wait_for_agents`` waits); kept for the call's symmetry
+        command_timeout : a command older than this is not flown (s)
+        """
+        M = len(self.plant)
+        stop_key, start_key = f"sqp/{swarm}/ctl/stop", f"sqp/{swarm}/ctl/start"
+        cmd_keys = [topic(swarm, "cmd", i) for i in range(M)]
+        for key in cmd_keys:
+            transport.subscribe(key)
+        inputs = np.zeros((M, 3))  # the newest command flown, per drone (model inputs)
+        try:
+            t0 = transport.now() + 0.3
+            start = json.dumps({"t0": t0, "robots": M}).encode()
+            transport.publish(start_key, start)
+            self._event(f"agents connected, start at t0 = {t0:.3f} on the transport's clock")
+            origin = time.monotonic() + (t0 - transport.now())
+            flog.origin = self.origin = origin
+            last_start = next_record = 0.0
+            last_stamp = [None] * M
+            k = 0
+            while self._request is None:
+                now = time.monotonic()
+                rel = now - origin
+                if rel < 0:
+                    time.sleep(min(-rel, 0.01))
+                    continue
+                clock = transport.now()
+                self._check_ages(now)
+                states = np.zeros((M, 3))
+                for i in range(M):
+                    s = self.plant.state(i)
+                    if s is None or self._lost[i]:
+                        continue
+                    states[i] = self._measured(i, now)
+                    msg = StateMessage(i, clock - (now - s[5]), states[i])
+                    transport.publish(topic(swarm, "state", i), msg.to_bytes())
+                for i in range(M):
+                    got = transport.latest(cmd_keys[i])
+                    command = None
+                    if got is not None:
+                        msg = CommandMessage.from_bytes(got[0])
+                        if clock - msg.stamp <= command_timeout:
+                            command = msg.command
+                            if msg.stamp != last_stamp[i] or not self._streaming[i]:
+                                last_stamp[i] = msg.stamp
+                                self.set_command(i, states[i], command)
+                                inputs[i, : command.size] = command
+                    if command is None and self._streaming[i]:
+                        self.set_command(i, states[i], np.zeros(3))
+                        inputs[i] = 0.0
+                active = ~self._lost.copy()
+                if rel >= next_record:
+                    flog.times.append(rel)
+                    flog.states.append(states)
+                    flog.heights.append(np.zeros(M))
+                    flog.active.append(active)
+                    if k > 0:
+                        flog.commands.append(inputs.copy())
+                        flog.results.append([None] * M)
+                    k += 1
+                    next_record += period
+                if not active.all():
+                    self.request_land("link lost: landing (the agents are remote)")
+                elif self.reached(states, active):
+                    self.request_land("goal reached")
+                elif rel >= self.duration:
+                    self.request_land("time limit")
+                elif clock - last_start >= 0.2:
+                    transport.publish(start_key, start)
+                    last_start = clock
+                self._wake_wait(1.0 / rate)
+        finally:
+            transport.publish(stop_key, b"plant done")
+
+    def wait_for_agents(self, transport, swarm: str, timeout: float = 60.0) -> None:
+        """Before the take-off of a ``bridge`` flight: declare ``sqp/<swarm>/alive/world`` and
+        wait for every agent's liveliness token.
+
+        Parameters
+        ----------
+        transport : an open ``runtime.zenoh_transport.ZenohTransport``
+        swarm : the swarm name of the key expressions
+        timeout : how long to wait (s); then ``PreflightError`` names the missing agents
+        """
+        M = len(self.plant)
+        transport.declare_alive(f"sqp/{swarm}/alive/world")
+        wanted = {f"sqp/{swarm}/alive/agent/{i}" for i in range(M)}
+        asked = threading.Event()  # set once land or stop is requested: stop waiting
+
+        def watch():
+            while self._request is None and not asked.is_set():
+                time.sleep(0.02)
+            asked.set()
+
+        threading.Thread(target=watch, name="cf-bridge-watch", daemon=True).start()
+        try:
+            if not transport.wait_alive(wanted, timeout=timeout, stop=asked):
+                missing = sorted(k.rsplit("/", 1)[-1] for k in wanted - transport.alive())
+                why = "interrupted" if self._request is not None else f"after {timeout:g} s"
+                raise PreflightError(f"agents {', '.join(missing)} not connected ({why})")
+        finally:
+            asked.set()
 
     def _measured(self, i: int, at: float) -> np.ndarray | None:
         """Drone ``i``'s newest logged state moved on to ``at`` (monotonic s) by its logged

@@ -163,3 +163,23 @@ def test_an_exception_in_the_loop_lands_every_drone_before_it_propagates(tmp_pat
     finally:
         plant.close(timeout=3.0)
         vs.close()
+
+
+def test_a_sagging_battery_lands_every_drone(tmp_path):
+    ports = free_udp_ports(2)
+    path = swarm_file(tmp_path, "narrow_passage", ports)
+    sag = DroneFaults(battery=3.9, sag=0.2)  # 3.3 V after 3 s with the motors on
+    with VirtualSwarm([VirtualDroneSpec(ports[0]), VirtualDroneSpec(ports[1], faults=sag)]) as vs:
+        proc = start_fly(tmp_path, path)
+        try:
+            stdout, _ = proc.communicate(timeout=50)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=5)
+        drones = vs.summary()
+    assert proc.returncode == 0
+    assert "cf1 battery" in stdout and "below 3.30 V" in stdout
+    for d in drones:
+        kinds = [k for _, k in d["events"]]
+        assert "first_velocity" in kinds and "landed" in kinds and not d["crashed"]

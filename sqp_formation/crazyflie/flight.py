@@ -104,6 +104,7 @@ class FlightConfig:
     height : flight height (m)
     takeoff_duration, land_duration : of the high-level take-off and landing (s)
     min_battery : pre-flight: lowest ``pm.vbat`` accepted (V)
+    land_battery : in flight: a drone's ``pm.vbat`` below this lands every drone (V)
     start_tolerance : pre-flight: most a position estimate may be off its start (m)
     max_state_age : a drone whose newest state is older is lost (s)
     setpoint_rate : velocity setpoints per second and drone (Hz), >= 10
@@ -121,6 +122,7 @@ class FlightConfig:
     takeoff_duration: float = 1.5
     land_duration: float = 1.0
     min_battery: float = 3.7
+    land_battery: float = 3.3
     start_tolerance: float = 0.3
     max_state_age: float = 0.3
     setpoint_rate: float = 20.0
@@ -138,6 +140,7 @@ class FlightConfig:
             "takeoff_duration",
             "land_duration",
             "min_battery",
+            "land_battery",
             "start_tolerance",
             "max_state_age",
             "setpoint_rate",
@@ -639,6 +642,10 @@ class Flight:
             if self.reached(states, active):
                 self.request_land("goal reached")
                 return
+            low = self._low_battery(active)
+            if low:
+                self.request_land(low)
+                return
             if not active.any():
                 self.request_land("every drone lost")
                 return
@@ -761,6 +768,8 @@ class Flight:
                     self.request_land("link lost: landing (the agents are remote)")
                 elif self.reached(states, active):
                     self.request_land("goal reached")
+                elif low := self._low_battery(active):
+                    self.request_land(low)
                 elif rel >= self.duration:
                     self.request_land("time limit")
                 elif clock - last_start >= 0.2:
@@ -798,6 +807,15 @@ class Flight:
                 raise PreflightError(f"agents {', '.join(missing)} not connected ({why})")
         finally:
             asked.set()
+
+    def _low_battery(self, active: np.ndarray) -> str | None:
+        """Why to land for a flat battery (drone and voltage), or None."""
+        for i in np.flatnonzero(active):
+            s = self.plant.state(i)
+            if s is not None and s[4] < self.config.land_battery:
+                name = self.plant.names[i]
+                return f"{name} battery {s[4]:.2f} V below {self.config.land_battery:.2f} V"
+        return None
 
     def _measured(self, i: int, at: float) -> np.ndarray | None:
         """Drone ``i``'s newest logged state moved on to ``at`` (monotonic s) by its logged

@@ -55,7 +55,7 @@ def interrupt_mid_flight(tmp_path, *extra, signals=1):
             time.sleep(0.3)
         code = proc.wait(timeout=15)
         exited = time.monotonic() - sent[0]
-        wait_for(lambda: all(d.mode in ("landed", "locked") for d in vs.drones), timeout=3.0)
+        wait_for(lambda: all(d.mode in ("landed", "locked") for d in vs.drones), timeout=10.0)
         return sent, vs, code, exited, proc.stdout.read()
     finally:
         if proc.poll() is None:

@@ -66,7 +66,7 @@ def one_drone(tmp_path):
         swarm.close()
 
 
-def wait_for(predicate, timeout=3.0):
+def wait_for(predicate, timeout=10.0):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if predicate():

@@ -36,6 +36,12 @@ def register(subparsers) -> None:
         "--start-tolerance", type=float, default=0.3, help="pre-flight: most off the start (m)"
     )
     fly.add_argument("--connect-timeout", type=float, default=5.0, help="per swarm (s)")
+    fly.add_argument(
+        "--margin",
+        type=float,
+        default=0.0,
+        help="added to the controllers' safety distance (m), e.g. for the drones' tracking lag",
+    )
     fly.add_argument("--setpoint-rate", type=float, default=20.0, help="setpoints per s (>= 10)")
     fly.add_argument(
         "--velocity-gain",
@@ -145,7 +151,10 @@ def _fly(args) -> int:
             "crazyflie", f"flying needs cflib ({err}): pip install 'sqp-formation[crazyflie]'"
         ) from None
 
-    cfg = scenario.controller
+    from sims.world import with_margin
+
+    # the metrics keep the scenario's safety distance; the controllers keep a margin more
+    cfg = with_margin(scenario, args.margin).controller
     starts = np.array([r.start for r in scenario.robots], dtype=float)
     goals = np.array([r.goal for r in scenario.robots], dtype=float)
     bridge = _bridge_transport(args) if args.bridge else None
@@ -228,7 +237,8 @@ def _fly(args) -> int:
     from sims.metrics import run_metrics
 
     metrics = run_metrics(log, cfg.mpc.input_weight)
-    metrics["flight"] = _flight_summary(flight, flog, plant, end, cfg.robot.safety_radius)
+    r_safety = scenario.controller.robot.safety_radius  # the scenario's, without the margin
+    metrics["flight"] = _flight_summary(flight, flog, plant, end, r_safety)
     cli._print_run(metrics)
     _print_flight(metrics["flight"])
     if args.json:

@@ -153,6 +153,8 @@ def _fly(args) -> int:
 
     from sims.world import with_margin
 
+    if not (math.isfinite(args.margin) and args.margin >= 0):
+        raise ConfigError("margin", f"must be a number >= 0 (m), got {args.margin}")
     # the metrics keep the scenario's safety distance; the controllers keep a margin more
     cfg = with_margin(scenario, args.margin).controller
     starts = np.array([r.start for r in scenario.robots], dtype=float)

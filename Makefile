@@ -27,6 +27,8 @@ bench: $(BIN)/sqp-formation
 		--json out/bench/robots.json --markdown out/bench/robots.md
 	$(BIN)/sqp-formation bench swap4 --horizon 20 --repeats 3 --json out/bench/osqp.json \
 		--markdown out/bench/osqp.md
+	$(BIN)/sqp-formation bench swap4 --horizon 20 --repeats 3 --solver piqp \
+		--json out/bench/piqp.json --markdown out/bench/piqp.md
 	$(BIN)/sqp-formation bench swap4 --horizon 20 --repeats 1 --solver clarabel \
 		--json out/bench/clarabel.json --markdown out/bench/clarabel.md
 	$(BIN)/sqp-formation compare swap4 --json out/bench/compare_swap4.json \

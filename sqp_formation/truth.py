@@ -15,6 +15,7 @@ The pieces of the cost (``Cost``, ``make_cost``, ``cost_terms``) also give the r
 NLP its value and analytic gradient.
 """
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -271,11 +272,17 @@ def _robot_shortfall(robots: HalfPlaneTerms | RobotCircles, pos: np.ndarray) -> 
     return robots.offset - np.einsum("snk,nk->sn", robots.normal, pos)
 
 
+@functools.lru_cache(maxsize=64)
+def _map_box(bounds: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """The corners (lo, hi) of ``mpc.map_bounds`` as arrays, made once per box."""
+    (xmin, xmax), (ymin, ymax) = bounds
+    return np.array([xmin, ymin]), np.array([xmax, ymax])
+
+
 def _map_excess(config: ControllerConfig, pos: np.ndarray) -> np.ndarray:
     """(N, 2) how far positions (N, 2) are outside the box ``mpc.map_bounds`` (eq. 4.8c),
     per coordinate (m); the map bounds must be set."""
-    (xmin, xmax), (ymin, ymax) = config.mpc.map_bounds
-    lo, hi = np.array([xmin, ymin]), np.array([xmax, ymax])
+    lo, hi = _map_box(config.mpc.map_bounds)
     return np.maximum(lo - pos, pos - hi)
 
 
@@ -344,8 +351,8 @@ def violations(
     """
     out = {"obstacle": 0.0, "map": 0.0, "robot": 0.0}
     pos = np.asarray(states, dtype=float)[1:, :2]
-    keep_out = config.robot.safety_radius
-    if centres is not None and radii is not None and np.size(radii):
+    if centres is not None and radii is not None and len(radii):
+        keep_out = config.robot.safety_radius
         short = _circle_shortfall(pos, np.asarray(centres), np.asarray(radii) + keep_out)
         out["obstacle"] = max(0.0, float(short.max()))
     if config.mpc.map_bounds is not None:

@@ -143,6 +143,42 @@ def test_cli_doc_lists_every_key_of_run_json(tmp_path, capsys):
     assert documented - keys == set(), "docs/cli.md documents keys run --json no longer has"
 
 
+def _commands(text: str) -> list[list[str]]:
+    """The ``sqp-formation`` command lines of a shell text, without output-file options."""
+    joined = text.replace("\\\n", " ").replace("$(BIN)/", "")
+    out = []
+    for line in joined.splitlines():
+        words = shlex.split(line.split("|")[0])
+        if not words or words[0] != "sqp-formation":
+            continue
+        keep, skip = [], False
+        for word in words:
+            if skip:
+                skip = False
+            elif word in ("--json", "--markdown", "--plot"):
+                skip = True
+            else:
+                keep.append(word)
+        out.append(keep)
+    return out
+
+
+def test_benchmarks_doc_lists_what_make_bench_runs():
+    makefile = (ROOT / "Makefile").read_text("utf-8")
+    recipe = re.search(r"^bench:.*?\n((?:\t.*\n)+)", makefile, re.M)
+    assert recipe, "Makefile has no bench target"
+    doc = _section_of(ROOT / "docs" / "benchmarks.md", "How they are produced")
+    (block,) = _blocks(doc, "sh")
+    assert _commands(block) == _commands(recipe[1])
+
+
+def _section_of(path: Path, title: str) -> str:
+    text = path.read_text(encoding="utf-8")
+    match = re.search(rf"^## {re.escape(title)}\n(.*?)(?=^## |\Z)", text, re.M | re.S)
+    assert match, f"{path.name} has no '## {title}' section"
+    return match[1]
+
+
 def test_experiments_doc_lists_the_sweep_columns():
     from sims.sweep import COLUMNS
 

@@ -123,6 +123,10 @@ def _fly(args) -> int:
 
     logging.getLogger("cflib").setLevel(logging.CRITICAL)  # its link errors are ours to report
     scenario = cli._load(args)
+    if not any(s.split("=", 1)[0].strip() == "avoidance.safety_layer" for s in args.set):
+        # on drones the safety layer is on unless asked off: it keeps the pairs apart by
+        # construction where the drones' tracking lag eats the QP's margin (docs/crazyflie.md)
+        scenario = scenario.with_settings(["avoidance.safety_layer=true"])
     if scenario.events:
         raise ConfigError("events", f"{scenario.name}: fly does not carry out formation events")
     M = len(scenario.robots)

@@ -35,6 +35,8 @@ COLUMN_TYPES: dict[str, type] = {
     "noise": int,
     "seed": int,
     "settings": str,
+    "loss": float,
+    "delay": float,
     "status": str,
     "error": str,
     "reached": bool,
@@ -103,16 +105,24 @@ def _simulate(trial: Trial) -> dict:
         scenario = scenario.with_overrides(
             horizon=trial.horizon, sharing=method.sharing, rate=method.rate, stride=method.stride
         )
-    log = simulate(
-        scenario,
-        controller_factory=factory,
-        noise=ProcessNoise(trial.noise, trial.seed),
-        # a formation drifts around its slots while it settles: the summed goal distance
-        # is no measure of progress there (pentagon, full sharing, N = 40 stood 20 s
-        # without gaining 0.1 m, then reached at 41 s), so formations run their duration
-        stall_timeout_s=None if scenario.formation is not None else STALL_TIMEOUT_S,
-    )
-    m = run_metrics(log, scenario.controller.mpc.input_weight)
+    noise = ProcessNoise(trial.noise, trial.seed)
+    if trial.asynchronous:  # the runtime's semantics on its virtual clock (run --async)
+        from sims.world import run_virtual
+        from sqp_formation.runtime.faults import FaultConfig
+
+        faults = FaultConfig(loss=trial.loss, delay=trial.delay / 1e3, seed=trial.seed)
+        m, _, _ = run_virtual(scenario, faults, seed=trial.seed, noise=noise, factory=factory)
+    else:
+        log = simulate(
+            scenario,
+            controller_factory=factory,
+            noise=noise,
+            # a formation drifts around its slots while it settles: the summed goal distance
+            # is no measure of progress there (pentagon, full sharing, N = 40 stood 20 s
+            # without gaining 0.1 m, then reached at 41 s), so formations run their duration
+            stall_timeout_s=None if scenario.formation is not None else STALL_TIMEOUT_S,
+        )
+        m = run_metrics(log, scenario.controller.mpc.input_weight)
     step, solver = m["step_time_ms"], m["solver_time_ms"]
     return {
         "reached": m["reached"],

@@ -12,12 +12,17 @@ Cartesian product::
     seeds = 10                              # seeds first_seed .. first_seed + 9
     first_seed = 0                          # optional
     set = { "relaxation.robot.l1_weight" = [200, 2000], "relaxation.robot.mode" = ["soft"] }
+    loss = [0.0, 0.3]                       # optional: plan-message loss probability
+    delay = [0, 100]                        # optional: plan-message delay (ms)
 
 ``set`` (optional) is a settings axis: any controller key that ``--set`` accepts, each with
 a list of values, in the Cartesian product with the other axes (one value is a one-value
 list). The grid's own axes keep their keys: ``horizon`` and ``avoidance.sharing`` /
 ``rate`` / ``stride`` belong to ``horizons`` and ``methods``. ``circleM`` (e.g.
-``circle16``) is the generated circle scenario with M robots.
+``circle16``) is the generated circle scenario with M robots. ``loss`` and ``delay``
+(optional) are fault axes: a trial with either nonzero runs the runtime's asynchronous
+semantics on its virtual clock (``run --async``: random phases, time-stamped plans, the
+faults on the robot-to-robot links, seeded by the trial's seed).
 
 Trials that several grids share run once. Every error names the field
 (``grid[1].methods``, ``grid[0].set.relaxation.robot.l1_weight``) and is raised before
@@ -25,6 +30,7 @@ any trial runs.
 """
 
 import itertools
+import math
 import re
 import tomllib
 from dataclasses import dataclass
@@ -45,7 +51,17 @@ METHODS = {
     "bvc": "Buffered Voronoi Cell baseline (no prediction, no messages)",
 }
 _SAMPLED = re.compile(r"^(exp|uniform)(\d+)$")
-_GRID_KEYS = ("scenarios", "methods", "horizons", "noise", "seeds", "first_seed", "set")
+_GRID_KEYS = (
+    "scenarios",
+    "methods",
+    "horizons",
+    "noise",
+    "seeds",
+    "first_seed",
+    "set",
+    "loss",
+    "delay",
+)
 _CIRCLE = re.compile(r"^circle(\d+)$")
 #: settings the grid's axes own (``horizons``, ``methods``)
 _AXIS_KEYS = ("horizon", "avoidance.sharing", "avoidance.rate", "avoidance.stride")
@@ -113,7 +129,10 @@ class Trial:
     """One closed-loop run of the sweep: the unit that is run, recorded and resumed.
 
     ``settings`` are ``(key, value text)`` pairs given to ``Scenario.with_settings`` (the
-    grid's ``set`` axis), sorted by key; empty without one.
+    grid's ``set`` axis), sorted by key; empty without one. ``loss`` (probability) and
+    ``delay`` (ms) are the plan links' faults of the grid's ``loss`` and ``delay`` axes:
+    when either is nonzero the trial runs asynchronously on the runtime's virtual clock
+    (``sims.world.run_virtual``, as ``run --async``).
     """
 
     scenario: str
@@ -122,11 +141,22 @@ class Trial:
     noise: int
     seed: int
     settings: tuple[tuple[str, str], ...] = ()
+    loss: float = 0.0
+    delay: float = 0.0
+
+    @property
+    def asynchronous(self) -> bool:
+        """Whether the trial runs on the runtime's virtual clock (a fault is set)."""
+        return bool(self.loss or self.delay)
 
     @property
     def trial_id(self) -> str:
         base = f"{self.scenario}|{self.method}|N{self.horizon}|noise{self.noise}|seed{self.seed}"
-        return f"{base}|{self.settings_text}" if self.settings else base
+        if self.settings:
+            base = f"{base}|{self.settings_text}"
+        if self.asynchronous:  # ids of sweeps without faults stay as they were
+            base = f"{base}|loss{self.loss:g}|delay{self.delay:g}ms"
+        return base
 
     @property
     def settings_text(self) -> str:
@@ -166,6 +196,8 @@ class Grid:
     seeds: int
     first_seed: int = 0
     settings: tuple[tuple[str, tuple[str, ...]], ...] = ()  # (key, value texts), by key
+    loss: tuple[float, ...] = (0.0,)
+    delay: tuple[float, ...] = (0.0,)  # ms
 
     def setting_combinations(self) -> list[tuple[tuple[str, str], ...]]:
         """Every combination of the ``set`` axis, as ``Trial.settings``."""
@@ -182,9 +214,21 @@ class Grid:
                 method = parse_method(name)
                 for horizon in self.horizons if method.has_horizon else (0,):
                     for settings in self.setting_combinations():
-                        for level in self.noise:
-                            for seed in range(self.first_seed, self.first_seed + self.seeds):
-                                out.append(Trial(scenario, name, horizon, level, seed, settings))
+                        for loss, delay in itertools.product(self.loss, self.delay):
+                            for level in self.noise:
+                                for seed in range(self.first_seed, self.first_seed + self.seeds):
+                                    out.append(
+                                        Trial(
+                                            scenario,
+                                            name,
+                                            horizon,
+                                            level,
+                                            seed,
+                                            settings,
+                                            loss,
+                                            delay,
+                                        )
+                                    )
         return out
 
 
@@ -275,7 +319,23 @@ def parse_grid(table: dict, where: str = "grid") -> Grid:
     seeds = _integer(table, "seeds", where, minimum=1)
     first = _integer(table, "first_seed", where, minimum=0) if "first_seed" in table else 0
     settings = parse_settings(table["set"], scenarios, f"{where}.set") if "set" in table else ()
-    return Grid(scenarios, methods, horizons, noise, seeds, first, settings)
+    loss = _faults(table, "loss", where, upper=1.0) if "loss" in table else (0.0,)
+    delay = _faults(table, "delay", where) if "delay" in table else (0.0,)
+    return Grid(scenarios, methods, horizons, noise, seeds, first, settings, loss, delay)
+
+
+def _faults(table: dict, key: str, where: str, upper: float | None = None) -> tuple:
+    """A fault axis: ``loss`` probabilities in [0, 1) or ``delay`` in ms (>= 0)."""
+    values = table[key]
+    values = values if isinstance(values, list) else [values]
+    ok = bool(values) and all(
+        isinstance(v, int | float) and not isinstance(v, bool) and 0 <= v < (upper or math.inf)
+        for v in values
+    )
+    if not ok:
+        bound = "in [0, 1)" if upper else ">= 0 (ms)"
+        raise ConfigError(f"{where}.{key}", f"expected a list of numbers {bound}, got {values!r}")
+    return tuple(dict.fromkeys(float(v) for v in values))
 
 
 def parse_settings(table, scenarios, where: str = "set", separator: str = ".") -> tuple:

@@ -341,3 +341,46 @@ def test_circle_with_m_robots_is_a_scenario_name():
     sweep = parse_sweep({"grid": [{**grid, "scenarios": ["circle3"]}]})
     assert sweep.trials()[0].scenario == "circle3"
     assert sweep_mod.load_trial_scenario("circle3").robots.__len__() == 3
+
+
+def test_loss_and_delay_axes_run_asynchronous_trials_with_their_own_ids():
+    from sims.sweep import run_trial
+    from sims.sweep_spec import parse_sweep
+
+    sweep = parse_sweep(
+        {
+            "grid": [
+                {
+                    "scenarios": ["swap2"],
+                    "methods": ["exp2"],
+                    "horizons": [20],
+                    "noise": [0],
+                    "seeds": 1,
+                    "loss": [0.0, 0.3],
+                    "delay": [0, 100],
+                }
+            ]
+        }
+    )
+    trials = sweep.trials()
+    assert len(trials) == 4
+    assert sum(not t.asynchronous for t in trials) == 1
+    ids = {t.trial_id for t in trials}
+    assert "swap2|exp2|N20|noise0|seed0" in ids  # the fault-free id as without the axes
+    assert "swap2|exp2|N20|noise0|seed0|loss0.3|delay100ms" in ids
+    faulty = next(t for t in trials if t.loss == 0.3 and t.delay == 100)
+    row = run_trial(faulty)
+    assert row["status"] == "ok", row.get("error")
+    assert row["loss"] == 0.3 and row["delay"] == 100
+    assert row["reached"] and row["collisions"] == 0
+
+
+@pytest.mark.parametrize(
+    ("axis", "values"), [("loss", [1.0]), ("loss", [-0.1]), ("delay", [-5]), ("delay", [])]
+)
+def test_bad_fault_axis_is_an_error_naming_the_field(axis, values):
+    from sims.sweep_spec import parse_sweep
+
+    grid = {"scenarios": ["swap2"], "methods": ["exp2"], "horizons": [20], "noise": [0]}
+    with pytest.raises(ConfigError, match=rf"grid\[0\]\.{axis}"):
+        parse_sweep({"grid": [{**grid, "seeds": 1, axis: values}]})

@@ -216,6 +216,7 @@ def make_agent(
         [j for j in range(len(scenario.robots)) if j != robot],
         config,
         obstacles=lambda t: obstacles_at(obstacles, t - t0),
+        goals=dict(enumerate(formation_setup(scenario)[0])) if scenario.formation else None,
     )
 
 
@@ -486,6 +487,8 @@ def aggregate(world: dict, agents: list[dict], wall_time: float) -> dict:
     out["messages_delivered"] = delivered
     out["realised_loss"] = None if arrived == 0 else 1.0 - delivered / arrived
     out["silent_neighbour_steps"] = int(sum(a["silent_steps"] for a in agents))
+    out["give_ways"] = int(sum(a.get("give_ways", 0) for a in agents))
+    out["formation_releases"] = int(sum(a.get("formation_releases", 0) for a in agents))
     out["agent_runs"] = len(agents)
     out["wall_time_s"] = float(wall_time)
     return out

@@ -14,7 +14,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -24,6 +24,7 @@ from sqp_formation.messages import PlanMessage, make_message
 from sqp_formation.model import make_model
 from sqp_formation.obstacles import Obstacle
 from sqp_formation.runtime.align import retime, silent_obstacle
+from sqp_formation.runtime.guards import LivelockYield, MirrorGuard
 from sqp_formation.runtime.wire import CommandMessage, StateMessage, topic
 
 log = logging.getLogger(__name__)
@@ -47,6 +48,10 @@ class AgentConfig:
         watchdog fires (0.5 s: the world's and the Crazyflie's); 0 or None: no hold
     predict_state : advance the measured state from its stamp to the step's time with the
         command last published (the one the plant was flying meanwhile)
+    mirror_guard : release my formation terms while a formed triangle of mine is the
+        mirror image of its goals' (``guards.MirrorGuard``; needs the formation's goals)
+    livelock_yield : give way (back off along my path) when stalled close to a lower id
+        (``guards.LivelockYield``)
     """
 
     period: float = 0.2
@@ -55,6 +60,8 @@ class AgentConfig:
     silent_inflation_cap: float = 0.4
     plan_hold: float | None = 0.5
     predict_state: bool = True
+    mirror_guard: bool = True
+    livelock_yield: bool = True
 
     def __post_init__(self):
         for name in ("period", "max_message_age"):
@@ -90,6 +97,9 @@ class AgentStats:
     solver_times : the solver's share of each successful step (s)
     message_ages : age of every fresh neighbour plan used, at use (s)
     failures : what each failed step raised (the first 20 are kept by ``to_dict``)
+    give_ways : times I gave way in a detected livelock (``guards.LivelockYield``)
+    formation_releases : times my formation terms were released, a formed triangle
+        mirrored (``guards.MirrorGuard``)
     """
 
     steps: int = 0
@@ -103,6 +113,8 @@ class AgentStats:
     solver_times: list[float] = field(default_factory=list)
     message_ages: list[float] = field(default_factory=list)
     failures: list[str] = field(default_factory=list)
+    give_ways: int = 0
+    formation_releases: int = 0
 
     def to_dict(self) -> dict:
         """The statistics as a JSON-ready dict (the field names as keys)."""
@@ -118,6 +130,8 @@ class AgentStats:
             "solver_times": list(self.solver_times),
             "message_ages": list(self.message_ages),
             "failures": self.failures[:20],
+            "give_ways": self.give_ways,
+            "formation_releases": self.formation_releases,
         }
 
 
@@ -151,6 +165,8 @@ class Agent:
     config : ``AgentConfig``
     obstacles : ``f(t) -> list[Obstacle]``, the known obstacles at my clock's time t (s);
         none by default
+    goals : robot id -> goal state of every robot of my formation (for
+        ``AgentConfig.mirror_guard``); None: no mirror guard
     """
 
     def __init__(
@@ -162,6 +178,7 @@ class Agent:
         neighbours: Sequence[int],
         config: AgentConfig | None = None,
         obstacles: Callable[[float], list[Obstacle]] | None = None,
+        goals: Mapping[int, Sequence[float]] | None = None,
     ):
         self.controller = controller
         self.transport = transport
@@ -193,6 +210,31 @@ class Agent:
         self.last_state: np.ndarray | None = None
         self._last_command: np.ndarray | None = None
         self._model = make_model(c)
+        # the trap rules need a controller with a goal and formation neighbours to change
+        goal = getattr(controller, "goal", None)
+        self._goal = None if goal is None else np.array(goal, dtype=float)
+        self._formation = dict(getattr(controller, "formation", None) or {})
+        self.mirror = (
+            MirrorGuard(self.robot, goals, self._formation)
+            if self.config.mirror_guard
+            and goals is not None
+            and len(self._formation) >= 2
+            and hasattr(controller, "set_formation")
+            else None
+        )
+        self.livelock = (
+            LivelockYield(
+                self.robot,
+                self._goal,
+                self.config.period,
+                near=2 * self._safety + 0.6,
+                ignore=frozenset(self._formation),
+            )
+            if self.config.livelock_yield
+            and self._goal is not None
+            and hasattr(controller, "set_goal")
+            else None
+        )
 
     # -- one step ----------------------------------------------------------------------
     def tick_index(self, now: float) -> int:
@@ -279,6 +321,7 @@ class Agent:
         self.last_state = state
         k = self.tick_index(now)
         messages, silent = self.gather(now, k)
+        self._guard(now, state)
         if silent:
             self.stats.silent_steps += 1
         obstacles = [*self.obstacles(now), *silent]
@@ -312,6 +355,39 @@ class Agent:
         self.transport.publish(self._plan_key, stamped.to_bytes())
         self.stats.plans_sent += 1
         return command
+
+    def _guard(self, now: float, state: np.ndarray) -> None:
+        """The trap rules (``guards``): release or restore my formation terms, give way or
+        take my goal back, from my state and the neighbours' latest plans."""
+        if self.mirror is None and self.livelock is None:
+            return
+        limit = self.config.max_message_age
+        positions = {
+            j: np.asarray(n.message.states[0, :2], dtype=float)
+            for j, n in self.heard.items()
+            if now - n.stamp <= limit
+        }
+        me = np.asarray(state, dtype=float)[:2]
+        if self.mirror is not None:
+            was = self.mirror.released
+            if self.mirror.update(me, positions) != was:
+                self.controller.set_formation({} if self.mirror.released else self._formation)
+                self.stats.formation_releases += int(self.mirror.released)
+                log.info(
+                    "robot %d: formation %s", self.robot, "released" if not was else "restored"
+                )
+        if self.livelock is not None:
+            was = self.livelock.target
+            target = self.livelock.update(now, me, positions)
+            if target is not was:
+                goal = self._goal.copy()
+                if target is not None:
+                    goal[:2] = target
+                    self.stats.give_ways += 1
+                self.controller.set_goal(goal)
+                log.info(
+                    "robot %d: %s", self.robot, "gives way" if target is not None else "goes on"
+                )
 
     def _shifted(self, k: int, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The last plan shifted to step ``k``: command, states (N+1, nx), inputs (N, nu);

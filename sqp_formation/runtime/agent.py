@@ -51,7 +51,7 @@ class AgentConfig:
     mirror_guard : release my formation terms while a formed triangle of mine is the
         mirror image of its goals' (``guards.MirrorGuard``; needs the formation's goals)
     livelock_yield : give way (back off along my path) when stalled close to a lower id
-        (``guards.LivelockYield``)
+        (``guards.LivelockYield``); only for a robot without formation neighbours
     """
 
     period: float = 0.2
@@ -228,10 +228,10 @@ class Agent:
                 self._goal,
                 self.config.period,
                 near=2 * self._safety + 0.6,
-                ignore=frozenset(self._formation),
             )
             if self.config.livelock_yield
             and self._goal is not None
+            and not self._formation  # a formation travels together; its members stay close
             and hasattr(controller, "set_goal")
             else None
         )

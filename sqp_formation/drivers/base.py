@@ -1,7 +1,6 @@
 """What a driver is given (the controller's operations, the term setup) and returns."""
 
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
@@ -58,8 +57,13 @@ class TermSetup:
         return terms
 
 
-class Operations(Protocol):
-    """What the controller does for a driver (``SQPController`` implements it).
+class Operations:
+    """What the controller does for a driver (``SQPController`` derives from it and
+    implements every method; the methods here only document the interface).
+
+    A plain base class, not a ``typing.Protocol``: deriving from a protocol would give the
+    controller the protocol's metaclass, which slows the control step
+    (docs/benchmarks.md).
 
     Shapes: states (N+1, nx), internal inputs (N, nu) ([a, b, omega] for the polar robot),
     x and y the QP's primal (n,) and dual (m,) vectors.
@@ -73,7 +77,7 @@ class Operations(Protocol):
 
     def convexify(
         self, state, xbar, wbar, gathered, trust_scale: float = 1.0
-    ) -> ConvexSubproblem:  # pragma: no cover - protocol
+    ) -> ConvexSubproblem:  # pragma: no cover - interface
         """The convex subproblem linearised at (``xbar``, ``wbar``).
 
         Parameters

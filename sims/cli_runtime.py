@@ -333,6 +333,7 @@ def _agent(args) -> int:
             age,
             margin=_margin(args),
             fail_every=_fail_every(args),
+            restarted=args.incarnation > 0,
         )
         # a direct link to every other agent and to the world before saying I am up
         if not transport.wait_peers(M, args.start_timeout, stop) and not stop.is_set():

@@ -182,6 +182,7 @@ def make_agent(
     factory=None,
     margin: float = ASYNC_MARGIN_M,
     fail_every: int = 0,
+    restarted: bool = False,
 ) -> Agent:
     """An ``Agent`` for robot ``robot`` of ``scenario`` on ``transport``.
 
@@ -199,11 +200,15 @@ def make_agent(
         plan from each other's plans up to a period old, and their buffered constraints
         then overlap by up to about 2 cm (``docs/runtime.md``)
     fail_every : make every ``fail_every``-th controller step raise (``InjectedFailures``)
+    restarted : the agent takes over a robot among running ones: it listens first, for up
+        to ``max_message_age`` (``AgentConfig.listen``)
     """
     dt = scenario.controller.mpc.dt
     config = AgentConfig(period=dt, phase=phase % dt)
     if max_message_age is not None:
         config = replace(config, max_message_age=max_message_age)
+    if restarted:
+        config = replace(config, listen=config.max_message_age)
     obstacles = scenario.obstacles
     controller = make_controller(scenario, robot, factory, margin)
     if fail_every:
@@ -489,6 +494,8 @@ def aggregate(world: dict, agents: list[dict], wall_time: float) -> dict:
     out["silent_neighbour_steps"] = int(sum(a["silent_steps"] for a in agents))
     out["give_ways"] = int(sum(a.get("give_ways", 0) for a in agents))
     out["formation_releases"] = int(sum(a.get("formation_releases", 0) for a in agents))
+    out["listening_steps"] = int(sum(a.get("listening_steps", 0) for a in agents))
+    out["overdue_steps"] = int(sum(a.get("overdue_steps", 0) for a in agents))
     out["agent_runs"] = len(agents)
     out["wall_time_s"] = float(wall_time)
     return out
@@ -592,7 +599,18 @@ def run_virtual(
 
     def spawn(i: int, t: float, phase: float) -> None:
         ep = net.endpoint(f"agent/{i}/{incarnation[i]}", faults)
-        agents[i] = make_agent(scenario, i, ep, swarm, phase, 0.0, max_message_age, factory, margin)
+        agents[i] = make_agent(
+            scenario,
+            i,
+            ep,
+            swarm,
+            phase,
+            0.0,
+            max_message_age,
+            factory,
+            margin,
+            restarted=incarnation[i] > 0,
+        )
         phase_of[i] = phase
         j = math.ceil((t - phase) / dt - 1e-9)
         heapq.heappush(queue, (phase + j * dt, AGENT, i, incarnation[i], j))

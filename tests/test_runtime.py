@@ -95,7 +95,13 @@ def test_stale_plans_are_dropped_and_a_silent_neighbour_is_an_inflated_obstacle(
     np.testing.assert_allclose(fresh[0].states[:, :2], line, atol=1e-12)
     net.advance(0.4)
     fresh, silent = agent.gather(0.4, 2)  # older than hold - period: it stops at 0.5 s
-    assert len(fresh) == 1 and not silent
+    assert len(fresh) == 1 and len(silent) == 1
+    # overdue, it may be dead: its coasting stop (last command for the 0.5 s watchdog)
+    # is an obstacle of radius r_safety
+    coast = np.array([1.0, 2.0]) + 0.5 * np.array([0.5, -0.25])
+    np.testing.assert_allclose(silent[0].position, coast, atol=1e-12)
+    assert silent[0].radius == cfg.robot.safety_radius
+    assert agent.stats.overdue_steps == 1 and agent.stats.stale_dropped == 0
     held = np.array([1.0, 2.0]) + 0.5 * np.array([0.5, -0.25])
     np.testing.assert_allclose(fresh[0].states[0, :2], [1.2, 1.9], atol=1e-12)
     np.testing.assert_allclose(fresh[0].states[1:, :2], np.tile(held, (cfg.mpc.horizon, 1)))
@@ -112,6 +118,52 @@ def test_stale_plans_are_dropped_and_a_silent_neighbour_is_an_inflated_obstacle(
     other.publish(topic("t", "plan", 1), _line_plan(1, 0, -1.0, 0.2, [0]).to_bytes())
     agent.gather(1.5, 7)
     assert agent.heard[1].stamp == 0.0
+
+
+def test_a_restarted_agent_listens_before_it_moves():
+    scenario, net, _, other = _agent_with_neighbour()
+    cfg = scenario.controller
+    calls = []
+    controller = make_controller(scenario, 0)
+    inner = controller.step
+
+    def counted(*args, **kwargs):
+        calls.append(args[3])
+        return inner(*args, **kwargs)
+
+    controller.step = counted
+    ep = net.endpoint("agent/0b")
+    agent = Agent(controller, ep, 0, "t", [1], AgentConfig(listen=0.5))
+    start = np.array(scenario.robots[0].start)
+    world = net.endpoint("world")
+    world.subscribe(topic("t", "cmd", 0))
+    other.subscribe(topic("t", "plan", 0))
+    world.publish(topic("t", "state", 0), StateMessage(0, 0.0, start).to_bytes())
+    net.advance(0.0)
+    # robot 1 not heard yet: a zero command and a plan holding my position, no step
+    command = agent.step_once(0.0)
+    assert np.array_equal(command, np.zeros(3)) and not calls
+    assert agent.stats.listening_steps == 1
+    net.advance(0.01)
+    held = PlanMessage.from_bytes(other.latest(topic("t", "plan", 0))[0])
+    np.testing.assert_allclose(held.states, np.tile(start, (held.states.shape[0], 1)))
+    # once robot 1 is heard, the controller steps
+    plan = _line_plan(1, 0, 0.05, cfg.mpc.dt, np.arange(cfg.mpc.horizon + 1))
+    other.publish(topic("t", "plan", 1), plan.to_bytes())
+    net.advance(0.1)
+    agent.step_once(0.1)
+    assert len(calls) == 1 and agent.stats.listening_steps == 1
+    # a neighbour never heard holds me only for ``listen`` seconds
+    lonely = Agent(
+        make_controller(scenario, 0), net.endpoint("agent/0c"), 0, "u", [1], AgentConfig(listen=0.5)
+    )
+    world.publish(topic("u", "state", 0), StateMessage(0, 0.1, start).to_bytes())
+    net.advance(0.2)
+    lonely.step_once(0.2)
+    lonely.step_once(0.6)
+    assert lonely.stats.listening_steps == 2 and lonely.stats.steps == 0
+    lonely.step_once(0.8)  # 0.6 s after its first state
+    assert lonely.stats.steps == 1
 
 
 def test_inbox_delays_and_loses_reproducibly():

@@ -23,7 +23,7 @@ from sqp_formation.errors import ConfigError
 from sqp_formation.messages import PlanMessage, make_message
 from sqp_formation.model import make_model
 from sqp_formation.obstacles import Obstacle
-from sqp_formation.runtime.align import retime, silent_obstacle
+from sqp_formation.runtime.align import coasting_stop, retime, silent_obstacle
 from sqp_formation.runtime.guards import LivelockYield, MirrorGuard
 from sqp_formation.runtime.wire import CommandMessage, StateMessage, topic
 
@@ -52,6 +52,10 @@ class AgentConfig:
         mirror image of its goals' (``guards.MirrorGuard``; needs the formation's goals)
     livelock_yield : give way (back off along my path) when stalled close to a lower id
         (``guards.LivelockYield``); only for a robot without formation neighbours
+    listen : for up to this long after my first state (s), I hold still (zero command,
+        a plan holding my position is shared) until every neighbour has been heard, so a
+        controller that restarts among moving robots does not plan blind; 0 (the
+        default, robots that start together): step at once
     """
 
     period: float = 0.2
@@ -62,6 +66,7 @@ class AgentConfig:
     predict_state: bool = True
     mirror_guard: bool = True
     livelock_yield: bool = True
+    listen: float = 0.0
 
     def __post_init__(self):
         for name in ("period", "max_message_age"):
@@ -74,7 +79,7 @@ class AgentConfig:
             and self.plan_hold >= 0
         ):
             raise ConfigError("plan_hold", f"must be None or a number >= 0, got {self.plan_hold!r}")
-        for name in ("phase", "silent_inflation_cap"):
+        for name in ("phase", "silent_inflation_cap", "listen"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ConfigError(name, f"must be a number >= 0, got {value!r}")
@@ -100,6 +105,10 @@ class AgentStats:
     give_ways : times I gave way in a detected livelock (``guards.LivelockYield``)
     formation_releases : times my formation terms were released, a formed triangle
         mirrored (``guards.MirrorGuard``)
+    listening_steps : ticks I held still at the start, a neighbour not yet heard
+        (``AgentConfig.listen``)
+    overdue_steps : neighbour plans used while overdue, with the neighbour's coasting
+        stop added as an obstacle (``align.coasting_stop``)
     """
 
     steps: int = 0
@@ -115,6 +124,8 @@ class AgentStats:
     failures: list[str] = field(default_factory=list)
     give_ways: int = 0
     formation_releases: int = 0
+    listening_steps: int = 0
+    overdue_steps: int = 0
 
     def to_dict(self) -> dict:
         """The statistics as a JSON-ready dict (the field names as keys)."""
@@ -132,6 +143,8 @@ class AgentStats:
             "failures": self.failures[:20],
             "give_ways": self.give_ways,
             "formation_releases": self.formation_releases,
+            "listening_steps": self.listening_steps,
+            "overdue_steps": self.overdue_steps,
         }
 
 
@@ -248,8 +261,8 @@ class Agent:
         return (self._origin or 0.0) + k * self.config.period
 
     def gather(self, now: float, k: int) -> tuple[list[PlanMessage], list[Obstacle]]:
-        """Fresh neighbour plans (retimed to my step ``k`` at ``now``) and silent ones as
-        obstacles."""
+        """Fresh neighbour plans (retimed to my step ``k`` at ``now``), and as obstacles
+        the silent neighbours and the coasting stops of those whose plan is overdue."""
         for j, key in self._plan_keys.items():
             got = self.transport.latest(key)
             if got is None:
@@ -282,6 +295,11 @@ class Agent:
                 if aligned is not None:
                     fresh.append(aligned)
                     self.stats.message_ages.append(age)
+                    if held is not None:  # it may be dead: not a partner that gives way
+                        stop = coasting_stop(n.message, self._safety, held, self._dt)
+                        if stop is not None:
+                            silent.append(stop)
+                            self.stats.overdue_steps += 1
                     continue
             self.stats.stale_dropped += 1
             silent.append(
@@ -320,9 +338,12 @@ class Agent:
             self._origin = now
         self.last_state = state
         k = self.tick_index(now)
+        stale = self.stats.stale_dropped
         messages, silent = self.gather(now, k)
+        if self._listening(now):
+            return self._hold(k, now, state)
         self._guard(now, state)
-        if silent:
+        if self.stats.stale_dropped > stale:
             self.stats.silent_steps += 1
         obstacles = [*self.obstacles(now), *silent]
         t0 = time.perf_counter()
@@ -353,6 +374,24 @@ class Agent:
         stamped = PlanMessage(self.robot, k, now, message.indices, message.states)
         self._publish_command(command, now)
         self.transport.publish(self._plan_key, stamped.to_bytes())
+        self.stats.plans_sent += 1
+        return command
+
+    def _listening(self, now: float) -> bool:
+        """Whether I still hold still at the start: a neighbour not yet heard, within
+        ``AgentConfig.listen`` of my first state."""
+        if len(self.heard) == len(self.neighbours) or now - self._origin >= self.config.listen:
+            return False
+        return any(j not in self.heard for j in self.neighbours)
+
+    def _hold(self, k: int, now: float, state: np.ndarray) -> np.ndarray:
+        """Hold still at ``state`` for step ``k``: a zero command, and a plan that holds
+        my position shared, so the others see where I am while I listen."""
+        self.stats.listening_steps += 1
+        command, states, _ = self._shifted(k, state)
+        message = make_message(self._policy, self.robot, k, now, states, self._horizon)
+        self._publish_command(command, now)
+        self.transport.publish(self._plan_key, message.to_bytes())
         self.stats.plans_sent += 1
         return command
 

@@ -129,3 +129,31 @@ def silent_obstacle(
     else:
         x, y = (float(v) for v in message.states[0, :2])
     return Obstacle((x, y), safety_radius + inflation)
+
+
+def coasting_stop(message: PlanMessage, safety_radius: float, hold: float, dt: float):
+    """Where a neighbour whose agent died at its plan's stamp stops, as a static obstacle.
+
+    Its plant flies the last command (the plan's first input) until the command
+    watchdog fires ``hold`` s later; that command's velocity is read from the plan's
+    first two samples, and the straight line ignores the turn rate (a short coast).
+
+    Parameters
+    ----------
+    message : its last plan
+    safety_radius : r_safety (m)
+    hold : the plant's command watchdog (s)
+    dt : the plan's sampling time (s)
+
+    Returns
+    -------
+    Obstacle of radius r_safety at p_0 + hold (p_1 - p_0) / dt, so that my r_safety
+    keep-out keeps 2 r_safety from it; None when the plan has no sample 1 (position
+    sharing).
+    """
+    idx = message.indices
+    if message.packages < 2 or idx[1] != 1:
+        return None
+    p0, p1 = (np.asarray(message.states[i, :2], dtype=float) for i in (0, 1))
+    x, y = (float(v) for v in p0 + (hold / dt) * (p1 - p0))
+    return Obstacle((x, y), safety_radius)

@@ -52,6 +52,7 @@ from sqp_formation.terms import LinearisationPoint, assemble, declare_all
 # the step's phase clocks (s): linearise, write, back-end call
 _LINEARISE, _WRITE, _BACKEND = range(3)
 # 0-d float64 constants: numpy converts a Python float operand on every call, these it does not
+_ZERO = np.array(0.0)
 _ONE = np.array(1.0)
 _TINY_SPEED = np.array(1e-12)
 
@@ -129,8 +130,9 @@ class SQPController(ControllerBase, Operations):
         self._policy = config.avoidance.policy
         self._v_max = mpc.v_max
         self._robot_origin = config.solver.origin == "robot"
-        self._clock = np.zeros(3)  # per-step phase clocks (``_phases``)
+        self._clock = [0.0, 0.0, 0.0]  # per-step phase clocks (s; ``_phases``)
         self._duals = _dual_maps(self.qp)
+        self._violations = truth.Violations(config)
         self.safety = (
             SafetyLayer(
                 self.robot_id,
@@ -178,7 +180,7 @@ class SQPController(ControllerBase, Operations):
         is ignored). ``k`` defaults to one more than the previous call's.
         """
         t_start = time.perf_counter()
-        self._clock[:] = 0.0
+        self._clock = [0.0, 0.0, 0.0]
         state = self._check_state(state)
         k = self._k if k is None else int(k)
         gathered = gather(self, state, obstacles, messages, k)
@@ -209,8 +211,8 @@ class SQPController(ControllerBase, Operations):
         model_inputs[0] = command
         self._last_command = command
         self._send(self._policy, k, states, self.horizon)
-        violations = truth.violations(
-            self.config, states, gathered.predicted, gathered.radii, self._last_robot_terms
+        violations = self._violations(
+            states, gathered.predicted, gathered.radii, self._last_robot_terms
         )
         step_time = time.perf_counter() - t_start
         return StepResult(
@@ -238,7 +240,7 @@ class SQPController(ControllerBase, Operations):
         """The step's wall time (s) by phase: linearise (the terms), write (values into
         the QP), solve (inside the solver library), check (status and residual check, the
         back-end's own bookkeeping), rest (gather, start point, driver logic, commit)."""
-        linearise, write, backend = self._clock.tolist()
+        linearise, write, backend = self._clock
         return {
             "linearise": linearise,
             "write": write,
@@ -253,10 +255,10 @@ class SQPController(ControllerBase, Operations):
         dual_names, dual_rows, dual_starts, slack_names, slack_vars, slack_starts = self._duals
         multipliers = slack = {}
         if dual_names:
-            largest = np.maximum.reduceat(np.abs(solution.y[dual_rows]), dual_starts)
+            largest = np.maximum.reduceat(np.absolute(solution.y.take(dual_rows)), dual_starts)
             multipliers = dict(zip(dual_names, largest.tolist(), strict=True))
         if slack_names:
-            used = np.add.reduceat(np.maximum(solution.x[slack_vars], 0.0), slack_starts)
+            used = np.add.reduceat(np.maximum(solution.x.take(slack_vars), _ZERO), slack_starts)
             slack = dict(zip(slack_names, used.tolist(), strict=True))
         return slack, multipliers
 

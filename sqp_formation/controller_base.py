@@ -31,6 +31,8 @@ class ControllerBase:
         else the model itself), in which plans are re-predicted
     nx, nu, horizon : state and input dimensions, the horizon N
     u_min, u_max : (nu,) bounds of the model's inputs; every command lies within them
+    prediction_times : (N,) dt * (1..N) (s), the times ahead that obstacles and
+        neighbours' plans are aligned to (read-only)
     """
 
     def _setup(self, config: ControllerConfig, robot_id: int) -> None:
@@ -44,6 +46,9 @@ class ControllerBase:
         self.nx, self.nu = self.model.nx, self.model.nu
         self.horizon = mpc.horizon
         self.u_min, self.u_max = input_bounds(config, self.nu)
+        # my prediction times dt * (1..N) (s), where obstacles and neighbours are aligned
+        self.prediction_times = mpc.dt * np.arange(1, mpc.horizon + 1)
+        self.prediction_times.setflags(write=False)
 
     def reset(self) -> None:
         """Forget the plan, the last applied input, the message sent, the step count and

@@ -29,9 +29,11 @@ from linearize import buffered_halfplanes, circle_halfplanes
 from sqp_formation.config import AvoidanceConfig
 from sqp_formation.messages import PlanMessage
 from sqp_formation.messages import align_many as _align_many
+from sqp_formation.records import fast_init
 from sqp_formation.subproblem import HalfPlaneTerms
 
 
+@fast_init
 @dataclass(frozen=True)
 class NeighbourPlans:
     """The neighbours within the communication radius this step.

@@ -17,6 +17,7 @@ from sqp_formation import _compiled
 from sqp_formation.config import SolverConfig
 from sqp_formation.errors import DimensionError
 from sqp_formation.mpc_qp import INF, MPCQuadraticProgram
+from sqp_formation.records import fast_init
 from sqp_formation.status import SolveStatus
 
 _S = osqp.SolverStatus
@@ -49,6 +50,7 @@ def map_status(status_val: int) -> SolveStatus:
     return _STATUS_BY_VALUE.get(int(status_val), SolveStatus.UNSOLVED)
 
 
+@fast_init
 @dataclass(frozen=True)
 class QPSolution:
     """One solve's outcome.

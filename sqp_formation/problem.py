@@ -17,6 +17,7 @@ from sqp_formation.controller_base import ControllerBase
 from sqp_formation.messages import PlanMessage, align_many
 from sqp_formation.neighbours import NeighbourPlans
 from sqp_formation.obstacles import Obstacle, obstacle_arrays, predict_centres
+from sqp_formation.records import fast_init
 
 
 class FormationTargets(NamedTuple):
@@ -84,6 +85,7 @@ def formation_targets(
     return FormationTargets(desired, states[:, 1:], valid[:, 1:])
 
 
+@fast_init
 @dataclass(frozen=True)
 class StepInputs:
     """What one control step is given, aligned to my prediction times k+1..k+N.
@@ -142,8 +144,7 @@ def gather(
     """
     config = controller.config
     centres, velocities, radii = obstacle_arrays(obstacles)
-    times = config.mpc.dt * np.arange(1, config.mpc.horizon + 1)
-    predicted = predict_centres(centres, velocities, times)  # (K, N, 2)
+    predicted = predict_centres(centres, velocities, controller.prediction_times)  # (K, N, 2)
     slots = controller._nearest(state, centres, radii)
     neighbours = controller._neighbours(state, messages, k)
     formation = formation_targets(config, controller._formation, messages, k)

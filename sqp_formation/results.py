@@ -4,9 +4,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sqp_formation.records import fast_init
 from sqp_formation.status import SolveStatus
 
 
+@fast_init
 @dataclass(frozen=True)
 class StepResult:
     """Outcome of ``SQPController.step``.

@@ -11,8 +11,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from linearize import AffineDynamics, GaussNewtonTerms
+from sqp_formation.records import fast_init
 
 
+@fast_init
 @dataclass(frozen=True)
 class HalfPlaneTerms:
     """Half-plane rows normal . p_k >= offset for S slots x stages k = 1..N.
@@ -31,6 +33,7 @@ class HalfPlaneTerms:
     price: np.ndarray | None = None
 
 
+@fast_init
 @dataclass(frozen=True)
 class ConvexSubproblem:
     """One QP of the sequence.

@@ -27,6 +27,8 @@ from sqp_formation.errors import DimensionError
 from sqp_formation.problem import FormationTargets, RobotCircles
 from sqp_formation.subproblem import HalfPlaneTerms
 
+_MAXIMUM_REDUCE = np.maximum.reduce  # what ndarray.max calls, without the Python wrapper
+
 HARD_WEIGHT = 1e6
 """l1 weight (per m) the merit puts on a violated row of a hard class."""
 
@@ -279,6 +281,11 @@ def _map_box(bounds: tuple) -> tuple[np.ndarray, np.ndarray]:
     return np.array([xmin, ymin]), np.array([xmax, ymax])
 
 
+def _largest(values: np.ndarray) -> float:
+    """The largest entry of ``values`` (NaN if any entry is NaN, as ``ndarray.max``)."""
+    return _MAXIMUM_REDUCE(values, axis=None)
+
+
 def _map_excess(config: ControllerConfig, pos: np.ndarray) -> np.ndarray:
     """(N, 2) how far positions (N, 2) are outside the box ``mpc.map_bounds`` (eq. 4.8c),
     per coordinate (m); the map bounds must be set."""
@@ -321,6 +328,51 @@ def _penalty(v: np.ndarray, relaxation: Relaxation, price: np.ndarray | None = N
     return float((l1 * v).sum() + relaxation.l2_weight * (v * v).sum())
 
 
+class Violations:
+    """The largest violation (m) of each true constraint class by a plan, at steps 1..N,
+    with the configuration's constants read once (a controller calls it every step).
+
+    Parameters
+    ----------
+    config : the configuration (r_safety, map bounds, formation band and weight)
+    """
+
+    def __init__(self, config: ControllerConfig):
+        self._keep_out = config.robot.safety_radius
+        box = config.mpc.map_bounds
+        self._box = None if box is None else _map_box(box)
+        self._band = config.formation.band
+        self._formation_weighted = config.formation.weight > 0
+
+    def __call__(
+        self,
+        states: np.ndarray,
+        centres: np.ndarray | None = None,
+        radii: np.ndarray | None = None,
+        robots: HalfPlaneTerms | RobotCircles | None = None,
+        formation: FormationTargets | tuple | None = None,
+    ) -> dict[str, float]:
+        """The violations of the plan ``states`` (N+1, nx): see ``violations``, whose
+        parameters these are after ``config``."""
+        out = {"obstacle": 0.0, "map": 0.0, "robot": 0.0}
+        pos = np.asarray(states, dtype=float)[1:, :2]
+        if centres is not None and radii is not None and len(radii):
+            reach = np.asarray(radii) + self._keep_out
+            short = _circle_shortfall(pos, np.asarray(centres), reach)
+            out["obstacle"] = max(0.0, float(_largest(short)))
+        if self._box is not None:
+            lo, hi = self._box
+            out["map"] = max(0.0, float(_largest(np.maximum(lo - pos, pos - hi))))
+        if robots is not None and robots.active.any():
+            short = _robot_shortfall(robots, pos)
+            out["robot"] = float(max(0.0, np.max(short, where=robots.active, initial=0.0)))
+        if self._band is not None and formation is not None:
+            err = _band_excess(self._band, pos, formation)
+            active = np.asarray(formation[2], bool) & self._formation_weighted
+            out["formation"] = float(max(0.0, np.max(err, where=active, initial=0.0)))
+        return out
+
+
 def violations(
     config: ControllerConfig,
     states: np.ndarray,
@@ -349,23 +401,7 @@ def violations(
     {"obstacle": ..., "map": ..., "robot": ...}, each >= 0 (0 when satisfied), plus
     "formation" when the band applies.
     """
-    out = {"obstacle": 0.0, "map": 0.0, "robot": 0.0}
-    pos = np.asarray(states, dtype=float)[1:, :2]
-    if centres is not None and radii is not None and len(radii):
-        keep_out = config.robot.safety_radius
-        short = _circle_shortfall(pos, np.asarray(centres), np.asarray(radii) + keep_out)
-        out["obstacle"] = max(0.0, float(short.max()))
-    if config.mpc.map_bounds is not None:
-        out["map"] = max(0.0, float(_map_excess(config, pos).max()))
-    if robots is not None and robots.active.any():
-        short = _robot_shortfall(robots, pos)
-        out["robot"] = float(max(0.0, np.max(short, where=robots.active, initial=0.0)))
-    band = config.formation.band
-    if band is not None and formation is not None:
-        err = _band_excess(band, pos, formation)
-        active = np.asarray(formation[2], bool) & (config.formation.weight > 0)
-        out["formation"] = float(max(0.0, np.max(err, where=active, initial=0.0)))
-    return out
+    return Violations(config)(states, centres, radii, robots, formation)
 
 
 def merit(
@@ -424,6 +460,7 @@ def merit(
 __all__ = [
     "HARD_WEIGHT",
     "Cost",
+    "Violations",
     "cost_terms",
     "make_cost",
     "merit",

@@ -7,6 +7,7 @@ import numpy as np
 from linearize import AffineDynamics
 from sqp_formation.config import ControllerConfig
 from sqp_formation.osqp_backend import QPSolution
+from sqp_formation.records import fast_init
 from sqp_formation.status import SolveStatus
 from sqp_formation.subproblem import ConvexSubproblem
 from sqp_formation.terms import (
@@ -179,6 +180,7 @@ class Tally:
         return result
 
 
+@fast_init
 @dataclass(frozen=True)
 class Drive:
     """What a driver hands back to the controller.

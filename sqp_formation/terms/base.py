@@ -9,9 +9,11 @@ import numpy as np
 from linearize import GaussNewtonGroups, GaussNewtonTerms, PolarInputTerms
 from sqp_formation.mpc_qp import GaussNewtonBlock, QPStructure
 from sqp_formation.neighbours import NeighbourPlans
+from sqp_formation.records import fast_init
 from sqp_formation.subproblem import ConvexSubproblem, HalfPlaneTerms
 
 
+@fast_init
 @dataclass(frozen=True)
 class LinearisationPoint:
     """Where one SQP iteration linearises, and what the world gave this step.

@@ -385,8 +385,9 @@ class Agent:
         return any(j not in self.heard for j in self.neighbours)
 
     def _hold(self, k: int, now: float, state: np.ndarray) -> np.ndarray:
-        """Hold still at ``state`` for step ``k``: a zero command, and a plan that holds
-        my position shared, so the others see where I am while I listen."""
+        """Listen instead of stepping at ``k``: before my first step (the only time I
+        listen) ``_shifted`` gives a zero command and a plan holding my position at
+        ``state``; it is shared, so the others see where I am."""
         self.stats.listening_steps += 1
         command, states, _ = self._shifted(k, state)
         message = make_message(self._policy, self.robot, k, now, states, self._horizon)

@@ -95,7 +95,7 @@ def _simulate(trial: Trial) -> dict:
     from sims.simulator import simulate
 
     method = parse_method(trial.method)
-    scenario = load_trial_scenario(trial.scenario).with_settings(trial.assignments)
+    scenario = load_trial_scenario(trial.scenario, trial.seed).with_settings(trial.assignments)
     factory = None
     if method.controller == "bvc":
         from sqp_formation.bvc import BVCController

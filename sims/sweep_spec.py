@@ -19,7 +19,9 @@ Cartesian product::
 a list of values, in the Cartesian product with the other axes (one value is a one-value
 list). The grid's own axes keep their keys: ``horizon`` and ``avoidance.sharing`` /
 ``rate`` / ``stride`` belong to ``horizons`` and ``methods``. ``circleM`` (e.g.
-``circle16``) is the generated circle scenario with M robots. ``loss`` and ``delay``
+``circle16``) is the generated circle scenario with M robots, ``randomM`` (``random32``)
+random transitions of M robots at 4 m^2 per robot, one instance per seed (the trial's
+seed draws the starts and goals as well as the noise). ``loss`` and ``delay``
 (optional) are fault axes: a trial with either nonzero runs the runtime's asynchronous
 semantics on its virtual clock (``run --async``: random phases, time-stamped plans, the
 faults on the robot-to-robot links, seeded by the trial's seed).
@@ -63,6 +65,7 @@ _GRID_KEYS = (
     "delay",
 )
 _CIRCLE = re.compile(r"^circle(\d+)$")
+_RANDOM = re.compile(r"^random(\d+)$")
 #: settings the grid's axes own (``horizons``, ``methods``)
 _AXIS_KEYS = ("horizon", "avoidance.sharing", "avoidance.rate", "avoidance.stride")
 
@@ -169,19 +172,26 @@ class Trial:
         return [f"{k}={v}" for k, v in self.settings]
 
 
-def load_trial_scenario(name: str):
-    """The scenario of a trial: a built-in name, a file, or ``circleM`` (the circle with M
-    robots).
+def load_trial_scenario(name: str, seed: int = 0):
+    """The scenario of a trial: a built-in name, a file, ``circleM`` (the circle with M
+    robots) or ``randomM`` (random transitions of M robots at the default density, the
+    instance drawn from ``seed``; ``random`` is ``random8``).
 
     Parameters
     ----------
     name : the grid's scenario entry
+    seed : the trial's seed (``randomM``'s instance; the other scenarios ignore it)
     """
     from sims.scenario import load_scenario
 
-    match = _CIRCLE.match(name)
-    if match and not Path(name).is_file():
-        return load_scenario("circle", robots=int(match.group(1)))
+    if not Path(name).is_file():
+        match = _CIRCLE.match(name)
+        if match:
+            return load_scenario("circle", robots=int(match.group(1)))
+        match = _RANDOM.match(name)
+        if match or name == "random":
+            robots = int(match.group(1)) if match else None
+            return load_scenario("random", robots=robots, seed=seed)
     return load_scenario(name)
 
 
@@ -298,11 +308,13 @@ def parse_grid(table: dict, where: str = "grid") -> Grid:
     scenarios = _list(table, "scenarios", str, where)
     known = set(builtin_names())
     for s in scenarios:
-        if s not in known and not Path(s).is_file() and not _CIRCLE.match(s):
+        generated = _CIRCLE.match(s) or _RANDOM.match(s)
+        if s not in known and not Path(s).is_file() and not generated:
             raise ConfigError(
                 f"{where}.scenarios",
                 f"unknown scenario {s!r} (built-in: {', '.join(sorted(known))}, circleM "
-                "for M robots on the circle, or a file)",
+                "for M robots on the circle, randomM for random transitions of M robots, "
+                "or a file)",
             )
     methods = _list(table, "methods", str, where)
     for m in methods:

@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sims import sweep as sweep_mod
@@ -341,6 +342,26 @@ def test_circle_with_m_robots_is_a_scenario_name():
     sweep = parse_sweep({"grid": [{**grid, "scenarios": ["circle3"]}]})
     assert sweep.trials()[0].scenario == "circle3"
     assert sweep_mod.load_trial_scenario("circle3").robots.__len__() == 3
+
+
+def test_random_with_m_robots_draws_one_instance_per_seed():
+    from sims.sweep import run_trial
+
+    grid = {k: v for k, v in SET_GRID.items() if k != "set"}
+    sweep = parse_sweep({"grid": [{**grid, "scenarios": ["random3"], "seeds": 2}]})
+    trials = sweep.trials()
+    assert {t.scenario for t in trials} == {"random3"} and {t.seed for t in trials} == {0, 1}
+    starts = [
+        np.array([r.start for r in sweep_mod.load_trial_scenario("random3", seed).robots])
+        for seed in (0, 1)
+    ]
+    assert starts[0].shape == (3, 3) and not np.allclose(starts[0], starts[1])
+    again = sweep_mod.load_trial_scenario("random3", 1).robots
+    assert np.array_equal(starts[1], [r.start for r in again])  # deterministic in the seed
+    row = run_trial(trials[0])
+    assert row["status"] == "ok" and row["robots"] == 3
+    with pytest.raises(ConfigError, match="randomM for random transitions"):
+        parse_sweep({"grid": [{**grid, "scenarios": ["randomly"]}]})
 
 
 def test_loss_and_delay_axes_run_asynchronous_trials_with_their_own_ids():

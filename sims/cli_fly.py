@@ -4,6 +4,7 @@ against first). ``register`` adds both to the parser of ``sims.cli``; ``docs/cra
 describes them.
 """
 
+import faulthandler
 import json
 import logging
 import math
@@ -122,6 +123,8 @@ def _fly(args) -> int:
     from sqp_formation.runtime.transport import InProcessNetwork
 
     logging.getLogger("cflib").setLevel(logging.CRITICAL)  # its link errors are ours to report
+    if hasattr(signal, "SIGUSR1"):  # `kill -USR1 PID` prints every thread's stack: a stuck
+        faulthandler.register(signal.SIGUSR1, all_threads=True)  # flight can be diagnosed
     scenario = cli._load(args)
     if not any(s.split("=", 1)[0].strip() == "avoidance.safety_layer" for s in args.set):
         # on drones the safety layer is on unless asked off: it keeps the pairs apart by

@@ -53,7 +53,13 @@ def interrupt_mid_flight(tmp_path, *extra, signals=1):
             sent.append(time.monotonic())
             proc.send_signal(signal.SIGINT)
             time.sleep(0.3)
-        code = proc.wait(timeout=15)
+        try:
+            code = proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:  # say where it hangs: fly dumps its threads on USR1
+            proc.send_signal(signal.SIGUSR1)
+            time.sleep(1.0)
+            proc.kill()
+            pytest.fail(f"fly did not exit 15 s after SIGINT:\n{proc.communicate()[1][-6000:]}")
         exited = time.monotonic() - sent[0]
         wait_for(lambda: all(d.mode in ("landed", "locked") for d in vs.drones), timeout=10.0)
         return sent, vs, code, exited, proc.stdout.read()

@@ -316,6 +316,11 @@ def parse_grid(table: dict, where: str = "grid") -> Grid:
                 "for M robots on the circle, randomM for random transitions of M robots, "
                 "or a file)",
             )
+        if generated and not Path(s).is_file():
+            try:  # a robot count it cannot make fails here, before any trial runs
+                load_trial_scenario(s)
+            except ConfigError as err:
+                raise ConfigError(f"{where}.scenarios", f"{s}: {err}") from None
     methods = _list(table, "methods", str, where)
     for m in methods:
         parse_method(m, f"{where}.methods")

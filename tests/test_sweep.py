@@ -362,6 +362,9 @@ def test_random_with_m_robots_draws_one_instance_per_seed():
     assert row["status"] == "ok" and row["robots"] == 3
     with pytest.raises(ConfigError, match="randomM for random transitions"):
         parse_sweep({"grid": [{**grid, "scenarios": ["randomly"]}]})
+    for name in ("random0", "circle0"):  # refused before any trial runs
+        with pytest.raises(ConfigError, match=rf"grid\[0\]\.scenarios: {name}: robots"):
+            parse_sweep({"grid": [{**grid, "scenarios": [name]}]})
 
 
 def test_loss_and_delay_axes_run_asynchronous_trials_with_their_own_ids():

@@ -99,6 +99,7 @@ class BVCController(ControllerBase):
     ):
         self._setup(config, robot_id)
         self.stuck_steps = int(stuck_steps)
+        self._violations = truth.Violations(config)
         self.set_goal(goal)
         self.reset()
 
@@ -225,9 +226,7 @@ class BVCController(ControllerBase):
             step_time=time.perf_counter() - t_start,
             solver_time=solve_time,
             solve_time=solve_time,
-            violations=truth.violations(
-                self.config, plan, *_predicted(obstacles, self.horizon, dt)
-            ),
+            violations=self._violations(plan, *_predicted(obstacles, self.horizon, dt)),
             message=self._sent,
             neighbours=int(normals.shape[0]),
         )

@@ -286,10 +286,10 @@ def _largest(values: np.ndarray) -> float:
     return _MAXIMUM_REDUCE(values, axis=None)
 
 
-def _map_excess(config: ControllerConfig, pos: np.ndarray) -> np.ndarray:
-    """(N, 2) how far positions (N, 2) are outside the box ``mpc.map_bounds`` (eq. 4.8c),
-    per coordinate (m); the map bounds must be set."""
-    lo, hi = _map_box(config.mpc.map_bounds)
+def _map_excess(box: tuple[np.ndarray, np.ndarray], pos: np.ndarray) -> np.ndarray:
+    """(N, 2) how far positions (N, 2) are outside the map ``box`` = (lo, hi) (2,) each
+    (``_map_box`` of ``mpc.map_bounds``; eq. 4.8c), per coordinate (m)."""
+    lo, hi = box
     return np.maximum(lo - pos, pos - hi)
 
 
@@ -361,8 +361,7 @@ class Violations:
             short = _circle_shortfall(pos, np.asarray(centres), reach)
             out["obstacle"] = max(0.0, float(_largest(short)))
         if self._box is not None:
-            lo, hi = self._box
-            out["map"] = max(0.0, float(_largest(np.maximum(lo - pos, pos - hi))))
+            out["map"] = max(0.0, float(_largest(_map_excess(self._box, pos))))
         if robots is not None and robots.active.any():
             short = _robot_shortfall(robots, pos)
             out["robot"] = float(max(0.0, np.max(short, where=robots.active, initial=0.0)))
@@ -449,7 +448,7 @@ def merit(
         price = getattr(robots, "price", None)
         value += _penalty(np.where(robots.active, short, 0.0), rel.robot, price)
     if config.mpc.map_bounds is not None:
-        value += _penalty(_map_excess(config, pos).T, rel.map)
+        value += _penalty(_map_excess(_map_box(config.mpc.map_bounds), pos).T, rel.map)
     band = config.formation.band
     if band is not None and formation is not None:
         err = _band_excess(band, pos, formation)

@@ -380,9 +380,9 @@ class Agent:
     def _listening(self, now: float) -> bool:
         """Whether I still hold still at the start: a neighbour not yet heard, within
         ``AgentConfig.listen`` of my first state."""
-        if len(self.heard) == len(self.neighbours) or now - self._origin >= self.config.listen:
-            return False
-        return any(j not in self.heard for j in self.neighbours)
+        return now - self._origin < self.config.listen and any(
+            j not in self.heard for j in self.neighbours
+        )
 
     def _hold(self, k: int, now: float, state: np.ndarray) -> np.ndarray:
         """Listen instead of stepping at ``k``: before my first step (the only time I

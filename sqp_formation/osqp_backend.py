@@ -7,6 +7,7 @@ compared through the named constants of ``osqp.SolverStatus`` only.
 """
 
 import math
+import signal
 import time
 from dataclasses import dataclass
 
@@ -22,6 +23,7 @@ from sqp_formation.status import SolveStatus
 
 _S = osqp.SolverStatus
 _SOLVED = int(_S.OSQP_SOLVED)
+_INTERRUPTED = int(_S.OSQP_SIGINT)
 _STATUS = {
     _S.OSQP_SOLVED: SolveStatus.SOLVED,
     _S.OSQP_SOLVED_INACCURATE: SolveStatus.SOLVED_INACCURATE,
@@ -175,13 +177,24 @@ class OSQPBackend:
         )
 
     def _run(self):
-        """One OSQP solve from its current state: (x, y, info)."""
+        """One OSQP solve from its current state: (x, y, info).
+
+        OSQP catches SIGINT while it solves (its own handler replaces Python's for the
+        duration) and stops with status "interrupted": the Ctrl-C is then lost to the
+        program. It is raised again here, once OSQP has put Python's handler back, so the
+        program's own handler (or KeyboardInterrupt) sees it; the solve itself is a failed
+        one (``SolveStatus.INTERRUPTED``).
+        """
         if self._ext is None:
             res = self._solver.solve(raise_error=False)
-            return res.x, res.y, res.info
-        self._ext.solve()
-        solution = self._ext.solution
-        return solution.x, solution.y, self._ext.info
+            x, y, info = res.x, res.y, res.info
+        else:
+            self._ext.solve()
+            solution = self._ext.solution
+            x, y, info = solution.x, solution.y, self._ext.info
+        if info.status_val == _INTERRUPTED:
+            signal.raise_signal(signal.SIGINT)
+        return x, y, info
 
     def _early(self, info) -> bool:
         """Solved at the first termination check (and, under a ``time_limit``, with time

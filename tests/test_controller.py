@@ -534,3 +534,25 @@ def test_slack_and_multipliers_per_class_are_those_of_the_solution_used():
                 assert result.slack[name] == pytest.approx(expected, rel=1e-12, abs=1e-15)
         assert set(result.multipliers) == {"obstacle", "robot"}
     assert used > 0 and any(r.multipliers["robot"] > 0 for _, r, _ in recorded)
+
+
+def test_a_ctrl_c_that_osqp_catches_mid_solve_reaches_the_program():
+    # OSQP installs its own SIGINT handler while it solves and stops "interrupted"; the
+    # back-end raises SIGINT again afterwards so the program's handler still sees it
+    import signal
+    import threading
+
+    slow = SolverConfig(eps_abs=1e-14, eps_rel=1e-14, max_iter=10**8, refine_eps_rel=0.0)
+    ctl = SQPController(ControllerConfig(mpc=MPCConfig(horizon=400), solver=slow), (40.0, 0, 0))
+    seen = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: seen.append(signum))
+    timer = threading.Timer(0.1, signal.raise_signal, (signal.SIGINT,))
+    try:
+        timer.start()
+        result = ctl.step(np.zeros(3), [Obstacle((2.0, 0.05), 0.5)])
+    finally:
+        timer.cancel()
+        signal.signal(signal.SIGINT, previous)
+    assert result.status is SolveStatus.INTERRUPTED and result.fallback is not None
+    assert seen == [signal.SIGINT]
+    assert np.isfinite(result.command).all()

@@ -62,7 +62,7 @@ def interrupt_mid_flight(tmp_path, *extra, signals=1):
             pytest.fail(f"fly did not exit 15 s after SIGINT:\n{proc.communicate()[1][-6000:]}")
         exited = time.monotonic() - sent[0]
         wait_for(lambda: all(d.mode in ("landed", "locked") for d in vs.drones), timeout=10.0)
-        return sent, vs, code, exited, proc.stdout.read()
+        return sent, vs, code, exited, proc.stdout.read() + proc.stderr.read()
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -74,7 +74,7 @@ def test_ctrl_c_lands_every_drone(tmp_path):
     sent, vs, code, exited, stdout = interrupt_mid_flight(tmp_path)
     latencies = [d.first_event("land", after=sent[0]) - sent[0] for d in vs.drones]
     print(f"land after SIGINT: {[f'{1e3 * v:.1f} ms' for v in latencies]}, exit {exited:.2f} s")
-    assert code == 130
+    assert code == 130, stdout
     for d in vs.drones:
         assert d.first_event("notify_stop", after=sent[0]) is not None
         assert d.mode == "landed" and not d.crashed
@@ -92,12 +92,13 @@ def test_ctrl_c_with_estop_stops_every_drone(tmp_path):
 
 
 def test_a_second_ctrl_c_while_landing_stops_the_motors(tmp_path):
-    sent, vs, code, _, _ = interrupt_mid_flight(tmp_path, signals=2)
+    sent, vs, code, _, output = interrupt_mid_flight(tmp_path, signals=2)
     assert code == 130
     for d in vs.drones:
         land = d.first_event("land", after=sent[0])
         stop = d.first_event("hl_stop", after=sent[1])
-        assert land is not None and stop is not None and land < stop
+        events = [(round(t - sent[0], 3), k) for t, k in d.events if t > sent[0] - 0.5]
+        assert land is not None and stop is not None and land < stop, (events, output)
 
 
 @pytest.mark.parametrize(
@@ -189,3 +190,21 @@ def test_a_sagging_battery_lands_every_drone(tmp_path):
     for d in drones:
         kinds = [k for _, k in d["events"]]
         assert "first_velocity" in kinds and "landed" in kinds and not d["crashed"]
+
+
+@pytest.mark.timeout(20)
+def test_a_signal_while_the_main_thread_holds_the_flight_lock_still_lands(tmp_path):
+    """The main thread holds the flight's lock for a moment every step; a SIGINT arriving
+    then must not wait for that lock inside the main thread (a deadlock that hung ``fly``
+    after Ctrl-C about once in a few full test runs)."""
+    ports = free_udp_ports(1)
+    plant = CrazyflieSwarm(entries_for(ports), cache_dir=tmp_path / "cache")  # not connected
+    network = type("Net", (), {"time": 0.0, "advance": lambda self, t: None})()
+    flight = Flight(plant, [], network, NullTransport(), FlightConfig(), lambda s, a: False, 1, 0.4)
+    with flight.signals():
+        with flight._lock:  # where set_command and the lost-drone bookkeeping hold it
+            signal.raise_signal(signal.SIGINT)
+            time.sleep(0.2)  # the main thread runs on, still holding the lock
+            assert flight._request is None
+        assert wait_for(lambda: flight._request == "land", timeout=2.0)
+    assert flight.signal_at is not None and "SIGINT" in flight._request_reason

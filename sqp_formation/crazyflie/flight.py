@@ -8,8 +8,9 @@ transport whose clock is the wall clock since take-off) and steps the agents. On
 commander thread owns every packet sent in flight: it re-sends each drone's latest
 command as a velocity-world setpoint at ``setpoint_rate`` (so the firmware's 500 ms
 watchdog never fires), and it is the one that sends land or stop when asked. A signal
-handler only sets a request and wakes it, so a Ctrl-C reaches every drone within a
-setpoint period at most, whatever the main thread is doing.
+only sets a request and wakes it (from a watcher thread: the main thread's signal
+handler only records the signal, see ``Flight.signals``), so a Ctrl-C reaches every
+drone within a setpoint period at most, whatever the main thread is doing.
 
 Safety rules.
 
@@ -29,6 +30,7 @@ Safety rules.
 import json
 import logging
 import math
+import os
 import signal
 import threading
 import time
@@ -292,6 +294,8 @@ class Flight:
         self.land_sent_at: float | None = None
         self.estop_sent_at: float | None = None
         self.signal_at: float | None = None
+        self._signals: list[tuple[int, float]] = []  # (signum, monotonic s) not acted on yet
+        self._signal_pipe: tuple[int | None, int | None] = (None, None)
         self.down_at: float | None = None
         self.events: list[tuple[float, str]] = []
         self._thread: threading.Thread | None = None
@@ -314,10 +318,12 @@ class Flight:
             self._request, self._request_reason = "estop", reason
         self._wake.set()
 
-    def interrupted(self, signum=None, frame=None) -> None:
-        """Signal handler (``signum``, ``frame`` as ``signal.signal`` passes them): the first
-        signal lands (or stops, with ``estop_on_interrupt``), the next one stops."""
-        now = time.monotonic()
+    def interrupted(self, signum=None, frame=None, at: float | None = None) -> None:
+        """Act on a signal ``signum`` (``frame`` as ``signal.signal`` passes it) received at
+        ``at`` (monotonic s; default now): the first signal lands (or stops, with
+        ``estop_on_interrupt``), the next one stops. Takes the flight's lock: call it from
+        any thread but never as the main thread's signal handler (see ``signals``)."""
+        now = time.monotonic() if at is None else at
         if self.signal_at is None:
             self.signal_at = now
         name = signal.Signals(signum).name if signum else "interrupt"
@@ -326,19 +332,62 @@ class Flight:
         else:
             self.request_land(name)
 
+    def _record_signal(self, signum, frame) -> None:
+        """The Python-level handler of SIGINT and SIGTERM while ``signals`` is active (it
+        runs in the main thread): records the signal and wakes the watcher, taking no lock."""
+        self._signals.append((signum, time.monotonic()))
+        try:
+            os.write(self._signal_pipe[1], b"s")
+        except (OSError, TypeError):  # full or closed: the commander thread polls too
+            pass
+
+    def _take_signals(self) -> None:
+        """Act on the recorded signals, oldest first (watcher or commander thread; each
+        signal is taken once)."""
+        while True:
+            try:
+                signum, at = self._signals.pop(0)
+            except IndexError:
+                return
+            self.interrupted(signum, at=at)
+
     @contextmanager
     def signals(self):
         """Route SIGINT and SIGTERM to ``interrupted`` while the drones may fly (main
-        thread only; elsewhere a no-op)."""
+        thread only; elsewhere a no-op).
+
+        ``interrupted`` takes the flight's lock, which the main thread holds for a moment
+        every step, so it must not run in the Python signal handler (that runs in the main
+        thread: a signal arriving inside the lock would wait for itself forever). The
+        handler only records the signal and writes a byte to a pipe; a watcher thread
+        reads it and calls ``interrupted``, and the commander thread also takes any
+        recorded signal at each of its wake-ups (at least ``setpoint_rate`` times a second).
+        """
         if threading.current_thread() is not threading.main_thread():
             yield
             return
-        old = {s: signal.signal(s, self.interrupted) for s in (signal.SIGINT, signal.SIGTERM)}
+        wanted = (signal.SIGINT, signal.SIGTERM)
+        read_fd, write_fd = os.pipe()
+        os.set_blocking(write_fd, False)
+        self._signal_pipe = (read_fd, write_fd)
+
+        def watch():
+            while os.read(read_fd, 64):  # end of file when ``signals`` ends
+                self._take_signals()
+
+        watcher = threading.Thread(target=watch, name="cf-signals", daemon=True)
+        watcher.start()
+        old = {s: signal.signal(s, self._record_signal) for s in wanted}
         try:
             yield
         finally:
             for s, handler in old.items():
                 signal.signal(s, handler)
+            self._signal_pipe = (None, None)
+            os.close(write_fd)
+            watcher.join(1.0)
+            os.close(read_fd)
+            self._take_signals()
 
     def _event(self, text: str) -> None:
         self.events.append((time.monotonic(), text))
@@ -398,6 +447,7 @@ class Flight:
         while not self._done.is_set():
             self._wake.wait(max(next_send - time.monotonic(), 0.0))
             self._wake.clear()
+            self._take_signals()  # in case the watcher thread has not run yet
             with self._lock:
                 request, reason = self._request, self._request_reason
             if request is not None and request != handled:

@@ -33,7 +33,7 @@ from sqp_formation.errors import ConfigError
 from sqp_formation.messages import HEADER_SIZE
 from sqp_formation.model import make_model
 from sqp_formation.obstacles import obstacle_arrays
-from sqp_formation.runtime.agent import Agent, AgentConfig
+from sqp_formation.runtime.agent import Agent, AgentConfig, real_time_config
 from sqp_formation.runtime.faults import FaultConfig
 from sqp_formation.runtime.transport import InProcessNetwork
 from sqp_formation.runtime.wire import CommandMessage, StateMessage, topic
@@ -116,7 +116,8 @@ def with_margin(scenario: Scenario, margin: float) -> Scenario:
 
 
 def make_controller(scenario: Scenario, robot: int, factory=None, margin: float = 0.0):
-    """Robot ``robot``'s controller with its goal and formation neighbours.
+    """Robot ``robot``'s controller with its goal and formation neighbours, configured
+    for real time (``runtime.agent.real_time_config``: its solver stops at half the period).
 
     Parameters
     ----------
@@ -131,7 +132,8 @@ def make_controller(scenario: Scenario, robot: int, factory=None, margin: float 
 
         factory = SQPController
     goals, neighbours, _ = formation_setup(scenario)
-    controller = factory(scenario.controller, goals[robot], robot)
+    config = real_time_config(scenario.controller, scenario.controller.mpc.dt)
+    controller = factory(config, goals[robot], robot)
     if neighbours[robot]:
         controller.set_formation(neighbours[robot])
     return controller

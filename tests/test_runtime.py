@@ -14,7 +14,7 @@ import pytest
 from sims.scenario import load_scenario
 from sims.world import make_controller, random_phases, run_virtual
 from sqp_formation.messages import PlanMessage
-from sqp_formation.runtime.agent import Agent, AgentConfig
+from sqp_formation.runtime.agent import Agent, AgentConfig, real_time_config
 from sqp_formation.runtime.align import retime
 from sqp_formation.runtime.faults import FaultConfig
 from sqp_formation.runtime.transport import Inbox, InProcessNetwork, key_matches
@@ -356,3 +356,30 @@ def test_run_async_cli_prints_the_runtime_keys(tmp_path):
 def test_threads_left_behind():
     # the real-time loop's deadline timers are cancelled: no timer thread outlives a run
     assert not [t for t in threading.enumerate() if isinstance(t, threading.Timer) and t.is_alive()]
+
+
+def test_an_agents_solver_stops_at_half_the_period_unless_configured():
+    from dataclasses import replace
+
+    from sqp_formation.errors import ConfigError
+
+    scenario = load_scenario("swap4")
+    assert scenario.controller.solver.time_limit == 0  # simulations: no wall-clock limit
+    assert make_controller(scenario, 0).config.solver.time_limit == pytest.approx(0.1)
+    own = replace(scenario.controller.solver, time_limit=0.03)
+    assert real_time_config(replace(scenario.controller, solver=own), 0.2).solver.time_limit == 0.03
+    with pytest.raises(ConfigError, match="solver_time_fraction"):
+        real_time_config(scenario.controller, 0.2, fraction=1.5)
+
+
+def test_a_solve_that_would_overrun_the_budget_falls_back_in_time():
+    from sqp_formation import ControllerConfig, MPCConfig, Obstacle, SolverConfig, SQPController
+    from sqp_formation.status import SolveStatus
+
+    slow = SolverConfig(eps_abs=1e-14, eps_rel=1e-14, max_iter=10**8, refine_eps_rel=0.0)
+    config = ControllerConfig(mpc=MPCConfig(horizon=400), solver=slow)  # about 0.3 s unlimited
+    ctl = SQPController(real_time_config(config, 0.2, fraction=0.25), (40.0, 0.0, 0.0))
+    result = ctl.step(np.zeros(3), [Obstacle((2.0, 0.05), 0.5)])
+    assert result.status is SolveStatus.TIME_LIMIT and result.fallback is not None
+    assert np.isfinite(result.command).all()
+    assert result.solve_time <= 0.05 + 0.01  # OSQP's own clock: the limit, plus one iteration

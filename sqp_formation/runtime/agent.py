@@ -31,6 +31,30 @@ log = logging.getLogger(__name__)
 
 HOLD_AFTER_PERIODS = 1.5  # a neighbour's plan is overdue this many periods after the last
 
+SOLVER_TIME_FRACTION = 0.5
+"""Share of the control period an agent's QP solver may take by default
+(``real_time_config``)."""
+
+
+def real_time_config(config, period: float, fraction: float = SOLVER_TIME_FRACTION):
+    """``config`` (a ``ControllerConfig``) as an agent runs it in real time: OSQP stops
+    after ``fraction`` of the control ``period`` (s) and the step falls back, so a solve
+    that would overrun returns in time (``solver.time_limit``). A configuration that sets
+    its own ``solver.time_limit`` (> 0) keeps it. Simulations (``simulate``) keep none:
+    there a wall-clock limit would make the closed loop depend on the machine's load.
+
+    Parameters
+    ----------
+    config : the controller configuration
+    period : control period (s), > 0
+    fraction : of the period, in (0, 1]
+    """
+    if not (isinstance(fraction, int | float) and 0 < fraction <= 1):
+        raise ConfigError("solver_time_fraction", f"must be in (0, 1], got {fraction!r}")
+    if config.solver.time_limit > 0:
+        return config
+    return replace(config, solver=replace(config.solver, time_limit=fraction * period))
+
 
 @dataclass(frozen=True)
 class AgentConfig:

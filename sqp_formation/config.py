@@ -152,6 +152,7 @@ class SolverConfig:
     max_iter : OSQP's ADMM iteration limit per QP
     polish : OSQP's solution polishing
     adaptive_rho : OSQP's adaptive step size rho
+    scaling : OSQP's Ruiz equilibration passes, re-run at every matrix update; 0 for none
     time_limit : OSQP's time limit per solve (s); 0 for none
     residual_tolerance : largest row violation accepted from a "solved" QP (row units)
     max_abs_value : a solution with a larger entry is rejected
@@ -165,6 +166,7 @@ class SolverConfig:
     max_iter: int = 4000
     polish: bool = False
     adaptive_rho: bool = True
+    scaling: int = 10
     time_limit: float = 0.0
     residual_tolerance: float = 1e-2
     max_abs_value: float = 1e5
@@ -179,6 +181,7 @@ class SolverConfig:
         positive("eps_rel", self.eps_rel, allow_zero=True)
         positive("refine_eps_rel", self.refine_eps_rel, allow_zero=True)
         integer("max_iter", self.max_iter, minimum=1)
+        integer("scaling", self.scaling, minimum=0)
         positive("time_limit", self.time_limit, allow_zero=True)
         positive("residual_tolerance", self.residual_tolerance)
         positive("max_abs_value", self.max_abs_value)

@@ -107,6 +107,7 @@ class OSQPBackend:
             max_iter=settings.max_iter,
             polishing=settings.polish,
             adaptive_rho=settings.adaptive_rho,
+            scaling=settings.scaling,
             warm_starting=True,
             **({"time_limit": settings.time_limit} if settings.time_limit > 0 else {}),
         )

@@ -556,3 +556,17 @@ def test_a_ctrl_c_that_osqp_catches_mid_solve_reaches_the_program():
     assert result.status is SolveStatus.INTERRUPTED and result.fallback is not None
     assert seen == [signal.SIGINT]
     assert np.isfinite(result.command).all()
+
+
+@pytest.mark.parametrize("passes", [0, 2, 10])
+def test_the_scaling_passes_reach_osqp(passes):
+    config = load_scenario("obstacle").controller
+    config = replace(config, solver=replace(config.solver, scaling=passes))
+    ctl = SQPController(config, (4.0, 0.0, 0.0))
+    assert ctl.backend._solver.settings.scaling == passes
+    assert np.isfinite(ctl.step(np.zeros(3), [], [], 0).command).all()
+
+
+def test_negative_scaling_is_refused():
+    with pytest.raises(ConfigError, match=r"^scaling: "):
+        SolverConfig(scaling=-1)

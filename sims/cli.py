@@ -8,6 +8,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
 
 from sims.metrics import run_metrics, summarise_runs
@@ -81,6 +82,12 @@ def _parser() -> argparse.ArgumentParser:
         "--seed", type=int, default=0, help="noise seed, and random's instance (first of --seeds)"
     )
     run.add_argument("--seeds", type=int, default=1, help="Monte Carlo runs, seeds seed..")
+    run.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes stepping the robots, each a contiguous group (same results; default 1)",
+    )
     run.add_argument("--plot", type=Path, help="write snapshot panels to this PNG")
     run.add_argument("--distance-plot", type=Path, help="write distances over time to this PNG")
     run.add_argument("--animate", type=Path, help="write an animated GIF")
@@ -205,6 +212,8 @@ def _run(args) -> int:
 
     if args.seeds < 1:
         raise ConfigError("seeds", f"must be >= 1, got {args.seeds}")
+    if args.workers < 1:
+        raise ConfigError("workers", f"must be >= 1, got {args.workers}")
     seeds = [args.seed + i for i in range(args.seeds)]
     if args.scenario == "random":  # one instance per seed
         scenarios = [_load(args, robots=args.robots, instance=seed) for seed in seeds]
@@ -215,8 +224,14 @@ def _run(args) -> int:
     logs = []
     for seed, scenario in zip(seeds, scenarios, strict=True):
         noise = ProcessNoise(args.noise, seed)
-        log = simulate(scenario, controller_factory=factory, noise=noise)
+        started = time.perf_counter()
+        log = simulate(scenario, controller_factory=factory, noise=noise, workers=args.workers)
+        wall = time.perf_counter() - started
         metrics = run_metrics(log, scenario.controller.mpc.input_weight)
+        simulated = log.times[-1] if len(log.times) > 1 else None
+        metrics["workers"] = args.workers
+        metrics["wall_time_s"] = wall  # the simulation alone (no loading, metrics, plots)
+        metrics["wall_per_simulated_s"] = None if simulated is None else wall / simulated
         metrics["controller"] = args.controller
         if args.controller != "qp":  # its own solver: SLSQP, or the BVC projection
             metrics["solver"] = {"reference": "slsqp", "bvc": "projection"}[args.controller]
@@ -301,6 +316,12 @@ def _print_run(m: dict, seeded: bool = False) -> None:
     if m["min_obstacle_clearance_m"] is not None:
         line += f", min obstacle clearance {m['min_obstacle_clearance_m']:.3f} m"
     print(line)
+    if m.get("wall_per_simulated_s") is not None:
+        workers = m["workers"]
+        print(
+            f"  wall time {m['wall_time_s']:.1f} s = {m['wall_per_simulated_s']:.2f} s per "
+            f"simulated second ({workers} process{'es' if workers > 1 else ''} stepping robots)"
+        )
     if m.get("formation_edges") is not None:
         print(
             f"  formation: {m['formation_edges']} edges, formed at "

@@ -138,6 +138,8 @@ def _run(args) -> int:
         if any(getattr(args, k) is not None for k in ("loss", "delay", "jitter")):
             raise ConfigError("async", "--loss, --delay and --jitter need --async")
         return cli._run(args)
+    if args.workers != 1:
+        raise ConfigError("workers", "not with --async (its agents run in one process)")
     return run_async(args)
 
 

@@ -6,6 +6,7 @@ import numpy as np
 
 from sims.formation_spec import FormationPlan, plan_formation
 from sims.noise import ProcessNoise
+from sims.parallel import controller_group
 from sims.run_log import QP_CLASSES, FormationPhase, RunLog
 from sims.scenario import Scenario
 from sqp_formation.controller import SQPController
@@ -26,6 +27,7 @@ def simulate(
     stop_when_reached: bool = True,
     noise: ProcessNoise | None = None,
     stall_timeout_s: float | None = None,
+    workers: int = 1,
 ) -> RunLog:
     """Run ``scenario`` in closed loop until all robots reach their goals or time is up.
 
@@ -40,12 +42,20 @@ def simulate(
 
     Parameters
     ----------
+    scenario : the robots, obstacles, controller settings, formation and events
     controller_factory : ``f(config, goal, robot_id) -> controller`` with a
         ``step(state, obstacles, messages, k)`` method; ``SQPController`` by default
+    stop_when_reached : end the run at the step all robots have reached (else run the
+        scenario's duration)
     noise : process noise (``sims.noise``); none by default
     stall_timeout_s : end an unreached run early once the robots' summed distance to their
         goals has not improved by ``STALL_PROGRESS_M`` for this long (s); the log's
         ``stalled_step`` says when. ``None`` (default) runs to the scenario's duration.
+    workers : processes that step the robots: 1 (default) steps them here, one after
+        another; W > 1 splits them into W contiguous groups, each in a worker process of
+        its own (``sims.parallel``), and gives the same log bit for bit but for the
+        measured ``step_time`` and ``solver_time``. The factory must then pickle (the
+        default, or a module-level class or function), else ValueError.
     """
     cfg = scenario.controller
     factory = controller_factory or SQPController
@@ -53,7 +63,6 @@ def simulate(
     dt, N = cfg.mpc.dt, cfg.mpc.horizon
     M = len(scenario.robots)
     goals = np.array([r.goal for r in scenario.robots], dtype=float)
-    controllers = [factory(cfg, goal, i) for i, goal in enumerate(goals)]
     noise = noise or ProcessNoise(0, 0)
     steps = int(np.ceil(scenario.duration / dt - 1e-9))
     states = np.zeros((steps + 1, M, model.nx))
@@ -72,67 +81,69 @@ def simulate(
     centres0, velocities, radii = obstacle_arrays(scenario.obstacles)
     phases: list[FormationPhase] = []
     events = list(scenario.events)
-    if scenario.formation is not None:
-        plan = plan_formation(scenario.formation, states[0, :, :2], np.arange(M))
-        goals = _apply_formation(plan, controllers, goals, scenario)
-        phases.append(FormationPhase(0.0, plan.edges, plan.lengths))
     reached_step = stalled_step = None
     stall_steps = None if stall_timeout_s is None else int(np.ceil(stall_timeout_s / dt))
     best_distance, best_step = np.inf, 0
     messages: list = []  # sent at the previous step
     packages = message_bytes = 0
     k = 0
-    for k in range(steps):
-        now = k * dt
-        while events and events[0].time <= now + 1e-9:
-            goals = _apply_event(events.pop(0), scenario, controllers, states[k], active[k], goals)
-            active[k:] = active[k]
-            plan_edges, plan_lengths = _current_graph(controllers, active[k])
-            phases.append(FormationPhase(now, plan_edges, plan_lengths))
-        if (
-            _all_reached(states[k], goals, active[k], scenario.goal_tolerance)
-            and _in_shape(states[k], phases)
-            and not events
-        ):
-            reached_step = k
-            if stop_when_reached:
-                break
-        if stall_steps is not None and not events:
-            distance = _goal_distance(states[k], goals, active[k])
-            if distance < best_distance - STALL_PROGRESS_M:
-                best_distance, best_step = distance, k
-            elif k - best_step >= stall_steps:
-                stalled_step = k
-                break
-        seen = obstacles_at(scenario.obstacles, now)
-        sent = []
-        for i, ctl in enumerate(controllers):
-            if not active[k, i]:
-                plans[k, i] = states[k, i]  # a removed robot holds where it left
-                continue
-            res = ctl.step(states[k, i], seen, messages, k)
-            commands[k, i] = res.command
-            plans[k, i] = res.plan_states
-            step_time[k, i] = res.step_time
-            solver_time[k, i] = res.solver_time
-            fallbacks[k, i] = res.used_fallback
-            statuses[k, i] = res.status.value
-            _record_classes(res, slack[k, i], multipliers[k, i])
-            infeasible[k, i] = getattr(res, "infeasible_qps", 0)
-            if res.message is not None:
-                sent.append(res.message)
-                packages, message_bytes = res.message.packages, res.message.nbytes
-        moved = model.step(states[k], commands[k]) + noise.displacement(dt, M, model.nx)
-        states[k + 1] = np.where(active[k][:, None], moved, states[k])
-        messages = sent
-    else:
-        k = steps
-        if (
-            _all_reached(states[k], goals, active[k], scenario.goal_tolerance)
-            and _in_shape(states[k], phases)
-            and not events
-        ):
-            reached_step = k
+    with controller_group(cfg, goals, factory, workers) as controllers:
+        if scenario.formation is not None:
+            plan = plan_formation(scenario.formation, states[0, :, :2], np.arange(M))
+            goals = _apply_formation(plan, controllers, goals, scenario)
+            phases.append(FormationPhase(0.0, plan.edges, plan.lengths))
+        for k in range(steps):
+            now = k * dt
+            while events and events[0].time <= now + 1e-9:
+                event = events.pop(0)
+                goals = _apply_event(event, scenario, controllers, states[k], active[k], goals)
+                active[k:] = active[k]
+                plan_edges, plan_lengths = _current_graph(controllers, active[k])
+                phases.append(FormationPhase(now, plan_edges, plan_lengths))
+            if (
+                _all_reached(states[k], goals, active[k], scenario.goal_tolerance)
+                and _in_shape(states[k], phases)
+                and not events
+            ):
+                reached_step = k
+                if stop_when_reached:
+                    break
+            if stall_steps is not None and not events:
+                distance = _goal_distance(states[k], goals, active[k])
+                if distance < best_distance - STALL_PROGRESS_M:
+                    best_distance, best_step = distance, k
+                elif k - best_step >= stall_steps:
+                    stalled_step = k
+                    break
+            seen = obstacles_at(scenario.obstacles, now)
+            results = controllers.step(k, states[k], seen, messages, active[k])
+            sent = []
+            for i, res in enumerate(results):
+                if not active[k, i]:
+                    plans[k, i] = states[k, i]  # a removed robot holds where it left
+                    continue
+                commands[k, i] = res.command
+                plans[k, i] = res.plan_states
+                step_time[k, i] = res.step_time
+                solver_time[k, i] = res.solver_time
+                fallbacks[k, i] = res.used_fallback
+                statuses[k, i] = res.status.value
+                _record_classes(res, slack[k, i], multipliers[k, i])
+                infeasible[k, i] = getattr(res, "infeasible_qps", 0)
+                if res.message is not None:
+                    sent.append(res.message)
+                    packages, message_bytes = res.message.packages, res.message.nbytes
+            moved = model.step(states[k], commands[k]) + noise.displacement(dt, M, model.nx)
+            states[k + 1] = np.where(active[k][:, None], moved, states[k])
+            messages = sent
+        else:
+            k = steps
+            if (
+                _all_reached(states[k], goals, active[k], scenario.goal_tolerance)
+                and _in_shape(states[k], phases)
+                and not events
+            ):
+                reached_step = k
     T = k  # steps taken
     times = dt * np.arange(T + 1)
     centres = centres0[None] + velocities[None] * times[:, None, None]

@@ -24,6 +24,10 @@ class ConfigError(SqpFormationError, ValueError):
         self.problem = problem
         super().__init__(f"{field}: {problem}")
 
+    def __reduce__(self):
+        # rebuilt from its two fields (and notes) when unpickled: a worker sends it back
+        return type(self), (self.field, self.problem), self.__dict__
+
 
 class DimensionError(SqpFormationError, ValueError):
     """An array passed to the controller has the wrong shape."""

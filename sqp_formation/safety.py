@@ -21,6 +21,11 @@ bias), and the two buffered halves are 2 r_safety apart. The guarantee is at the
 times (the thesis's constraint too), for pairs within reach; pairs out of reach cannot
 close a gap of 2 v_max dt + 2 r_safety in one step.
 
+Before anyone has been heard (the first step of a synchronous run, where no message has
+been sent yet) nothing is known of the neighbours, so the layer stands still for that one
+step (the runtime's agents listen before their first step for the same reason); its plan,
+re-rolled from rest, tells the others exactly where it is. From then on (d) holds.
+
 Where (d) fails (``position`` sharing, a missing or late message) the neighbour's last
 known position is used with its half-plane moved towards me by v_max dt per step of age:
 conservative, but no longer the guarantee, as with noise, where the measured positions
@@ -125,6 +130,8 @@ class SafetyLayer:
     interventions : steps whose command the layer changed
     """
 
+    _started = False  # whether velocity() has been asked before
+
     def __init__(
         self, robot_id: int, safety_radius: float, dt: float, v_max: float, bias: float = 0.0
     ):
@@ -174,7 +181,11 @@ class SafetyLayer:
         k : my control step
         """
         others, margin = self.neighbours(messages, k)
+        first, self._started = not self._started, True
         if others.shape[0] == 0:
+            if first and velocity.any():  # nobody known yet: stand still this once
+                self.interventions += 1
+                return np.zeros_like(velocity)
             return velocity
         gap = others - position
         near = np.hypot(gap[:, 0], gap[:, 1]) <= self.reach + margin

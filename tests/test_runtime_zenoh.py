@@ -181,8 +181,8 @@ def test_a_signal_stops_every_process_of_a_launch(sig):
         assert len(children) == 5, "the launcher did not start 5 processes"
         time.sleep(8.0)  # mid-run (starting takes a few seconds on a loaded machine)
         p.send_signal(sig)
-        _, err = p.communicate(timeout=30)
-        assert p.returncode != 0
+        out, err = p.communicate(timeout=30)
+        assert p.returncode != 0, f"the run ended before the signal:\n{out}\n{err}"
         assert "interrupted" in err
     finally:
         if p.poll() is None:

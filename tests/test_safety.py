@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sims.metrics import separation_metrics
-from sims.scenario import load_scenario
+from sims.scenario import RobotSpec, load_scenario
 from sims.simulator import simulate
 from sqp_formation.config import AvoidanceConfig, ControllerConfig
 from sqp_formation.errors import ConfigError
@@ -124,3 +124,26 @@ def test_the_biased_boundary_leaves_both_robots_where_they_stand_feasible():
         theirs = buffered_cell(there, here[None], np.zeros(1), R_SAFETY, bias=0.4)
         assert mine[0] @ here <= mine[1][0] + 1e-12 and theirs[0] @ there <= theirs[1][0] + 1e-12
         np.testing.assert_array_equal(mine[0], -theirs[0])  # one common line
+
+
+def test_before_anyone_is_heard_the_layer_stands_still_once():
+    layer = SafetyLayer(0, R_SAFETY, DT, V_MAX)
+    v = np.array([0.6, 0.0])
+    np.testing.assert_array_equal(layer.velocity(np.zeros(2), v, [], 0), np.zeros(2))
+    assert layer.interventions == 1
+    assert layer.velocity(np.zeros(2), v, [], 1) is v  # a lone robot then flies on
+
+
+def test_the_distance_holds_from_the_first_step_of_a_run():
+    # two robots 0.85 m apart heading at each other: at step 0 nobody has shared anything
+    # yet, so without the layer's first-step hold they would start inside 2 r_safety
+    scenario = load_scenario("swap2")
+    robots = (
+        RobotSpec((0.0, 0.0, 0.0), (3.0, 0.05, 0.0)),
+        RobotSpec((0.85, 0.0, np.pi), (-2.15, -0.05, np.pi)),
+    )
+    c = scenario.controller
+    layered = replace(c, avoidance=replace(c.avoidance, safety_layer=True))
+    log = simulate(replace(scenario, robots=robots, controller=layered, duration=2.0))
+    gaps = np.hypot(*(log.states[:, 0, :2] - log.states[:, 1, :2]).T)
+    assert gaps[0] == pytest.approx(0.85) and gaps.min() >= 2 * c.robot.safety_radius - 1e-9

@@ -12,6 +12,7 @@ is everything but the solver (step time minus solver time).
 import os
 import platform
 import resource
+import time
 
 import numpy as np
 
@@ -37,15 +38,19 @@ def time_stats(values_s) -> dict[str, float]:
     }
 
 
-def bench_scenario(scenario: Scenario, repeats: int = 5) -> dict:
+def bench_scenario(scenario: Scenario, repeats: int = 5, workers: int = 1) -> dict:
     """Run ``scenario`` ``repeats`` times; statistics over every robot-step of all runs.
 
     Parameters
     ----------
     scenario : the scenario, with its controller configuration (horizon, solver)
     repeats : closed-loop runs; their robot-steps are pooled
+    workers : processes stepping the robots (``simulate(workers=...)``); with more than
+        one the step and solver times come from the run logs and the phases are not
+        measured (NaN: the results stay in the workers)
     """
     step, solver, phases = [], [], {name: [] for name in PHASES}
+    wall = simulated = 0.0
 
     def factory(config, goal, robot_id):
         controller = SQPController(config, goal, robot_id)
@@ -63,7 +68,17 @@ def bench_scenario(scenario: Scenario, repeats: int = 5) -> dict:
         return controller
 
     for _ in range(repeats):
-        simulate(scenario, controller_factory=factory)
+        started = time.perf_counter()
+        if workers == 1:
+            log = simulate(scenario, controller_factory=factory)
+        else:
+            log = simulate(scenario, workers=workers)  # times over the robot-steps that ran
+            step.extend(log.step_time)
+            solver.extend(log.solver_time)
+            for name in PHASES:
+                phases[name].extend(np.full(log.step_time.size, np.nan))
+        wall += time.perf_counter() - started
+        simulated += float(log.times[-1])
     step_s, solver_s = np.array(step), np.array(solver)
     st, so = time_stats(step_s), time_stats(solver_s)
     return {
@@ -78,6 +93,8 @@ def bench_scenario(scenario: Scenario, repeats: int = 5) -> dict:
         "outside_solver_ms": time_stats(step_s - solver_s),
         "phases_ms": {name: time_stats(values) for name, values in phases.items()},
         "overhead_ratio_median": st["median"] / so["median"],
+        "workers": workers,
+        "wall_per_simulated_s": wall / simulated if simulated > 0 else float("nan"),
     }
 
 
@@ -96,11 +113,20 @@ def table(rows: list[dict]) -> str:
             f"{st['p95']:>10.3f}{st['p99']:>10.3f}{so['median']:>11.3f}{so['p95']:>11.3f}"
             f"{r['outside_solver_ms']['median']:>9.3f}{r['overhead_ratio_median']:>7.2f}"
         )
-        parts = ", ".join(
-            f"{name} {p['median']:.3f}/{p['p95']:.3f}" for name, p in r["phases_ms"].items()
-        )
-        lines.append(f"{'':<26}phases median/p95: {parts}")
+        wall = f"wall {r['wall_per_simulated_s']:.2f} s per simulated second"
+        if _has_phases(r):
+            parts = ", ".join(
+                f"{name} {p['median']:.3f}/{p['p95']:.3f}" for name, p in r["phases_ms"].items()
+            )
+            lines.append(f"{'':<26}phases median/p95: {parts}; {wall}")
+        else:
+            lines.append(f"{'':<26}{wall} with {r['workers']} workers (phases not measured)")
     return "\n".join(lines)
+
+
+def _has_phases(row: dict) -> bool:
+    """Whether ``row``'s phases were measured (not with several workers)."""
+    return bool(np.isfinite(row["phases_ms"]["rest"]["median"]))
 
 
 def markdown(rows: list[dict], info: dict) -> str:
@@ -108,8 +134,8 @@ def markdown(rows: list[dict], info: dict) -> str:
     head = (
         "| scenario | solver | M | N | step median (ms) | step p95 (ms) | step p99 (ms) "
         "| solver median (ms) | solver p95 (ms) | outside solver median (ms) "
-        "| step / solver | peak memory (MB) |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "| step / solver | peak memory (MB) | workers | wall per simulated s |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = [
         f"| {r['scenario']} | {r['solver']} | {r['robots']} | {r['horizon']} "
@@ -117,7 +143,8 @@ def markdown(rows: list[dict], info: dict) -> str:
         f"| {r['step_time_ms']['p99']:.3f} "
         f"| {r['solver_time_ms']['median']:.3f} | {r['solver_time_ms']['p95']:.3f} "
         f"| {r['outside_solver_ms']['median']:.3f} "
-        f"| {r['overhead_ratio_median']:.2f} | {r['peak_memory_mb']:.0f} |"
+        f"| {r['overhead_ratio_median']:.2f} | {r['peak_memory_mb']:.0f} "
+        f"| {r['workers']} | {r['wall_per_simulated_s']:.2f} |"
         for r in rows
     ]
     phase_head = (
@@ -135,17 +162,13 @@ def markdown(rows: list[dict], info: dict) -> str:
         )
         + " |"
         for r in rows
+        if _has_phases(r)
     ]
     where = f"{info['processor']}, {info['cpus']} cores, Python {info['python']}"
-    return (
-        f"Measured on {where}.\n\n"
-        + head
-        + "\n".join(lines)
-        + "\n\nThe same steps by phase:\n\n"
-        + phase_head
-        + "\n".join(phase_lines)
-        + "\n"
-    )
+    text = f"Measured on {where}.\n\n" + head + "\n".join(lines) + "\n"
+    if phase_lines:  # none with several workers
+        text += "\nThe same steps by phase:\n\n" + phase_head + "\n".join(phase_lines) + "\n"
+    return text
 
 
 def machine() -> dict:

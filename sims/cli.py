@@ -117,6 +117,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     _random_options(bench)
     bench.add_argument("--repeats", type=int, default=5, help="closed-loop runs per setting")
+    bench.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes stepping the robots (as run --workers; phases then not measured)",
+    )
     bench.add_argument("--json", type=Path, help="write the results as JSON")
     bench.add_argument("--markdown", type=Path, help="write the results as a markdown table")
 
@@ -429,7 +435,12 @@ def _bench(args) -> int:
         base = _load(args, robots=m)
         for n in horizons:
             settings.append(base.with_overrides(horizon=n))
-    rows = [bench_scenario(scenario, repeats=args.repeats) for scenario in settings]
+    if args.workers < 1:
+        raise ConfigError("workers", f"must be >= 1, got {args.workers}")
+    rows = [
+        bench_scenario(scenario, repeats=args.repeats, workers=args.workers)
+        for scenario in settings
+    ]
     print(table(rows))
     if args.json:
         args.json.write_text(json.dumps({"machine": machine(), "results": rows}, indent=2) + "\n")

@@ -55,7 +55,9 @@ def simulate(
         another; W > 1 splits them into W contiguous groups, each in a worker process of
         its own (``sims.parallel``), and gives the same log bit for bit but for the
         measured ``step_time`` and ``solver_time``. The factory must then pickle (the
-        default, or a module-level class or function), else ValueError.
+        default, or a module-level class or function), else ValueError. The workers are
+        spawned and import the calling script, so a script calls this under ``if
+        __name__ == "__main__":`` (Python's rule for ``multiprocessing``).
     """
     cfg = scenario.controller
     factory = controller_factory or SQPController

@@ -16,26 +16,12 @@ import time
 
 import numpy as np
 
+from sims.metrics import summary_stats
 from sims.scenario import Scenario
 from sims.simulator import simulate
 from sqp_formation.controller import SQPController
 
 PHASES = ("linearise", "write", "solve", "check", "rest")
-
-
-def time_stats(values_s) -> dict[str, float]:
-    """Median, mean, p95, p99 and max of times given in seconds, in milliseconds."""
-    v = 1e3 * np.asarray(values_s, dtype=float).ravel()
-    if v.size == 0:
-        return dict.fromkeys(("median", "mean", "p95", "p99", "max"), float("nan"))
-    p95, p99 = np.percentile(v, [95, 99])
-    return {
-        "median": float(np.median(v)),
-        "mean": float(np.mean(v)),
-        "p95": float(p95),
-        "p99": float(p99),
-        "max": float(np.max(v)),
-    }
 
 
 def bench_scenario(scenario: Scenario, repeats: int = 5, workers: int = 1) -> dict:
@@ -80,7 +66,7 @@ def bench_scenario(scenario: Scenario, repeats: int = 5, workers: int = 1) -> di
         wall += time.perf_counter() - started
         simulated += float(log.times[-1])
     step_s, solver_s = np.array(step), np.array(solver)
-    st, so = time_stats(step_s), time_stats(solver_s)
+    st, so = summary_stats(step_s), summary_stats(solver_s)
     return {
         "scenario": scenario.name,
         "solver": scenario.controller.solver.backend,
@@ -90,8 +76,8 @@ def bench_scenario(scenario: Scenario, repeats: int = 5, workers: int = 1) -> di
         "samples": int(step_s.size),
         "step_time_ms": st,
         "solver_time_ms": so,
-        "outside_solver_ms": time_stats(step_s - solver_s),
-        "phases_ms": {name: time_stats(values) for name, values in phases.items()},
+        "outside_solver_ms": summary_stats(step_s - solver_s),
+        "phases_ms": {name: summary_stats(values) for name, values in phases.items()},
         "overhead_ratio_median": st["median"] / so["median"],
         "workers": workers,
         "wall_per_simulated_s": wall / simulated if simulated > 0 else float("nan"),

@@ -188,7 +188,8 @@ def print_runtime(m: dict) -> None:
     loss = m["realised_loss"]
     print(
         f"  runtime: deadline misses {m['deadline_misses']}, failed steps {m['failed_steps']}, "
-        f"agent step {st['median']:.2f} ms median ({st['p95']:.2f} p95, {st['max']:.2f} max), "
+        f"agent step {st['median']:.2f} ms median ({st['p95']:.2f} p95, {st['p99']:.2f} p99, "
+        f"{st['max']:.2f} max), "
         f"message age {age['median']:.0f} ms median ({age['p95']:.0f} p95, {age['max']:.0f} max)"
     )
     print(

@@ -22,19 +22,17 @@ CLASS_KEYS = (
 
 
 def summary_stats(values_s: np.ndarray) -> dict[str, float]:
-    """Median, mean, p95 and max of times given in seconds, reported in milliseconds."""
+    """Median, mean, p95, p99 and max of times given in seconds, reported in milliseconds
+    (NaN for no values)."""
     v = 1e3 * np.asarray(values_s, dtype=float).ravel()
     if v.size == 0:
-        return {
-            "median": float("nan"),
-            "mean": float("nan"),
-            "p95": float("nan"),
-            "max": float("nan"),
-        }
+        return dict.fromkeys(("median", "mean", "p95", "p99", "max"), float("nan"))
+    p95, p99 = np.percentile(v, [95, 99])
     return {
         "median": float(np.median(v)),
         "mean": float(np.mean(v)),
-        "p95": float(np.percentile(v, 95)),
+        "p95": float(p95),
+        "p99": float(p99),
         "max": float(np.max(v)),
     }
 

@@ -463,7 +463,7 @@ class World:
 
 def _ms(values) -> dict:
     s = summary_stats(np.asarray(values, dtype=float))
-    return {k: s[k] for k in ("median", "p95", "max")}
+    return {k: s[k] for k in ("median", "p95", "p99", "max")}
 
 
 def aggregate(world: dict, agents: list[dict], wall_time: float) -> dict:

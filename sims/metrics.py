@@ -86,6 +86,42 @@ def run_metrics(log: RunLog, input_weight) -> dict:
     return out
 
 
+#: (time sample, robot, robot) distances ``nearest_distances`` holds at once: its memory
+#: stays bounded (about 120 MB of temporaries) however long the run and big the swarm
+PAIR_CHUNK = 1 << 21
+
+
+def nearest_distances(positions: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
+    """Distance from every robot to its nearest other robot, at every time sample.
+
+    Computed a block of time samples at a time, so that a long run of a big swarm needs
+    O(PAIR_CHUNK) memory, not O(T M^2).
+
+    Parameters
+    ----------
+    positions : (T, M, 2) robot positions (m)
+    active : (T, M) bool, the robots in the run (None: all); a robot out of it is nobody's
+        neighbour and has none (inf)
+
+    Returns
+    -------
+    (T, M) distances (m); inf for a robot without a neighbour in the run
+    """
+    T, M = positions.shape[:2]
+    out = np.empty((T, M))
+    block = max(1, PAIR_CHUNK // max(M * M, 1))
+    diagonal = np.arange(M)
+    for t0 in range(0, T, block):
+        p = positions[t0 : t0 + block]
+        d = np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=3)
+        d[:, diagonal, diagonal] = np.inf
+        if active is not None:
+            a = active[t0 : t0 + block]
+            d[~a[:, :, None] | ~a[:, None, :]] = np.inf
+        out[t0 : t0 + block] = d.min(axis=2)
+    return out
+
+
 def separation_metrics(log: RunLog, margin: float = 0.01) -> dict:
     """Inter-robot distances of a run.
 
@@ -96,12 +132,7 @@ def separation_metrics(log: RunLog, margin: float = 0.01) -> dict:
     M = pos.shape[1]
     if M < 2:
         return {"min_separation_m": None, "safety_intrusions": 0, "collisions": 0}
-    d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=3)  # (T+1, M, M)
-    d[:, np.arange(M), np.arange(M)] = np.inf
-    if log.active is not None:  # a removed robot has left the scene
-        gone = ~log.active
-        d[gone[:, :, None] | gone[:, None, :]] = np.inf
-    nearest = d.min(axis=2)  # (T+1, M)
+    nearest = nearest_distances(pos, log.active)  # (T+1, M); a removed robot has left
     return {
         "min_separation_m": float(nearest.min()),
         "safety_intrusions": int(np.sum(nearest < 2 * log.safety_radius - margin)),
@@ -232,10 +263,7 @@ def true_violations(log: RunLog) -> dict[str, np.ndarray | None]:
         reach = log.obstacle_radii[None, None, :] + log.safety_radius
         out["obstacle"] = np.maximum((reach - d).max(axis=2), 0.0)[active]
     if M > 1:
-        d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=3)
-        d[:, np.arange(M), np.arange(M)] = np.inf
-        d[~active[:, :, None] | ~active[:, None, :]] = np.inf
-        nearest = d.min(axis=2)
+        nearest = nearest_distances(pos, active)
         out["robot"] = np.maximum(2 * log.safety_radius - nearest, 0.0)[active]
     if log.map_bounds is not None:
         (xmin, xmax), (ymin, ymax) = log.map_bounds

@@ -20,6 +20,7 @@ from matplotlib.axes import Axes
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch
 
+from sims.metrics import nearest_distances
 from sims.run_log import RunLog
 
 _MARGIN = 0.7  # m, added around the data extents
@@ -427,11 +428,7 @@ def plot_distance_band(logs: Sequence[RunLog], path: str) -> None:
     """
     series = []
     for log in logs:
-        pos = log.states[:, :, :2]
-        d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=3)
-        M = pos.shape[1]
-        d[:, np.arange(M), np.arange(M)] = np.inf
-        series.append(d.min(axis=(1, 2)))
+        series.append(nearest_distances(log.states[:, :, :2]).min(axis=1))
     T = max(len(v) for v in series)
     values = np.array([np.pad(v, (0, T - len(v)), mode="edge") for v in series])
     t = logs[0].dt * np.arange(T)

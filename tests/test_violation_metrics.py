@@ -7,7 +7,10 @@ from typing import ClassVar
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from sims import metrics
 from sims.cli import main
 from sims.metrics import constraint_metrics, run_metrics
 from sims.run_log import FormationPhase, RunLog
@@ -188,3 +191,30 @@ def test_every_class_on_a_log_with_known_violations():
     assert none["map"]["violation_max_mm"] is None
     assert none["formation"]["violation_max_mm"] is None
     assert none["obstacle"]["violation_max_mm"] is None
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.integers(1, 9),
+    st.integers(1, 7),
+    st.integers(1, 40),
+    st.integers(0, 2**32 - 1),
+)
+def test_nearest_distances_in_blocks_are_the_whole_computation(T, M, chunk, seed):
+    rng = np.random.default_rng(seed)
+    positions = rng.uniform(-3, 3, (T, M, 2))
+    active = rng.random((T, M)) > 0.2
+    d = np.linalg.norm(positions[:, :, None] - positions[:, None], axis=3)
+    d[:, np.arange(M), np.arange(M)] = np.inf
+    d[~active[:, :, None] | ~active[:, None, :]] = np.inf
+    saved = metrics.PAIR_CHUNK
+    try:
+        metrics.PAIR_CHUNK = chunk  # blocks of one or a few time samples
+        blocked = metrics.nearest_distances(positions, active)
+        whole = metrics.nearest_distances(positions)
+    finally:
+        metrics.PAIR_CHUNK = saved
+    assert np.array_equal(blocked, d.min(axis=2))
+    d_all = np.linalg.norm(positions[:, :, None] - positions[:, None], axis=3)
+    d_all[:, np.arange(M), np.arange(M)] = np.inf
+    assert np.array_equal(whole, d_all.min(axis=2))

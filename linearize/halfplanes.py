@@ -1,6 +1,7 @@
 """Convex inner approximations of circular keep-out zones as half-planes."""
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -109,29 +110,58 @@ def buffered_halfplanes(
     theirs = np.asarray(theirs, dtype=float)
     diff = mine - theirs
     dist = np.hypot(diff[..., 0], diff[..., 1])
-    normal = diff / np.maximum(dist, 1e-12)[..., None]
-    same = dist < 1e-12
-    if same.any():
+    normal = diff / np.maximum(dist, _TINY)[..., None]
+    same = dist < _TINY
+    if np.count_nonzero(same):  # ndarray.any, without the reduction's overhead
         normal = np.where(same[..., None], np.broadcast_to(tie_break, normal.shape), normal)
-    anchor = 0.5 * (mine + theirs)
+    anchor = mine + theirs
+    anchor *= _HALF
     if propagate:
         ok = dist >= CONFLICT * keep_out
         ok[..., 0] = True
-    if propagate and not ok.all():
-        last = np.maximum.accumulate(np.where(ok, np.arange(ok.shape[-1]), 0), axis=-1)
-        kept = np.take_along_axis(normal, last[..., None], axis=-2)
-        # a conflict is a crossing: close, and on the other side of the last clear normal
-        crossing = ~ok & (np.einsum("...i,...i->...", normal, kept) < 0.0)
-        normal = np.where(crossing[..., None], kept, normal)
-        if mine_first is not None:
-            first = np.asarray(mine_first, dtype=bool)[:, None, None]
-            lead = np.where(first, mine - keep_out * normal, theirs + keep_out * normal)
-            anchor = np.where(crossing[..., None], lead, anchor)
+    if propagate and np.count_nonzero(ok) < ok.size:
+        normal, anchor = _keep_clear_normals(mine, theirs, keep_out, normal, anchor, ok, mine_first)
     if bias:
-        c, s = np.cos(bias), np.sin(bias)  # the same rotation for both: still antisymmetric
-        normal = np.stack(
-            [c * normal[..., 0] - s * normal[..., 1], s * normal[..., 0] + c * normal[..., 1]],
-            axis=-1,
-        )
-    offset = normal[..., 0] * anchor[..., 0] + normal[..., 1] * anchor[..., 1] + keep_out
+        normal = _rotated(normal, _rotation(float(bias)))
+    offset = normal[..., 0] * anchor[..., 0]
+    offset += normal[..., 1] * anchor[..., 1]
+    offset += keep_out
     return HalfPlanes(normal=normal, offset=offset)
+
+
+# 0-d float64 constants: numpy converts a Python float operand on every call, these it does not
+_TINY = np.array(1e-12)
+_HALF = np.array(0.5)
+
+
+def _keep_clear_normals(mine, theirs, keep_out, normal, anchor, ok, mine_first):
+    """``buffered_halfplanes``' conflicts: where the plans cross (``~ok`` and on the other
+    side of the last clear normal), that normal (K, N, 2) and, with ``mine_first``, the line
+    keep_out from the robot that goes first (the anchor (K, N, 2), m)."""
+    last = np.maximum.accumulate(np.where(ok, np.arange(ok.shape[-1]), 0), axis=-1)
+    kept = np.take_along_axis(normal, last[..., None], axis=-2)
+    # a conflict is a crossing: close, and on the other side of the last clear normal
+    crossing = ~ok & (np.einsum("...i,...i->...", normal, kept) < 0.0)
+    normal = np.where(crossing[..., None], kept, normal)
+    if mine_first is not None:
+        first = np.asarray(mine_first, dtype=bool)[:, None, None]
+        lead = np.where(first, mine - keep_out * normal, theirs + keep_out * normal)
+        anchor = np.where(crossing[..., None], lead, anchor)
+    return normal, anchor
+
+
+@lru_cache(maxsize=16)
+def _rotation(angle: float) -> np.ndarray:
+    """(2, 2) rows (c, s) and (-s, c), c = cos(``angle``), s = sin(``angle``) (rad): a
+    vector's x and y parts of its rotation counter-clockwise by ``angle`` (read-only)."""
+    c, s = np.cos(angle), np.sin(angle)
+    rotation = np.array([[c, s], [-s, c]])
+    rotation.setflags(write=False)
+    return rotation
+
+
+def _rotated(normal: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """``normal`` (..., 2) rotated by ``rotation`` (``_rotation``): (c x - s y, s x + c y),
+    each sum of the two products (a new array)."""
+    terms = normal[..., :, None] * rotation  # (..., 2, 2): the x and the y parts
+    return np.add(terms[..., 0, :], terms[..., 1, :])

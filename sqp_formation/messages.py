@@ -341,8 +341,7 @@ def align(
     states : (N+1, nx) float64, a new array
     valid : (N+1,) bool, rows backed by a sample or by interpolation between two
     """
-    k = integer("receiver_step", receiver_step, minimum=0)
-    N = integer("horizon", horizon, minimum=1)
+    k, N = _step_and_horizon(receiver_step, horizon)
     states, valid = _align_samples(
         message.indices, message.step, message.states[None], k, N, interpolate
     )
@@ -366,12 +365,15 @@ def align_many(
     columns : align only the first ``columns`` state columns (2: the positions, without
         heading handling); None for all nx
     """
-    k = integer("receiver_step", receiver_step, minimum=0)
-    N = integer("horizon", horizon, minimum=1)
+    k, N = _step_and_horizon(receiver_step, horizon)
     messages = list(messages)
     if not messages:
         return np.zeros((0, N + 1, 2)), np.zeros((0, N + 1), dtype=bool)
-    nx = messages[0].nx if columns is None else columns
+    first = messages[0]
+    nx = first.nx if columns is None else columns
+    if _one_group(messages):  # the usual case: one policy, all sent at the same step
+        samples = np.array([m.states[:, :nx] for m in messages])
+        return _align_samples(first.indices, first.step, samples, k, N, interpolate)
     states = np.empty((len(messages), N + 1, nx))
     valid = np.empty((len(messages), N + 1), dtype=bool)
     groups: dict = {}
@@ -384,6 +386,32 @@ def align_many(
             first.indices, first.step, samples, k, N, interpolate
         )
     return states, valid
+
+
+def _step_and_horizon(receiver_step, horizon) -> tuple[int, int]:
+    """The receiver's step k >= 0 and horizon N >= 1 as ints, checked (``integer``)."""
+    if type(receiver_step) is int and type(horizon) is int and receiver_step >= 0 and horizon >= 1:
+        return receiver_step, horizon  # the hot path: plain ints in range
+    return (
+        integer("receiver_step", receiver_step, minimum=0),
+        integer("horizon", horizon, minimum=1),
+    )
+
+
+def _one_group(messages: list) -> bool:
+    """Whether every message has the first one's step and indices (a policy's indices are
+    one shared array, ``_policy_indices``; decoded ones are compared by value)."""
+    first = messages[0]
+    step, indices = first.step, first.indices
+    key = None
+    for m in messages:
+        if m.step != step:
+            return False
+        if m.indices is not indices:
+            key = indices.tobytes() if key is None else key
+            if m.indices.tobytes() != key:
+                return False
+    return True
 
 
 @lru_cache(maxsize=256)
@@ -406,19 +434,21 @@ def _alignment_plan(indices: bytes, shift: int, N: int, interpolate: bool):
         between = (n > t[0]) & (n < t[-1]) & ~exact
         left = np.clip(np.searchsorted(t, n, side="right") - 1, 0, count - 2)[between]
         weight = ((n[between] - t[left]) / (t[left + 1] - t[left]))[None, :, None]
-    return nearest, exact | between, between, left, weight
+    valid = (exact | between)[None]
+    return nearest, valid, between, left, left + 1, 1.0 - weight, weight
 
 
 def _align_samples(indices, sent_step, samples, k, N, interpolate):
-    """Vectorised core of ``align``: samples (C, K, nx) sharing indices and step."""
+    """Vectorised core of ``align``: samples (C, K, nx) sharing indices and step; new
+    arrays states (C, N+1, nx) and valid (C, N+1)."""
     C = samples.shape[0]
     if indices.size == 1 and indices[0] == 0:
         return np.repeat(samples, N + 1, axis=1), np.ones((C, N + 1), dtype=bool)
-    nearest, valid, between, left, weight = _alignment_plan(
+    nearest, valid, between, left, right, keep, weight = _alignment_plan(
         np.asarray(indices, dtype=np.int64).tobytes(), int(sent_step - k), N, bool(interpolate)
     )
     states = samples[:, nearest]
-    valid = np.broadcast_to(valid, (C, N + 1)).copy()
+    valid = valid.repeat(C, axis=0)
     if left.size == 0:
         return states, valid
     values = samples
@@ -427,7 +457,7 @@ def _align_samples(indices, sent_step, samples, k, N, interpolate):
         values = samples.copy()
         values[:, :, HEADING_COLUMN] = np.unwrap(heading, axis=1)
         branch = heading - values[:, :, HEADING_COLUMN]  # multiples of 2 pi
-    interpolated = values[:, left] * (1.0 - weight) + values[:, left + 1] * weight
+    interpolated = values[:, left] * keep + values[:, right] * weight
     if samples.shape[2] == 3:
         interpolated[:, :, HEADING_COLUMN] += branch[:, left]
     states[:, between] = interpolated

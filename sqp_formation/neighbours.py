@@ -132,54 +132,93 @@ def robot_halfplanes(
         them at each predicted step
     """
     N = linearisation_positions.shape[0]
-    C = plans.count
+    C = plans.ids.size
     if C == 0 or slots == 0:
         return no_robot_terms(slots, N)
-    normal = np.zeros((slots, N, 2))
-    offset = np.zeros((slots, N))
-    active = np.zeros((slots, N), dtype=bool)
+    lower = plans.ids < my_id  # the neighbours that go before me
     if config.mode == "buffered" and plans.mine is not None:
-        mine = np.broadcast_to(plans.mine, plans.positions.shape)
-        tie = np.zeros((C, 1, 2))
-        tie[:, 0, 0] = np.where(my_id < plans.ids, 1.0, -1.0)  # the partner gets the opposite
+        mine = plans.mine[None]  # (1, N, 2), broadcast against the C neighbours
+        ahead = my_id < plans.ids  # I go first
         hp = buffered_halfplanes(
             mine,
             plans.positions,
             safety_radius,
-            tie,
+            _tie_break(ahead.tobytes()),
             propagate=True,
-            mine_first=my_id < plans.ids,
+            mine_first=ahead,
             bias=config.right_hand_bias,
         )
         mask = plans.valid & plans.mine_valid[None]
-        gap = None if C <= slots else np.hypot(*(mine - plans.positions).transpose(2, 0, 1))
+        gap = None if C <= slots else _distance(mine - plans.positions)
     else:  # one-sided (and the buffered mode's first step, before I have shared a plan)
         hp = circle_halfplanes(linearisation_positions[None], plans.positions, 2.0 * safety_radius)
         mask = plans.valid
         if config.mode == "priority":  # only robots with a lower id bind me
-            mask = mask & (plans.ids < my_id)[:, None]
-        diff = linearisation_positions[None] - plans.positions
-        gap = None if C <= slots else np.hypot(diff[..., 0], diff[..., 1])
+            mask = mask & lower[:, None]
+        gap = None if C <= slots else _distance(linearisation_positions[None] - plans.positions)
     # my slack against a neighbour that gives way to me (a higher id) is cheaper; at 1 the
     # terms carry no price and the QP keeps its base weights
-    factor = None
-    if config.give_way != 1.0:
-        factor = np.where(plans.ids < my_id, 1.0, 1.0 / config.give_way)  # (C,)
+    give_way = config.give_way != 1.0
     if C <= slots:
-        normal[:C], offset[:C], active[:C] = hp.normal, hp.offset, mask
+        if C == slots:  # every slot used: the arrays as they are
+            normal, offset, active = hp.normal, hp.offset, mask
+        else:
+            normal, offset, active = _padded(slots, hp.normal, hp.offset, mask)
         price = None
-        if factor is not None:
-            price = np.ones((slots, N))  # empty slots: their slack is pinned to 0
-            price[:C] = factor[:, None]
+        if give_way:
+            price = _give_way_price(lower.tobytes(), float(config.give_way), slots, N)
         return HalfPlaneTerms(normal, offset, active, price)
     # at every step the nearest `slots` neighbours (among the constraining ones) get a slot
     gap = np.where(mask, gap, np.inf)
     order = np.argsort(gap, axis=0, kind="stable")[:slots]  # (slots, N)
-    normal[:] = np.take_along_axis(hp.normal, order[..., None], axis=0)
-    offset[:] = np.take_along_axis(hp.offset, order, axis=0)
-    active[:] = np.take_along_axis(mask, order, axis=0)
-    price = None if factor is None else factor[order]  # each slot's neighbour, per step
+    normal = np.take_along_axis(hp.normal, order[..., None], axis=0)
+    offset = np.take_along_axis(hp.offset, order, axis=0)
+    active = np.take_along_axis(mask, order, axis=0)
+    price = None
+    if give_way:  # each slot's neighbour, per step
+        price = np.where(lower, 1.0, 1.0 / config.give_way)[order]
     return HalfPlaneTerms(normal, offset, active, price)
+
+
+def _distance(diff: np.ndarray) -> np.ndarray:
+    """(...) lengths of the vectors ``diff`` (..., 2) (m)."""
+    return np.hypot(diff[..., 0], diff[..., 1])
+
+
+@lru_cache(maxsize=256)
+def _tie_break(ahead: bytes) -> np.ndarray:
+    """(C, 1, 2) the buffered split's normals where two shared positions coincide: +x
+    when I go first (``ahead``: the bytes of a (C,) bool array), -x when the neighbour
+    does (its opposite); read-only, made once per pattern."""
+    first = np.frombuffer(ahead, dtype=bool)
+    tie = np.zeros((first.size, 1, 2))
+    tie[:, 0, 0] = np.where(first, 1.0, -1.0)
+    tie.setflags(write=False)
+    return tie
+
+
+@lru_cache(maxsize=256)
+def _give_way_price(lower: bytes, give_way: float, slots: int, horizon: int) -> np.ndarray:
+    """(slots, N) factor on the slack price of each neighbour slot: 1 against a neighbour
+    with a lower id, 1 / ``give_way`` against one with a higher id, 1 for the empty slots
+    (their slack is pinned to 0); ``lower`` is the bytes of the C neighbours' (C,) bool
+    "the id is lower than mine". Read-only, made once per pattern."""
+    first = np.frombuffer(lower, dtype=bool)
+    price = np.ones((slots, horizon))
+    price[: first.size] = np.where(first, 1.0, 1.0 / give_way)[:, None]
+    price.setflags(write=False)
+    return price
+
+
+def _padded(slots: int, normal: np.ndarray, offset: np.ndarray, active: np.ndarray):
+    """The C < ``slots`` neighbours' rows (C, N, ...) in the first slots of (slots, N, ...)
+    arrays, the others zero and inactive."""
+    C, N = active.shape
+    out_normal = np.zeros((slots, N, 2))
+    out_offset = np.zeros((slots, N))
+    out_active = np.zeros((slots, N), dtype=bool)
+    out_normal[:C], out_offset[:C], out_active[:C] = normal, offset, active
+    return out_normal, out_offset, out_active
 
 
 @lru_cache(maxsize=32)

@@ -17,10 +17,12 @@ from functools import lru_cache
 import numpy as np
 
 from linearize.angles import wrap_array, wrap_float
+from linearize.records import fast_init
 
 _MINUS_ONE = np.array(-1.0)  # 0-d: numpy converts a Python float operand on every call
 
 
+@fast_init
 @dataclass(frozen=True)
 class GaussNewtonTerms:
     """R residuals r_i ~= J_i . z_i + d_i with weights w_i, each over k variables.
@@ -60,26 +62,41 @@ def velocity_directions(w: np.ndarray, heading: np.ndarray, initial_phi: float, 
     """
     speed = np.hypot(w[:, 0], w[:, 1])
     threshold = max(speed_floor, 1e-9)
-    if speed.min() >= threshold:
+    if speed[speed.argmin()] >= threshold:  # speed.min(), NaN first, without its overhead
         # every stage fast (the common case): then max(speed, 1e-9) and
         # max(speed, speed_floor) are the speed itself
         return w[:, :2] / speed[:, None], speed
     fast = speed >= threshold
-    direction = w[:, :2] / np.maximum(speed, 1e-9)[:, None]
-    phi = np.arctan2(direction[:, 1], direction[:, 0]) - heading
-    source = np.maximum.accumulate(np.where(fast, np.arange(fast.size), -1))
-    held = np.where(source >= 0, phi[np.maximum(source, 0)], initial_phi)
-    psi = heading + held
-    slow = ~fast
+    direction = w[:, :2] / np.maximum(speed, _FLOOR)[:, None]
+    # [initial_phi, phi_0, ..., phi_{N-1}]: entry 1 + n is stage n's phi
+    phis = np.empty(speed.size + 1)
+    phis[0] = initial_phi
+    np.subtract(np.arctan2(direction[:, 1], direction[:, 0]), heading, out=phis[1:])
+    # per stage, 1 + the last fast stage up to it (0 for none: initial_phi)
+    source = np.maximum.accumulate(np.where(fast, _stages(speed.size), 0))
+    psi = heading + phis[source]
+    slow = (~fast).nonzero()[0]
     direction[slow, 0] = np.cos(psi[slow])
     direction[slow, 1] = np.sin(psi[slow])
     return direction, np.maximum(speed, speed_floor)
+
+
+_FLOOR = np.array(1e-9)  # 0-d: numpy converts a Python float operand on every call
+
+
+@lru_cache(maxsize=16)
+def _stages(n: int) -> np.ndarray:
+    """(n,) read-only 1..n."""
+    out = np.arange(1, n + 1)
+    out.setflags(write=False)
+    return out
 
 
 POLAR_GROUPS = ("phi", "dv", "dphi")
 """Names of the polar robot's input Gauss–Newton groups, in the QP's order."""
 
 
+@fast_init
 @dataclass(frozen=True)
 class PolarInputTerms:
     """The polar robot's phi, Delta v and Delta phi groups in factored form.

@@ -5,6 +5,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from linearize.records import fast_init
+
 CONFLICT = 1.5
 """Two shared plans closer than CONFLICT * r_safety at a step are in conflict (crossing).
 
@@ -12,6 +14,7 @@ Below 2 r_safety but above this the bisector still separates them sensibly; the 
 keeps solver tolerance (plans a few mm inside 2 r_safety) from counting as a conflict."""
 
 
+@fast_init
 @dataclass(frozen=True)
 class HalfPlanes:
     """Constraints normal . p >= offset, for a batch.
@@ -55,8 +58,8 @@ def circle_halfplanes(
     centres = np.asarray(centres, dtype=float)
     diff = np.asarray(points, dtype=float) - centres
     dist = np.hypot(diff[..., 0], diff[..., 1])
-    if dist.size and dist.min() >= 1e-9:  # the common case: no point on a centre
-        normal = diff / dist[..., None]
+    if dist.size and dist.flat[dist.argmin()] >= 1e-9:  # dist.min(), without its overhead
+        normal = diff / dist[..., None]  # the common case: no point on a centre
     else:
         degenerate = dist < 1e-9
         normal = diff / np.maximum(dist, 1e-9)[..., None]

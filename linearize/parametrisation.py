@@ -46,7 +46,9 @@ def to_polar(heading: np.ndarray, w: np.ndarray, phi_at_rest: np.ndarray | float
     phi = np.arctan2(w[..., 1], w[..., 0], out=out[..., 1])
     phi -= heading
     wrap_array(phi, out=phi)
-    if speed.size and not speed.min() > 1e-9:  # else no input is at rest (nor NaN)
+    # speed.min() (NaN first, as ndarray.min) without its overhead; else no input is at
+    # rest (nor NaN)
+    if speed.size and not speed.flat[speed.argmin()] > 1e-9:
         out[..., 1] = np.where(speed <= 1e-9, phi_at_rest, phi)
     out[..., 2] = w[..., 2]
     return out

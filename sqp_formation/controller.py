@@ -87,6 +87,17 @@ def _dual_maps(qp: MPCQuadraticProgram) -> tuple:
     return (*concatenated(with_rows), *concatenated(with_slack))
 
 
+def _shifted(rows: np.ndarray, first: np.ndarray | None = None) -> np.ndarray:
+    """``rows`` (M, d) shifted one row up, the last repeated (a new array); its first row
+    then ``first`` (d,) when given."""
+    out = np.empty(rows.shape)
+    out[:-1] = rows[1:]
+    out[-1] = rows[-1]
+    if first is not None:
+        out[0] = first
+    return out
+
+
 class SQPController(ControllerBase, Operations):
     """Convexified MPC for one robot (thesis eq. 4.10, linearised each step).
 
@@ -392,10 +403,7 @@ class SQPController(ControllerBase, Operations):
         N = self.horizon
         if self._states is None or hold:
             return np.tile(state, (N + 1, 1)), np.zeros((N, self.nu))
-        xbar = np.concatenate([self._states[1:], self._states[-1:]])
-        wbar = np.concatenate([self._inputs[1:], self._inputs[-1:]])
-        xbar[0] = state
-        return xbar, wbar
+        return _shifted(self._states, state), _shifted(self._inputs)
 
     def warm_start(self, xbar, wbar, cold: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
         """(x, y) for the solver: the last solution shifted one stage (or zeros, cold),
@@ -432,7 +440,9 @@ class SQPController(ControllerBase, Operations):
         if self.polar:
             v_max = self._v_max
             speed = np.hypot(clipped[:, 0], clipped[:, 1])
-            if speed.max() > v_max:  # else every scale below would be exactly 1
+            # speed.max() (NaN first) without its overhead; at most v_max: every scale
+            # below would be exactly 1
+            if speed[speed.argmax()] > v_max:
                 scale = np.minimum(_ONE, v_max / np.maximum(speed, _TINY_SPEED))
                 clipped[:, :2] *= scale[:, None]
         if not reroll or np.array_equal(clipped, w):

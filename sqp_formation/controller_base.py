@@ -16,6 +16,7 @@ from sqp_formation.errors import ConfigError, DimensionError
 from sqp_formation.messages import PlanMessage, SharingPolicy, make_message
 from sqp_formation.model import input_bounds, make_model
 from sqp_formation.neighbours import NeighbourPlans, gather_neighbours
+from sqp_formation.validation import all_finite
 
 
 class ControllerBase:
@@ -114,8 +115,10 @@ class ControllerBase:
         return dict(self._formation)
 
     def _check_state(self, state) -> np.ndarray:
+        """``state`` as a float array (nx,), or a DimensionError if it is not nx finite
+        numbers."""
         state = np.asarray(state, dtype=float)
-        if state.shape != (self.nx,) or not np.isfinite(state).all():
+        if state.shape != (self.nx,) or not all_finite(state):
             raise DimensionError(f"state: expected {self.nx} finite numbers, got {state!r}")
         return state
 
@@ -171,7 +174,7 @@ class ControllerBase:
 
     def _safe_command(self, u: np.ndarray) -> np.ndarray:
         """Clip to the input bounds; a non-finite command becomes braking."""
-        if not np.isfinite(u).all():
+        if not all_finite(u):
             u = np.zeros(self.nu)
             if self.polar:
                 u[1] = self._last_command[1]

@@ -36,7 +36,7 @@ from functools import lru_cache
 import numpy as np
 
 from sqp_formation.errors import DimensionError, SqpFormationError
-from sqp_formation.validation import choice, finite_number, integer
+from sqp_formation.validation import all_finite, choice, finite_number, integer
 
 SHARING_KINDS = ("position", "full", "exponential", "uniform")
 
@@ -279,19 +279,14 @@ def make_message(
             f"plan_states: expected shape ({horizon + 1}, nx), got {plan_states.shape}"
         )
     states = plan_states[indices]
-    if not np.isfinite(states).all() or not 0 <= step <= _MAX_U32 or not 0 <= sender <= _MAX_U16:
+    if not all_finite(states) or not 0 <= step <= _MAX_U32 or not 0 <= sender <= _MAX_U16:
         return PlanMessage(sender, step, time, indices, states)  # raises the precise error
     # the hot path: indices come from a validated policy, the states were just checked
     message = object.__new__(PlanMessage)
     states.setflags(write=False)
-    for name, value in (
-        ("sender", int(sender)),
-        ("step", int(step)),
-        ("time", float(time)),
-        ("indices", indices),
-        ("states", states),
-    ):
-        object.__setattr__(message, name, value)
+    message.__dict__.update(  # the fields as __init__ leaves them, without its checks
+        sender=int(sender), step=int(step), time=float(time), indices=indices, states=states
+    )
     return message
 
 

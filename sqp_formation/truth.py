@@ -27,8 +27,6 @@ from sqp_formation.errors import DimensionError
 from sqp_formation.problem import FormationTargets, RobotCircles
 from sqp_formation.subproblem import HalfPlaneTerms
 
-_MAXIMUM_REDUCE = np.maximum.reduce  # what ndarray.max calls, without the Python wrapper
-
 HARD_WEIGHT = 1e6
 """l1 weight (per m) the merit puts on a violated row of a hard class."""
 
@@ -282,8 +280,9 @@ def _map_box(bounds: tuple) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _largest(values: np.ndarray) -> float:
-    """The largest entry of ``values`` (NaN if any entry is NaN, as ``ndarray.max``)."""
-    return _MAXIMUM_REDUCE(values, axis=None)
+    """The largest entry of ``values`` (NaN if any entry is NaN, as ``ndarray.max``):
+    argmax returns the first NaN's index, and it costs less than the reduction."""
+    return values.flat[values.argmax()]
 
 
 def _map_excess(box: tuple[np.ndarray, np.ndarray], pos: np.ndarray) -> np.ndarray:
@@ -362,9 +361,9 @@ class Violations:
             out["obstacle"] = max(0.0, float(_largest(short)))
         if self._box is not None:
             out["map"] = max(0.0, float(_largest(_map_excess(self._box, pos))))
-        if robots is not None and robots.active.any():
+        if robots is not None and np.count_nonzero(robots.active):
             short = _robot_shortfall(robots, pos)
-            out["robot"] = float(max(0.0, np.max(short, where=robots.active, initial=0.0)))
+            out["robot"] = max(0.0, float(_largest(np.where(robots.active, short, -np.inf))))
         if self._band is not None and formation is not None:
             err = _band_excess(self._band, pos, formation)
             active = np.asarray(formation[2], bool) & self._formation_weighted

@@ -3,7 +3,15 @@
 import math
 from collections.abc import Sequence
 
+import numpy as np
+
 from sqp_formation.errors import ConfigError
+
+
+def all_finite(values: np.ndarray) -> bool:
+    """Whether every entry of the float array ``values`` is finite: ``np.isfinite(values)
+    .all()`` without the reduction's overhead (hot paths, small arrays)."""
+    return np.count_nonzero(np.isfinite(values)) == values.size
 
 
 def finite_number(field: str, value) -> float:

@@ -104,9 +104,9 @@ class RestDamping(Term):
     def contribute(self, point: LinearisationPoint, parts: SubproblemParts) -> None:
         """The damping where the point crawls; nothing where every stage is fast."""
         fast = point.fast
-        if fast.all():
+        if np.count_nonzero(fast) == fast.size:  # fast.all(), without its overhead
             return
-        weight = np.repeat(np.where(fast, 0.0, self.weight), 2)
+        weight = np.where(fast, 0.0, self.weight).repeat(2)
         parts.gauss_newton["rest_prox"] = GaussNewtonTerms(
             self._ones, -point.wbar[:, :2].reshape(-1), weight
         )

@@ -44,8 +44,10 @@ class SpeedPolygon(Term):
         if self.crawl is None:
             return
         fast = point.fast
+        if np.count_nonzero(fast) == fast.size:  # fast.all(): no stage crawls
+            return
         crawl = ~fast & np.logical_or.accumulate(fast)
-        if not crawl.any():
+        if not np.count_nonzero(crawl):
             return
         if self.crawl == "cone":
             f["speed_cone"] = crawl

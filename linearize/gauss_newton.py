@@ -185,21 +185,23 @@ def polar_input_factors(
     (row 0 against ``last_phi``; zero when it is None).
     """
     N = w_bar.shape[0]
-    ex, ey = direction[:, 0], direction[:, 1]
-    a, b = w_bar[:, 0], w_bar[:, 1]
+    # rows e_x, e_y and a, b copied once: numpy's calls on small contiguous rows cost about
+    # half those on strided columns
     factors = np.empty((4, N))
+    factors[2:] = direction.T
+    ex, ey = factors[2], factors[3]
+    ab = w_bar[:, :2].T.copy()
     # d phi / d(a, b) = g = (-e_y / v, e_x / v) at the linearisation point
     minus_inv = _MINUS_ONE / speed_lin
     np.multiply(ey, minus_inv, out=factors[0])
     np.multiply(ex, np.negative(minus_inv), out=factors[1])
-    factors[2:] = direction.T
     # g . w_bar and e . w_bar at once: rows (g_x, g_y) and (e_x, e_y) times (a, b)
-    parts = factors.reshape(2, 2, N) * w_bar[:, :2].T
+    parts = factors.reshape(2, 2, N) * ab
     dots = np.add(parts[:, 0], parts[:, 1])
     # per stage: v_const (v ~= e . w + v_const), J_phi . z_bar and phi_bar
     stage = np.empty((3, N))
     v_const, jz, phi_bar = stage[0], stage[1], stage[2]
-    np.subtract(np.hypot(a, b), dots[1], out=v_const)
+    np.subtract(np.hypot(ab[0], ab[1]), dots[1], out=v_const)
     np.subtract(dots[0], theta_bar, out=jz)
     wrap_array(np.arctan2(ey, ex) - theta_bar, out=phi_bar)
     steps = stage[:, 1:] - stage[:, :-1]  # their changes from stage n-1 to n

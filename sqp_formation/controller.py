@@ -266,11 +266,15 @@ class SQPController(ControllerBase, Operations):
         dual_names, dual_rows, dual_starts, slack_names, slack_vars, slack_starts = self._duals
         multipliers = slack = {}
         if dual_names:
-            largest = np.maximum.reduceat(np.absolute(solution.y.take(dual_rows)), dual_starts)
+            size = solution.y.take(dual_rows)
+            np.absolute(size, out=size)
+            largest = np.maximum.reduceat(size, dual_starts)
             multipliers = dict(zip(dual_names, largest.tolist(), strict=True))
         if slack_names:
-            used = np.add.reduceat(np.maximum(solution.x.take(slack_vars), _ZERO), slack_starts)
-            slack = dict(zip(slack_names, used.tolist(), strict=True))
+            used = solution.x.take(slack_vars)
+            np.maximum(used, _ZERO, out=used)
+            summed = np.add.reduceat(used, slack_starts)
+            slack = dict(zip(slack_names, summed.tolist(), strict=True))
         return slack, multipliers
 
     def subproblem(

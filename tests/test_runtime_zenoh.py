@@ -167,8 +167,14 @@ def test_agent_with_an_unreachable_connect_is_one_line_exit_2():
 )
 def test_a_signal_stops_every_process_of_a_launch(sig):
     """Ctrl-C (or SIGTERM) during a run: every process exits, none is left."""
+    # at half the speed swap4 takes 18.6 s once started, so 8 s after the processes exist
+    # is mid-run even when starting them takes several seconds (at full speed the run
+    # once ended before the signal on a loaded machine: 9.2 s after a slow start)
     p = subprocess.Popen(
-        [EXE, "launch", "swap4"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        [EXE, "launch", "swap4", "--set", "mpc.v_max=0.4"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     children: list[int] = []
     try:

@@ -9,6 +9,23 @@ nearest to it (``bvc.project_into_cell``), scaled back towards p_i to at most v_
 rolled out again from the new first input, so the message it shares says where the
 applied command takes it.
 
+Deadlock resolution (the right-hand rule of the BVC papers). A robot in a corner of its
+cell with its planned step pointing out of that corner is projected onto its own position
+and, with every neighbour doing the same, stands still for good: in random 64 (instances
+9, 11 and 14) two robots exactly 2 r_safety apart, each with a parked neighbour whose
+biased boundary also passes through it, stood still for the rest of the run. So when the
+planned speed is at least ``moving`` v_max and the projection keeps at most ``pinned`` of
+it (the robot is pinned), the layer flies ``right_hand_step`` instead: the planned
+direction turned clockwise in steps of 10 degrees, at the planned speed, until the cell
+lets a step of at least half of it through (each try is ``safe_step``, so it is the cell's
+nearest point, scaled back to v_max dt). Against one face that slides me along it to my
+right; in a corner, along the first of its edges met turning right. Two robots pinned on
+their common face both turn right, so they slide past each other in one sense (the
+bias's), not into each other. The layer does not know the goal: a planned speed of at
+least ``moving`` v_max stands for "not there yet". The resolution only picks another
+point of the same cell within v_max dt of me, so the guarantee below holds with it
+unchanged: it asks nothing of a step but that it ends in my buffered cell.
+
 Guarantee (the BVC argument of Zhou et al. 2017). Assume (a) synchronous steps, (b) no
 process noise, (c) every robot runs this layer, and (d) each robot knows each neighbour's
 position at the current step exactly: a sharing policy whose samples include index 1 sent
@@ -114,6 +131,48 @@ def safe_step(
     return move / dt
 
 
+def right_hand_step(
+    position: np.ndarray,
+    velocity: np.ndarray,
+    normals: np.ndarray,
+    offsets: np.ndarray,
+    dt: float,
+    v_max: float,
+    least: float = 0.5,
+    turns: int = 36,
+) -> np.ndarray:
+    """The right-hand rule: the velocity (2,) of a step kept in the cell in the first
+    direction, turning clockwise from ``velocity``'s, in which the cell keeps at least
+    ``least`` of the planned speed (else the longest such step), at most v_max (m/s).
+
+    Each candidate is ``safe_step`` of the planned speed (at most v_max) in a direction
+    turned clockwise by a multiple of 2 pi / ``turns`` from ``velocity``'s: a point of the
+    cell within v_max dt of me, so any of them keeps the cell's guarantee.
+
+    Parameters
+    ----------
+    position : (2,) my position (m)
+    velocity : (2,) the planned world velocity (m/s), nonzero
+    normals, offsets : the cell (``buffered_cell``)
+    dt : the period (s)
+    v_max : speed bound (m/s)
+    least : the fraction of the planned speed a step must keep to be taken at once
+    turns : directions tried over the full turn
+    """
+    speed = min(float(np.hypot(velocity[0], velocity[1])), v_max)
+    heading = np.arctan2(velocity[1], velocity[0]) - 2.0 * np.pi * np.arange(turns) / turns
+    best, best_length = np.zeros(2), 0.0
+    for angle in heading:
+        v = speed * np.array([np.cos(angle), np.sin(angle)])
+        step = safe_step(position, v, normals, offsets, dt, v_max)
+        length = float(np.hypot(step[0], step[1]))
+        if length >= least * speed:
+            return step
+        if length > best_length:
+            best, best_length = step, length
+    return best
+
+
 class SafetyLayer:
     """The safety layer of one robot (``AvoidanceConfig.safety_layer``).
 
@@ -124,18 +183,32 @@ class SafetyLayer:
     dt : the period (s)
     v_max : speed bound (m/s), mine and every neighbour's
     bias : rotation of the cell's boundaries (rad; ``buffered_cell``)
+    resolve : whether a pinned robot flies the right-hand rule (``right_hand_step``)
+    pinned : pinned when the cell keeps at most this fraction of the planned speed
+    moving : ... and the planned speed is at least this fraction of v_max
 
     Attributes
     ----------
     interventions : steps whose command the layer changed
+    resolutions : steps of those on which the right-hand rule was flown
     """
 
     _started = False  # whether velocity() has been asked before
 
     def __init__(
-        self, robot_id: int, safety_radius: float, dt: float, v_max: float, bias: float = 0.0
+        self,
+        robot_id: int,
+        safety_radius: float,
+        dt: float,
+        v_max: float,
+        bias: float = 0.0,
+        resolve: bool = True,
+        pinned: float = 0.1,
+        moving: float = 0.05,
     ):
         self.robot_id = int(robot_id)
+        self.resolve, self.pinned, self.moving = bool(resolve), float(pinned), float(moving)
+        self.resolutions = 0
         self.bias = float(bias)
         self.safety_radius, self.dt, self.v_max = float(safety_radius), float(dt), float(v_max)
         self.reach = 2.0 * self.v_max * self.dt + 2.0 * self.safety_radius
@@ -197,7 +270,15 @@ class SafetyLayer:
         safe = safe_step(position, velocity, normals, offsets, self.dt, self.v_max)
         if safe is not velocity:
             self.interventions += 1
+            if self.resolve:
+                speed = float(np.hypot(velocity[0], velocity[1]))
+                kept = float(np.hypot(safe[0], safe[1]))
+                if speed >= self.moving * self.v_max and kept <= self.pinned * speed:
+                    self.resolutions += 1
+                    safe = right_hand_step(
+                        position, velocity, normals, offsets, self.dt, self.v_max
+                    )
         return safe
 
 
-__all__ = ["SafetyLayer", "buffered_cell", "safe_step"]
+__all__ = ["SafetyLayer", "buffered_cell", "right_hand_step", "safe_step"]

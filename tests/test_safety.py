@@ -14,18 +14,25 @@ from sims.simulator import simulate
 from sqp_formation.config import AvoidanceConfig, ControllerConfig
 from sqp_formation.errors import ConfigError
 from sqp_formation.messages import PlanMessage
-from sqp_formation.safety import SafetyLayer, buffered_cell, safe_step
+from sqp_formation.safety import SafetyLayer, buffered_cell, right_hand_step, safe_step
 
 R_SAFETY, DT, V_MAX = 0.4, 0.2, 1.0
 
 
-def _crowd(rng: np.random.Generator, count: int) -> np.ndarray:
+def _crowd(rng: np.random.Generator, count: int, touching: bool = False) -> np.ndarray:
     """``count`` positions pairwise at least 2 r_safety apart, in a square sized to be
-    crowded (the robots reach each other within one step)."""
+    crowded (the robots reach each other within one step); ``touching``: most of them
+    placed 2 r_safety to 2 r_safety / cos(0.2) from one already placed, so that robots sit
+    on (biased) cell boundaries and in their cells' corners, where the layer pins them."""
     side = 0.9 * np.sqrt(count)
     points: list[np.ndarray] = []
     while len(points) < count:
-        p = rng.uniform(0.0, side, 2)
+        if touching and points and rng.uniform() < 0.8:
+            angle = rng.uniform(-np.pi, np.pi)
+            gap = 2 * R_SAFETY * rng.choice([1.0, rng.uniform(1.0, 1.0 / np.cos(0.2))])
+            p = points[rng.integers(len(points))] + gap * np.array([np.cos(angle), np.sin(angle)])
+        else:
+            p = rng.uniform(0.0, side, 2)
         if all(np.hypot(*(p - q)) >= 2 * R_SAFETY for q in points):
             points.append(p)
     return np.array(points)
@@ -33,10 +40,11 @@ def _crowd(rng: np.random.Generator, count: int) -> np.ndarray:
 
 @st.composite
 def crowds(draw):
-    """A crowd of 3-10 robots and their planned velocities (within v_max), from a seed."""
+    """A crowd of 3-10 robots (loose or touching) and their planned velocities (within
+    v_max), from a seed."""
     count = draw(st.integers(3, 10))
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
-    positions = _crowd(rng, count)
+    positions = _crowd(rng, count, touching=draw(st.booleans()))
     angles = rng.uniform(-np.pi, np.pi, count)
     speeds = V_MAX * np.sqrt(rng.uniform(0.0, 1.0, count))
     speeds[rng.uniform(size=count) < 0.5] = V_MAX  # half of them at full speed
@@ -147,3 +155,66 @@ def test_the_distance_holds_from_the_first_step_of_a_run():
     log = simulate(replace(scenario, robots=robots, controller=layered, duration=2.0))
     gaps = np.hypot(*(log.states[:, 0, :2] - log.states[:, 1, :2]).T)
     assert gaps[0] == pytest.approx(0.85) and gaps.min() >= 2 * c.robot.safety_radius - 1e-9
+
+
+def _wedge():
+    """Robot 53 of random 64, instance 9, at step 95 of the layered run: 61 exactly
+    2 r_safety away across its way to its goal (that pair's bias capped to 0), 37 parked
+    at its goal 0.816 m away (its biased boundary through 53 too). The cell's corner is at
+    53; the planned step, to the goal, projects onto 53 itself."""
+    unit = lambda a: np.array(a) / np.hypot(*a)  # noqa: E731
+    me = np.zeros(2)
+    others = np.array([0.8 * unit([0.49, -0.872]), 0.816 * unit([-0.773, 0.634])])
+    planned = V_MAX * unit([-0.515, -0.857])
+    return me, others, planned
+
+
+def test_a_robot_pinned_in_its_cells_corner_is_moved_along_the_edge_on_its_right():
+    me, others, planned = _wedge()
+    normals, offsets = buffered_cell(me, others, np.zeros(2), R_SAFETY, bias=0.2)
+    np.testing.assert_allclose(offsets - normals @ me, 0.0, atol=1e-12)  # a corner at me
+    assert np.hypot(*safe_step(me, planned, normals, offsets, DT, V_MAX)) < 1e-9  # pinned
+    messages = _messages(np.vstack([me, others]), 7)[1:]  # what 61 and 37 shared
+    layer = SafetyLayer(0, R_SAFETY, DT, V_MAX, bias=0.2)
+    flown = layer.velocity(me, planned, messages, 7)
+    speed = np.hypot(*flown)
+    assert 0.5 * V_MAX <= speed <= V_MAX + 1e-12  # it moves, at most v_max
+    assert np.all(normals @ (me + DT * flown) <= offsets + 1e-12)  # inside its cell
+    assert layer.resolutions == 1 and layer.interventions == 1
+    # the first direction clockwise from the planned one that the cell lets it fly: along
+    # 37's boundary (the edge on its right when it turns away from 61)
+    np.testing.assert_allclose(normals[1] @ flown, 0.0, atol=1e-12)
+    np.testing.assert_array_equal(flown, right_hand_step(me, planned, normals, offsets, DT, V_MAX))
+    still = SafetyLayer(0, R_SAFETY, DT, V_MAX, bias=0.2, resolve=False)  # the old layer
+    assert np.hypot(*still.velocity(me, planned, messages, 7)) < 1e-9
+
+
+def test_the_resolution_keeps_the_distance_when_every_robot_of_the_wedge_steps():
+    # 53, 61 and 37 as above, all layered, one synchronous step: 61 flies straight at 53
+    # (its face through it), 37 parks; 53 and 61 are both pinned
+    me, others, planned = _wedge()
+    positions = np.vstack([me, others])
+    toward = np.array([planned, -V_MAX * others[0] / np.hypot(*others[0]), np.zeros(2)])
+    layers = [SafetyLayer(i, R_SAFETY, DT, V_MAX, bias=0.2) for i in range(3)]
+    flown = _fly(layers, positions, toward, _messages(positions, 7), 7)
+    assert [lay.resolutions for lay in layers] == [1, 1, 0]
+    after = positions + DT * flown
+    gaps = np.hypot(*(after[:, None] - after[None]).transpose(2, 0, 1))
+    assert gaps[np.triu_indices(3, 1)].min() >= 2 * R_SAFETY - 1e-9
+
+
+def test_touching_crowds_exercise_the_resolution():
+    # the property test's touching crowds do pin robots, so it covers the right-hand rule
+    rng = np.random.default_rng(5)
+    resolutions = 0
+    for _ in range(40):
+        positions = _crowd(rng, 8, touching=True)
+        planned = V_MAX * (positions.mean(axis=0) - positions)  # everyone to the middle
+        layers = [SafetyLayer(i, R_SAFETY, DT, V_MAX, 0.2) for i in range(len(positions))]
+        flown = _fly(layers, positions, planned, _messages(positions, 3), 3)
+        after = positions + DT * flown
+        gaps = np.hypot(*(after[:, None] - after[None]).transpose(2, 0, 1))
+        gaps[np.diag_indices(len(after))] = np.inf
+        assert gaps.min() >= 2 * R_SAFETY - 1e-9
+        resolutions += sum(lay.resolutions for lay in layers)
+    assert resolutions > 0

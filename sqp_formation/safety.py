@@ -11,9 +11,9 @@ applied command takes it.
 
 Deadlock resolution (the right-hand rule of the BVC papers). A robot in a corner of its
 cell with its planned step pointing out of that corner is projected onto its own position
-and, with every neighbour doing the same, stands still for good: in random 64 (instances
-9, 11 and 14) two robots exactly 2 r_safety apart, each with a parked neighbour whose
-biased boundary also passes through it, stood still for the rest of the run. So when the
+and, with every neighbour doing the same, can stand still for good (BVC's known deadlock;
+docs/safety.md has a measured case: two robots exactly 2 r_safety apart, each with a
+parked neighbour whose biased boundary also passes through it). So when the
 planned speed is at least ``moving`` v_max and the projection keeps at most ``pinned`` of
 it (the robot is pinned), the layer flies ``right_hand_step`` instead: the planned
 direction turned clockwise in steps of 10 degrees, at the planned speed, until the cell

@@ -257,6 +257,9 @@ class AvoidanceConfig:
     safety_layer : keep the applied command's first step in the buffered Voronoi cell
         against every neighbour within reach (``sqp_formation.safety``: the guarantee and
         its assumptions)
+    safety_hold : the layer stands still at its first step, before anyone has been heard
+    safety_resolve : a robot pinned in a corner of its cell flies the layer's right-hand
+        rule (``safety.right_hand_step``)
     """
 
     sharing: str = "exponential"
@@ -269,11 +272,14 @@ class AvoidanceConfig:
     right_hand_bias: float = 0.2
     give_way: float = 3.0
     safety_layer: bool = False
+    safety_hold: bool = True
+    safety_resolve: bool = True
 
     def __post_init__(self):
         SharingPolicy(self.sharing, self.rate, self.stride)
-        if not isinstance(self.safety_layer, bool):
-            raise ConfigError("safety_layer", f"expected true or false, got {self.safety_layer!r}")
+        for name in ("safety_layer", "safety_hold", "safety_resolve"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(name, f"expected true or false, got {getattr(self, name)!r}")
         choice("mode", self.mode, AVOIDANCE_MODES)
         if not isinstance(self.interpolate, bool):
             raise ConfigError("interpolate", f"expected true or false, got {self.interpolate!r}")

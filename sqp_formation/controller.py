@@ -151,6 +151,8 @@ class SQPController(ControllerBase, Operations):
                 mpc.dt,
                 mpc.v_max,
                 config.avoidance.right_hand_bias,
+                resolve=config.avoidance.safety_resolve,
+                hold=config.avoidance.safety_hold,
             )
             if config.avoidance.safety_layer
             else None

@@ -186,6 +186,7 @@ class SafetyLayer:
     resolve : whether a pinned robot flies the right-hand rule (``right_hand_step``)
     pinned : pinned when the cell keeps at most this fraction of the planned speed
     moving : ... and the planned speed is at least this fraction of v_max
+    hold : whether the first step stands still when nobody has been heard yet
 
     Attributes
     ----------
@@ -205,9 +206,11 @@ class SafetyLayer:
         resolve: bool = True,
         pinned: float = 0.1,
         moving: float = 0.05,
+        hold: bool = True,
     ):
         self.robot_id = int(robot_id)
         self.resolve, self.pinned, self.moving = bool(resolve), float(pinned), float(moving)
+        self.hold = bool(hold)
         self.resolutions = 0
         self.bias = float(bias)
         self.safety_radius, self.dt, self.v_max = float(safety_radius), float(dt), float(v_max)
@@ -256,7 +259,7 @@ class SafetyLayer:
         others, margin = self.neighbours(messages, k)
         first, self._started = not self._started, True
         if others.shape[0] == 0:
-            if first and velocity.any():  # nobody known yet: stand still this once
+            if first and self.hold and velocity.any():  # nobody known yet: stand still this once
                 self.interventions += 1
                 return np.zeros_like(velocity)
             return velocity

@@ -109,9 +109,10 @@ def test_an_old_sample_is_used_with_a_margin_of_v_max_dt_per_step():
     np.testing.assert_allclose(margins, [3 * V_MAX * DT])
 
 
-def test_safety_layer_must_be_a_boolean():
-    with pytest.raises(ConfigError, match="safety_layer"):
-        AvoidanceConfig(safety_layer="yes")
+@pytest.mark.parametrize("name", ["safety_layer", "safety_hold", "safety_resolve"])
+def test_the_safety_switches_must_be_booleans(name):
+    with pytest.raises(ConfigError, match=name):
+        AvoidanceConfig(**{name: "yes"})
 
 
 def test_circle_of_eight_with_the_layer_has_no_safety_intrusion():
@@ -142,19 +143,22 @@ def test_before_anyone_is_heard_the_layer_stands_still_once():
     assert layer.velocity(np.zeros(2), v, [], 1) is v  # a lone robot then flies on
 
 
-def test_the_distance_holds_from_the_first_step_of_a_run():
+@pytest.mark.parametrize("hold", [True, False])
+def test_the_distance_holds_from_the_first_step_of_a_run(hold):
     # two robots 0.85 m apart heading at each other: at step 0 nobody has shared anything
-    # yet, so without the layer's first-step hold they would start inside 2 r_safety
+    # yet, so without the layer's first-step hold (safety_hold = false) they come inside
+    # 2 r_safety at once
     scenario = load_scenario("swap2")
     robots = (
         RobotSpec((0.0, 0.0, 0.0), (3.0, 0.05, 0.0)),
         RobotSpec((0.85, 0.0, np.pi), (-2.15, -0.05, np.pi)),
     )
     c = scenario.controller
-    layered = replace(c, avoidance=replace(c.avoidance, safety_layer=True))
+    layered = replace(c, avoidance=replace(c.avoidance, safety_layer=True, safety_hold=hold))
     log = simulate(replace(scenario, robots=robots, controller=layered, duration=2.0))
     gaps = np.hypot(*(log.states[:, 0, :2] - log.states[:, 1, :2]).T)
-    assert gaps[0] == pytest.approx(0.85) and gaps.min() >= 2 * c.robot.safety_radius - 1e-9
+    assert gaps[0] == pytest.approx(0.85)
+    assert (gaps.min() >= 2 * c.robot.safety_radius - 1e-9) == hold
 
 
 def _wedge():

@@ -114,7 +114,7 @@ def _fly(args) -> int:
     from sims import cli
     from sims.formation_spec import plan_formation
     from sims.run_log import FormationPhase
-    from sims.simulator import _all_reached, _apply_formation, _in_shape, obstacles_at
+    from sims.simulator import _apply_formation, _run_complete, obstacles_at
     from sqp_formation.controller import SQPController
     from sqp_formation.crazyflie.flight import Flight, FlightConfig, RecordingController
     from sqp_formation.crazyflie.swarm_file import check_covers, load_swarm_file
@@ -210,9 +210,7 @@ def _fly(args) -> int:
         ]
 
         def reached(states, active):
-            return _all_reached(states, goals, active, scenario.goal_tolerance) and _in_shape(
-                states, phases
-            )
+            return _run_complete(states, goals, active, scenario.goal_tolerance, phases)
 
         flight = Flight(
             plant,

@@ -115,10 +115,16 @@ class SerialControllers(ControllerGroup):
 
     def step(self, k: int, states: np.ndarray, obstacles, messages, active) -> list:
         """One control step of every active robot (see ``ControllerGroup.step``)."""
-        return [
-            ctl.step(states[i], obstacles, messages, k) if active[i] else None
-            for i, ctl in enumerate(self._controllers)
-        ]
+        return _step_all(self._controllers, k, states, obstacles, messages, active)
+
+
+def _step_all(controllers: Sequence, k: int, states, obstacles, messages, active) -> list:
+    """``controllers[j].step`` at step ``k`` with row j of ``states`` for every j with
+    ``active[j]`` (None for the others), in order: the serial group's and a worker's step."""
+    return [
+        ctl.step(states[j], obstacles, messages, k) if active[j] else None
+        for j, ctl in enumerate(controllers)
+    ]
 
 
 class RemoteController:
@@ -388,10 +394,7 @@ def _handle(controllers: list, first: int, request: tuple) -> tuple:
     kind = request[0]
     if kind == "step":
         _, k, states, obstacles, messages, active = request
-        return "ok", [
-            ctl.step(states[j], obstacles, messages, k) if active[j] else None
-            for j, ctl in enumerate(controllers)
-        ]
+        return "ok", _step_all(controllers, k, states, obstacles, messages, active)
     if kind == "call":
         _, robot, name, args, kwargs = request
         return "ok", getattr(controllers[robot - first], name)(*args, **kwargs)

@@ -102,11 +102,7 @@ def simulate(
                 active[k:] = active[k]
                 plan_edges, plan_lengths = _current_graph(controllers, active[k])
                 phases.append(FormationPhase(now, plan_edges, plan_lengths))
-            if (
-                _all_reached(states[k], goals, active[k], scenario.goal_tolerance)
-                and _in_shape(states[k], phases)
-                and not events
-            ):
+            if _run_complete(states[k], goals, active[k], scenario.goal_tolerance, phases, events):
                 reached_step = k
                 if stop_when_reached:
                     break
@@ -140,11 +136,7 @@ def simulate(
             messages = sent
         else:
             k = steps
-            if (
-                _all_reached(states[k], goals, active[k], scenario.goal_tolerance)
-                and _in_shape(states[k], phases)
-                and not events
-            ):
+            if _run_complete(states[k], goals, active[k], scenario.goal_tolerance, phases, events):
                 reached_step = k
     T = k  # steps taken
     times = dt * np.arange(T + 1)
@@ -256,6 +248,16 @@ def _in_shape(states: np.ndarray, phases, tolerance: float = 0.05) -> bool:
     e = phases[-1].edges
     d = np.linalg.norm(states[e[:, 0], :2] - states[e[:, 1], :2], axis=1)
     return bool(np.all(np.abs(d - phases[-1].lengths) <= tolerance * phases[-1].lengths))
+
+
+def _run_complete(
+    states: np.ndarray, goals: np.ndarray, active, tolerance: float, phases, events=()
+) -> bool:
+    """Whether the run has reached its end: every ``active`` robot within ``tolerance`` (m)
+    of its goal, in the formation's shape (the last of ``phases``), and no event to come."""
+    return (
+        _all_reached(states, goals, active, tolerance) and _in_shape(states, phases) and not events
+    )
 
 
 def _all_reached(states: np.ndarray, goals: np.ndarray, active, tolerance: float) -> bool:

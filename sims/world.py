@@ -28,7 +28,7 @@ from sims.metrics import run_metrics, summary_stats
 from sims.noise import ProcessNoise
 from sims.run_log import FormationPhase, RunLog
 from sims.scenario import Scenario
-from sims.simulator import _all_reached, _apply_formation, _in_shape, obstacles_at
+from sims.simulator import _all_reached, _apply_formation, _run_complete, obstacles_at
 from sqp_formation.errors import ConfigError
 from sqp_formation.messages import HEADER_SIZE
 from sqp_formation.model import make_model
@@ -364,9 +364,7 @@ class World:
 
     def _reached(self, which) -> bool:
         tol = self.scenario.goal_tolerance
-        return _all_reached(self.state, self.goals, which, tol) and _in_shape(
-            self.state, self.phases
-        )
+        return _run_complete(self.state, self.goals, which, tol, self.phases)
 
     def robots_reached(self) -> list[bool]:
         """Per robot, whether it is within the goal tolerance now."""

@@ -163,10 +163,13 @@ class SQPController(ControllerBase, Operations):
     # -- state -----------------------------------------------------------------------
     def reset(self) -> None:
         """Forget the plan (its inputs internal), the warm start, the last applied input,
-        the message, the step count, the formation neighbours and the last robot rows."""
+        the message, the step count, the formation neighbours, the last robot rows and the
+        safety layer's first step."""
         super().reset()
         self._warm: tuple[np.ndarray, np.ndarray] | None = None
         self._last_robot_terms: HalfPlaneTerms | None = None
+        if self.safety is not None:  # a new run: nobody has been heard yet
+            self.safety.reset()
 
     @property
     def has_plan(self) -> bool:

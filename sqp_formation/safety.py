@@ -194,8 +194,6 @@ class SafetyLayer:
     resolutions : steps of those on which the right-hand rule was flown
     """
 
-    _started = False  # whether velocity() has been asked before
-
     def __init__(
         self,
         robot_id: int,
@@ -211,11 +209,16 @@ class SafetyLayer:
         self.robot_id = int(robot_id)
         self.resolve, self.pinned, self.moving = bool(resolve), float(pinned), float(moving)
         self.hold = bool(hold)
-        self.resolutions = 0
         self.bias = float(bias)
         self.safety_radius, self.dt, self.v_max = float(safety_radius), float(dt), float(v_max)
         self.reach = 2.0 * self.v_max * self.dt + 2.0 * self.safety_radius
-        self.interventions = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Start again: the next ``velocity`` is a first step (the hold applies), and the
+        counts are zero."""
+        self._started = False  # whether velocity() has been asked since the reset
+        self.interventions = self.resolutions = 0
 
     def neighbours(self, messages, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The senders' positions (C, 2) at my step ``k`` and their margins (C,) (m).

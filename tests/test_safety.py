@@ -12,6 +12,7 @@ from sims.metrics import separation_metrics
 from sims.scenario import RobotSpec, load_scenario
 from sims.simulator import simulate
 from sqp_formation.config import AvoidanceConfig, ControllerConfig
+from sqp_formation.controller import SQPController
 from sqp_formation.errors import ConfigError
 from sqp_formation.messages import PlanMessage
 from sqp_formation.safety import SafetyLayer, buffered_cell, right_hand_step, safe_step
@@ -141,6 +142,24 @@ def test_before_anyone_is_heard_the_layer_stands_still_once():
     np.testing.assert_array_equal(layer.velocity(np.zeros(2), v, [], 0), np.zeros(2))
     assert layer.interventions == 1
     assert layer.velocity(np.zeros(2), v, [], 1) is v  # a lone robot then flies on
+
+
+def test_a_reset_controller_holds_its_first_step_again():
+    # reset() starts a new run: nobody has been heard in it yet, so the hold applies again
+    c = ControllerConfig()
+    layered = replace(c, avoidance=replace(c.avoidance, safety_layer=True))
+    controller = SQPController(layered, (3.0, 0.0, 0.0), robot_id=0)
+    state = np.zeros(3)
+    first = controller.step(state, k=0)
+    assert first.plan_states[1, :2] == pytest.approx(state[:2])  # held: nobody heard yet
+    moved = controller.step(state, k=1)
+    assert np.hypot(*(moved.plan_states[1, :2] - state[:2])) > 0.0
+    controller.reset()
+    again = controller.step(state, k=0)
+    assert again.plan_states[1, :2] == pytest.approx(state[:2])  # held again
+    # the same plan (OSQP's own state, kept across the reset, moves it by rounding only)
+    np.testing.assert_allclose(again.plan_states, first.plan_states, atol=1e-9)
+    assert controller.safety.interventions == 1
 
 
 @pytest.mark.parametrize("hold", [True, False])

@@ -141,6 +141,14 @@ class SQPController(ControllerBase, Operations):
         self._policy = config.avoidance.policy
         self._v_max = mpc.v_max
         self._robot_origin = config.solver.origin == "robot"
+        solver = config.solver
+        # QP data beyond this size (m): OSQP's tolerance can exceed our residual check
+        self._world_reach = (
+            max(solver.residual_tolerance - solver.eps_abs, 0.0) / solver.eps_rel
+            if solver.eps_rel > 0
+            else np.inf
+        )
+        self.centred_retries = 0  # world-coordinate QPs solved again centred on the robot
         self._clock = [0.0, 0.0, 0.0]  # per-step phase clocks (s; ``_phases``)
         self._duals = _dual_maps(self.qp)
         self._violations = truth.Violations(config)
@@ -467,10 +475,37 @@ class SQPController(ControllerBase, Operations):
 
     def _solve(self, state: np.ndarray, warm):
         """The QP as written, by the back-end, in world coordinates or (``solver.origin =
-        "robot"``) in coordinates centred on the measured position."""
+        "robot"``) in coordinates centred on the measured position.
+
+        OSQP stops once its residuals are within eps_abs + eps_rel times the size of the
+        data, and in world coordinates that size grows with the distance of the robot,
+        its neighbours and obstacles from the origin: once the largest finite bound
+        exceeds ``(residual_tolerance - eps_abs) / eps_rel`` (9 m at the defaults) a QP
+        OSQP calls solved can fail our residual check for no other reason. Then a
+        world-coordinate solve that fails the check is solved once more centred on the
+        robot (the same QP); its times and iterations are added to the first's.
+        """
         qp = self.qp
         if not self._robot_origin:
-            return self.backend.solve(warm[0], warm[1], hessian_changed=qp.has_gauss_newton)
+            result = self.backend.solve(warm[0], warm[1], hessian_changed=qp.has_gauss_newton)
+            if (
+                result.status is not SolveStatus.RESIDUAL_CHECK_FAILED
+                or qp.data_size() <= self._world_reach
+            ):
+                return result
+            self.centred_retries += 1
+            again = self._solve_centred(state, warm)
+            return replace(
+                again,
+                iterations=result.iterations + again.iterations,
+                solver_time=result.solver_time + again.solver_time,
+                solve_time=result.solve_time + again.solve_time,
+            )
+        return self._solve_centred(state, warm)
+
+    def _solve_centred(self, state: np.ndarray, warm) -> QPSolution:
+        """The QP as written, solved in coordinates centred on the measured position."""
+        qp = self.qp
         offset = qp.origin_offset(state[:2])
         with qp.shifted(offset):
             result = self.backend.solve(

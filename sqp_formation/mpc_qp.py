@@ -743,6 +743,16 @@ class MPCQuadraticProgram:
         finally:
             self.q[:], self.l[:], self.u[:] = saved
 
+    def data_size(self) -> float:
+        """The largest finite bound magnitude, max |l_i| and |u_i| over finite entries
+        (row units: m for positions and half-planes); 0 with none."""
+        size = 0.0
+        for bound in (self.l, self.u):
+            finite = np.abs(bound[np.abs(bound) < INF])
+            if finite.size:
+                size = max(size, float(finite.max()))
+        return size
+
     def _hessian_matvec(self, z: np.ndarray) -> np.ndarray:
         """P z (n,) with the full symmetric P from its stored upper triangle."""
         P = self.P

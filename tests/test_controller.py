@@ -250,8 +250,9 @@ def test_robot_centred_qp_has_the_world_qps_minimiser():
     np.testing.assert_allclose(plans["robot"], plans["world"], atol=1e-5)
 
 
-def _moved(scenario, dx: float, dy: float):
-    """The scenario with every position (robots, obstacles, map) moved by (dx, dy) m."""
+def _moved(scenario, dx: float, dy: float, origin: str = "robot"):
+    """The scenario with every position (robots, obstacles, map) moved by (dx, dy) m, its
+    QPs in ``origin`` coordinates."""
     from dataclasses import replace
 
     robots = tuple(
@@ -266,9 +267,11 @@ def _moved(scenario, dx: float, dy: float):
         replace(o, position=(o.position[0] + dx, o.position[1] + dy)) for o in scenario.obstacles
     )
     c = scenario.controller
-    (x0, x1), (y0, y1) = c.mpc.map_bounds
-    mpc = replace(c.mpc, map_bounds=((x0 + dx, x1 + dx), (y0 + dy, y1 + dy)))
-    solver = replace(c.solver, origin="robot")
+    mpc = c.mpc
+    if mpc.map_bounds is not None:
+        (x0, x1), (y0, y1) = mpc.map_bounds
+        mpc = replace(mpc, map_bounds=((x0 + dx, x1 + dx), (y0 + dy, y1 + dy)))
+    solver = replace(c.solver, origin=origin)
     return replace(
         scenario, robots=robots, obstacles=obstacles, controller=replace(c, mpc=mpc, solver=solver)
     )
@@ -288,6 +291,27 @@ def test_robot_centred_closed_loop_does_not_depend_on_the_world_origin():
         assert m["reached"] and m["fallbacks"] == 0
     assert abs(runs[0]["mean_path_length_m"] - runs[1]["mean_path_length_m"]) < 1e-3
     assert runs[0]["travel_time_s"] == runs[1]["travel_time_s"]
+
+
+def test_world_qps_far_out_that_fail_the_check_are_solved_centred_on_the_robot():
+    # swap4 60 m out in world coordinates: OSQP's relative tolerance lets solutions through
+    # that fail the 1 cm residual check (without the second solve: 406 fallbacks, and the
+    # swap never completes); with its QP data under 9 m (at the origin) nothing is solved twice
+    from sims.metrics import run_metrics
+
+    base = load_scenario("swap4")
+    for dx, far in ((0.0, False), (60.0, True)):
+        controllers: list[SQPController] = []
+
+        def factory(config, goal, robot_id, made=controllers):
+            made.append(SQPController(config, goal, robot_id))
+            return made[-1]
+
+        log = simulate(_moved(base, dx, dx, origin="world"), controller_factory=factory)
+        m = run_metrics(log, base.controller.mpc.input_weight)
+        assert m["reached"] and m["fallbacks"] == 0
+        retries = sum(c.centred_retries for c in controllers)
+        assert (retries > 0) == far, retries
 
 
 def test_unknown_origin_names_the_field():

@@ -189,3 +189,16 @@ def test_pattern_is_fixed_at_setup():
         q = ctl.model.step(q, ctl.step(q, OBSTACLES[:1] if k % 2 else OBSTACLES).command)
         assert (ctl.qp.A.nnz, ctl.qp.P.nnz) == nnz
         np.testing.assert_array_equal(ctl.qp.A.indices, indices)
+
+
+def test_data_size_is_the_largest_finite_bound():
+    cfg = config("soft")
+    ctl, q, obs = drive(cfg, 3)
+    qp = ctl.qp
+    qp.write(ctl.subproblem(q, obs))
+    bounds = np.concatenate([qp.l, qp.u])
+    finite = bounds[np.abs(bounds) < 1e30]
+    assert np.any(np.abs(bounds) >= 1e30)  # infinite bounds exist and are left out
+    assert qp.data_size() == np.max(np.abs(finite))
+    qp.l[qp.init_rows[0]] = -37.5  # the measured x far out
+    assert qp.data_size() == 37.5

@@ -23,7 +23,7 @@ bench: $(BIN)/sqp-formation
 	mkdir -p out/bench
 	$(BIN)/sqp-formation bench obstacle --horizon 10 --horizon 20 --horizon 40 --horizon 60 \
 		--horizon 70 --repeats 10 --json out/bench/horizon.json --markdown out/bench/horizon.md
-	$(BIN)/sqp-formation bench circle --robots 8,16,32,64 --repeats 1 \
+	$(BIN)/sqp-formation bench circle --robots 8,16,32,64,128,256 --repeats 1 --workers 2 \
 		--json out/bench/robots.json --markdown out/bench/robots.md
 	$(BIN)/sqp-formation bench swap4 --horizon 20 --repeats 3 --json out/bench/osqp.json \
 		--markdown out/bench/osqp.md

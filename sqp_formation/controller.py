@@ -483,7 +483,8 @@ class SQPController(ControllerBase, Operations):
         exceeds ``(residual_tolerance - eps_abs) / eps_rel`` (9 m at the defaults) a QP
         OSQP calls solved can fail our residual check for no other reason. Then a
         world-coordinate solve that fails the check is solved once more centred on the
-        robot (the same QP); its times and iterations are added to the first's.
+        robot (the same QP); its times and iterations are added to the first's. Under
+        ``solver.time_limit`` each of the two solves has that limit.
         """
         qp = self.qp
         if not self._robot_origin:

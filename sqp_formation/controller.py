@@ -140,10 +140,10 @@ class SQPController(ControllerBase, Operations):
         # configuration constants read every step (some are properties that build objects)
         self._policy = config.avoidance.policy
         self._v_max = mpc.v_max
-        self._robot_origin = config.solver.origin == "robot"
         solver = config.solver
+        self._robot_origin = solver.origin == "robot"
         # QP data beyond this size (m): OSQP's tolerance can exceed our residual check
-        self._world_reach = (
+        self._centred_beyond = (
             max(solver.residual_tolerance - solver.eps_abs, 0.0) / solver.eps_rel
             if solver.eps_rel > 0
             else np.inf
@@ -491,7 +491,7 @@ class SQPController(ControllerBase, Operations):
             result = self.backend.solve(warm[0], warm[1], hessian_changed=qp.has_gauss_newton)
             if (
                 result.status is not SolveStatus.RESIDUAL_CHECK_FAILED
-                or qp.data_size() <= self._world_reach
+                or qp.data_size() <= self._centred_beyond
             ):
                 return result
             self.centred_retries += 1

@@ -260,6 +260,9 @@ class AvoidanceConfig:
     safety_hold : the layer stands still at its first step, before anyone has been heard
     safety_resolve : a robot pinned in a corner of its cell flies the layer's right-hand
         rule (``safety.right_hand_step``)
+    safety_slide : each line of the layer's cell slides along its normal just far enough
+        that both robots' shared next positions are on their sides, where possible
+        (``safety.buffered_cell``)
     """
 
     sharing: str = "exponential"
@@ -274,10 +277,11 @@ class AvoidanceConfig:
     safety_layer: bool = False
     safety_hold: bool = True
     safety_resolve: bool = True
+    safety_slide: bool = False
 
     def __post_init__(self):
         SharingPolicy(self.sharing, self.rate, self.stride)
-        for name in ("safety_layer", "safety_hold", "safety_resolve"):
+        for name in ("safety_layer", "safety_hold", "safety_resolve", "safety_slide"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(name, f"expected true or false, got {getattr(self, name)!r}")
         choice("mode", self.mode, AVOIDANCE_MODES)

@@ -161,6 +161,7 @@ class SQPController(ControllerBase, Operations):
                 config.avoidance.right_hand_bias,
                 resolve=config.avoidance.safety_resolve,
                 hold=config.avoidance.safety_hold,
+                slide=config.avoidance.safety_slide,
             )
             if config.avoidance.safety_layer
             else None
@@ -224,7 +225,7 @@ class SQPController(ControllerBase, Operations):
             self._warm = None
         if self.safety is not None:
             w0 = inputs[0, :2]
-            safe = self.safety.velocity(state[:2], w0, gathered.messages, k)
+            safe = self.safety.velocity(state[:2], w0, gathered.messages, k, self._sent)
             if safe is not w0:  # re-plan from the first input the robot will fly
                 inputs = inputs.copy()
                 inputs[0, :2] = safe

@@ -38,6 +38,19 @@ bias), and the two buffered halves are 2 r_safety apart. The guarantee is at the
 times (the thesis's constraint too), for pairs within reach; pairs out of reach cannot
 close a gap of 2 v_max dt + 2 r_safety in one step.
 
+Sliding lines (``safety_slide``). The argument needs one common line per pair, not the
+bisector: any line both robots compute alike, with both current positions at least
+r_safety on their own side of it, keeps the pair apart and leaves standing still feasible.
+With ``slide`` the line keeps the bisector's normal and slides along it just far enough
+that both robots' shared positions at the next step (their plans sent at the previous
+step, so both know both) are on their sides, where some such line exists; it stays the
+bisector where both already fit or cannot both fit. Both can still stand still.
+Each figure of the partner's computation is the exact negation of mine (``_slid``), so the
+two lines coincide. Where a position is not known exactly (a margin) or no plan sample
+at the next step was shared, the line stays the bisector. The cell then moves with where
+the pair is heading: a robot may close up behind a neighbour that moves away, as far as
+their plans said.
+
 Before anyone has been heard (the first step of a synchronous run, where no message has
 been sent yet) nothing is known of the neighbours, so the layer stands still for that one
 step (the runtime's agents listen before their first step for the same reason); its plan,
@@ -60,6 +73,7 @@ def buffered_cell(
     margin: np.ndarray,
     safety_radius: float,
     bias: float = 0.0,
+    slide: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Half-planes ``normals @ p <= offsets`` of my buffered Voronoi cell.
 
@@ -76,6 +90,14 @@ def buffered_cell(
     margin : (C,) extra buffer per neighbour (m): 0 when p_j is known exactly
     safety_radius : r_safety (m)
     bias : rotation of every boundary (rad), |bias| < pi / 2
+    slide : (my shared positions at this step and the next (2,) each, the neighbours' at
+        the next step (C, 2), NaN where unknown), or None. Where a neighbour's margin is
+        0, both are known and both planned steps fit on their sides of some line with this
+        normal, the bisector slides along the normal just far enough that they do (not at
+        all if they already fit): ``n . p_i + r + m_i <= line <= n . p_j - r - m_j``, m
+        the planned move towards the other, p the shared positions. Both robots can then
+        also stand still, and the partner computes exactly the negated figures, so both
+        keep the same line
 
     Returns
     -------
@@ -96,8 +118,33 @@ def buffered_cell(
             axis=1,
         )
     midpoints = 0.5 * (position + neighbours[keep])
-    offsets = np.einsum("ij,ij->i", normals, midpoints) - safety_radius - margin[keep]
+    line = np.einsum("ij,ij->i", normals, midpoints)
+    if slide is not None:
+        shared = (slide[0], slide[1], slide[2][keep])
+        line = _slid(line, normals, neighbours[keep], margin[keep], shared, safety_radius)
+    offsets = line - safety_radius - margin[keep]
     return normals, offsets
+
+
+def _dot(n: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """n_0 p_0 + n_1 p_1 row by row, in this order (the partner's is its exact negation)."""
+    return n[:, 0] * p[..., 0] + n[:, 1] * p[..., 1]
+
+
+def _slid(line, normals, neighbours, margin, shared, r):
+    """``buffered_cell``'s lines slid just far enough that both robots' planned next
+    positions are on their sides, where that is possible. ``shared`` = (my shared position
+    now (2,), next (2,), the neighbours' next (C, 2)): only what both robots of a pair
+    know, so both take the same decisions."""
+    mine_now, mine_next, theirs_next = shared
+    here, there = _dot(normals, mine_now), _dot(normals, neighbours)
+    # how far each plan moves towards the other along the normal (0 if away)
+    mine = np.maximum(_dot(normals, mine_next) - here, 0.0)
+    theirs = np.maximum(there - _dot(normals, theirs_next), 0.0)
+    lo = here + r + mine  # my planned step fits on my side
+    hi = there - r - theirs  # and the neighbour's on its side
+    usable = (margin == 0.0) & np.isfinite(lo) & np.isfinite(hi) & (lo <= hi)
+    return np.where(usable, np.minimum(np.maximum(line, lo), hi), line)
 
 
 def safe_step(
@@ -205,10 +252,12 @@ class SafetyLayer:
         pinned: float = 0.1,
         moving: float = 0.05,
         hold: bool = True,
+        slide: bool = False,
     ):
         self.robot_id = int(robot_id)
         self.resolve, self.pinned, self.moving = bool(resolve), float(pinned), float(moving)
         self.hold = bool(hold)
+        self.slide = bool(slide)
         self.bias = float(bias)
         self.safety_radius, self.dt, self.v_max = float(safety_radius), float(dt), float(v_max)
         self.reach = 2.0 * self.v_max * self.dt + 2.0 * self.safety_radius
@@ -237,18 +286,19 @@ class SafetyLayer:
             if m.sender != self.robot_id:
                 groups.setdefault((m.step, m.indices.tobytes()), []).append(m)
         if not groups:
-            return np.zeros((0, 2)), np.zeros(0)
-        positions, margins = [], []
+            return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2))
+        positions, margins, nexts = [], [], []
         for group in groups.values():
-            times = group[0].step + np.asarray(group[0].indices)
-            before = np.flatnonzero(times <= k)
-            i = int(before[-1]) if before.size else 0
+            i, age, j = _samples(group[0], k)
             positions.append(np.array([m.states[i, :2] for m in group], dtype=float))
-            age = max(k - int(times[i]), 0)
             margins.append(np.full(len(group), self.v_max * self.dt * age))
-        return np.concatenate(positions), np.concatenate(margins)
+            following = np.full((len(group), 2), np.nan)
+            if j is not None:
+                following[:] = [m.states[j, :2] for m in group]
+            nexts.append(following)
+        return np.concatenate(positions), np.concatenate(margins), np.concatenate(nexts)
 
-    def velocity(self, position: np.ndarray, velocity: np.ndarray, messages, k: int):
+    def velocity(self, position: np.ndarray, velocity: np.ndarray, messages, k: int, mine=None):
         """The world velocity (2,) to fly now: ``velocity`` kept in my buffered cell
         against the neighbours within reach.
 
@@ -258,8 +308,9 @@ class SafetyLayer:
         velocity : (2,) the planned world velocity (m/s)
         messages : the messages received this step
         k : my control step
+        mine : the message I sent last (its next position slides the lines, ``slide``)
         """
-        others, margin = self.neighbours(messages, k)
+        others, margin, nexts = self.neighbours(messages, k)
         first, self._started = not self._started, True
         if others.shape[0] == 0:
             if first and self.hold and velocity.any():  # nobody known yet: stand still this once
@@ -270,8 +321,13 @@ class SafetyLayer:
         near = np.hypot(gap[:, 0], gap[:, 1]) <= self.reach + margin
         if not near.any():
             return velocity
+        slide = None
+        if self.slide and mine is not None:
+            i, age, j = _samples(mine, k)
+            if age == 0 and j is not None:
+                slide = (mine.states[i, :2], mine.states[j, :2], nexts[near])
         normals, offsets = buffered_cell(
-            position, others[near], margin[near], self.safety_radius, self.bias
+            position, others[near], margin[near], self.safety_radius, self.bias, slide
         )
         safe = safe_step(position, velocity, normals, offsets, self.dt, self.v_max)
         if safe is not velocity:
@@ -285,6 +341,17 @@ class SafetyLayer:
                         position, velocity, normals, offsets, self.dt, self.v_max
                     )
         return safe
+
+
+def _samples(message, k: int) -> tuple[int, int, int | None]:
+    """(index of ``message``'s latest sample at or before step ``k``, that sample's age in
+    steps, index of its sample at step k + 1 if it is the next one, else None)."""
+    times = message.step + np.asarray(message.indices)
+    before = np.flatnonzero(times <= k)
+    i = int(before[-1]) if before.size else 0
+    age = max(k - int(times[i]), 0)
+    j = i + 1 if age == 0 and i + 1 < times.size and times[i + 1] == k + 1 else None
+    return i, age, j
 
 
 __all__ = ["SafetyLayer", "buffered_cell", "right_hand_step", "safe_step"]

@@ -82,6 +82,85 @@ def test_one_synchronous_step_keeps_every_pair_at_least_two_safety_radii_apart(c
     assert gaps.min() >= 2 * R_SAFETY - 1e-9
 
 
+def _plan_messages(positions: np.ndarray, following: np.ndarray, k: int) -> list[PlanMessage]:
+    """What every robot shared at k - 1: samples 0, 1 (where it is now) and 2 (where its
+    plan went at k + 1)."""
+    return [
+        PlanMessage(j, k - 1, (k - 1) * DT, np.array([0, 1, 2]), np.stack([p - 0.01, p, q]))
+        for j, (p, q) in enumerate(zip(positions, following, strict=True))
+    ]
+
+
+@settings(max_examples=300, deadline=None)
+@given(crowds(), st.sampled_from([0.0, 0.2, -0.5]), st.integers(0, 2**32 - 1))
+def test_with_sliding_lines_one_synchronous_step_keeps_every_pair_apart(crowd, bias, seed):
+    positions, planned = crowd
+    # the plans' next positions: anywhere within v_max dt of where each robot is now
+    rng = np.random.default_rng(seed)
+    angle = rng.uniform(-np.pi, np.pi, len(positions))
+    reach = V_MAX * DT * np.sqrt(rng.uniform(0.0, 1.0, len(positions)))
+    following = positions + reach[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    k = 7
+    messages = _plan_messages(positions, following, k)
+    layers = [SafetyLayer(i, R_SAFETY, DT, V_MAX, bias, slide=True) for i in range(len(positions))]
+    flown = np.array(
+        [
+            layer.velocity(p, v, messages, k, mine=messages[i])
+            for i, (layer, p, v) in enumerate(zip(layers, positions, planned, strict=True))
+        ]
+    )
+    assert np.all(np.hypot(flown[:, 0], flown[:, 1]) <= V_MAX + 1e-12)
+    after = positions + DT * flown
+    gaps = np.hypot(*(after[:, None] - after[None]).transpose(2, 0, 1))
+    gaps[np.diag_indices(len(after))] = np.inf
+    assert gaps.min() >= 2 * R_SAFETY - 1e-9
+
+
+def test_a_slid_line_is_one_common_line_where_both_robots_can_stand_still():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        here = rng.uniform(-1.0, 1.0, 2)
+        angle = rng.uniform(-np.pi, np.pi)
+        there = here + rng.uniform(0.8, 1.6) * np.array([np.cos(angle), np.sin(angle)])
+        mine_next, their_next = here + rng.uniform(-0.2, 0.2, 2), there + rng.uniform(-0.2, 0.2, 2)
+        mine = buffered_cell(
+            here, there[None], np.zeros(1), R_SAFETY, 0.2, (here, mine_next, their_next[None])
+        )
+        theirs = buffered_cell(
+            there, here[None], np.zeros(1), R_SAFETY, 0.2, (there, their_next, mine_next[None])
+        )
+        np.testing.assert_array_equal(mine[0], -theirs[0])
+        # the same line n . p = c: my offset c - r, theirs -c - r (each rounded once)
+        assert abs((mine[1][0] + R_SAFETY) + (theirs[1][0] + R_SAFETY)) <= 1e-15
+        assert mine[0] @ here <= mine[1][0] + 1e-12 and theirs[0] @ there <= theirs[1][0] + 1e-12
+
+
+def test_sliding_lets_a_follower_close_up_behind_a_robot_that_moves_away():
+    # a leader 1.0 m ahead whose plan moves 0.15 m on, mine 0.15 m: the bisector lets me
+    # 0.1 m on, the slid line my whole planned step
+    here, there = np.zeros(2), np.array([1.0, 0.0])
+    mine_next, their_next = np.array([0.15, 0.0]), np.array([1.15, 0.0])
+    v = np.array([0.75 * V_MAX, 0.0])
+    still = buffered_cell(here, there[None], np.zeros(1), R_SAFETY)
+    slid = buffered_cell(
+        here, there[None], np.zeros(1), R_SAFETY, 0.0, (here, mine_next, their_next[None])
+    )
+    assert safe_step(here, v, *still, DT, V_MAX)[0] == pytest.approx(0.1 / DT)
+    assert safe_step(here, v, *slid, DT, V_MAX) is v
+    # and the leader, given the same line, can stand still, but step back only 0.05 m
+    theirs = buffered_cell(
+        there, here[None], np.zeros(1), R_SAFETY, 0.0, (there, their_next, mine_next[None])
+    )
+    assert theirs[0] @ there <= theirs[1][0] + 1e-12
+    assert theirs[0] @ (there + np.array([-0.06, 0.0])) > theirs[1][0]
+    # where the bisector already lets both plans through, the line does not move
+    near_next = np.array([0.05, 0.0])
+    unmoved = buffered_cell(
+        here, there[None], np.zeros(1), R_SAFETY, 0.0, (here, near_next, their_next[None])
+    )
+    np.testing.assert_array_equal(unmoved[1], still[1])
+
+
 def test_without_the_layer_the_same_kind_of_step_can_breach_the_distance():
     # two robots 0.85 m apart flying at each other: unlayered they end 0.45 m apart
     positions = np.array([[0.0, 0.0], [0.85, 0.0]])
@@ -105,12 +184,13 @@ def test_a_step_inside_the_cell_is_returned_unchanged():
 def test_an_old_sample_is_used_with_a_margin_of_v_max_dt_per_step():
     layer = SafetyLayer(0, R_SAFETY, DT, V_MAX)
     old = PlanMessage(1, 2, 0.4, np.array([0]), np.array([[1.0, 0.0]]))  # position sharing
-    positions, margins = layer.neighbours([old], 5)
+    positions, margins, nexts = layer.neighbours([old], 5)
     np.testing.assert_array_equal(positions, [[1.0, 0.0]])
     np.testing.assert_allclose(margins, [3 * V_MAX * DT])
+    assert np.isnan(nexts).all()  # no sample at the next step
 
 
-@pytest.mark.parametrize("name", ["safety_layer", "safety_hold", "safety_resolve"])
+@pytest.mark.parametrize("name", ["safety_layer", "safety_hold", "safety_resolve", "safety_slide"])
 def test_the_safety_switches_must_be_booleans(name):
     with pytest.raises(ConfigError, match=name):
         AvoidanceConfig(**{name: "yes"})

@@ -234,6 +234,8 @@ class SafetyLayer:
     pinned : pinned when the cell keeps at most this fraction of the planned speed
     moving : ... and the planned speed is at least this fraction of v_max
     hold : whether the first step stands still when nobody has been heard yet
+    slide : whether the cell's lines slide towards the pair's shared next positions
+        (``buffered_cell``'s ``slide``; ``velocity`` needs my last message for it)
 
     Attributes
     ----------

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sims.metrics import separation_metrics
+from sims.metrics import run_metrics, separation_metrics
 from sims.scenario import RobotSpec, load_scenario
 from sims.simulator import simulate
 from sqp_formation.config import AvoidanceConfig, ControllerConfig
@@ -159,6 +159,16 @@ def test_sliding_lets_a_follower_close_up_behind_a_robot_that_moves_away():
         here, there[None], np.zeros(1), R_SAFETY, 0.0, (here, near_next, their_next[None])
     )
     np.testing.assert_array_equal(unmoved[1], still[1])
+
+
+def test_with_sliding_lines_swap4_keeps_the_distance_within_the_issues_path():
+    # the layer alone lengthens swap4 to 7.311 m (its cell keeps pairs 0.92 m apart)
+    scenario = load_scenario("swap4").with_settings(
+        ["avoidance.safety_layer=true", "avoidance.safety_slide=true"]
+    )
+    m = run_metrics(simulate(scenario), scenario.controller.mpc.input_weight)
+    assert m["reached"] and m["collisions"] == 0 and m["safety_intrusions"] == 0
+    assert m["mean_path_length_m"] <= 7.3 and m["travel_time_s"] <= 10.0
 
 
 def test_without_the_layer_the_same_kind_of_step_can_breach_the_distance():

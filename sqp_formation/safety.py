@@ -65,6 +65,7 @@ differ from the shared ones by the noise.
 import numpy as np
 
 from sqp_formation.bvc import project_into_cell
+from sqp_formation.messages import PlanMessage
 
 
 def buffered_cell(
@@ -73,7 +74,7 @@ def buffered_cell(
     margin: np.ndarray,
     safety_radius: float,
     bias: float = 0.0,
-    slide: tuple[np.ndarray, np.ndarray] | None = None,
+    slide: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Half-planes ``normals @ p <= offsets`` of my buffered Voronoi cell.
 
@@ -143,7 +144,7 @@ def _slid(line, normals, neighbours, margin, shared, r):
     theirs = np.maximum(there - _dot(normals, theirs_next), 0.0)
     lo = here + r + mine  # my planned step fits on my side
     hi = there - r - theirs  # and the neighbour's on its side
-    usable = (margin == 0.0) & np.isfinite(lo) & np.isfinite(hi) & (lo <= hi)
+    usable = (margin == 0.0) & (lo <= hi)  # False where a next position is unknown (NaN)
     return np.where(usable, np.minimum(np.maximum(line, lo), hi), line)
 
 
@@ -300,7 +301,14 @@ class SafetyLayer:
             nexts.append(following)
         return np.concatenate(positions), np.concatenate(margins), np.concatenate(nexts)
 
-    def velocity(self, position: np.ndarray, velocity: np.ndarray, messages, k: int, mine=None):
+    def velocity(
+        self,
+        position: np.ndarray,
+        velocity: np.ndarray,
+        messages,
+        k: int,
+        mine: PlanMessage | None = None,
+    ):
         """The world velocity (2,) to fly now: ``velocity`` kept in my buffered cell
         against the neighbours within reach.
 

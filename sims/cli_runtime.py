@@ -528,7 +528,10 @@ def _launch(args) -> int:
     def interrupt(signum, frame):  # SIGTERM like Ctrl-C: stop, reap, report
         raise KeyboardInterrupt
 
-    previous = signal.signal(signal.SIGTERM, interrupt)
+    # set explicitly for SIGINT too: a launcher started with SIGINT ignored (a background
+    # job of a non-interactive shell) would otherwise run on through Ctrl-C, while its
+    # agents and world stop on it (``_stop_on_signals``)
+    previous = {s: signal.signal(s, interrupt) for s in (signal.SIGTERM, signal.SIGINT)}
     hub_transport = zt.ZenohTransport("launcher", listen=[hub])
     stop_key, start_key = zt.control_key(swarm, "stop"), zt.control_key(swarm, "start")
     world_json = folder / "world.json"
@@ -606,7 +609,8 @@ def _launch(args) -> int:
         hub_transport.close()
         for f in logs:
             f.close()
-        signal.signal(signal.SIGTERM, previous)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
     wall_time = time.perf_counter() - wall
     if failure is not None and not world_json.exists():
         tmp.cleanup()

@@ -166,12 +166,18 @@ def test_agent_with_an_unreachable_connect_is_one_line_exit_2():
     "sig", [signal.SIGINT, pytest.param(signal.SIGTERM, marks=pytest.mark.slow)]
 )
 def test_a_signal_stops_every_process_of_a_launch(sig):
-    """Ctrl-C (or SIGTERM) during a run: every process exits, none is left."""
+    """Ctrl-C (or SIGTERM) during a run: every process exits, none is left, also when the
+    launcher was started with SIGINT ignored (as a background job of a non-interactive
+    shell starts it; Python then installs no KeyboardInterrupt handler of its own)."""
     # at half the speed swap4 takes 18.6 s once started, so 8 s after the processes exist
     # is mid-run even when starting them takes several seconds (at full speed the run
     # once ended before the signal on a loaded machine: 9.2 s after a slow start)
+    ignore_then_exec = (
+        "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+        "os.execv(sys.argv[1], sys.argv[1:])"
+    )
     p = subprocess.Popen(
-        [EXE, "launch", "swap4", "--set", "mpc.v_max=0.4"],
+        [sys.executable, "-c", ignore_then_exec, EXE, "launch", "swap4", "--set", "mpc.v_max=0.4"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

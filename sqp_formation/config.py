@@ -298,8 +298,9 @@ class AvoidanceConfig:
 
     @property
     def policy(self) -> SharingPolicy:
-        """The ``SharingPolicy`` of ``sharing``, ``rate`` and ``stride``."""
-        return SharingPolicy(self.sharing, self.rate, self.stride)
+        """The ``SharingPolicy`` of ``sharing``, ``rate`` and ``stride``; with the safety
+        layer it also shares n = 1, where the applied command takes the robot."""
+        return SharingPolicy(self.sharing, self.rate, self.stride, next_step=self.safety_layer)
 
     @property
     def slots(self) -> int:

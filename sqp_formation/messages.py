@@ -35,7 +35,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from sqp_formation.errors import DimensionError, SqpFormationError
+from sqp_formation.errors import ConfigError, DimensionError, SqpFormationError
 from sqp_formation.validation import all_finite, choice, finite_number, integer
 
 SHARING_KINDS = ("position", "full", "exponential", "uniform")
@@ -61,6 +61,9 @@ class SharingPolicy:
         (n = 0, 1, R, R^2, ... < N) or ``"uniform"`` (n = 0, s, 2s, ... < N)
     rate : exponential sampling rate R >= 2 (used by ``exponential`` only)
     stride : uniform sampling stride s >= 1 in steps (used by ``uniform`` only)
+    next_step : also share n = 1, where the applied command takes the robot (the safety
+        layer's guarantee needs it, ``sqp_formation.safety``); ``full``, ``exponential``
+        and ``uniform`` with s = 1 share it anyway
 
     ``rate`` and ``stride`` are checked whatever the kind.
     """
@@ -68,11 +71,14 @@ class SharingPolicy:
     kind: str = "exponential"
     rate: int = 2
     stride: int = 3
+    next_step: bool = False
 
     def __post_init__(self):
         choice("sharing", self.kind, SHARING_KINDS)
         integer("rate", self.rate, minimum=2)
         integer("stride", self.stride, minimum=1)
+        if not isinstance(self.next_step, bool):
+            raise ConfigError("next_step", f"expected true or false, got {self.next_step!r}")
 
     def indices(self, horizon: int) -> np.ndarray:
         """Prediction indices n to share for a horizon of N steps.
@@ -86,8 +92,15 @@ class SharingPolicy:
         (K,) int64, strictly increasing, starting at 0. K is the number of shared data
         packages: 1 for ``position``, N + 1 for ``full``, 1 + (number of powers
         R^a < N) for ``exponential`` (6 at R = 2, N = 20; 7 at N = 40 and 60; 8 at
-        N = 70) and ceil(N / s) for ``uniform``. The sampled kinds never include n = N.
+        N = 70) and ceil(N / s) for ``uniform``, plus n = 1 with ``next_step`` where it
+        is not among them. The sampled kinds never include n = N.
         """
+        indices = self._indices(horizon)
+        if self.next_step and (indices.size < 2 or indices[1] != 1):
+            indices = np.insert(indices, 1, 1)
+        return indices
+
+    def _indices(self, horizon: int) -> np.ndarray:
         N = integer("horizon", horizon, minimum=1)
         if N > _MAX_U16:
             raise DimensionError(f"horizon: at most {_MAX_U16} steps fit a message, got {N}")
@@ -291,15 +304,15 @@ def make_message(
 
 
 @lru_cache(maxsize=64)
-def _cached_indices(kind: str, rate: int, stride: int, horizon: int) -> np.ndarray:
-    indices = SharingPolicy(kind, rate, stride).indices(horizon).astype(np.int64)
+def _cached_indices(kind: str, rate: int, stride: int, next_step: bool, horizon: int) -> np.ndarray:
+    indices = SharingPolicy(kind, rate, stride, next_step).indices(horizon).astype(np.int64)
     indices.setflags(write=False)
     return indices
 
 
 def _policy_indices(policy: SharingPolicy, horizon: int) -> np.ndarray:
     """``policy.indices(horizon)``, computed once per policy and horizon (read-only)."""
-    return _cached_indices(policy.kind, policy.rate, policy.stride, int(horizon))
+    return _cached_indices(policy.kind, policy.rate, policy.stride, policy.next_step, int(horizon))
 
 
 def align(

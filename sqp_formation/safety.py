@@ -28,15 +28,16 @@ unchanged: it asks nothing of a step but that it ends in my buffered cell.
 
 Guarantee (the BVC argument of Zhou et al. 2017). Assume (a) synchronous steps, (b) no
 process noise, (c) every robot runs this layer, and (d) each robot knows each neighbour's
-position at the current step exactly: a sharing policy whose samples include index 1 sent
-at the previous step (``full``, ``exponential``, ``uniform`` with stride 1), which with
-(a), (b) and the re-rolled plan is exactly where that neighbour is now. Then two robots at
-least 2 r_safety apart now are at least 2 r_safety apart after the step: each next
-position lies in its own buffered half of one common line through the midpoint of the
-two current positions (the bisector, or the same line rotated for both by the right-hand
-bias), and the two buffered halves are 2 r_safety apart. The guarantee is at the sample
-times (the thesis's constraint too), for pairs within reach; pairs out of reach cannot
-close a gap of 2 v_max dt + 2 r_safety in one step.
+position at the current step exactly: the sample at index 1 of the plan it sent at the
+previous step, which with (a), (b) and the re-rolled plan is exactly where that neighbour
+is now. With the layer every sharing policy shares index 1 (``SharingPolicy.next_step``:
+``position`` then shares indices 0 and 1, ``uniform`` with stride 3 shares 0, 1, 3, 6,
+...). Then two robots at least 2 r_safety apart now are at least 2 r_safety apart after
+the step: each next position lies in its own buffered half of one common line through the
+midpoint of the two current positions (the bisector, or the same line rotated for both by
+the right-hand bias), and the two buffered halves are 2 r_safety apart. The guarantee is at
+the sample times (the thesis's constraint too), for pairs within reach; pairs out of reach
+cannot close a gap of 2 v_max dt + 2 r_safety in one step.
 
 Sliding lines (``safety_slide``). The argument needs one common line per pair, not the
 bisector: any line both robots compute alike, with both current positions at least
@@ -56,10 +57,13 @@ been sent yet) nothing is known of the neighbours, so the layer stands still for
 step (the runtime's agents listen before their first step for the same reason); its plan,
 re-rolled from rest, tells the others exactly where it is. From then on (d) holds.
 
-Where (d) fails (``position`` sharing, a missing or late message) the neighbour's last
-known position is used with its half-plane moved towards me by v_max dt per step of age:
-conservative, but no longer the guarantee, as with noise, where the measured positions
-differ from the shared ones by the noise.
+Where (d) fails (a missing or late message, or a policy without index 1 sent by a robot
+without the layer) the neighbour's position now is bounded instead: within v_max dt per
+step of its latest sample before now and, if its plan has a later sample, of that one
+too. The half-plane is taken against the centre of the smallest circle holding that
+region, moved towards me by its radius (``lens_bound``; with only positions shared that is
+the last known position and v_max dt per step of age). Conservative, but no longer the guarantee,
+as with noise, where the measured positions differ from the shared ones by the noise.
 """
 
 import numpy as np
@@ -273,11 +277,16 @@ class SafetyLayer:
         self.interventions = self.resolutions = 0
 
     def neighbours(self, messages, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """The senders' positions (C, 2) at my step ``k`` and their margins (C,) (m).
+        """The senders' positions (C, 2) at my step ``k``, their margins (C,) (m) and their
+        shared positions at k + 1 (C, 2), NaN where no sample is at k + 1.
 
         A message sent at step s with sample index k - s holds that position exactly
-        (margin 0); otherwise its latest sample at or before k is used, with margin v_max
-        dt per step between that sample's time and k.
+        (margin 0). Otherwise the position at k is within v_max dt per step of its latest
+        sample before k, and, when the plan has a later sample, within v_max dt per step
+        of that one too (a plan moves at most v_max dt per step): the centre and radius of
+        the smallest circle around both disks' intersection (``lens_bound``) are used. With
+        no later sample (``position`` sharing) that is the latest sample, with margin v_max
+        dt per step of its age.
 
         Parameters
         ----------
@@ -291,10 +300,20 @@ class SafetyLayer:
         if not groups:
             return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2))
         positions, margins, nexts = [], [], []
+        step = self.v_max * self.dt
         for group in groups.values():
             i, age, j = _samples(group[0], k)
-            positions.append(np.array([m.states[i, :2] for m in group], dtype=float))
-            margins.append(np.full(len(group), self.v_max * self.dt * age))
+            before = np.array([m.states[i, :2] for m in group], dtype=float)
+            later = _later_sample(group[0], i, k) if age else None
+            if later is None:
+                positions.append(before)
+                margins.append(np.full(len(group), step * age))
+            else:
+                b, ahead = later
+                after = np.array([m.states[b, :2] for m in group], dtype=float)
+                centre, radius = lens_bound(before, step * age, after, step * ahead)
+                positions.append(centre)
+                margins.append(radius)
             following = np.full((len(group), 2), np.nan)
             if j is not None:
                 following[:] = [m.states[j, :2] for m in group]
@@ -353,6 +372,49 @@ class SafetyLayer:
         return safe
 
 
+def lens_bound(a: np.ndarray, ra: float, b: np.ndarray, rb: float) -> tuple[np.ndarray, np.ndarray]:
+    """The smallest circles (centres (C, 2), radii (C,)) holding the intersections of the
+    disks of radius ``ra`` around ``a`` (C, 2) and radius ``rb`` around ``b`` (C, 2) (m).
+
+    Where one disk holds the other, it is the smaller one. Else the two boundaries cross
+    on a chord at distance x = (d^2 + ra^2 - rb^2) / (2 d) from ``a`` towards ``b``: with
+    0 <= x <= d each of the two caps is at most a half disk, whose farthest point from the
+    chord's middle is the chord's end (a cap of height ra - x lies within half the chord,
+    sqrt(ra^2 - x^2), exactly when x >= 0), so the circle on the chord holds both; with x <
+    0 (x > d) more than half of disk a (b) is in the intersection, and that disk is the
+    smallest circle. Disks that do not meet (a plan faster than v_max, by rounding) give
+    disk a. Radii carry 1e-9 m for rounding.
+    """
+    gap = b - a
+    d = np.hypot(gap[:, 0], gap[:, 1])
+    centre, radius = a.copy(), np.full(d.shape, float(ra))
+    smaller_b = d + rb <= ra
+    centre[smaller_b], radius[smaller_b] = b[smaller_b], rb
+    crossing = (d + ra > rb) & ~smaller_b & (d <= ra + rb)
+    if crossing.any():
+        dc = d[crossing]
+        x = (dc * dc + ra * ra - rb * rb) / (2.0 * dc)
+        chord = (x >= 0.0) & (x <= dc)
+        beyond = x > dc  # more than half of disk b inside: disk b itself
+        u = gap[crossing] / dc[:, None]
+        half = np.sqrt(np.maximum(ra * ra - x * x, 0.0))
+        c = np.where(chord[:, None], a[crossing] + x[:, None] * u, a[crossing])
+        c[beyond] = b[crossing][beyond]
+        r = np.where(chord, half, ra)
+        r[beyond] = rb
+        centre[crossing], radius[crossing] = c, r
+    return centre, radius + 1e-9
+
+
+def _later_sample(message, i: int, k: int) -> tuple[int, int] | None:
+    """(index, steps after ``k``) of ``message``'s sample after its sample ``i``, if that
+    one is after step ``k``; else None."""
+    if i + 1 >= message.indices.size:
+        return None
+    ahead = message.step + int(message.indices[i + 1]) - k
+    return (i + 1, ahead) if ahead > 0 else None
+
+
 def _samples(message, k: int) -> tuple[int, int, int | None]:
     """(index of ``message``'s latest sample at or before step ``k``, that sample's age in
     steps, index of its sample at step k + 1 if it is the next one, else None)."""
@@ -364,4 +426,4 @@ def _samples(message, k: int) -> tuple[int, int, int | None]:
     return i, age, j
 
 
-__all__ = ["SafetyLayer", "buffered_cell", "right_hand_step", "safe_step"]
+__all__ = ["SafetyLayer", "buffered_cell", "lens_bound", "right_hand_step", "safe_step"]

@@ -7,6 +7,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from linearize.angles import wrap_angle
+from sqp_formation.config import AvoidanceConfig
 from sqp_formation.errors import ConfigError, DimensionError
 from sqp_formation.messages import (
     HEADER_SIZE,
@@ -70,13 +71,44 @@ def test_sampled_indices():
     assert SharingPolicy("uniform", stride=1).indices(5).tolist() == [0, 1, 2, 3, 4]
 
 
-@given(st.sampled_from(SHARING_KINDS), st.integers(2, 6), st.integers(1, 9), st.integers(1, 500))
-def test_indices_are_increasing_from_zero_within_horizon(kind, rate, stride, horizon):
-    idx = SharingPolicy(kind, rate, stride).indices(horizon)
+def test_next_step_adds_index_one_where_it_is_missing():
+    """The safety layer's sample: n = 1 joins every policy that does not share it."""
+    assert SharingPolicy("position", next_step=True).indices(20).tolist() == [0, 1]
+    assert SharingPolicy("uniform", stride=3, next_step=True).indices(10).tolist() == [
+        0,
+        1,
+        3,
+        6,
+        9,
+    ]
+    for kind in ("full", "exponential"):
+        plain = SharingPolicy(kind).indices(20)
+        assert SharingPolicy(kind, next_step=True).indices(20).tolist() == plain.tolist()
+    with pytest.raises(ConfigError, match="next_step"):
+        SharingPolicy("full", next_step=1)
+
+
+def test_with_the_safety_layer_the_configured_policy_shares_index_one():
+    avoidance = AvoidanceConfig(sharing="position", safety_layer=True)
+    assert avoidance.policy.indices(20).tolist() == [0, 1]
+    assert AvoidanceConfig(sharing="position").policy.indices(20).tolist() == [0]
+
+
+@given(
+    st.sampled_from(SHARING_KINDS),
+    st.integers(2, 6),
+    st.integers(1, 9),
+    st.integers(1, 500),
+    st.booleans(),
+)
+def test_indices_are_increasing_from_zero_within_horizon(kind, rate, stride, horizon, nxt):
+    idx = SharingPolicy(kind, rate, stride, next_step=nxt).indices(horizon)
     assert idx.dtype.kind == "i"
     assert idx[0] == 0 and idx[-1] <= horizon
     assert np.all(np.diff(idx) > 0)
-    if kind in ("exponential", "uniform"):
+    if nxt:
+        assert idx[1] == 1
+    if kind in ("exponential", "uniform") and horizon > 1:
         assert idx[-1] < horizon
 
 

@@ -15,7 +15,13 @@ from sqp_formation.config import AvoidanceConfig, ControllerConfig
 from sqp_formation.controller import SQPController
 from sqp_formation.errors import ConfigError
 from sqp_formation.messages import PlanMessage
-from sqp_formation.safety import SafetyLayer, buffered_cell, right_hand_step, safe_step
+from sqp_formation.safety import (
+    SafetyLayer,
+    buffered_cell,
+    lens_bound,
+    right_hand_step,
+    safe_step,
+)
 
 R_SAFETY, DT, V_MAX = 0.4, 0.2, 1.0
 
@@ -171,6 +177,20 @@ def test_with_sliding_lines_swap4_keeps_the_distance_within_the_issues_path():
     assert m["mean_path_length_m"] <= 7.3 and m["travel_time_s"] <= 10.0
 
 
+def test_with_sampled_sharing_the_layer_still_knows_where_each_neighbour_is():
+    """uniform sharing, stride 3: the layer makes every robot share index 1 too, so its
+    cells are exact (with only 0, 3, 6, ... shared they shrank by up to v_max dt per
+    robot, and the narrow passage took 35.0 s, 13.5 m per robot)."""
+    scenario = load_scenario("narrow_passage").with_settings(
+        ["avoidance.sharing=uniform", "avoidance.stride=3", "avoidance.safety_layer=true"]
+    )
+    scenario = scenario.with_overrides(horizon=40)
+    log = simulate(scenario)
+    m = run_metrics(log, scenario.controller.mpc.input_weight)
+    assert m["reached"] and m["collisions"] == 0 and m["safety_intrusions"] == 0
+    assert m["travel_time_s"] <= 13.0 and m["mean_path_length_m"] <= 7.2
+
+
 def test_without_the_layer_the_same_kind_of_step_can_breach_the_distance():
     # two robots 0.85 m apart flying at each other: unlayered they end 0.45 m apart
     positions = np.array([[0.0, 0.0], [0.85, 0.0]])
@@ -198,6 +218,45 @@ def test_an_old_sample_is_used_with_a_margin_of_v_max_dt_per_step():
     np.testing.assert_array_equal(positions, [[1.0, 0.0]])
     np.testing.assert_allclose(margins, [3 * V_MAX * DT])
     assert np.isnan(nexts).all()  # no sample at the next step
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.floats(-1.0, 1.0),
+    st.floats(-1.0, 1.0),
+    st.floats(0.0, 0.6),
+    st.floats(0.0, 0.6),
+    st.integers(0, 2**32 - 1),
+)
+def test_the_lens_bound_holds_every_point_both_disks_share(bx, by, ra, rb, seed):
+    """Every point within ra of a and rb of b is in the bound's circle, which is no larger
+    than the smaller disk."""
+    a, b = np.zeros((1, 2)), np.array([[bx, by]])
+    centre, radius = lens_bound(a, ra, b, rb)
+    assert radius[0] <= min(ra, rb) + 2e-9 or np.hypot(bx, by) > ra + rb
+    rng = np.random.default_rng(seed)
+    # points inside and on both boundaries (where the farthest ones are)
+    turn = np.linspace(-np.pi, np.pi, 3601)[:, None]
+    ring = np.hstack([np.cos(turn), np.sin(turn)])
+    points = np.vstack([rng.uniform(-1.0, 1.0, (4000, 2)) * ra, ra * ring, b[0] + rb * ring])
+    inside = (np.hypot(*points.T) <= ra) & (np.hypot(*(points - b[0]).T) <= rb)
+    assert np.all(np.hypot(*(points[inside] - centre[0]).T) <= radius[0])
+
+
+def test_a_neighbour_sharing_every_third_step_is_bounded_by_both_its_samples():
+    """uniform3 sharing: at k the message of k - 1 has samples at k - 1 and k + 2. A
+    neighbour flying straight at v_max is known exactly (margin 0 up to rounding); one
+    standing still keeps v_max dt; anything between is in between."""
+    layer = SafetyLayer(0, R_SAFETY, DT, V_MAX)
+    step = V_MAX * DT
+    straight = PlanMessage(1, 4, 0.8, np.array([0, 3]), np.array([[1.0, 0.0], [1.0 + 3 * step, 0]]))
+    still = PlanMessage(2, 4, 0.8, np.array([0, 3]), np.array([[0.0, 2.0], [0.0, 2.0]]))
+    slower = np.array([[2.0, 2.0], [2.0, 2.0 + 2.5 * step]])
+    slow = PlanMessage(3, 4, 0.8, np.array([0, 3]), slower)
+    positions, margins, _ = layer.neighbours([straight, still, slow], 5)
+    np.testing.assert_allclose(positions[0], [1.0 + step, 0.0], atol=1e-12)
+    np.testing.assert_allclose(margins[:2], [0.0, step], atol=1e-8)
+    assert 0.0 < margins[2] < step
 
 
 @pytest.mark.parametrize("name", ["safety_layer", "safety_hold", "safety_resolve", "safety_slide"])

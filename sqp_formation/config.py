@@ -205,6 +205,8 @@ class SQPConfig:
     hold_check : real-time iteration: linearise around holding still when that is cheaper
         and the shifted plan turns sharply
     hold_check_turn : the turn (rad) that trips the hold check
+    hold_check_radius : the hold check applies within this distance (m) of the goal only
+        (inf: everywhere)
     rest_damping : real-time iteration: weight per (m/s)^2 on velocity changes at stages
         below ``speed_floor``; 0 turns it off
     """
@@ -216,6 +218,7 @@ class SQPConfig:
     crawl_cone: bool = True
     hold_check: bool = False
     hold_check_turn: float = 1.0
+    hold_check_radius: float = 0.5
     rest_damping: float = 50.0
 
     def __post_init__(self):
@@ -227,6 +230,9 @@ class SQPConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(name, f"expected true or false, got {getattr(self, name)!r}")
         positive("hold_check_turn", self.hold_check_turn)
+        radius = self.hold_check_radius
+        if isinstance(radius, bool) or not isinstance(radius, int | float) or not radius > 0:
+            raise ConfigError("hold_check_radius", f"must be positive (or inf), got {radius!r}")
         positive("rest_damping", self.rest_damping, allow_zero=True)
 
     @property

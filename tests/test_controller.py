@@ -492,6 +492,13 @@ def test_hold_check_turn_must_be_positive():
         SQPConfig(hold_check_turn=0.0)
 
 
+@pytest.mark.parametrize("radius", [0.0, -1.0, float("nan"), True])
+def test_hold_check_radius_must_be_positive_or_inf(radius):
+    assert SQPConfig(hold_check_radius=float("inf")).hold_check_radius == float("inf")
+    with pytest.raises(ConfigError, match="hold_check_radius"):
+        SQPConfig(hold_check_radius=radius)
+
+
 @pytest.mark.parametrize("public", [False, True])
 def test_refine_keeps_the_first_solution_when_the_continuation_runs_out_of_iterations(public):
     # a continuation that cannot finish (max_iter = its first check) leaves the solution

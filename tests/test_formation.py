@@ -73,6 +73,18 @@ def test_formations_reach_their_shapes(name):
     assert m["final_formation_max_rel_error"] <= 0.05
 
 
+def test_reconfigure_reaches_with_the_safety_layer_and_the_hold_check():
+    """With the hold check everywhere (radius inf) the robot left at the hexagon's centre,
+    its goal 1.15 m behind it, creeps there for good (holding still keeps winning the
+    merit test); within 0.5 m of the goal only, it reaches (28.4 s)."""
+    scenario = load_scenario("reconfigure").with_settings(
+        ["avoidance.safety_layer=true", "avoidance.safety_slide=true", "sqp.hold_check=true"]
+    )
+    m = run_metrics(simulate(scenario), scenario.controller.mpc.input_weight)
+    assert m["reached"] and m["collisions"] == 0 and m["safety_intrusions"] == 0
+    assert m["final_formation_max_rel_error"] <= 0.05
+
+
 def test_dropout_closes_up_as_a_square():
     log = simulate(load_scenario("dropout"))
     assert not log.active[-1, 2] and log.active[-1].sum() == 4

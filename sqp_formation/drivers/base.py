@@ -72,9 +72,11 @@ class Operations:
     Attributes
     ----------
     has_plan : whether a previous plan exists to shift
+    goal : (nx,) the goal state
     """
 
     has_plan: bool
+    goal: np.ndarray
 
     def convexify(
         self, state, xbar, wbar, gathered, trust_scale: float = 1.0

@@ -29,7 +29,7 @@ class RealTimeIteration:
         self.setup = setup
         self.recovery = HoldStillRecovery()
         self.hold_check = (
-            HoldCheck(sqp.hold_check_turn, mpc.speed_floor)
+            HoldCheck(sqp.hold_check_turn, mpc.speed_floor, sqp.hold_check_radius)
             if sqp.hold_check and setup.polar
             else NoHoldCheck()
         )

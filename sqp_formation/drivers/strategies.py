@@ -59,16 +59,20 @@ class HoldCheck(NoHoldCheck):
     A plan is erratic when its direction of motion turns by more than ``turn`` rad between
     two consecutive stages both faster than the speed floor. The Gauss–Newton phi terms
     around such a plan charge a stop with that plan's phi changes, which the true cost
-    does not, so the QP plans as erratically again; the merit test catches it.
+    does not, so the QP plans as erratically again; the merit test catches it. That is a
+    robot turning on the spot at, or circling, its goal; farther than ``radius`` from the
+    goal the check is skipped, as holding still there can be a local minimum the robot
+    never leaves (a robot at a formation's centre whose goal is behind it).
 
     Parameters
     ----------
     turn : largest turn (rad) between consecutive fast stages of a smooth plan
     speed_floor : m/s
+    radius : distance to the goal (m) within which the check applies
     """
 
-    def __init__(self, turn: float, speed_floor: float):
-        self.turn, self.speed_floor = turn, speed_floor
+    def __init__(self, turn: float, speed_floor: float, radius: float = np.inf):
+        self.turn, self.speed_floor, self.radius = turn, speed_floor, radius
         self.restarts = 0  # steps linearised around holding still
 
     def erratic(self, w: np.ndarray) -> bool:
@@ -87,7 +91,9 @@ class HoldCheck(NoHoldCheck):
     def start(self, ops: Operations, state, gathered, xbar, wbar, warm):
         """Holding still instead of the shifted plan when that is erratic and holding
         still has the lower merit."""
-        if not self.erratic(wbar):
+        goal = ops.goal
+        far = np.hypot(state[0] - goal[0], state[1] - goal[1]) > self.radius
+        if far or not self.erratic(wbar):
             return xbar, wbar, warm, None
         pending = ops.convexify(state, xbar, wbar, gathered)
         X0, W0 = ops.flown(state, wbar, reroll=False)

@@ -225,7 +225,9 @@ class SQPController(ControllerBase, Operations):
             self._warm = None
         if self.safety is not None:
             w0 = inputs[0, :2]
-            safe = self.safety.velocity(state[:2], w0, gathered.messages, k, self._sent)
+            keep_out = gathered.radii + self.config.robot.safety_radius
+            obstacles = (gathered.predicted[:, 0], keep_out)  # where they are at k + 1
+            safe = self.safety.velocity(state[:2], w0, gathered.messages, k, self._sent, obstacles)
             if safe is not w0:  # re-plan from the first input the robot will fly
                 inputs = inputs.copy()
                 inputs[0, :2] = safe

@@ -52,6 +52,15 @@ at the next step was shared, the line stays the bisector. The cell then moves wi
 the pair is heading: a robot may close up behind a neighbour that moves away, as far as
 their plans said.
 
+Obstacles. The cell also holds, for each obstacle whose keep-out circle (radius +
+r_safety, centred where the obstacle will be at the next step) is within one step of me,
+that circle's tangent facing me, or the line through me where I am already inside it
+(``obstacle_halfplanes``). So the layered step never enters a keep-out zone it starts
+outside of, nor goes deeper into one it starts in (the projection alone pushed robots into
+the walls' keep-out); standing still stays in the cell, so the guarantee above holds
+unchanged. The price is liveness: two robots that meet in a gap between walls can pin each
+other there (docs/safety.md measures it).
+
 Before anyone has been heard (the first step of a synchronous run, where no message has
 been sent yet) nothing is known of the neighbours, so the layer stands still for that one
 step (the runtime's agents listen before their first step for the same reason); its plan,
@@ -327,9 +336,10 @@ class SafetyLayer:
         messages,
         k: int,
         mine: PlanMessage | None = None,
+        obstacles: tuple[np.ndarray, np.ndarray] | None = None,
     ):
         """The world velocity (2,) to fly now: ``velocity`` kept in my buffered cell
-        against the neighbours within reach.
+        against the neighbours within reach, and outside the obstacles' keep-out zones.
 
         Parameters
         ----------
@@ -338,26 +348,31 @@ class SafetyLayer:
         messages : the messages received this step
         k : my control step
         mine : the message I sent last (its next position slides the lines, ``slide``)
+        obstacles : (centres (K, 2) where the obstacles will be at the next step, keep-out
+            radii (K,): radius + r_safety) (m), or None (``obstacle_halfplanes``)
         """
         others, margin, nexts = self.neighbours(messages, k)
         first, self._started = not self._started, True
-        if others.shape[0] == 0:
-            if first and self.hold and velocity.any():  # nobody known yet: stand still this once
-                self.interventions += 1
-                return np.zeros_like(velocity)
-            return velocity
+        if others.shape[0] == 0 and first and self.hold and velocity.any():
+            self.interventions += 1  # nobody known yet: stand still this once
+            return np.zeros_like(velocity)
         gap = others - position
         near = np.hypot(gap[:, 0], gap[:, 1]) <= self.reach + margin
-        if not near.any():
+        normals, offsets = np.zeros((0, 2)), np.zeros(0)
+        if near.any():
+            slide = None
+            if self.slide and mine is not None:
+                i, age, j = _samples(mine, k)
+                if age == 0 and j is not None:
+                    slide = (mine.states[i, :2], mine.states[j, :2], nexts[near])
+            normals, offsets = buffered_cell(
+                position, others[near], margin[near], self.safety_radius, self.bias, slide
+            )
+        if obstacles is not None and len(obstacles[1]):
+            n_obs, o_obs = obstacle_halfplanes(position, *obstacles, self.v_max * self.dt)
+            normals, offsets = np.vstack([normals, n_obs]), np.concatenate([offsets, o_obs])
+        if not offsets.size:
             return velocity
-        slide = None
-        if self.slide and mine is not None:
-            i, age, j = _samples(mine, k)
-            if age == 0 and j is not None:
-                slide = (mine.states[i, :2], mine.states[j, :2], nexts[near])
-        normals, offsets = buffered_cell(
-            position, others[near], margin[near], self.safety_radius, self.bias, slide
-        )
         safe = safe_step(position, velocity, normals, offsets, self.dt, self.v_max)
         if safe is not velocity:
             self.interventions += 1
@@ -370,6 +385,32 @@ class SafetyLayer:
                         position, velocity, normals, offsets, self.dt, self.v_max
                     )
         return safe
+
+
+def obstacle_halfplanes(
+    position: np.ndarray,
+    centres: np.ndarray,
+    keep_out: np.ndarray,
+    reach: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Half-planes ``normals @ p <= offsets`` that keep a step of at most ``reach`` (m) from
+    ``position`` (2,) out of the circles of radius ``keep_out`` (K,) around ``centres``
+    (K, 2) (m): the tangent of each circle within reach facing me (eq. 4.11a at my current
+    position), so every point of it is outside the circle. Where I am already inside a
+    circle the line passes through me instead (I may not go deeper; standing still stays
+    feasible).
+
+    Returns
+    -------
+    normals, offsets : (K', 2), (K',) for the circles within ``reach`` of me
+    """
+    gap = position - centres
+    dist = np.hypot(gap[:, 0], gap[:, 1])
+    near = (dist - keep_out <= reach) & (dist > 1e-9)
+    away = gap[near] / dist[near][:, None]  # unit normals from the centres towards me
+    # away . p >= away . c + keep_out, at most away . position (where I am inside)
+    floor = np.minimum(np.einsum("ij,ij->i", away, centres[near]) + keep_out[near], away @ position)
+    return -away, -floor
 
 
 def lens_bound(a: np.ndarray, ra: float, b: np.ndarray, rb: float) -> tuple[np.ndarray, np.ndarray]:
@@ -426,4 +467,11 @@ def _samples(message, k: int) -> tuple[int, int, int | None]:
     return i, age, j
 
 
-__all__ = ["SafetyLayer", "buffered_cell", "lens_bound", "right_hand_step", "safe_step"]
+__all__ = [
+    "SafetyLayer",
+    "buffered_cell",
+    "lens_bound",
+    "obstacle_halfplanes",
+    "right_hand_step",
+    "safe_step",
+]

@@ -19,6 +19,7 @@ from sqp_formation.safety import (
     SafetyLayer,
     buffered_cell,
     lens_bound,
+    obstacle_halfplanes,
     right_hand_step,
     safe_step,
 )
@@ -241,6 +242,42 @@ def test_the_lens_bound_holds_every_point_both_disks_share(bx, by, ra, rb, seed)
     points = np.vstack([rng.uniform(-1.0, 1.0, (4000, 2)) * ra, ra * ring, b[0] + rb * ring])
     inside = (np.hypot(*points.T) <= ra) & (np.hypot(*(points - b[0]).T) <= rb)
     assert np.all(np.hypot(*(points[inside] - centre[0]).T) <= radius[0])
+
+
+@settings(max_examples=300, deadline=None)
+@given(crowds(), st.integers(0, 2**32 - 1))
+def test_the_layer_never_takes_a_robot_into_an_obstacles_keep_out(crowd, seed):
+    """With obstacles near the crowd, every layered step ends outside every keep-out
+    circle it started outside of, and no deeper into one it started inside; the pairs
+    still end at least 2 r_safety apart."""
+    positions, planned = crowd
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform(positions.min(0) - 0.5, positions.max(0) + 0.5, (4, 2))
+    keep_out = rng.uniform(0.2, 0.8, 4)
+    layers = [SafetyLayer(i, R_SAFETY, DT, V_MAX, bias=0.2) for i in range(len(positions))]
+    messages = _messages(positions, 3)
+    for layer in layers:
+        layer.velocity(positions[0], np.zeros(2), [], 0)  # past the first-step hold
+    flown = np.array(
+        [
+            layer.velocity(p, v, messages, 3, obstacles=(centres, keep_out))
+            for layer, p, v in zip(layers, positions, planned, strict=True)
+        ]
+    )
+    after = positions + DT * flown
+    before_gap = np.hypot(*(positions[:, None] - centres[None]).T).T - keep_out
+    after_gap = np.hypot(*(after[:, None] - centres[None]).T).T - keep_out
+    assert np.all(after_gap >= np.minimum(before_gap, 0.0) - 1e-9)
+    i, j = np.triu_indices(len(positions), 1)
+    assert np.all(np.hypot(*(after[i] - after[j]).T) >= 2 * R_SAFETY - 1e-9)
+
+
+def test_an_obstacle_tangent_faces_me_and_lets_me_stand_still():
+    normals, offsets = obstacle_halfplanes(
+        np.zeros(2), np.array([[1.0, 0.0], [5.0, 0.0]]), np.array([0.5, 0.5]), 0.6
+    )
+    np.testing.assert_allclose(normals, [[1.0, 0.0]])  # the far one is out of reach
+    np.testing.assert_allclose(offsets, [0.5])  # x <= 0.5: the circle's nearest point
 
 
 def test_a_neighbour_sharing_every_third_step_is_bounded_by_both_its_samples():

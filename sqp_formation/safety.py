@@ -24,7 +24,12 @@ their common face both turn right, so they slide past each other in one sense (t
 bias's), not into each other. The layer does not know the goal: a planned speed of at
 least ``moving`` v_max stands for "not there yet". The resolution only picks another
 point of the same cell within v_max dt of me, so the guarantee below holds with it
-unchanged: it asks nothing of a step but that it ends in my buffered cell.
+unchanged: it asks nothing of a step but that it ends in my buffered cell. Between walls
+turning right does not help: in a gap that fits one robot at a time two robots pin each
+other, and the right-hand rule livelocks between the wall and the other robot. So a pinned
+robot with an obstacle within reach and a robot of lower id near gives way instead: it
+backs away from the nearest such robot at the planned speed (``_give_way``, again a point
+of the cell), and the robot of lower id passes.
 
 Guarantee (the BVC argument of Zhou et al. 2017). Assume (a) synchronous steps, (b) no
 process noise, (c) every robot runs this layer, and (d) each robot knows each neighbour's
@@ -244,7 +249,8 @@ class SafetyLayer:
     dt : the period (s)
     v_max : speed bound (m/s), mine and every neighbour's
     bias : rotation of the cell's boundaries (rad; ``buffered_cell``)
-    resolve : whether a pinned robot flies the right-hand rule (``right_hand_step``)
+    resolve : whether a pinned robot flies the right-hand rule (``right_hand_step``), or,
+        with an obstacle within reach, gives way to a robot of lower id
     pinned : pinned when the cell keeps at most this fraction of the planned speed
     moving : ... and the planned speed is at least this fraction of v_max
     hold : whether the first step stands still when nobody has been heard yet
@@ -302,13 +308,18 @@ class SafetyLayer:
         messages : the ``PlanMessage`` objects received this step (mine is skipped)
         k : my control step
         """
+        return self._gather(messages, k)[:3]
+
+    def _gather(self, messages, k: int):
+        """``neighbours`` and the senders' ids (C,)."""
         groups: dict = {}  # messages sent at the same step with the same indices
         for m in messages:
             if m.sender != self.robot_id:
                 groups.setdefault((m.step, m.indices.tobytes()), []).append(m)
         if not groups:
-            return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2))
+            return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros(0, dtype=int)
         positions, margins, nexts = [], [], []
+        senders = np.array([m.sender for group in groups.values() for m in group])
         step = self.v_max * self.dt
         for group in groups.values():
             i, age, j = _samples(group[0], k)
@@ -327,7 +338,12 @@ class SafetyLayer:
             if j is not None:
                 following[:] = [m.states[j, :2] for m in group]
             nexts.append(following)
-        return np.concatenate(positions), np.concatenate(margins), np.concatenate(nexts)
+        return (
+            np.concatenate(positions),
+            np.concatenate(margins),
+            np.concatenate(nexts),
+            senders,
+        )
 
     def velocity(
         self,
@@ -351,7 +367,7 @@ class SafetyLayer:
         obstacles : (centres (K, 2) where the obstacles will be at the next step, keep-out
             radii (K,): radius + r_safety) (m), or None (``obstacle_halfplanes``)
         """
-        others, margin, nexts = self.neighbours(messages, k)
+        others, margin, nexts, senders = self._gather(messages, k)
         first, self._started = not self._started, True
         if others.shape[0] == 0 and first and self.hold and velocity.any():
             self.interventions += 1  # nobody known yet: stand still this once
@@ -368,9 +384,11 @@ class SafetyLayer:
             normals, offsets = buffered_cell(
                 position, others[near], margin[near], self.safety_radius, self.bias, slide
             )
+        walls = 0
         if obstacles is not None and len(obstacles[1]):
             n_obs, o_obs = obstacle_halfplanes(position, *obstacles, self.v_max * self.dt)
             normals, offsets = np.vstack([normals, n_obs]), np.concatenate([offsets, o_obs])
+            walls = o_obs.size
         if not offsets.size:
             return velocity
         safe = safe_step(position, velocity, normals, offsets, self.dt, self.v_max)
@@ -381,10 +399,25 @@ class SafetyLayer:
                 kept = float(np.hypot(safe[0], safe[1]))
                 if speed >= self.moving * self.v_max and kept <= self.pinned * speed:
                     self.resolutions += 1
-                    safe = right_hand_step(
-                        position, velocity, normals, offsets, self.dt, self.v_max
-                    )
+                    lower = near & (senders < self.robot_id)
+                    if walls and lower.any():
+                        # an obstacle within reach and a robot of lower id: I give way
+                        safe = _give_way(position, speed, gap, lower, normals, offsets, self)
+                    else:
+                        safe = right_hand_step(
+                            position, velocity, normals, offsets, self.dt, self.v_max
+                        )
         return safe
+
+
+def _give_way(position, speed, gap, lower, normals, offsets, layer) -> np.ndarray:
+    """The step away from the nearest robot of lower id (flagged in ``lower``; ``gap``
+    (C, 2) from me to each neighbour) at ``speed``, kept in the cell: the robot of higher id
+    backs out of a gap between walls so that the other can pass."""
+    dist = np.where(lower, np.hypot(gap[:, 0], gap[:, 1]), np.inf)
+    away = -gap[int(np.argmin(dist))]
+    retreat = speed * away / np.hypot(away[0], away[1])
+    return safe_step(position, retreat, normals, offsets, layer.dt, layer.v_max)
 
 
 def obstacle_halfplanes(

@@ -272,6 +272,33 @@ def test_the_layer_never_takes_a_robot_into_an_obstacles_keep_out(crowd, seed):
     assert np.all(np.hypot(*(after[i] - after[j]).T) >= 2 * R_SAFETY - 1e-9)
 
 
+@pytest.mark.parametrize("horizon", [20, 40])
+def test_in_a_gap_between_walls_the_higher_id_gives_way(horizon):
+    """The narrow passage with the layer, sliding lines and the hold check: the walls in the
+    cell and the give-way rule let both robots through without entering a keep-out zone
+    (without the give-way rule both stay pinned in the gap and never reach)."""
+    scenario = load_scenario("narrow_passage").with_settings(
+        ["avoidance.safety_layer=true", "avoidance.safety_slide=true", "sqp.hold_check=true"]
+    )
+    scenario = scenario.with_overrides(horizon=horizon)
+    m = run_metrics(simulate(scenario), scenario.controller.mpc.input_weight)
+    assert m["reached"] and m["collisions"] == 0 and m["safety_intrusions"] == 0
+    assert m["constraints"]["obstacle"]["violation_max_mm"] <= 1.0
+    assert m["travel_time_s"] <= 15.0
+
+
+def test_a_pinned_robot_backs_away_from_a_lower_id_between_walls():
+    """Robot 1 in a gap, robot 0 ahead of it in the same gap: pinned, robot 1 backs away."""
+    layer = SafetyLayer(1, R_SAFETY, DT, V_MAX)
+    layer.velocity(np.zeros(2), np.zeros(2), [], 0)  # past the first-step hold
+    me, other = np.array([0.0, 0.0]), np.array([2 * R_SAFETY + 0.001, 0.0])
+    messages = _messages(np.stack([other, me]), 3)  # robot 0 at `other`, robot 1 at `me`
+    walls = (np.array([[0.0, 1.2], [0.0, -1.2]]), np.array([1.1, 1.1]))
+    flown = layer.velocity(me, np.array([V_MAX, 0.0]), messages, 3, obstacles=walls)
+    assert flown[0] < -0.5 * V_MAX and abs(flown[1]) < 1e-9  # straight back, at speed
+    assert layer.resolutions == 1
+
+
 def test_an_obstacle_tangent_faces_me_and_lets_me_stand_still():
     normals, offsets = obstacle_halfplanes(
         np.zeros(2), np.array([[1.0, 0.0], [5.0, 0.0]]), np.array([0.5, 0.5]), 0.6

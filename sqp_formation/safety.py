@@ -399,7 +399,8 @@ class SafetyLayer:
                 kept = float(np.hypot(safe[0], safe[1]))
                 if speed >= self.moving * self.v_max and kept <= self.pinned * speed:
                     self.resolutions += 1
-                    lower = near & (senders < self.robot_id)
+                    apart = np.hypot(gap[:, 0], gap[:, 1]) > 1e-9  # a direction to back away
+                    lower = near & (senders < self.robot_id) & apart
                     if walls and lower.any():
                         # an obstacle within reach and a robot of lower id: I give way
                         safe = _give_way(position, speed, gap, lower, normals, offsets, self)

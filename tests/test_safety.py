@@ -299,6 +299,18 @@ def test_a_pinned_robot_backs_away_from_a_lower_id_between_walls():
     assert layer.resolutions == 1
 
 
+def test_a_lower_id_at_my_own_position_gives_no_direction_to_back_away_along():
+    """No NaN: robot 2 pinned by robot 1 ahead in a gap, robot 0 exactly where robot 2 is
+    (no direction to back away from): robot 2 backs away from robot 1."""
+    layer = SafetyLayer(2, R_SAFETY, DT, V_MAX)
+    layer.velocity(np.zeros(2), np.zeros(2), [], 0)
+    me, ahead = np.zeros(2), np.array([2 * R_SAFETY + 0.001, 0.0])
+    messages = _messages(np.stack([me, ahead, me]), 3)
+    walls = (np.array([[0.0, 1.2], [0.0, -1.2]]), np.array([1.1, 1.1]))
+    flown = layer.velocity(me, np.array([V_MAX, 0.0]), messages, 3, obstacles=walls)
+    assert np.all(np.isfinite(flown)) and flown[0] < -0.5 * V_MAX
+
+
 def test_an_obstacle_tangent_faces_me_and_lets_me_stand_still():
     normals, offsets = obstacle_halfplanes(
         np.zeros(2), np.array([[1.0, 0.0], [5.0, 0.0]]), np.array([0.5, 0.5]), 0.6

@@ -82,6 +82,7 @@ as with noise, where the measured positions differ from the shared ones by the n
 
 import numpy as np
 
+from linearize import circle_halfplanes
 from sqp_formation.bvc import project_into_cell
 from sqp_formation.messages import PlanMessage
 
@@ -373,7 +374,8 @@ class SafetyLayer:
             self.interventions += 1  # nobody known yet: stand still this once
             return np.zeros_like(velocity)
         gap = others - position
-        near = np.hypot(gap[:, 0], gap[:, 1]) <= self.reach + margin
+        dist = np.hypot(gap[:, 0], gap[:, 1])
+        near = dist <= self.reach + margin
         normals, offsets = np.zeros((0, 2)), np.zeros(0)
         if near.any():
             slide = None
@@ -399,11 +401,10 @@ class SafetyLayer:
                 kept = float(np.hypot(safe[0], safe[1]))
                 if speed >= self.moving * self.v_max and kept <= self.pinned * speed:
                     self.resolutions += 1
-                    apart = np.hypot(gap[:, 0], gap[:, 1]) > 1e-9  # a direction to back away
-                    lower = near & (senders < self.robot_id) & apart
-                    if walls and lower.any():
-                        # an obstacle within reach and a robot of lower id: I give way
-                        safe = _give_way(position, speed, gap, lower, normals, offsets, self)
+                    # a robot of lower id near, not at my position (a direction to back away)
+                    lower = near & (senders < self.robot_id) & (dist > 1e-9)
+                    if walls and lower.any():  # and an obstacle within reach: I give way
+                        safe = _give_way(position, speed, gap, dist, lower, normals, offsets, self)
                     else:
                         safe = right_hand_step(
                             position, velocity, normals, offsets, self.dt, self.v_max
@@ -411,13 +412,12 @@ class SafetyLayer:
         return safe
 
 
-def _give_way(position, speed, gap, lower, normals, offsets, layer) -> np.ndarray:
+def _give_way(position, speed, gap, dist, lower, normals, offsets, layer) -> np.ndarray:
     """The step away from the nearest robot of lower id (flagged in ``lower``; ``gap``
-    (C, 2) from me to each neighbour) at ``speed``, kept in the cell: the robot of higher id
-    backs out of a gap between walls so that the other can pass."""
-    dist = np.where(lower, np.hypot(gap[:, 0], gap[:, 1]), np.inf)
-    away = -gap[int(np.argmin(dist))]
-    retreat = speed * away / np.hypot(away[0], away[1])
+    (C, 2) from me to each neighbour, ``dist`` (C,) its length) at ``speed``, kept in the
+    cell: the robot of higher id backs out of a gap between walls so the other can pass."""
+    nearest = int(np.argmin(np.where(lower, dist, np.inf)))
+    retreat = -speed * gap[nearest] / dist[nearest]
     return safe_step(position, retreat, normals, offsets, layer.dt, layer.v_max)
 
 
@@ -439,12 +439,10 @@ def obstacle_halfplanes(
     normals, offsets : (K', 2), (K',) for the circles within ``reach`` of me
     """
     gap = position - centres
-    dist = np.hypot(gap[:, 0], gap[:, 1])
-    near = (dist - keep_out <= reach) & (dist > 1e-9)
-    away = gap[near] / dist[near][:, None]  # unit normals from the centres towards me
-    # away . p >= away . c + keep_out, at most away . position (where I am inside)
-    floor = np.minimum(np.einsum("ij,ij->i", away, centres[near]) + keep_out[near], away @ position)
-    return -away, -floor
+    near = np.hypot(gap[:, 0], gap[:, 1]) - keep_out <= reach
+    tangent = circle_halfplanes(position, centres[near], keep_out[near])  # normal . p >= offset
+    floor = np.minimum(tangent.offset, tangent.normal @ position)  # at most where I am
+    return -tangent.normal, -floor
 
 
 def lens_bound(a: np.ndarray, ra: float, b: np.ndarray, rb: float) -> tuple[np.ndarray, np.ndarray]:

@@ -29,7 +29,10 @@ turning right does not help: in a gap that fits one robot at a time two robots p
 other, and the right-hand rule livelocks between the wall and the other robot. So a pinned
 robot with an obstacle within reach and a robot of lower id near gives way instead: it
 backs away from the nearest such robot at the planned speed (``_give_way``, again a point
-of the cell), and the robot of lower id passes.
+of the cell), and the robot of lower id passes. It goes on backing away from that robot
+at every step while both it and a wall are within reach, whether or not its plan is cut:
+under noise a robot waiting at a gap's exit is pinned at some steps only, and its plan
+takes it back to the gap at the others.
 
 Guarantee (the BVC argument of Zhou et al. 2017). Assume (a) synchronous steps, (b) no
 process noise, (c) every robot runs this layer, and (d) each robot knows each neighbour's
@@ -290,6 +293,7 @@ class SafetyLayer:
         """Start again: the next ``velocity`` is a first step (the hold applies), and the
         counts are zero."""
         self._started = False  # whether velocity() has been asked since the reset
+        self._yielding: int | None = None  # the robot I give way to, until it is out of reach
         self.interventions = self.resolutions = 0
 
     def neighbours(self, messages, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -394,6 +398,13 @@ class SafetyLayer:
         if not offsets.size:
             return velocity
         safe = safe_step(position, velocity, normals, offsets, self.dt, self.v_max)
+        if self._yielding is not None:
+            other = near & (senders == self._yielding) & (dist > 1e-9)
+            if walls and other.any():  # still giving way: back off until it is out of reach
+                self.interventions += 1
+                speed = float(np.hypot(velocity[0], velocity[1]))
+                return _give_way(position, speed, gap, dist, other, normals, offsets, self)
+            self._yielding = None
         if safe is not velocity:
             self.interventions += 1
             if self.resolve:
@@ -404,6 +415,8 @@ class SafetyLayer:
                     # a robot of lower id near, not at my position (a direction to back away)
                     lower = near & (senders < self.robot_id) & (dist > 1e-9)
                     if walls and lower.any():  # and an obstacle within reach: I give way
+                        nearest = int(np.argmin(np.where(lower, dist, np.inf)))
+                        self._yielding = int(senders[nearest])
                         safe = _give_way(position, speed, gap, dist, lower, normals, offsets, self)
                     else:
                         safe = right_hand_step(

@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sims.metrics import run_metrics, separation_metrics
+from sims.noise import ProcessNoise
 from sims.scenario import RobotSpec, load_scenario
 from sims.simulator import simulate
 from sqp_formation.config import AvoidanceConfig, ControllerConfig
@@ -297,6 +298,47 @@ def test_a_pinned_robot_backs_away_from_a_lower_id_between_walls():
     flown = layer.velocity(me, np.array([V_MAX, 0.0]), messages, 3, obstacles=walls)
     assert flown[0] < -0.5 * V_MAX and abs(flown[1]) < 1e-9  # straight back, at speed
     assert layer.resolutions == 1
+
+
+def test_a_robot_that_gives_way_keeps_backing_off_until_the_other_is_out_of_reach():
+    """Once pinned, robot 1 goes on backing away from robot 0 at the next steps, even when
+    its own plan is no longer cut (it plans to slow down), and stops when robot 0 is
+    beyond reach."""
+    layer = SafetyLayer(1, R_SAFETY, DT, V_MAX)
+    layer.velocity(np.zeros(2), np.zeros(2), [], 0)
+    walls = (np.array([[0.0, 1.2], [0.0, -1.2]]), np.array([1.1, 1.1]))
+    me, other = np.array([0.0, 0.0]), np.array([2 * R_SAFETY + 0.001, 0.0])
+    layer.velocity(
+        me, np.array([V_MAX, 0.0]), _messages(np.stack([other, me]), 3), 3, obstacles=walls
+    )
+    me = me + np.array([-0.5 * V_MAX * DT, 0.0])
+    slow = np.array([0.2 * V_MAX, 0.0])  # in the cell: without the rule it would be flown
+    fresh = SafetyLayer(1, R_SAFETY, DT, V_MAX)
+    fresh.velocity(np.zeros(2), np.zeros(2), [], 0)
+    np.testing.assert_array_equal(
+        fresh.velocity(me, slow, _messages(np.stack([other, me]), 4), 4, obstacles=walls), slow
+    )
+    flown = layer.velocity(me, slow, _messages(np.stack([other, me]), 4), 4, obstacles=walls)
+    assert flown[0] < 0.0 and abs(flown[1]) < 1e-9
+    far = np.array([layer.reach + 1.0, 0.0])
+    flown = layer.velocity(me, slow, _messages(np.stack([far, me]), 5), 5, obstacles=walls)
+    np.testing.assert_array_equal(flown, slow)
+
+
+def test_under_noise_the_robot_that_gives_way_clears_the_gap():
+    """The narrow passage at N = 40 under the largest noise (seed 5): robot 1 waits at the
+    gap's exit, pinned at some steps only, and robot 0 in the gap turns back and forth.
+    Giving way until robot 0 is out of reach clears it (42.8 s, 15.1 m per robot when robot
+    1 gave way at the pinned steps only)."""
+    scenario = load_scenario("narrow_passage").with_settings(
+        ["avoidance.safety_layer=true", "avoidance.safety_slide=true", "sqp.hold_check=true"]
+    )
+    scenario = scenario.with_overrides(horizon=40)
+    m = run_metrics(
+        simulate(scenario, noise=ProcessNoise(2, 5)), scenario.controller.mpc.input_weight
+    )
+    assert m["reached"] and m["collisions"] == 0
+    assert m["travel_time_s"] <= 20.0
 
 
 def test_a_lower_id_at_my_own_position_gives_no_direction_to_back_away_along():

@@ -10,9 +10,13 @@ convergence (``CONVERGED``, its QPs solved by Clarabel), and the nonlinear refer
 (``truth.nonlinear_cost``, phi blended into the previous stage's below the speed floor,
 where it is undefined) and the true constraints (``truth.violations``, with the
 reference's own constraint set), and the largest distance between the convex and
-the reference predicted positions is recorded.
+the reference predicted positions is recorded. The three probes run without the safety
+layer (``AvoidanceConfig.safety_layer``): it changes the flown first step after the
+optimiser, so with it the rows would compare the layer's re-rolled plans instead of the
+optimisers' solutions. The driver keeps the scenario's setting.
 
-(b) Closed loop: the whole scenario with each controller.
+(b) Closed loop: the whole scenario with each controller, each with the scenario's safety
+layer setting.
 """
 
 import copy
@@ -43,6 +47,13 @@ def _variant(scenario: Scenario, converged: bool) -> Scenario:
     return replace(scenario, controller=replace(c, solver=solver, sqp=sqp))
 
 
+def _without_layer(scenario: Scenario) -> Scenario:
+    """``scenario`` with the safety layer off (the open-loop probes)."""
+    c = scenario.controller
+    avoidance = replace(c.avoidance, safety_layer=False)
+    return replace(scenario, controller=replace(c, avoidance=avoidance))
+
+
 def _copy_state(source: SQPController, target) -> None:
     """Give ``target`` the driver's memory: plan, last command, last message, step."""
     target._last_command = source._last_command.copy()
@@ -66,12 +77,13 @@ def open_loop(scenario: Scenario, every: int = 8, samples: int = 6) -> list[dict
     Every ``every`` steps (from step 2), up to ``samples`` times, each robot's problem is
     solved by all three before the driver solves it and moves on.
     """
-    conv = _variant(scenario, converged=True)
+    unlayered = _without_layer(scenario)
+    conv = _variant(unlayered, converged=True)
     goals = [r.goal for r in scenario.robots]
     probes = {
-        "rti": [SQPController(scenario.controller, g, i) for i, g in enumerate(goals)],
+        "rti": [SQPController(unlayered.controller, g, i) for i, g in enumerate(goals)],
         "converged": [SQPController(conv.controller, g, i) for i, g in enumerate(goals)],
-        "reference": [ReferenceController(scenario.controller, g, i) for i, g in enumerate(goals)],
+        "reference": [ReferenceController(unlayered.controller, g, i) for i, g in enumerate(goals)],
     }
     rows: list[dict] = []
     picked = {2 + every * j for j in range(samples)}

@@ -303,10 +303,16 @@ class AvoidanceConfig:
             )
 
     @property
+    def layered(self) -> bool:
+        """Whether the safety layer runs: ``safety_layer`` with robot avoidance on (``mode``
+        not ``"off"``: avoidance off is off)."""
+        return self.safety_layer and self.mode != "off"
+
+    @property
     def policy(self) -> SharingPolicy:
         """The ``SharingPolicy`` of ``sharing``, ``rate`` and ``stride``; with the safety
         layer it also shares n = 1, where the applied command takes the robot."""
-        return SharingPolicy(self.sharing, self.rate, self.stride, next_step=self.safety_layer)
+        return SharingPolicy(self.sharing, self.rate, self.stride, next_step=self.layered)
 
     @property
     def slots(self) -> int:

@@ -152,20 +152,7 @@ class SQPController(ControllerBase, Operations):
         self._clock = [0.0, 0.0, 0.0]  # per-step phase clocks (s; ``_phases``)
         self._duals = _dual_maps(self.qp)
         self._violations = truth.Violations(config)
-        self.safety = (
-            SafetyLayer(
-                self.robot_id,
-                config.robot.safety_radius,
-                mpc.dt,
-                mpc.v_max,
-                config.avoidance.right_hand_bias,
-                resolve=config.avoidance.safety_resolve,
-                hold=config.avoidance.safety_hold,
-                slide=config.avoidance.safety_slide,
-            )
-            if config.avoidance.safety_layer
-            else None
-        )
+        self.safety = SafetyLayer.from_config(config, self.robot_id)
         self.set_goal(goal)
         self.reset()
 
@@ -177,8 +164,6 @@ class SQPController(ControllerBase, Operations):
         super().reset()
         self._warm: tuple[np.ndarray, np.ndarray] | None = None
         self._last_robot_terms: HalfPlaneTerms | None = None
-        if self.safety is not None:  # a new run: nobody has been heard yet
-            self.safety.reset()
 
     @property
     def has_plan(self) -> bool:
@@ -224,13 +209,8 @@ class SQPController(ControllerBase, Operations):
             fallback, states, inputs = self._fallback_plan(state)
             self._warm = None
         if self.safety is not None:
-            w0 = inputs[0, :2]
-            keep_out = gathered.radii + self.config.robot.safety_radius
-            obstacles = (gathered.predicted[:, 0], keep_out)  # where they are at k + 1
-            safe = self.safety.velocity(state[:2], w0, gathered.messages, k, self._sent, obstacles)
-            if safe is not w0:  # re-plan from the first input the robot will fly
-                inputs = inputs.copy()
-                inputs[0, :2] = safe
+            inputs, changed = self._layered(state, inputs, gathered, k)
+            if changed:  # re-plan from the first input the robot will fly
                 states = self._rollout(state, inputs)
         self._states, self._inputs = states, inputs
         model_inputs = self._model_inputs(states, inputs)

@@ -34,6 +34,8 @@ class ControllerBase:
     u_min, u_max : (nu,) bounds of the model's inputs; every command lies within them
     prediction_times : (N,) dt * (1..N) (s), the times ahead that obstacles and
         neighbours' plans are aligned to (read-only)
+    safety : the safety layer on the applied command (``safety.SafetyLayer``), set by a
+        subclass that runs it (``_layered``); None here
     """
 
     def _setup(self, config: ControllerConfig, robot_id: int) -> None:
@@ -50,16 +52,19 @@ class ControllerBase:
         # my prediction times dt * (1..N) (s), where obstacles and neighbours are aligned
         self.prediction_times = mpc.dt * np.arange(1, mpc.horizon + 1)
         self.prediction_times.setflags(write=False)
+        self.safety = None
 
     def reset(self) -> None:
-        """Forget the plan, the last applied input, the message sent, the step count and
-        the formation neighbours."""
+        """Forget the plan, the last applied input, the message sent, the step count, the
+        formation neighbours and the safety layer's first step."""
         self._states: np.ndarray | None = None  # (N+1, nx)
         self._inputs: np.ndarray | None = None  # (N, nu), as the subclass keeps them
         self._last_command = np.zeros(self.nu)
         self._sent: PlanMessage | None = None
         self._k = 0
         self._formation: dict[int, float] = {}
+        if self.safety is not None:  # a new run: nobody has been heard yet
+            self.safety.reset()
 
     @property
     def plan(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -163,6 +168,21 @@ class ControllerBase:
         for n in range(N):
             states[n + 1] = self.internal.step(states[n], inputs[n])
         return kind, states, inputs
+
+    def _layered(self, state, inputs: np.ndarray, gathered, k: int) -> tuple[np.ndarray, bool]:
+        """The internal inputs (N, nu) with their first world velocity kept in my cell by
+        the safety layer, against the neighbours' messages and the obstacles where they
+        will be at k + 1 (``gathered``, a ``problem.StepInputs``), and whether it changed
+        it (the same ``inputs`` then)."""
+        w0 = inputs[0, :2]
+        keep_out = gathered.radii + self.config.robot.safety_radius
+        obstacles = (gathered.predicted[:, 0], keep_out)
+        safe = self.safety.velocity(state[:2], w0, gathered.messages, k, self._sent, obstacles)
+        if safe is w0:
+            return inputs, False
+        inputs = inputs.copy()
+        inputs[0, :2] = safe
+        return inputs, True
 
     def _send(self, policy: SharingPolicy, k: int, states: np.ndarray, horizon: int):
         """Pack the plan ``states`` of step ``k`` into the message I share (``horizon``

@@ -289,6 +289,30 @@ class SafetyLayer:
         self.reach = 2.0 * self.v_max * self.dt + 2.0 * self.safety_radius
         self.reset()
 
+    @classmethod
+    def from_config(cls, config, robot_id: int) -> "SafetyLayer | None":
+        """The layer ``config`` asks for, or None where it is off
+        (``AvoidanceConfig.layered``).
+
+        Parameters
+        ----------
+        config : the ``ControllerConfig`` (``avoidance``, ``robot.safety_radius``, ``mpc``)
+        robot_id : my id
+        """
+        avoidance, mpc = config.avoidance, config.mpc
+        if not avoidance.layered:
+            return None
+        return cls(
+            robot_id,
+            config.robot.safety_radius,
+            mpc.dt,
+            mpc.v_max,
+            avoidance.right_hand_bias,
+            resolve=avoidance.safety_resolve,
+            hold=avoidance.safety_hold,
+            slide=avoidance.safety_slide,
+        )
+
     def reset(self) -> None:
         """Start again: the next ``velocity`` is a first step (the hold applies), and the
         counts are zero."""

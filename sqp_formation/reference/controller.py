@@ -6,7 +6,9 @@ controller_factory=ReferenceController)`` runs it in closed loop. As in the conv
 controller, a failure with a previous plan is retried once from holding still
 (``StepResult.recovered``); if that fails too, the fallback is the convex controller's:
 the previous plan shifted one step with a braking tail, re-predicted from the measured
-state in the world-velocity inputs, or braking when none is left.
+state in the world-velocity inputs, or braking when none is left. With the safety layer
+on (``AvoidanceConfig.layered``) its first step is kept in the buffered cell as the convex
+controller's is, so the two run the same safety stack in closed loop.
 """
 
 import time
@@ -23,6 +25,7 @@ from sqp_formation.messages import PlanMessage
 from sqp_formation.obstacles import Obstacle
 from sqp_formation.problem import StepInputs, gather
 from sqp_formation.results import StepResult
+from sqp_formation.safety import SafetyLayer
 from sqp_formation.truth import make_cost, violations
 
 from .initial_guess import shifted_guess, untangle_rest
@@ -80,6 +83,7 @@ class ReferenceController(ControllerBase):
                 "transcription", f"must be one of {tuple(NLP_CLASSES)}, got {transcription!r}"
             )
         self._setup(config, robot_id)
+        self.safety = SafetyLayer.from_config(config, self.robot_id)
         self.settings = settings
         self.transcription = transcription
         self.set_goal(goal)
@@ -149,6 +153,8 @@ class ReferenceController(ControllerBase):
             fallback, states, inputs = None, X, U
         else:
             fallback, states, inputs = self._fallback_plan(state)
+        if self.safety is not None:
+            states, inputs = self._layered_plan(state, states, inputs, gathered, k)
         command = self._safe_command(inputs[0])
         inputs[0] = command
         self._states, self._inputs = states, inputs
@@ -213,6 +219,25 @@ class ReferenceController(ControllerBase):
             U[:, 1] = wrap_angle(U[:, 1])
         U = np.clip(U, self.u_min, self.u_max)
         return solution.status, X.copy(), U, solution.iterations, solution.solver_time
+
+    def _layered_plan(self, state, states, inputs, gathered, k: int):
+        """The plan (states (N+1, nx), the model's inputs (N, nu)) with its first step kept
+        by the safety layer, as the convex controller's: where the layer changes the first
+        world velocity, that input is replaced and the plan flown again from it with the
+        true model (whose first step moves by exactly dt times that velocity, eq. 4.5)."""
+        first = inputs[:1]
+        if self.polar:
+            first = to_world_velocity(state[2:3], first)
+        first, changed = self._layered(state, first, gathered, k)
+        if not changed:
+            return states, inputs
+        inputs = inputs.copy()
+        inputs[0] = to_polar(state[2], first[0], inputs[0, 1]) if self.polar else first[0]
+        states = np.empty_like(states)
+        states[0] = state
+        for n in range(inputs.shape[0]):
+            states[n + 1] = self.model.step(states[n], inputs[n])
+        return states, inputs
 
     def _fallback_plan(self, state) -> tuple[str, np.ndarray, np.ndarray]:
         """``SQPController``'s fallback: the previous plan's internal inputs shifted one

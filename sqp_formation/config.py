@@ -216,7 +216,7 @@ class SQPConfig:
     tolerance: float = 1e-3
     trust_region: float = 0.5
     crawl_cone: bool = True
-    hold_check: bool = False
+    hold_check: bool = True
     hold_check_turn: float = 1.0
     hold_check_radius: float = 0.5
     rest_damping: float = 50.0
@@ -280,10 +280,10 @@ class AvoidanceConfig:
     max_neighbours: int = 4
     right_hand_bias: float = 0.2
     give_way: float = 3.0
-    safety_layer: bool = False
+    safety_layer: bool = True
     safety_hold: bool = True
     safety_resolve: bool = True
-    safety_slide: bool = False
+    safety_slide: bool = True
 
     def __post_init__(self):
         SharingPolicy(self.sharing, self.rate, self.stride)

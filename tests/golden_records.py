@@ -4,8 +4,8 @@
 flat arrays: for each solve, the QP values (P's and A's CSC data, q, l, u) as the back-end
 received them, and for each robot step the fields of its ``StepResult``. A refactor of the
 control step must reproduce them bit for bit (``tests/test_golden.py``);
-``python -m tests.golden_records`` rewrites the stored records (only for a change that says,
-with numbers, why the closed loops move).
+``python -m tests.golden_records [CASE ...]`` rewrites the stored records (only for a change
+that says, with numbers, why the closed loops move).
 
 Bit-identity holds for one platform: numpy's SIMD math (``arctan2``, ``hypot``) and BLAS
 differ in the last bits between CPUs and library versions. Each record stores the
@@ -26,6 +26,7 @@ from sqp_formation.controller import SQPController
 
 STEPS = 40
 DIRECTORY = Path(__file__).parent / "golden"
+UNLAYERED = ["avoidance.safety_layer=false", "avoidance.safety_slide=false"]
 CASES = {
     "obstacle": ("obstacle", {}),
     "swap4": ("swap4", {}),
@@ -34,7 +35,10 @@ CASES = {
     "circle8": ("circle", {"robots": 8}),
     # the other drivers and strategies (``SQPConfig.mode``, ``hold_check``)
     "swap4_converged": ("swap4", {"sqp": {"mode": "converged"}}),
-    "obstacle_hold_check": ("obstacle", {"sqp": {"hold_check": True}}),
+    # without the safety layer (the defaults before it, with the hold check and without):
+    # the records made before the layer became the default, unchanged
+    "obstacle_hold_check": ("obstacle", {"settings": ["avoidance.safety_layer=false"]}),
+    "swap4_unlayered": ("swap4", {"settings": [*UNLAYERED, "sqp.hold_check=false"]}),
 }
 STEP_FIELDS = ("command", "plan_states", "plan_inputs")
 STEP_SCALARS = ("qp_iterations", "sqp_iterations", "recovered", "neighbours")
@@ -44,6 +48,7 @@ def _scenario(case: str):
     name, options = CASES[case]
     options = dict(options)
     scenario = load_scenario(name, robots=options.pop("robots", None))
+    scenario = scenario.with_settings(options.pop("settings", []))
     sqp = options.pop("sqp", None)
     if sqp:
         c = scenario.controller
@@ -133,8 +138,10 @@ def platform() -> str:
 
 
 if __name__ == "__main__":
+    import sys
+
     DIRECTORY.mkdir(exist_ok=True)
-    for case in CASES:
+    for case in sys.argv[1:] or CASES:  # the cases named, else all
         arrays = record(case)
         np.savez_compressed(path(case), platform=np.array(platform()), **arrays)
         print(case, {k: v.shape for k, v in arrays.items() if not k.endswith("_sizes")})

@@ -19,6 +19,7 @@ from sqp_formation import (
     SQPConfig,
     SQPController,
 )
+from sqp_formation.config import AvoidanceConfig
 from sqp_formation.errors import ConfigError
 from sqp_formation.osqp_backend import OSQPBackend, check_solution, map_status
 
@@ -48,7 +49,9 @@ def test_start_at_rest_with_goal_beside_or_behind_reaches_it(goal):
 
 
 def test_goal_behind_moves_on_the_first_step():
-    ctl = SQPController(ControllerConfig(), (-2.0, 0.0, 0.0))
+    # the QP's first plan (the safety layer would hold this first step: nobody heard yet)
+    cfg = ControllerConfig(avoidance=AvoidanceConfig(safety_layer=False))
+    ctl = SQPController(cfg, (-2.0, 0.0, 0.0))
     r = ctl.step(np.zeros(3))
     velocity = ctl.model.velocity(np.zeros(3), r.command)
     assert velocity[0] < -0.05  # moving towards the goal behind, not stalled
@@ -150,7 +153,10 @@ def test_infeasible_hard_problem_falls_back_to_braking_without_a_plan():
 
 
 def test_infeasible_hard_problem_uses_the_previous_plan_then_brakes():
-    cfg = ControllerConfig(relaxation=HARD, mpc=MPCConfig(horizon=5))
+    # the fallback itself: the safety layer would keep its first step out of the obstacle
+    cfg = ControllerConfig(
+        relaxation=HARD, mpc=MPCConfig(horizon=5), avoidance=AvoidanceConfig(safety_layer=False)
+    )
     ctl = SQPController(cfg, (4.0, 0.0, 0.0))
     q = np.zeros(3)
     for _ in range(4):
@@ -389,15 +395,23 @@ def _largest_error_after_arriving(cfg, goal, steps=150, settle=60):
 
 
 TURNS = [(1.0, -1.0, np.pi), (-1.0, 1.0, 3.0), (1.0, -1.0, 2.0), (0.5, 1.5, -2.0)]
-# the defaults' real-time iteration, spelled out (the refinement makes every QP accurate)
+# the defaults' real-time iteration without the hold check, spelled out (the refinement
+# makes every QP accurate); without the safety layer, whose first-step hold changes where
+# the wandering these tests show starts
+NO_LAYER = AvoidanceConfig(safety_layer=False)
 ACCURATE = dict(
-    sqp=SQPConfig(crawl_cone=True, rest_damping=50.0), solver=SolverConfig(refine_eps_rel=2e-4)
+    sqp=SQPConfig(crawl_cone=True, rest_damping=50.0, hold_check=False),
+    solver=SolverConfig(refine_eps_rel=2e-4),
+    avoidance=NO_LAYER,
 )
 
 
-# the plain real-time iteration: OSQP's early stops, no crawl cone, no rest damping
+# the plain real-time iteration: OSQP's early stops, no crawl cone, no rest damping, no
+# hold check
 PLAIN = dict(
-    sqp=SQPConfig(crawl_cone=False, rest_damping=0.0), solver=SolverConfig(refine_eps_rel=0.0)
+    sqp=SQPConfig(crawl_cone=False, rest_damping=0.0, hold_check=False),
+    solver=SolverConfig(refine_eps_rel=0.0),
+    avoidance=NO_LAYER,
 )
 
 
@@ -406,9 +420,7 @@ def test_hold_check_lets_a_robot_turn_on_the_spot_at_its_goal(goal):
     # without it the plain real-time iteration wanders around the goal while it turns
     free, _ = _largest_error_after_arriving(ControllerConfig(**PLAIN), goal)
     held_sqp = replace(PLAIN["sqp"], hold_check=True)
-    held, ctl = _largest_error_after_arriving(
-        ControllerConfig(sqp=held_sqp, solver=PLAIN["solver"]), goal
-    )
+    held, ctl = _largest_error_after_arriving(ControllerConfig(**{**PLAIN, "sqp": held_sqp}), goal)
     assert free > 0.3
     assert held < 0.01
     assert ctl.hold_restarts >= 1
@@ -418,9 +430,7 @@ def test_hold_check_lets_a_robot_turn_on_the_spot_at_its_goal(goal):
 def test_rest_damping_lets_a_robot_turn_on_the_spot_at_its_goal(goal):
     # the defaults settle within 1 cm; without the rest damping the same controller
     # jumps out of the slow stages' model (accurate QPs go far from the plan) and wanders
-    undamped = ControllerConfig(
-        sqp=replace(ACCURATE["sqp"], rest_damping=0.0), solver=ACCURATE["solver"]
-    )
+    undamped = ControllerConfig(**{**ACCURATE, "sqp": replace(ACCURATE["sqp"], rest_damping=0.0)})
     undamped, _ = _largest_error_after_arriving(undamped, goal)
     damped, _ = _largest_error_after_arriving(ControllerConfig(**ACCURATE), goal)
     assert undamped > 0.3
@@ -428,14 +438,12 @@ def test_rest_damping_lets_a_robot_turn_on_the_spot_at_its_goal(goal):
 
 
 def test_rest_damping_leaves_one_turn_to_the_hold_check():
-    # goal (-1, 1, 3.0) still wanders with the defaults (0.59 m); the hold check
-    # settles it with one restart (README, "Known defects")
+    # goal (-1, 1, 3.0) still wanders without the hold check (0.59 m); the hold check
+    # (a default) settles it with one restart
     goal = (-1.0, 1.0, 3.0)
     free, _ = _largest_error_after_arriving(ControllerConfig(**ACCURATE), goal)
     sqp = replace(ACCURATE["sqp"], hold_check=True)
-    held, ctl = _largest_error_after_arriving(
-        ControllerConfig(sqp=sqp, solver=ACCURATE["solver"]), goal
-    )
+    held, ctl = _largest_error_after_arriving(ControllerConfig(**{**ACCURATE, "sqp": sqp}), goal)
     assert free > 0.3
     assert held < 0.01 and ctl.hold_restarts >= 1
 
@@ -503,9 +511,13 @@ def test_hold_check_radius_must_be_positive_or_inf(radius):
 def test_refine_keeps_the_first_solution_when_the_continuation_runs_out_of_iterations(public):
     # a continuation that cannot finish (max_iter = its first check) leaves the solution
     # OSQP called solved at eps_rel in place, with its status; through the compiled
-    # solver and through the public interface
+    # solver and through the public interface (on a QP met without the safety layer, whose
+    # first-step hold shifts the run by a step)
     obstacles = [Obstacle((2.0, 0.05), 0.5)]
-    ctl = SQPController(ControllerConfig(solver=SolverConfig(refine_eps_rel=0.0)), (4.0, 0.0, 0.0))
+    cfg = ControllerConfig(
+        solver=SolverConfig(refine_eps_rel=0.0), avoidance=AvoidanceConfig(safety_layer=False)
+    )
+    ctl = SQPController(cfg, (4.0, 0.0, 0.0))
     q = np.zeros(3)
     for _ in range(12):
         q = ctl.model.step(q, ctl.step(q, obstacles).command)

@@ -91,7 +91,8 @@ def test_next_step_adds_index_one_where_it_is_missing():
 def test_with_the_safety_layer_the_configured_policy_shares_index_one():
     avoidance = AvoidanceConfig(sharing="position", safety_layer=True)
     assert avoidance.policy.indices(20).tolist() == [0, 1]
-    assert AvoidanceConfig(sharing="position").policy.indices(20).tolist() == [0]
+    plain = AvoidanceConfig(sharing="position", safety_layer=False)
+    assert plain.policy.indices(20).tolist() == [0]
 
 
 @given(

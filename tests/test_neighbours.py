@@ -116,7 +116,7 @@ def test_the_collision_checker_sees_collisions_without_avoidance():
         ("exponential", 40, 7),
         ("exponential", 70, 8),
         ("full", 20, 21),
-        ("position", 20, 1),
+        ("position", 20, 2),  # the position and, for the safety layer, the next one
     ],
 )
 def test_message_sizes_in_a_run(sharing, horizon, packages):
@@ -254,6 +254,9 @@ def test_give_way_resolves_the_four_way_crossing(horizon, give_way, collides):
         "sqp.rest_damping=50",
         "formation.damping=100",
         f"avoidance.give_way={give_way}",
+        # the QP's own avoidance: the safety layer (a default) keeps the pair apart anyway
+        "avoidance.safety_layer=false",
+        "sqp.hold_check=false",
     )
     scenario = load_scenario("swap4").with_overrides(horizon=horizon, sharing="full")
     scenario = scenario.with_settings(settings)

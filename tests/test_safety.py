@@ -16,6 +16,7 @@ from sqp_formation.config import AvoidanceConfig, ControllerConfig
 from sqp_formation.controller import SQPController
 from sqp_formation.errors import ConfigError
 from sqp_formation.messages import PlanMessage
+from sqp_formation.reference import ReferenceController
 from sqp_formation.safety import (
     SafetyLayer,
     buffered_cell,
@@ -508,3 +509,24 @@ def test_touching_crowds_exercise_the_resolution():
         assert gaps.min() >= 2 * R_SAFETY - 1e-9
         resolutions += sum(lay.resolutions for lay in layers)
     assert resolutions > 0
+
+
+def test_the_reference_controller_flies_the_layered_step_too():
+    """Two nonlinear reference controllers head-on, 0.9 m apart, goals behind each other:
+    with the layer (the default) both stand still at the first step (nobody heard yet),
+    then each flown step keeps the pair 2 r_safety apart, and each plan starts with the
+    step flown."""
+    cfg = ControllerConfig()
+    a = ReferenceController(cfg, (2.0, 0.0, 0.0), 0)
+    b = ReferenceController(cfg, (-2.0, 0.0, np.pi), 1)
+    qa, qb = np.array([-0.45, 0.0, 0.0]), np.array([0.45, 0.0, np.pi])
+    ra, rb = a.step(qa, k=0), b.step(qb, k=0)
+    assert ra.command[0] == 0.0 and rb.command[0] == 0.0
+    for k in range(1, 5):
+        sent = [a._sent, b._sent]
+        ra, rb = a.step(qa, (), sent, k), b.step(qb, (), sent, k)
+        qa, qb = a.model.step(qa, ra.command), b.model.step(qb, rb.command)
+        assert np.hypot(*(qa[:2] - qb[:2])) >= 2 * R_SAFETY - 1e-9
+        np.testing.assert_allclose(ra.plan_states[1], qa, atol=1e-12)
+        np.testing.assert_allclose(rb.plan_states[1], qb, atol=1e-12)
+    assert a.safety.interventions + b.safety.interventions > 2

@@ -132,15 +132,15 @@ def test_settings_set_the_named_fields_and_leave_the_rest():
             "solver.eps_rel=1e-4",
             "solver.origin=robot",
             "formation.damping = 250",
-            "sqp.hold_check=true",
+            "sqp.hold_check=false",
             "relaxation.robot.l1_weight=5000",
             "horizon=30",
         ]
     )
     c, b = s.controller, base.controller
     assert (c.solver.eps_rel, c.solver.origin) == (1e-4, "robot")
-    assert c.formation.damping == 250.0 and c.sqp.hold_check is True
-    assert b.formation.damping != 250.0 and b.sqp.hold_check is False
+    assert c.formation.damping == 250.0 and c.sqp.hold_check is False
+    assert b.formation.damping != 250.0 and b.sqp.hold_check is True
     assert c.relaxation.robot.l1_weight == 5000.0 and c.mpc.horizon == 30
     assert c.relaxation.obstacle == b.relaxation.obstacle
     assert c.solver.eps_abs == b.solver.eps_abs and c.mpc.v_max == b.mpc.v_max

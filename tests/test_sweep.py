@@ -221,7 +221,9 @@ def test_stalled_run_ends_early_and_reached_run_does_not_stall():
     from sims.scenario import load_scenario
     from sims.simulator import simulate
 
-    stuck = load_scenario("narrow_passage").with_overrides(horizon=10, sharing="position")
+    # stuck without the safety layer (with it, this run reaches at step 84)
+    stuck = load_scenario("narrow_passage").with_settings(["avoidance.safety_layer=false"])
+    stuck = stuck.with_overrides(horizon=10, sharing="position")
     log = simulate(stuck, noise=ProcessNoise(0, 0), stall_timeout_s=5.0)
     assert log.reached_step is None and log.stalled_step is not None
     assert log.times[-1] < load_scenario("narrow_passage").duration

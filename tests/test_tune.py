@@ -152,7 +152,9 @@ def test_summary_of_rows():
 def test_tune_writes_table_front_plot_and_recommendation(tmp_path, capsys):
     pytest.importorskip("matplotlib")
     results, out = tmp_path / "t.csv", tmp_path / "report"
+    # with the safety layer off: it keeps the flown distance whatever the rows' price
     argv = ["tune", "swap2", "--vary", "relaxation.robot.l1_weight=1,20000"]
+    argv += ["--vary", "avoidance.safety_layer=false"]
     argv += ["--seeds", "1", "--noise", "0", "--results", str(results), "--out", str(out)]
     assert main([*argv, "--no-progress"]) == 0
     printed = capsys.readouterr().out
@@ -164,10 +166,11 @@ def test_tune_writes_table_front_plot_and_recommendation(tmp_path, capsys):
     assert "Pareto front" in md and "## swap2" in md and "robot y max/p99" in md
     data = json.loads((out / "tune.json").read_text())
     weights = {s["settings"]: s for s in data["overall"]}
-    cheap = weights["relaxation.robot.l1_weight=1"]
-    dear = weights["relaxation.robot.l1_weight=20000"]
+    off = "avoidance.safety_layer=false;"
+    cheap = weights[off + "relaxation.robot.l1_weight=1"]
+    dear = weights[off + "relaxation.robot.l1_weight=20000"]
     assert cheap["robot_max_mm"] > dear["robot_max_mm"]  # a cheap slack is spent
-    assert data["recommended"] == "relaxation.robot.l1_weight=20000"
+    assert data["recommended"] == off + "relaxation.robot.l1_weight=20000"
     assert main([*argv, "--no-progress"]) == 0  # again: nothing to run
     assert "2 already done, 0 run now" in capsys.readouterr().out
 

@@ -122,7 +122,8 @@ def test_slack_multipliers_and_infeasible_qps_are_those_the_steps_returned():
 def test_an_obstacle_softened_to_a_tiny_weight_is_violated(tmp_path):
     out = tmp_path / "run.json"
     cheap = ["--set", "relaxation.obstacle.l1_weight=1", "--set", "relaxation.obstacle.l2_weight=0"]
-    assert main(["run", "obstacle", *cheap, "--json", str(out)]) == 0
+    unlayered = ["--set", "avoidance.safety_layer=false"]  # the QP's own rows alone
+    assert main(["run", "obstacle", *cheap, *unlayered, "--json", str(out)]) == 0
     obstacle = json.loads(out.read_text())["constraints"]["obstacle"]
     assert obstacle["violation_max_mm"] > 100.0  # it flies through the keep-out zone
     assert obstacle["slack_steps"] > 0 and obstacle["slack_sum_m"] > 0
@@ -130,6 +131,10 @@ def test_an_obstacle_softened_to_a_tiny_weight_is_violated(tmp_path):
     assert main(["run", "obstacle", "--json", str(out)]) == 0
     default = json.loads(out.read_text())
     assert default["constraints"]["obstacle"]["violation_max_mm"] <= 10.0
+    # with the safety layer (the default) the flown steps keep out although the plans do not
+    assert main(["run", "obstacle", *cheap, "--json", str(out)]) == 0
+    layered = json.loads(out.read_text())["constraints"]["obstacle"]
+    assert layered["slack_steps"] > 0 and layered["violation_max_mm"] <= 1.0
 
 
 def _synthetic_log(**changes) -> RunLog:

@@ -309,7 +309,8 @@ class SafetyLayer:
             mpc.v_max,
             avoidance.right_hand_bias,
             resolve=avoidance.safety_resolve,
-            hold=avoidance.safety_hold,
+            # no neighbour slots: a robot alone (a scenario of one robot sets 0), nobody to wait for
+            hold=avoidance.safety_hold and avoidance.max_neighbours > 0,
             slide=avoidance.safety_slide,
         )
 

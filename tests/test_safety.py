@@ -412,6 +412,18 @@ def test_before_anyone_is_heard_the_layer_stands_still_once():
     assert layer.velocity(np.zeros(2), v, [], 1) is v  # a lone robot then flies on
 
 
+def test_a_robot_without_neighbour_slots_does_not_hold_its_first_step():
+    """``max_neighbours = 0`` (a scenario of one robot): nobody to wait for, so the first
+    step flies; the layer still keeps obstacles' keep-out."""
+    c = ControllerConfig()
+    alone = replace(c, avoidance=replace(c.avoidance, max_neighbours=0))
+    first = SQPController(alone, (3.0, 0.0, 0.0)).step(np.zeros(3), k=0)
+    assert first.plan_states[1, 0] > 0.01
+    held = SQPController(c, (3.0, 0.0, 0.0)).step(np.zeros(3), k=0)
+    assert held.plan_states[1, :2] == pytest.approx([0.0, 0.0])
+    assert SQPController(alone, (3.0, 0.0, 0.0)).safety is not None
+
+
 def test_a_reset_controller_holds_its_first_step_again():
     # reset() starts a new run: nobody has been heard in it yet, so the hold applies again
     c = ControllerConfig()

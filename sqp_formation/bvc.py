@@ -32,7 +32,32 @@ from sqp_formation.status import SolveStatus
 _POSITION = SharingPolicy("position")
 
 
-def project_into_cell(goal: np.ndarray, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+def cell_corners(normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """The intersections (P, 2) of every two non-parallel face lines of the cell
+    {p : normals @ p <= offsets} (m), feasible or not: ``project_into_cell``'s vertex
+    candidates, which depend on the cell only.
+
+    Parameters
+    ----------
+    normals : (K, 2) the cell's face normals
+    offsets : (K,) the faces' offsets (m)
+    """
+    K = normals.shape[0]
+    if K < 2:
+        return np.zeros((0, 2))
+    i, j = np.triu_indices(K, 1)
+    a = np.stack([normals[i], normals[j]], axis=1)  # (P, 2, 2)
+    det = a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]
+    ok = np.abs(det) > 1e-12
+    if not ok.any():
+        return np.zeros((0, 2))
+    b = np.stack([offsets[i], offsets[j]], axis=1)[ok]
+    return np.linalg.solve(a[ok], b[..., None])[..., 0]
+
+
+def project_into_cell(
+    goal: np.ndarray, normals: np.ndarray, offsets: np.ndarray, corners: np.ndarray | None = None
+) -> np.ndarray:
     """Closest point to ``goal`` (2,) in {p : normals @ p <= offsets}, normals (K, 2).
 
     Exact for the 2-D polygon: the goal itself, its projection on a face, or a vertex
@@ -45,23 +70,16 @@ def project_into_cell(goal: np.ndarray, normals: np.ndarray, offsets: np.ndarray
     goal : (2,) the point to project (m)
     normals : (K, 2) the cell's face normals, pointing out of the cell
     offsets : (K,) the faces' offsets (m): the cell is normals @ p <= offsets
+    corners : the cell's ``cell_corners``, when several points go into one cell (computed
+        here otherwise)
     """
     if normals.shape[0] == 0:
         return goal.copy()
     tol = 1e-9
-    candidates = [goal[None]]
     shift = (normals @ goal - offsets)[:, None] * normals  # to each face's line
-    candidates.append(goal[None] - shift)
-    K = normals.shape[0]
-    if K >= 2:
-        i, j = np.triu_indices(K, 1)
-        a = np.stack([normals[i], normals[j]], axis=1)  # (P, 2, 2)
-        det = a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]
-        ok = np.abs(det) > 1e-12
-        if ok.any():
-            b = np.stack([offsets[i], offsets[j]], axis=1)[ok]
-            candidates.append(np.linalg.solve(a[ok], b[..., None])[..., 0])
-    points = np.concatenate(candidates)
+    if corners is None:
+        corners = cell_corners(normals, offsets)
+    points = np.concatenate([goal[None], goal[None] - shift, corners])
     excess = np.max(points @ normals.T - offsets, axis=1)
     feasible = excess <= tol
     if not feasible.any():

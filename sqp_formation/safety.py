@@ -86,7 +86,7 @@ as with noise, where the measured positions differ from the shared ones by the n
 import numpy as np
 
 from linearize import circle_halfplanes
-from sqp_formation.bvc import project_into_cell
+from sqp_formation.bvc import cell_corners, project_into_cell
 from sqp_formation.messages import PlanMessage
 
 
@@ -177,6 +177,7 @@ def safe_step(
     offsets: np.ndarray,
     dt: float,
     v_max: float,
+    corners: np.ndarray | None = None,
 ) -> np.ndarray:
     """The velocity (2,) whose step ``dt`` stays in the cell: ``velocity`` itself when its
     next position ``position + dt velocity`` is in it, else the projection's, at most
@@ -189,11 +190,12 @@ def safe_step(
     normals, offsets : the cell (``buffered_cell``)
     dt : the period (s)
     v_max : speed bound (m/s)
+    corners : the cell's ``bvc.cell_corners`` (computed when needed otherwise)
     """
     target = position + dt * velocity
     if normals.shape[0] == 0 or np.all(normals @ target <= offsets):
         return velocity
-    move = project_into_cell(target, normals, offsets) - position
+    move = project_into_cell(target, normals, offsets, corners) - position
     length = float(np.hypot(move[0], move[1]))
     reach = v_max * dt
     if length > reach:
@@ -232,9 +234,10 @@ def right_hand_step(
     speed = min(float(np.hypot(velocity[0], velocity[1])), v_max)
     heading = np.arctan2(velocity[1], velocity[0]) - 2.0 * np.pi * np.arange(turns) / turns
     best, best_length = np.zeros(2), 0.0
+    corners = cell_corners(normals, offsets)  # one cell for every try
     for angle in heading:
         v = speed * np.array([np.cos(angle), np.sin(angle)])
-        step = safe_step(position, v, normals, offsets, dt, v_max)
+        step = safe_step(position, v, normals, offsets, dt, v_max, corners)
         length = float(np.hypot(step[0], step[1]))
         if length >= least * speed:
             return step

@@ -163,11 +163,16 @@ class ControllerBase:
         else:
             inputs = np.concatenate([previous[1:], np.zeros((1, self.nu))])
             kind = "shifted_plan" if np.any(inputs) else "brake"
-        states = np.empty((N + 1, self.nx))  # re-predicted from the measured state
+        return kind, self._fly(self.internal, state, inputs), inputs
+
+    def _fly(self, model, state, inputs: np.ndarray) -> np.ndarray:
+        """States (N+1, nx) of ``inputs`` (N, nu) flown by ``model`` (``internal`` or the
+        true ``model``) from the measured ``state``."""
+        states = np.empty((inputs.shape[0] + 1, self.nx))
         states[0] = state
-        for n in range(N):
-            states[n + 1] = self.internal.step(states[n], inputs[n])
-        return kind, states, inputs
+        for n in range(inputs.shape[0]):
+            states[n + 1] = model.step(states[n], inputs[n])
+        return states
 
     def _layered(self, state, inputs: np.ndarray, gathered, k: int) -> tuple[np.ndarray, bool]:
         """The internal inputs (N, nu) with their first world velocity kept in my cell by

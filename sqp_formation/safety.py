@@ -423,16 +423,16 @@ class SafetyLayer:
             n_obs, o_obs = obstacle_halfplanes(position, *obstacles, self.v_max * self.dt)
             normals, offsets = np.vstack([normals, n_obs]), np.concatenate([offsets, o_obs])
             walls = o_obs.size
+        if self._yielding is not None:  # still giving way: back off until it is out of reach
+            other = np.flatnonzero(near & (senders == self._yielding) & (dist > 1e-9))
+            if walls and other.size:
+                self.interventions += 1
+                speed = float(np.hypot(velocity[0], velocity[1]))
+                return _give_way(position, speed, gap[other[0]], normals, offsets, self)
+            self._yielding = None
         if not offsets.size:
             return velocity
         safe = safe_step(position, velocity, normals, offsets, self.dt, self.v_max)
-        if self._yielding is not None:
-            other = near & (senders == self._yielding) & (dist > 1e-9)
-            if walls and other.any():  # still giving way: back off until it is out of reach
-                self.interventions += 1
-                speed = float(np.hypot(velocity[0], velocity[1]))
-                return _give_way(position, speed, gap, dist, other, normals, offsets, self)
-            self._yielding = None
         if safe is not velocity:
             self.interventions += 1
             if self.resolve:
@@ -445,7 +445,7 @@ class SafetyLayer:
                     if walls and lower.any():  # and an obstacle within reach: I give way
                         nearest = int(np.argmin(np.where(lower, dist, np.inf)))
                         self._yielding = int(senders[nearest])
-                        safe = _give_way(position, speed, gap, dist, lower, normals, offsets, self)
+                        safe = _give_way(position, speed, gap[nearest], normals, offsets, self)
                     else:
                         safe = right_hand_step(
                             position, velocity, normals, offsets, self.dt, self.v_max
@@ -453,12 +453,11 @@ class SafetyLayer:
         return safe
 
 
-def _give_way(position, speed, gap, dist, lower, normals, offsets, layer) -> np.ndarray:
-    """The step away from the nearest robot of lower id (flagged in ``lower``; ``gap``
-    (C, 2) from me to each neighbour, ``dist`` (C,) its length) at ``speed``, kept in the
-    cell: the robot of higher id backs out of a gap between walls so the other can pass."""
-    nearest = int(np.argmin(np.where(lower, dist, np.inf)))
-    retreat = -speed * gap[nearest] / dist[nearest]
+def _give_way(position, speed, gap, normals, offsets, layer) -> np.ndarray:
+    """The step straight away from the robot at ``gap`` (2,) from me (nonzero) at
+    ``speed``, kept in the cell: the robot of higher id backs out of a gap between walls so
+    the other can pass."""
+    retreat = -speed * gap / np.hypot(gap[0], gap[1])
     return safe_step(position, retreat, normals, offsets, layer.dt, layer.v_max)
 
 

@@ -233,11 +233,7 @@ class ReferenceController(ControllerBase):
             return states, inputs
         inputs = inputs.copy()
         inputs[0] = to_polar(state[2], first[0], inputs[0, 1]) if self.polar else first[0]
-        states = np.empty_like(states)
-        states[0] = state
-        for n in range(inputs.shape[0]):
-            states[n + 1] = self.model.step(states[n], inputs[n])
-        return states, inputs
+        return self._fly(self.model, state, inputs), inputs
 
     def _fallback_plan(self, state) -> tuple[str, np.ndarray, np.ndarray]:
         """``SQPController``'s fallback: the previous plan's internal inputs shifted one

@@ -17,6 +17,7 @@ the message one step later.
 
 import time
 from collections.abc import Sequence
+from functools import lru_cache
 
 import numpy as np
 
@@ -45,14 +46,46 @@ def cell_corners(normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     K = normals.shape[0]
     if K < 2:
         return np.zeros((0, 2))
-    i, j = np.triu_indices(K, 1)
-    a = np.stack([normals[i], normals[j]], axis=1)  # (P, 2, 2)
-    det = a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]
-    ok = np.abs(det) > 1e-12
-    if not ok.any():
-        return np.zeros((0, 2))
-    b = np.stack([offsets[i], offsets[j]], axis=1)[ok]
-    return np.linalg.solve(a[ok], b[..., None])[..., 0]
+    i, j = _pairs(K)
+    # per pair the system [n_i; n_j] p = [o_i; o_j]
+    first, second = normals[i], normals[j]
+    a11, a12, a21, a22 = first[:, 0], first[:, 1], second[:, 0], second[:, 1]
+    ok = np.abs(a11 * a22 - a12 * a21) > 1e-12
+    if not ok.all():
+        if not ok.any():
+            return np.zeros((0, 2))
+        a11, a12, a21, a22, i, j = a11[ok], a12[ok], a21[ok], a22[ok], i[ok], j[ok]
+    return _solve_2x2(a11, a12, a21, a22, offsets[i], offsets[j])
+
+
+@lru_cache(maxsize=64)
+def _pairs(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.triu_indices(k, 1)``, read-only: every pair i < j of k faces (made once per k;
+    numpy builds them through a k x k mask at every call)."""
+    i, j = np.triu_indices(k, 1)
+    i.setflags(write=False)
+    j.setflags(write=False)
+    return i, j
+
+
+def _solve_2x2(a11, a12, a21, a22, b1, b2) -> np.ndarray:
+    """Solutions (P, 2) of the P systems [[a11, a12], [a21, a22]] x = [b1, b2] (arrays (P,)).
+
+    LU with partial pivoting, as LAPACK's ``dgesv`` (behind ``np.linalg.solve``) does it:
+    the row with the larger |first entry| is the pivot, whose reciprocal scales the other
+    row's multiplier. The same operations in the same order, so the result is the one
+    ``np.linalg.solve`` gives here bit for bit (tests/test_bvc.py checks it on random
+    systems), without its per-call cost on tiny batches.
+    """
+    swap = np.abs(a21) > np.abs(a11)  # LAPACK keeps the first row on a tie
+    p11, p12, c1 = np.where(swap, a21, a11), np.where(swap, a22, a12), np.where(swap, b2, b1)
+    q11, q12, c2 = np.where(swap, a11, a21), np.where(swap, a12, a22), np.where(swap, b1, b2)
+    multiplier = q11 * (1.0 / p11)
+    out = np.empty((p11.size, 2))
+    x2 = out[:, 1]
+    np.divide(c2 - multiplier * c1, q12 - multiplier * p12, out=x2)
+    np.divide(c1 - p12 * x2, p11, out=out[:, 0])
+    return out
 
 
 def project_into_cell(
@@ -80,12 +113,14 @@ def project_into_cell(
     if corners is None:
         corners = cell_corners(normals, offsets)
     points = np.concatenate([goal[None], goal[None] - shift, corners])
-    excess = np.max(points @ normals.T - offsets, axis=1)
+    excess = (points @ normals.T - offsets).max(axis=1)
     feasible = excess <= tol
     if not feasible.any():
-        return points[np.argmin(excess)]
-    dist = np.linalg.norm(points[feasible] - goal, axis=1)
-    return points[feasible][np.argmin(dist)]
+        return points[excess.argmin()]
+    candidates = points[feasible]
+    away = candidates - goal
+    # np.linalg.norm(away, axis=1), without its dispatch
+    return candidates[np.sqrt(np.add.reduce(away * away, axis=1)).argmin()]
 
 
 def _predicted(obstacles, horizon: int, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -129,23 +129,26 @@ def buffered_cell(
     gap = neighbours - position
     dist = np.hypot(gap[:, 0], gap[:, 1])
     keep = dist > 1e-9
-    dist = dist[keep]
-    normals = gap[keep] / dist[:, None]
+    if not keep.all():  # (all kept is the rule: skip the copies then)
+        dist, gap, neighbours, margin = dist[keep], gap[keep], neighbours[keep], margin[keep]
+        if slide is not None:
+            slide = (slide[0], slide[1], slide[2][keep])
+    normals = gap / dist[:, None]
     if bias:
         # the largest rotation up to |bias| that keeps both robots r_safety from the line
         limit = np.arccos(np.minimum(1.0, 2.0 * safety_radius / dist))
         angle = np.sign(bias) * np.minimum(abs(bias), limit)
         c, s = np.cos(angle), np.sin(angle)
-        normals = np.stack(
-            [c * normals[:, 0] - s * normals[:, 1], s * normals[:, 0] + c * normals[:, 1]],
-            axis=1,
-        )
-    midpoints = 0.5 * (position + neighbours[keep])
+        nx, ny = normals[:, 0], normals[:, 1]
+        rotated = np.empty(normals.shape)
+        np.subtract(c * nx, s * ny, out=rotated[:, 0])
+        np.add(s * nx, c * ny, out=rotated[:, 1])
+        normals = rotated
+    midpoints = 0.5 * (position + neighbours)
     line = np.einsum("ij,ij->i", normals, midpoints)
     if slide is not None:
-        shared = (slide[0], slide[1], slide[2][keep])
-        line = _slid(line, normals, neighbours[keep], margin[keep], shared, safety_radius)
-    offsets = line - safety_radius - margin[keep]
+        line = _slid(line, normals, neighbours, margin, slide, safety_radius)
+    offsets = line - safety_radius - margin
     return normals, offsets
 
 
@@ -348,35 +351,19 @@ class SafetyLayer:
         groups: dict = {}  # messages sent at the same step with the same indices
         for m in messages:
             if m.sender != self.robot_id:
-                groups.setdefault((m.step, m.indices.tobytes()), []).append(m)
+                key = (m.step, m.indices.tobytes())
+                group = groups.get(key)
+                if group is None:
+                    groups[key] = [m]
+                else:
+                    group.append(m)
         if not groups:
             return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros(0, dtype=int)
-        positions, margins, nexts = [], [], []
-        senders = np.array([m.sender for group in groups.values() for m in group])
         step = self.v_max * self.dt
-        for group in groups.values():
-            i, age, j = _samples(group[0], k)
-            before = np.array([m.states[i, :2] for m in group], dtype=float)
-            later = _later_sample(group[0], i, k) if age else None
-            if later is None:
-                positions.append(before)
-                margins.append(np.full(len(group), step * age))
-            else:
-                b, ahead = later
-                after = np.array([m.states[b, :2] for m in group], dtype=float)
-                centre, radius = lens_bound(before, step * age, after, step * ahead)
-                positions.append(centre)
-                margins.append(radius)
-            following = np.full((len(group), 2), np.nan)
-            if j is not None:
-                following[:] = [m.states[j, :2] for m in group]
-            nexts.append(following)
-        return (
-            np.concatenate(positions),
-            np.concatenate(margins),
-            np.concatenate(nexts),
-            senders,
-        )
+        parts = [_group_positions(group, k, step) for group in groups.values()]
+        if len(parts) == 1:
+            return parts[0]
+        return tuple(np.concatenate(column) for column in zip(*parts, strict=True))
 
     def velocity(
         self,
@@ -480,6 +467,8 @@ def obstacle_halfplanes(
     """
     gap = position - centres
     near = np.hypot(gap[:, 0], gap[:, 1]) - keep_out <= reach
+    if not near.any():
+        return np.zeros((0, 2)), np.zeros(0)
     tangent = circle_halfplanes(position, centres[near], keep_out[near])  # normal . p >= offset
     floor = np.minimum(tangent.offset, tangent.normal @ position)  # at most where I am
     return -tangent.normal, -floor
@@ -531,12 +520,34 @@ def _later_sample(message, i: int, k: int) -> tuple[int, int] | None:
 def _samples(message, k: int) -> tuple[int, int, int | None]:
     """(index of ``message``'s latest sample at or before step ``k``, that sample's age in
     steps, index of its sample at step k + 1 if it is the next one, else None)."""
-    times = message.step + np.asarray(message.indices)
-    before = np.flatnonzero(times <= k)
-    i = int(before[-1]) if before.size else 0
-    age = max(k - int(times[i]), 0)
-    j = i + 1 if age == 0 and i + 1 < times.size and times[i + 1] == k + 1 else None
+    times = [message.step + index for index in message.indices.tolist()]
+    i = 0  # the first sample when none is at or before k (its age is then 0)
+    for n, time in enumerate(times):
+        if time <= k:
+            i = n
+    age = max(k - times[i], 0)
+    j = i + 1 if age == 0 and i + 1 < len(times) and times[i + 1] == k + 1 else None
     return i, age, j
+
+
+def _group_positions(group, k: int, step: float):
+    """``SafetyLayer._gather``'s figures for messages sent at the same step with the same
+    indices: positions (C, 2) at my step ``k``, margins (C,), shared positions at k + 1
+    (C, 2, NaN where none) and sender ids (C,); ``step`` is v_max dt (m)."""
+    i, age, j = _samples(group[0], k)
+    before = np.array([m.states[i, :2] for m in group], dtype=float)
+    later = _later_sample(group[0], i, k) if age else None
+    if later is None:
+        positions, margins = before, np.full(len(group), step * age)
+    else:
+        b, ahead = later
+        after = np.array([m.states[b, :2] for m in group], dtype=float)
+        positions, margins = lens_bound(before, step * age, after, step * ahead)
+    if j is None:
+        following = np.full((len(group), 2), np.nan)
+    else:
+        following = np.array([m.states[j, :2] for m in group], dtype=float)
+    return positions, margins, following, np.array([m.sender for m in group])
 
 
 __all__ = [

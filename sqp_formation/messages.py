@@ -379,7 +379,7 @@ def align_many(
         return np.zeros((0, N + 1, 2)), np.zeros((0, N + 1), dtype=bool)
     first = messages[0]
     nx = first.nx if columns is None else columns
-    if _one_group(messages):  # the usual case: one policy, all sent at the same step
+    if one_group(messages):  # the usual case: one policy, all sent at the same step
         samples = np.array([m.states[:, :nx] for m in messages])
         return _align_samples(first.indices, first.step, samples, k, N, interpolate)
     states = np.empty((len(messages), N + 1, nx))
@@ -406,9 +406,14 @@ def _step_and_horizon(receiver_step, horizon) -> tuple[int, int]:
     )
 
 
-def _one_group(messages: list) -> bool:
+def one_group(messages: list) -> bool:
     """Whether every message has the first one's step and indices (a policy's indices are
-    one shared array, ``_policy_indices``; decoded ones are compared by value)."""
+    one shared array, ``_policy_indices``; decoded ones are compared by value).
+
+    Parameters
+    ----------
+    messages : the ``PlanMessage`` objects, at least one
+    """
     first = messages[0]
     step, indices = first.step, first.indices
     key = None

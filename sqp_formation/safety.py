@@ -87,7 +87,7 @@ import numpy as np
 
 from linearize import circle_halfplanes
 from sqp_formation.bvc import cell_corners, project_into_cell
-from sqp_formation.messages import PlanMessage
+from sqp_formation.messages import PlanMessage, one_group
 
 
 def buffered_cell(
@@ -348,21 +348,21 @@ class SafetyLayer:
 
     def _gather(self, messages, k: int):
         """``neighbours`` and the senders' ids (C,)."""
-        groups: dict = {}  # messages sent at the same step with the same indices
-        for m in messages:
-            if m.sender != self.robot_id:
-                key = (m.step, m.indices.tobytes())
-                group = groups.get(key)
-                if group is None:
-                    groups[key] = [m]
-                else:
-                    group.append(m)
-        if not groups:
+        others = [m for m in messages if m.sender != self.robot_id]
+        if not others:
             return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros(0, dtype=int)
         step = self.v_max * self.dt
+        if one_group(others):  # the usual case: one policy, all sent at the same step
+            return _group_positions(others, k, step)
+        groups: dict = {}  # messages sent at the same step with the same indices
+        for m in others:
+            key = (m.step, m.indices.tobytes())
+            group = groups.get(key)
+            if group is None:
+                groups[key] = [m]
+            else:
+                group.append(m)
         parts = [_group_positions(group, k, step) for group in groups.values()]
-        if len(parts) == 1:
-            return parts[0]
         return tuple(np.concatenate(column) for column in zip(*parts, strict=True))
 
     def velocity(
@@ -535,19 +535,20 @@ def _group_positions(group, k: int, step: float):
     indices: positions (C, 2) at my step ``k``, margins (C,), shared positions at k + 1
     (C, 2, NaN where none) and sender ids (C,); ``step`` is v_max dt (m)."""
     i, age, j = _samples(group[0], k)
-    before = np.array([m.states[i, :2] for m in group], dtype=float)
+    states = np.array([m.states for m in group], dtype=float)  # (C, samples, nx)
+    senders = np.array([m.sender for m in group])
     later = _later_sample(group[0], i, k) if age else None
     if later is None:
-        positions, margins = before, np.full(len(group), step * age)
+        positions, margins = states[:, i, :2], np.full(len(group), step * age)
     else:
         b, ahead = later
-        after = np.array([m.states[b, :2] for m in group], dtype=float)
+        before, after = states[:, i, :2], states[:, b, :2]
         positions, margins = lens_bound(before, step * age, after, step * ahead)
     if j is None:
         following = np.full((len(group), 2), np.nan)
     else:
-        following = np.array([m.states[j, :2] for m in group], dtype=float)
-    return positions, margins, following, np.array([m.sender for m in group])
+        following = states[:, j, :2]
+    return positions, margins, following, senders
 
 
 __all__ = [

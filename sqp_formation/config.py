@@ -235,11 +235,6 @@ class SQPConfig:
             raise ConfigError("hold_check_radius", f"must be positive (or inf), got {radius!r}")
         positive("rest_damping", self.rest_damping, allow_zero=True)
 
-    @property
-    def iterations(self) -> int:
-        """QPs allowed per control step: 1 in real-time iteration, else ``max_iterations``."""
-        return 1 if self.mode == "rti" else self.max_iterations
-
 
 AVOIDANCE_MODES = ("buffered", "one_sided", "priority", "off")
 

@@ -9,6 +9,7 @@ from sims.metrics import run_metrics
 from sims.scenario import load_scenario
 from sims.simulator import simulate
 from sqp_formation.bvc import BVCController, cell_corners, project_into_cell
+from tests.golden_records import path, platform
 
 coord = st.floats(-3, 3, allow_nan=False)
 
@@ -31,6 +32,10 @@ def test_projection_into_the_cell_is_the_exact_closest_point(points, gx, gy):
 angle = st.floats(-np.pi, np.pi, allow_nan=False)
 
 
+# bit for bit where the golden records were made (the same LAPACK build), else by residual
+_GOLDEN_PLATFORM = str(np.load(path("swap4"))["platform"]) == platform()
+
+
 def _corners_by_lapack(normals, offsets):
     """The cell's corners through np.linalg.solve (LAPACK's dgesv), pair by pair."""
     i, j = np.triu_indices(normals.shape[0], 1)
@@ -51,7 +56,8 @@ def _corners_by_lapack(normals, offsets):
 def test_cell_corners_are_lapacks_solutions_bit_for_bit(angles, offsets, copies):
     """The closed-form 2 x 2 solve of ``cell_corners`` gives exactly what np.linalg.solve
     gives (so the safety layer and BVC fly the same steps as with it), also with parallel
-    and opposite faces among them."""
+    and opposite faces among them; on another platform than the golden records' each
+    corner lies on its two faces."""
     angles = list(angles)
     if copies and angles:  # parallel (copies 1) or opposite (copies 2) faces
         angles.append(angles[0] + (np.pi if copies == 2 else 0.0))
@@ -60,7 +66,16 @@ def test_cell_corners_are_lapacks_solutions_bit_for_bit(angles, offsets, copies)
     expected = _corners_by_lapack(normals, b) if len(angles) >= 2 else np.zeros((0, 2))
     got = cell_corners(normals, b)
     assert got.shape == expected.shape
-    assert np.array_equal(got, expected)
+    if _GOLDEN_PLATFORM:
+        assert np.array_equal(got, expected)
+    else:  # another LAPACK build may round (e.g. fuse) differently: each corner on its faces
+        i, j = np.triu_indices(len(angles), 1)
+        n_i, n_j = normals[i], normals[j]
+        ok = np.abs(n_i[:, 0] * n_j[:, 1] - n_i[:, 1] * n_j[:, 0]) > 1e-12
+        for corner, a, c in zip(got, i[ok], j[ok], strict=True):
+            scale = 1.0 + np.abs(corner).max()
+            assert abs(normals[a] @ corner - b[a]) <= 1e-9 * scale
+            assert abs(normals[c] @ corner - b[c]) <= 1e-9 * scale
 
 
 def test_bvc_swaps_without_intrusion_and_the_mpc_is_shorter_and_faster():

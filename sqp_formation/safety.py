@@ -535,7 +535,8 @@ def _group_positions(group, k: int, step: float):
     indices: positions (C, 2) at my step ``k``, margins (C,), shared positions at k + 1
     (C, 2, NaN where none) and sender ids (C,); ``step`` is v_max dt (m)."""
     i, age, j = _samples(group[0], k)
-    states = np.array([m.states for m in group], dtype=float)  # (C, samples, nx)
+    # (C, samples, 2): the positions only, so senders of another nx group together too
+    states = np.array([m.states[:, :2] for m in group], dtype=float)
     senders = np.array([m.sender for m in group])
     later = _later_sample(group[0], i, k) if age else None
     if later is None:

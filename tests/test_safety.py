@@ -542,3 +542,18 @@ def test_the_reference_controller_flies_the_layered_step_too():
         np.testing.assert_allclose(ra.plan_states[1], qa, atol=1e-12)
         np.testing.assert_allclose(rb.plan_states[1], qb, atol=1e-12)
     assert a.safety.interventions + b.safety.interventions > 2
+
+
+def test_messages_of_robots_with_different_state_sizes_are_gathered_together():
+    """One message group (same step and indices) may mix nx = 3 and nx = 2 senders: the
+    layer reads their positions only."""
+    indices = np.array([0, 1, 2])
+    polar = PlanMessage(1, 3, 0.6, indices, np.arange(9.0).reshape(3, 3))
+    point = PlanMessage(2, 3, 0.6, indices, np.arange(6.0).reshape(3, 2) + 5.0)
+    positions, margins, following, senders = SafetyLayer(0, R_SAFETY, DT, V_MAX)._gather(
+        [polar, point], 4
+    )
+    np.testing.assert_array_equal(positions, [[3.0, 4.0], [7.0, 8.0]])
+    np.testing.assert_array_equal(margins, [0.0, 0.0])
+    np.testing.assert_array_equal(following, [[6.0, 7.0], [9.0, 10.0]])
+    np.testing.assert_array_equal(senders, [1, 2])

@@ -264,6 +264,9 @@ class AvoidanceConfig:
     safety_slide : each line of the layer's cell slides along its normal just far enough
         that both robots' shared next positions are on their sides, where possible
         (``safety.buffered_cell``)
+    safety_margin : extra clearance (m) the layer keeps between robots beyond 2 r_safety,
+        for process noise: each cell line is r_safety + ``safety_margin`` from both robots
+        (0: the layer of the guarantee)
     """
 
     sharing: str = "exponential"
@@ -279,6 +282,7 @@ class AvoidanceConfig:
     safety_hold: bool = True
     safety_resolve: bool = True
     safety_slide: bool = True
+    safety_margin: float = 0.0
 
     def __post_init__(self):
         SharingPolicy(self.sharing, self.rate, self.stride)
@@ -292,6 +296,7 @@ class AvoidanceConfig:
         integer("max_neighbours", self.max_neighbours, minimum=0)
         finite_number("right_hand_bias", self.right_hand_bias)
         positive("give_way", self.give_way)
+        positive("safety_margin", self.safety_margin, allow_zero=True)
         if abs(self.right_hand_bias) >= math.pi / 2:
             raise ConfigError(
                 "right_hand_bias", f"must be within (-pi/2, pi/2), got {self.right_hand_bias}"

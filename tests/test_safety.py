@@ -557,3 +557,28 @@ def test_messages_of_robots_with_different_state_sizes_are_gathered_together():
     np.testing.assert_array_equal(margins, [0.0, 0.0])
     np.testing.assert_array_equal(following, [[6.0, 7.0], [9.0, 10.0]])
     np.testing.assert_array_equal(senders, [1, 2])
+
+
+def test_a_safety_margin_widens_every_cell_line_by_it():
+    """``avoidance.safety_margin``: the layer's lines keep r_safety + margin from both
+    robots, so a noise-free synchronous step keeps every pair 2 (r_safety + margin) apart."""
+    base = ControllerConfig()
+    wider = replace(base, avoidance=replace(base.avoidance, safety_margin=0.1))
+    r = base.robot.safety_radius
+    assert SafetyLayer.from_config(base, 0).safety_radius == r
+    assert SafetyLayer.from_config(wider, 0).safety_radius == r + 0.1
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        positions = _crowd(rng, 6) * (1.0 + 0.1 / R_SAFETY)  # 2 (r + margin) apart
+        angles = rng.uniform(-np.pi, np.pi, len(positions))
+        planned = V_MAX * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        layers = [SafetyLayer(i, R_SAFETY + 0.1, DT, V_MAX, 0.2) for i in range(len(positions))]
+        after = positions + DT * _fly(layers, positions, planned, _messages(positions, 7), 7)
+        gaps = np.hypot(*(after[:, None] - after[None]).transpose(2, 0, 1))
+        gaps[np.diag_indices(len(after))] = np.inf
+        assert gaps.min() >= 2 * (R_SAFETY + 0.1) - 1e-9
+
+
+def test_a_negative_safety_margin_is_refused():
+    with pytest.raises(ConfigError, match="safety_margin"):
+        AvoidanceConfig(safety_margin=-0.01)

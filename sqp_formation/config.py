@@ -264,9 +264,10 @@ class AvoidanceConfig:
     safety_slide : each line of the layer's cell slides along its normal just far enough
         that both robots' shared next positions are on their sides, where possible
         (``safety.buffered_cell``)
-    safety_margin : extra clearance (m) the layer keeps between robots beyond 2 r_safety,
-        for process noise: each cell line is r_safety + ``safety_margin`` from both robots
-        (0: the layer of the guarantee)
+    safety_margin : extra clearance (m) between robots beyond 2 r_safety, for process
+        noise: the QP's robot rows, the reference's and the safety layer's cell keep robots
+        2 (r_safety + ``safety_margin``) apart (``ControllerConfig.robot_keep_out``); the
+        obstacles' keep-out and the metrics keep r_safety (0: the layer of the guarantee)
     """
 
     sharing: str = "exponential"
@@ -372,6 +373,12 @@ class ControllerConfig:
     avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
     formation: FormationConfig = field(default_factory=FormationConfig)
     max_obstacles: int = 4
+
+    @property
+    def robot_keep_out(self) -> float:
+        """Half the distance robots keep from each other (m): r_safety +
+        ``avoidance.safety_margin``."""
+        return self.robot.safety_radius + self.avoidance.safety_margin
 
     def __post_init__(self):
         integer("max_obstacles", self.max_obstacles, minimum=0)

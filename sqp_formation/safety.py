@@ -310,7 +310,7 @@ class SafetyLayer:
             return None
         return cls(
             robot_id,
-            config.robot.safety_radius + avoidance.safety_margin,
+            config.robot_keep_out,
             mpc.dt,
             mpc.v_max,
             avoidance.right_hand_bias,

@@ -560,13 +560,21 @@ def test_messages_of_robots_with_different_state_sizes_are_gathered_together():
 
 
 def test_a_safety_margin_widens_every_cell_line_by_it():
-    """``avoidance.safety_margin``: the layer's lines keep r_safety + margin from both
-    robots, so a noise-free synchronous step keeps every pair 2 (r_safety + margin) apart."""
+    """``avoidance.safety_margin``: the QP's robot rows and the layer's lines keep
+    r_safety + margin from both robots, so a noise-free synchronous step keeps every pair
+    2 (r_safety + margin) apart."""
+    from sqp_formation.terms import ObstacleHalfPlanes, RobotHalfPlanes
+
     base = ControllerConfig()
     wider = replace(base, avoidance=replace(base.avoidance, safety_margin=0.1))
     r = base.robot.safety_radius
+    assert base.robot_keep_out == r and wider.robot_keep_out == r + 0.1
     assert SafetyLayer.from_config(base, 0).safety_radius == r
     assert SafetyLayer.from_config(wider, 0).safety_radius == r + 0.1
+    # the QP plans with the same distance between robots; obstacles keep r_safety
+    terms = {type(t): t for t in SQPController(wider, (1.0, 0.0, 0.0)).terms}
+    assert terms[RobotHalfPlanes].keep_out == r + 0.1
+    assert terms[ObstacleHalfPlanes].keep_out == r
     rng = np.random.default_rng(3)
     for _ in range(50):
         positions = _crowd(rng, 6) * (1.0 + 0.1 / R_SAFETY)  # 2 (r + margin) apart

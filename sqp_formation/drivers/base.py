@@ -46,13 +46,15 @@ class TermSetup:
         """Tracking, ``bounds``, the polar input costs and ``polar_terms`` (polar robot
         only), obstacles, robots and formation: the order their blocks take in the QP."""
         cfg, N = self.config, self.config.mpc.horizon
-        keep_out = cfg.robot.safety_radius
+        keep_out = cfg.robot.safety_radius  # obstacles; robots keep cfg.robot_keep_out
         terms: list[Term] = [Tracking(self.dynamics, self.polar), bounds]
         if self.polar:
             terms += [PolarInputCosts(cfg.mpc), *polar_terms]
         terms += [
             ObstacleHalfPlanes(cfg.max_obstacles, N, keep_out),
-            RobotHalfPlanes(cfg.avoidance, self.robot_id, cfg.avoidance.slots, N, keep_out),
+            RobotHalfPlanes(
+                cfg.avoidance, self.robot_id, cfg.avoidance.slots, N, cfg.robot_keep_out
+            ),
             FormationTerms(cfg.formation, N, self.nx),
         ]
         return terms

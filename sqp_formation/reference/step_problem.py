@@ -59,7 +59,7 @@ def robot_constraints(
     slots = avoid.slots
     if slots == 0 or neighbours.count == 0:
         return None
-    keep_out = config.robot.safety_radius
+    keep_out = config.robot_keep_out
     if avoid.mode == "buffered":
         return robot_halfplanes(
             avoid, robot_id, neighbours, linearisation_positions, keep_out, slots

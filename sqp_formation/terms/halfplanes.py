@@ -66,7 +66,7 @@ class RobotHalfPlanes(Term):
     robot_id : my id (the buffered mode's tie-break)
     slots : neighbour slots per step
     horizon : N
-    keep_out : r_safety (m)
+    keep_out : r_safety + ``avoidance.safety_margin`` (m; ``ControllerConfig.robot_keep_out``)
     """
 
     def __init__(

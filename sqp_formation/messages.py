@@ -379,15 +379,13 @@ def align_many(
         return np.zeros((0, N + 1, 2)), np.zeros((0, N + 1), dtype=bool)
     first = messages[0]
     nx = first.nx if columns is None else columns
-    if one_group(messages):  # the usual case: one policy, all sent at the same step
+    groups = layout_groups(messages)
+    if len(groups) == 1:  # the usual case: one policy, all sent at the same step
         samples = np.array([m.states[:, :nx] for m in messages])
         return _align_samples(first.indices, first.step, samples, k, N, interpolate)
     states = np.empty((len(messages), N + 1, nx))
     valid = np.empty((len(messages), N + 1), dtype=bool)
-    groups: dict = {}
-    for c, m in enumerate(messages):
-        groups.setdefault((m.step, m.indices.tobytes()), []).append(c)
-    for rows in groups.values():
+    for rows in groups:
         first = messages[rows[0]]
         samples = np.stack([messages[c].states[:, :nx] for c in rows])
         states[rows], valid[rows] = _align_samples(
@@ -406,7 +404,24 @@ def _step_and_horizon(receiver_step, horizon) -> tuple[int, int]:
     )
 
 
-def one_group(messages: list) -> bool:
+def layout_groups(messages: list) -> list[list[int]]:
+    """Positions of ``messages`` grouped by their step and indices (messages of one group
+    align the same way), in order of first appearance; one group at once when every
+    message has the first one's (``_one_group``, the usual case).
+
+    Parameters
+    ----------
+    messages : the ``PlanMessage`` objects, at least one
+    """
+    if _one_group(messages):
+        return [list(range(len(messages)))]
+    groups: dict = {}
+    for c, m in enumerate(messages):
+        groups.setdefault((m.step, m.indices.tobytes()), []).append(c)
+    return list(groups.values())
+
+
+def _one_group(messages: list) -> bool:
     """Whether every message has the first one's step and indices (a policy's indices are
     one shared array, ``_policy_indices``; decoded ones are compared by value).
 

@@ -83,11 +83,13 @@ the last known position and v_max dt per step of age). Conservative, but no long
 as with noise, where the measured positions differ from the shared ones by the noise.
 """
 
+from bisect import bisect_right
+
 import numpy as np
 
 from linearize import circle_halfplanes
 from sqp_formation.bvc import cell_corners, project_into_cell
-from sqp_formation.messages import PlanMessage, one_group
+from sqp_formation.messages import PlanMessage, layout_groups
 
 
 def buffered_cell(
@@ -352,17 +354,10 @@ class SafetyLayer:
         if not others:
             return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros(0, dtype=int)
         step = self.v_max * self.dt
-        if one_group(others):  # the usual case: one policy, all sent at the same step
+        groups = layout_groups(others)
+        if len(groups) == 1:  # the usual case: one policy, all sent at the same step
             return _group_positions(others, k, step)
-        groups: dict = {}  # messages sent at the same step with the same indices
-        for m in others:
-            key = (m.step, m.indices.tobytes())
-            group = groups.get(key)
-            if group is None:
-                groups[key] = [m]
-            else:
-                group.append(m)
-        parts = [_group_positions(group, k, step) for group in groups.values()]
+        parts = [_group_positions([others[c] for c in rows], k, step) for rows in groups]
         return tuple(np.concatenate(column) for column in zip(*parts, strict=True))
 
     def velocity(
@@ -520,11 +515,9 @@ def _later_sample(message, i: int, k: int) -> tuple[int, int] | None:
 def _samples(message, k: int) -> tuple[int, int, int | None]:
     """(index of ``message``'s latest sample at or before step ``k``, that sample's age in
     steps, index of its sample at step k + 1 if it is the next one, else None)."""
-    times = [message.step + index for index in message.indices.tolist()]
-    i = 0  # the first sample when none is at or before k (its age is then 0)
-    for n, time in enumerate(times):
-        if time <= k:
-            i = n
+    times = [message.step + index for index in message.indices.tolist()]  # increasing
+    # the last sample at or before k; the first when none is (its age is then 0)
+    i = max(bisect_right(times, k) - 1, 0)
     age = max(k - times[i], 0)
     j = i + 1 if age == 0 and i + 1 < len(times) and times[i + 1] == k + 1 else None
     return i, age, j
@@ -540,15 +533,11 @@ def _group_positions(group, k: int, step: float):
     senders = np.array([m.sender for m in group])
     later = _later_sample(group[0], i, k) if age else None
     if later is None:
-        positions, margins = states[:, i, :2], np.full(len(group), step * age)
+        positions, margins = states[:, i], np.full(len(group), step * age)
     else:
         b, ahead = later
-        before, after = states[:, i, :2], states[:, b, :2]
-        positions, margins = lens_bound(before, step * age, after, step * ahead)
-    if j is None:
-        following = np.full((len(group), 2), np.nan)
-    else:
-        following = states[:, j, :2]
+        positions, margins = lens_bound(states[:, i], step * age, states[:, b], step * ahead)
+    following = np.full((len(group), 2), np.nan) if j is None else states[:, j]
     return positions, margins, following, senders
 
 

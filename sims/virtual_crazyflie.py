@@ -37,6 +37,7 @@ import struct
 import threading
 import time
 import zlib
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -122,6 +123,9 @@ class DroneFaults:
     battery : battery voltage at start (V)
     sag : battery drop (V/s) while the motors run
     estimate_offset : (dx, dy) added to the reported position (m)
+    hl_latency : high-level commands (take-off, land, stop) are handled this long after
+        they arrive, the other packets at once (s): a command that reaches the drone late
+        against the streamed ones, as on a loaded host
     seed : seed of the loss draws
     """
 
@@ -130,6 +134,7 @@ class DroneFaults:
     battery: float = 4.1
     sag: float = 0.0
     estimate_offset: tuple[float, float] = (0.0, 0.0)
+    hl_latency: float = 0.0
     seed: int = 0
 
 
@@ -193,6 +198,7 @@ class VirtualDrone:
         self.packets_out = 0
         self._rng = np.random.default_rng(spec.faults.seed)
         self.addr = None
+        self.inbox: deque[tuple[float, bytes]] = deque()  # (due, packet) under hl_latency
 
     # ---- reporting ------------------------------------------------------------------
     def _event(self, now: float, kind: str) -> None:
@@ -679,12 +685,17 @@ class VirtualSwarm:
         while not self._stop.is_set():
             with self.lock:
                 wake = min([d.next_due() for d in self.drones] + [last + step])
+                wake = min([wake] + [d.inbox[0][0] for d in self.drones if d.inbox])
             timeout = min(max(wake - time.monotonic(), 0.0), step)
             ready = self._selector.select(timeout)
             now = time.monotonic()
             with self.lock:
                 for key, _ in ready:
                     self._receive(key.fileobj, self.drones[key.data], now)
+                for i, d in enumerate(self.drones):
+                    while d.inbox and d.inbox[0][0] <= now:
+                        for packet in d.handle(d.inbox.popleft()[1], now):
+                            self._send(self._sockets[i], d, packet)
                 while now - last >= step:
                     last += step
                     for d in self.drones:
@@ -710,6 +721,10 @@ class VirtualSwarm:
             if drone.link_dropped:
                 continue
             drone.addr = addr
+            late = drone.spec.faults.hl_latency
+            if late > 0 and data and (data[0] >> 4) & 0x0F == PORT_HL:
+                drone.inbox.append((now + late, data))
+                continue
             for packet in drone.handle(data, now):
                 self._send(sock, drone, packet)
 

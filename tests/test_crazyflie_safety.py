@@ -172,11 +172,13 @@ def test_an_exception_in_the_loop_lands_every_drone_before_it_propagates(tmp_pat
         vs.close()
 
 
-def test_a_sagging_battery_lands_every_drone(tmp_path):
+def fly_narrow_passage(tmp_path, faults):
+    """Fly narrow_passage with two virtual drones with ``faults`` (one each); returns the
+    exit status, the standard output and the virtual swarm's summary."""
     ports = free_udp_ports(2)
     path = swarm_file(tmp_path, "narrow_passage", ports)
-    sag = DroneFaults(battery=3.9, sag=0.2)  # 3.3 V after 3 s with the motors on
-    with VirtualSwarm([VirtualDroneSpec(ports[0]), VirtualDroneSpec(ports[1], faults=sag)]) as vs:
+    specs = [VirtualDroneSpec(p, faults=f) for p, f in zip(ports, faults, strict=True)]
+    with VirtualSwarm(specs) as vs:
         proc = start_fly(tmp_path, path)
         try:
             stdout, _ = proc.communicate(timeout=50)
@@ -184,8 +186,13 @@ def test_a_sagging_battery_lands_every_drone(tmp_path):
             if proc.poll() is None:
                 proc.kill()
                 proc.wait(timeout=5)
-        drones = vs.summary()
-    assert proc.returncode == 0
+        return proc.returncode, stdout, vs.summary()
+
+
+def test_a_sagging_battery_lands_every_drone(tmp_path):
+    sag = DroneFaults(battery=3.9, sag=0.2)  # 3.3 V after 3 s with the motors on
+    code, stdout, drones = fly_narrow_passage(tmp_path, [DroneFaults(), sag])
+    assert code == 0
     assert "cf1 battery" in stdout and "below 3.30 V" in stdout
     for d in drones:
         kinds = [k for _, k in d["events"]]
@@ -208,3 +215,15 @@ def test_a_signal_while_the_main_thread_holds_the_flight_lock_still_lands(tmp_pa
             assert flight._request is None
         assert wait_for(lambda: flight._request == "land", timeout=2.0)
     assert flight.signal_at is not None and "SIGINT" in flight._request_reason
+
+
+def test_a_late_land_command_still_lands_before_the_links_close(tmp_path):
+    """The land command can reach a drone later than the setpoints after it; ``fly`` closes
+    the links (cflib's closing setpoint stops the motors) only ``land_settle`` after the
+    landing's duration, so a land handled 0.15 s late must not drop a drone from the air."""
+    late = DroneFaults(battery=3.9, sag=0.2, hl_latency=0.15)  # lands 3 s into the flight
+    code, stdout, drones = fly_narrow_passage(tmp_path, [late, late])
+    assert code == 0, stdout
+    for d in drones:
+        kinds = [k for _, k in d["events"]]
+        assert "land" in kinds and "landed" in kinds and not d["crashed"], d["events"]

@@ -105,6 +105,9 @@ class FlightConfig:
     ----------
     height : flight height (m)
     takeoff_duration, land_duration : of the high-level take-off and landing (s)
+    land_settle : wait after the landing's duration before the links close (which stops
+        the motors): the land command reaches a drone one radio latency after it is sent,
+        and its trajectory ends that much later (s)
     min_battery : pre-flight: lowest ``pm.vbat`` accepted (V)
     land_battery : in flight: a drone's ``pm.vbat`` below this lands every drone (V)
     start_tolerance : pre-flight: most a position estimate may be off its start (m)
@@ -123,6 +126,7 @@ class FlightConfig:
     height: float = 0.5
     takeoff_duration: float = 1.5
     land_duration: float = 1.0
+    land_settle: float = 0.3
     min_battery: float = 3.7
     land_battery: float = 3.3
     start_tolerance: float = 0.3
@@ -153,7 +157,7 @@ class FlightConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ConfigError(name, f"must be a positive number, got {value!r}")
-        for name in ("keep_clear", "lag", "settle", "velocity_gain"):
+        for name in ("keep_clear", "lag", "settle", "land_settle", "velocity_gain"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ConfigError(name, f"must be a number >= 0, got {value!r}")
@@ -889,16 +893,17 @@ class Flight:
             time.sleep(min(left, 0.01))
 
     def _wait_down(self) -> None:
-        """Wait until every drone that can still hear us has landed: its landing time is
-        over and it is on the floor (or a margin of 1 s more has passed). A second signal
-        meanwhile stops them. Sets ``down_at``."""
+        """Wait until every drone that can still hear us has landed: its landing time and
+        ``land_settle`` are over and it is on the floor (or a margin of 1 s more has
+        passed). A second signal meanwhile stops them. Sets ``down_at``."""
         sent = self.land_sent_at or time.monotonic()
-        deadline = sent + self.config.land_duration + 1.0
+        over = sent + self.config.land_duration + self.config.land_settle
+        deadline = over + 1.0
         while time.monotonic() < deadline:
             if self.estop_sent_at is not None:
                 break
             now = time.monotonic()
-            down = self.land_sent_at is not None and now >= sent + self.config.land_duration
+            down = self.land_sent_at is not None and now >= over
             for i in range(len(self.plant)):
                 s = self.plant.state(i)
                 if self._lost[i] or s is None or now - s[5] > self.config.max_state_age:

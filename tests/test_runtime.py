@@ -71,8 +71,8 @@ def test_retime_of_a_sampled_plan_keeps_the_package_count():
     np.testing.assert_allclose(out.states[:, :2], expected, atol=1e-12)
 
 
-def _agent_with_neighbour(max_age=1.0):
-    scenario = load_scenario("swap2")
+def _agent_with_neighbour(max_age=1.0, settings=()):
+    scenario = load_scenario("swap2").with_settings(list(settings))
     net = InProcessNetwork()
     ep = net.endpoint("agent/0")
     agent = Agent(
@@ -118,6 +118,22 @@ def test_stale_plans_are_dropped_and_a_silent_neighbour_is_an_inflated_obstacle(
     other.publish(topic("t", "plan", 1), _line_plan(1, 0, -1.0, 0.2, [0]).to_bytes())
     agent.gather(1.5, 7)
     assert agent.heard[1].stamp == 0.0
+
+
+def test_a_silent_neighbour_keeps_the_safety_margin():
+    """With ``avoidance.safety_margin`` the robots keep 2 (r_safety + margin) apart; a
+    neighbour kept as an obstacle (my keep-out r_safety) is r_safety + 2 margin wide."""
+    scenario, net, agent, other = _agent_with_neighbour(1.0, ["avoidance.safety_margin=0.04"])
+    cfg = scenario.controller
+    plan = _line_plan(1, 0, 0.0, cfg.mpc.dt, np.arange(cfg.mpc.horizon + 1))
+    other.publish(topic("t", "plan", 1), plan.to_bytes())
+    net.advance(0.4)
+    _, silent = agent.gather(0.4, 2)  # overdue: its coasting stop
+    assert silent[0].radius == pytest.approx(cfg.robot.safety_radius + 0.08)
+    net.advance(1.5)
+    _, silent = agent.gather(1.5, 7)  # stale: inflated
+    inflation = min(cfg.mpc.v_max * 1.5, agent.config.silent_inflation_cap)
+    assert silent[0].radius == pytest.approx(cfg.robot.safety_radius + 0.08 + inflation)
 
 
 def test_a_restarted_agent_listens_before_it_moves():

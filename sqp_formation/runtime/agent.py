@@ -230,6 +230,10 @@ class Agent:
         self._interpolate = c.avoidance.interpolate
         self._policy = c.avoidance.policy
         self._safety = c.robot.safety_radius
+        # a neighbour kept as an obstacle: my obstacle keep-out is r_safety, so a radius of
+        # 2 robot_keep_out - r_safety keeps the robots' distance 2 robot_keep_out (the
+        # avoidance.safety_margin included; r_safety exactly when the margin is 0)
+        self._neighbour_radius = 2 * c.robot_keep_out - c.robot.safety_radius
         self._v_max = c.mpc.v_max
         self._nu = int(getattr(controller, "nu", 3))
         self._state_key = topic(swarm, "state", robot)
@@ -320,7 +324,7 @@ class Agent:
                     fresh.append(aligned)
                     self.stats.message_ages.append(age)
                     if held is not None:  # it may be dead: not a partner that gives way
-                        stop = coasting_stop(n.message, self._safety, held, self._dt)
+                        stop = coasting_stop(n.message, self._neighbour_radius, held, self._dt)
                         if stop is not None:
                             silent.append(stop)
                             self.stats.overdue_steps += 1
@@ -330,7 +334,7 @@ class Agent:
                 silent_obstacle(
                     n.message,
                     age,
-                    self._safety,
+                    self._neighbour_radius,
                     self._v_max,
                     self.config.silent_inflation_cap,
                     hold or 0.0,

@@ -96,7 +96,7 @@ def retime(
 def silent_obstacle(
     message: PlanMessage,
     age: float,
-    safety_radius: float,
+    radius: float,
     v_max: float,
     cap: float,
     hold: float = 0.0,
@@ -108,7 +108,9 @@ def silent_obstacle(
     ----------
     message : its last plan
     age : my clock minus the plan's stamp (s)
-    safety_radius : r_safety (m)
+    radius : the neighbour's radius as an obstacle: r_safety plus twice
+        ``avoidance.safety_margin`` (m), so that my r_safety keep-out keeps the robots'
+        distance 2 (r_safety + margin)
     v_max : the speed bound (m/s)
     cap : the most the obstacle grows beyond r_safety (m)
     hold : how far past its stamp the plan is followed (s; see ``retime``)
@@ -118,8 +120,8 @@ def silent_obstacle(
     -------
     Obstacle at its last known position: where its last plan puts it at stamp + ``hold``
     (the measured state it started from when ``hold`` = 0), with radius
-    r_safety + min(v_max * age, cap) (m), so that my r_safety keep-out keeps 2 r_safety
-    from wherever it could have got to, up to ``cap`` (m).
+    ``radius`` + min(v_max * age, cap) (m), so that my r_safety keep-out keeps that
+    distance from wherever it could have got to, up to ``cap`` (m).
     """
     inflation = min(max(v_max * age, 0.0), cap)
     idx = message.indices.astype(float)
@@ -128,10 +130,10 @@ def silent_obstacle(
         x, y = (float(v) for v in _sample(idx, np.asarray(message.states), np.array([at]))[0, :2])
     else:
         x, y = (float(v) for v in message.states[0, :2])
-    return Obstacle((x, y), safety_radius + inflation)
+    return Obstacle((x, y), radius + inflation)
 
 
-def coasting_stop(message: PlanMessage, safety_radius: float, hold: float, dt: float):
+def coasting_stop(message: PlanMessage, radius: float, hold: float, dt: float):
     """Where a neighbour whose agent died at its plan's stamp stops, as a static obstacle.
 
     Its plant flies the last command (the plan's first input) until the command
@@ -141,19 +143,18 @@ def coasting_stop(message: PlanMessage, safety_radius: float, hold: float, dt: f
     Parameters
     ----------
     message : its last plan
-    safety_radius : r_safety (m)
+    radius : the neighbour's radius as an obstacle, as in ``silent_obstacle`` (m)
     hold : the plant's command watchdog (s)
     dt : the plan's sampling time (s)
 
     Returns
     -------
-    Obstacle of radius r_safety at p_0 + hold (p_1 - p_0) / dt, so that my r_safety
-    keep-out keeps 2 r_safety from it; None when the plan has no sample 1 (position
-    sharing).
+    Obstacle of ``radius`` at p_0 + hold (p_1 - p_0) / dt; None when the plan has no
+    sample 1 (position sharing).
     """
     idx = message.indices
     if message.packages < 2 or idx[1] != 1:
         return None
     p0, p1 = (np.asarray(message.states[i, :2], dtype=float) for i in (0, 1))
     x, y = (float(v) for v in p0 + (hold / dt) * (p1 - p0))
-    return Obstacle((x, y), safety_radius)
+    return Obstacle((x, y), radius)

@@ -153,6 +153,9 @@ class SolverConfig:
     polish : OSQP's solution polishing
     adaptive_rho : OSQP's adaptive step size rho
     scaling : OSQP's Ruiz equilibration passes, re-run at every matrix update; 0 for none
+    check_termination : OSQP's ADMM iterations between termination checks (its default,
+        25); ``refine_eps_rel``'s continuation follows a "solved" at the first check
+    rho : OSQP's initial ADMM step size (its default, 0.1; adapted when ``adaptive_rho``)
     time_limit : OSQP's time limit per solve (s); 0 for none
     residual_tolerance : largest row violation accepted from a "solved" QP (row units)
     max_abs_value : a solution with a larger entry is rejected
@@ -167,6 +170,8 @@ class SolverConfig:
     polish: bool = False
     adaptive_rho: bool = True
     scaling: int = 10
+    check_termination: int = 25
+    rho: float = 0.1
     time_limit: float = 0.0
     residual_tolerance: float = 1e-2
     max_abs_value: float = 1e5
@@ -182,6 +187,8 @@ class SolverConfig:
         positive("refine_eps_rel", self.refine_eps_rel, allow_zero=True)
         integer("max_iter", self.max_iter, minimum=1)
         integer("scaling", self.scaling, minimum=0)
+        integer("check_termination", self.check_termination, minimum=1)
+        positive("rho", self.rho)
         positive("time_limit", self.time_limit, allow_zero=True)
         positive("residual_tolerance", self.residual_tolerance)
         positive("max_abs_value", self.max_abs_value)

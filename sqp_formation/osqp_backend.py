@@ -108,6 +108,8 @@ class OSQPBackend:
             polishing=settings.polish,
             adaptive_rho=settings.adaptive_rho,
             scaling=settings.scaling,
+            check_termination=settings.check_termination,
+            rho=settings.rho,
             warm_starting=True,
             **({"time_limit": settings.time_limit} if settings.time_limit > 0 else {}),
         )

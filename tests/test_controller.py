@@ -119,6 +119,35 @@ def test_refine_eps_rel_must_not_be_negative():
         SolverConfig(refine_eps_rel=-1e-4)
 
 
+def test_osqp_check_interval_and_rho_default_to_osqps_own_and_reach_it():
+    # the defaults are OSQP's, so passing them changes nothing; other values reach OSQP,
+    # and the continuation then follows a "solved" at the first (5-iteration) check
+    import osqp
+    import scipy.sparse as sp
+
+    bare = osqp.OSQP()
+    bare.setup(
+        P=sp.eye(1, format="csc"),
+        q=np.ones(1),
+        A=sp.eye(1, format="csc"),
+        l=-np.ones(1),
+        u=np.ones(1),
+        verbose=False,
+    )
+    assert SolverConfig().check_termination == bare.settings.check_termination
+    assert SolverConfig().rho == bare.settings.rho
+    fast = SolverConfig(check_termination=5, rho=0.5)
+    ctl = SQPController(ControllerConfig(solver=fast), (4.0, 0.0, 0.0))
+    assert ctl.backend._solver.settings.check_termination == 5
+    assert ctl.backend._solver.settings.rho == 0.5
+    assert ctl.backend._first_check == 5
+    r = ctl.step(np.zeros(3), [Obstacle((2.0, 0.05), 0.5)])
+    assert r.qp_iterations % 5 == 0
+    for field, value in (("check_termination", 0), ("rho", 0.0), ("check_termination", 2.5)):
+        with pytest.raises(ConfigError, match=field):
+            SolverConfig(**{field: value})
+
+
 @settings(max_examples=40, deadline=None)
 @given(
     x=st.floats(-3, 3),

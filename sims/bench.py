@@ -7,12 +7,17 @@ refactorisation, warm start and iterations). Both are measured in the same run, 
 ratio is the Python overhead factor. For the QP controller each step is also split into
 its phases (``StepResult.phases``): linearise, write, solve, check and the rest; "outside"
 is everything but the solver (step time minus solver time).
+
+``bench_baseline`` times our controller and a baseline (the thesis's method with CasADi +
+IPOPT, ``sims.casadi_baseline``) in the same process, alternating their runs, and gives
+the ratio of their medians.
 """
 
 import os
 import platform
 import resource
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -20,8 +25,80 @@ from sims.metrics import summary_stats
 from sims.scenario import Scenario
 from sims.simulator import simulate
 from sqp_formation.controller import SQPController
+from sqp_formation.errors import ConfigError
 
 PHASES = ("linearise", "write", "solve", "check", "rest")
+
+
+class _Timings:
+    """The step and solver times (s) of every robot-step a factory's controllers ran, and
+    the wall and simulated time of the runs.
+
+    Parameters
+    ----------
+    make : ``f(config, goal, robot_id) -> controller`` whose ``step`` is to be timed
+    """
+
+    def __init__(self, make: Callable = SQPController):
+        self.make = make
+        self.step: list[float] = []
+        self.solver: list[float] = []
+        self.iterations: list[int] = []
+        self.phases: dict[str, list[float]] = {name: [] for name in PHASES}
+        self.wall = self.simulated = 0.0
+
+    def factory(self, config, goal, robot_id):
+        """A controller from ``make`` whose ``step`` records its result's times."""
+        controller = self.make(config, goal, robot_id)
+        inner = controller.step
+
+        def timed_step(*args, **kwargs):
+            result = inner(*args, **kwargs)
+            self.step.append(result.step_time)
+            self.solver.append(result.solver_time)
+            self.iterations.append(result.qp_iterations)
+            for name in PHASES:
+                self.phases[name].append(result.phases.get(name, np.nan))
+            return result
+
+        controller.step = timed_step
+        return controller
+
+    def run(self, scenario: Scenario, workers: int = 1) -> None:
+        """One closed-loop run of ``scenario``, its robot-steps added."""
+        started = time.perf_counter()
+        if workers == 1:
+            log = simulate(scenario, controller_factory=self.factory)
+        else:
+            log = simulate(scenario, workers=workers)  # times over the robot-steps that ran
+            self.step.extend(log.step_time)
+            self.solver.extend(log.solver_time)
+            for name in PHASES:
+                self.phases[name].extend(np.full(log.step_time.size, np.nan))
+        self.wall += time.perf_counter() - started
+        self.simulated += float(log.times[-1])
+
+    def row(self, scenario: Scenario, solver: str, workers: int = 1) -> dict:
+        """The statistics over every recorded robot-step (``bench_scenario``'s layout)."""
+        step_s, solver_s = np.array(self.step), np.array(self.solver)
+        st, so = summary_stats(step_s), summary_stats(solver_s)
+        return {
+            "scenario": scenario.name,
+            "solver": solver,
+            "horizon": scenario.controller.mpc.horizon,
+            "robots": len(scenario.robots),
+            "peak_memory_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "samples": int(step_s.size),
+            "step_time_ms": st,
+            "solver_time_ms": so,
+            "outside_solver_ms": summary_stats(step_s - solver_s),
+            "phases_ms": {name: summary_stats(values) for name, values in self.phases.items()},
+            "overhead_ratio_median": st["median"] / so["median"],
+            "workers": workers,
+            "wall_per_simulated_s": (
+                self.wall / self.simulated if self.simulated > 0 else float("nan")
+            ),
+        }
 
 
 def bench_scenario(scenario: Scenario, repeats: int = 5, workers: int = 1) -> dict:
@@ -35,53 +112,86 @@ def bench_scenario(scenario: Scenario, repeats: int = 5, workers: int = 1) -> di
         one the step and solver times come from the run logs and the phases are not
         measured (NaN: the results stay in the workers)
     """
-    step, solver, phases = [], [], {name: [] for name in PHASES}
-    wall = simulated = 0.0
+    timings = _Timings()
+    for _ in range(repeats):
+        timings.run(scenario, workers)
+    return timings.row(scenario, scenario.controller.solver.backend, workers)
+
+
+BASELINES = ("casadi", "casadi-jit")
+"""``bench_baseline``'s baselines: the thesis's method with CasADi + IPOPT
+(``sims.casadi_baseline``), its graph evaluated by CasADi's virtual machine or compiled to C
+at setup."""
+
+
+def baseline_factory(scenario: Scenario, baseline: str = "casadi") -> Callable:
+    """``f(config, goal, robot_id)`` making the baseline's controllers for ``scenario``.
+
+    Parameters
+    ----------
+    scenario : the scenario (its obstacle and robot counts size the CasADi graph's slots,
+        as a user writing the NLP for it would)
+    baseline : one of ``BASELINES``
+
+    Raises
+    ------
+    ConfigError : an unknown baseline, or casadi not installed (field ``baseline``)
+    """
+    if baseline not in BASELINES:
+        raise ConfigError("baseline", f"must be one of {BASELINES}, got {baseline!r}")
+    from sims.casadi_baseline import CasadiController, RowSlots, check_casadi
+
+    check_casadi()
+    obstacles, robots = len(scenario.obstacles), len(scenario.robots)
 
     def factory(config, goal, robot_id):
-        controller = SQPController(config, goal, robot_id)
-        inner = controller.step
+        slots = RowSlots.fitted(config, obstacles, robots)
+        return CasadiController(config, goal, robot_id, jit=baseline == "casadi-jit", slots=slots)
 
-        def timed_step(*args, **kwargs):
-            result = inner(*args, **kwargs)
-            step.append(result.step_time)
-            solver.append(result.solver_time)
-            for name in PHASES:
-                phases[name].append(result.phases.get(name, np.nan))
-            return result
+    return factory
 
-        controller.step = timed_step
-        return controller
 
+def bench_baseline(
+    scenario: Scenario, repeats: int = 5, baseline: str = "casadi"
+) -> tuple[dict, dict]:
+    """Our QP controller and a baseline on ``scenario``, in one process, alternately.
+
+    The runs go ours, baseline, ours, baseline, ... (``repeats`` of each), so that both see
+    the same machine load; the baseline's graph is built (or compiled) before the first
+    timed run.
+
+    Parameters
+    ----------
+    scenario : the scenario, with its controller configuration
+    repeats : closed-loop runs of each controller; their robot-steps are pooled
+    baseline : one of ``BASELINES``
+
+    Returns
+    -------
+    (ours, theirs): ours in ``bench_scenario``'s layout; theirs too (its ``solver`` is the
+    baseline's name, its phases NaN), with ``iterations`` (IPOPT's per robot-step: median,
+    p95, max) and ``ratio_step_median`` / ``ratio_solver_median``, its medians over ours.
+    """
+    make = baseline_factory(scenario, baseline)
+    first = scenario.robots[0]
+    make(scenario.controller, first.goal, 0)  # build (compile) the shared graph untimed
+    ours, theirs = _Timings(), _Timings(make)
     for _ in range(repeats):
-        started = time.perf_counter()
-        if workers == 1:
-            log = simulate(scenario, controller_factory=factory)
-        else:
-            log = simulate(scenario, workers=workers)  # times over the robot-steps that ran
-            step.extend(log.step_time)
-            solver.extend(log.solver_time)
-            for name in PHASES:
-                phases[name].extend(np.full(log.step_time.size, np.nan))
-        wall += time.perf_counter() - started
-        simulated += float(log.times[-1])
-    step_s, solver_s = np.array(step), np.array(solver)
-    st, so = summary_stats(step_s), summary_stats(solver_s)
-    return {
-        "scenario": scenario.name,
-        "solver": scenario.controller.solver.backend,
-        "horizon": scenario.controller.mpc.horizon,
-        "robots": len(scenario.robots),
-        "peak_memory_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-        "samples": int(step_s.size),
-        "step_time_ms": st,
-        "solver_time_ms": so,
-        "outside_solver_ms": summary_stats(step_s - solver_s),
-        "phases_ms": {name: summary_stats(values) for name, values in phases.items()},
-        "overhead_ratio_median": st["median"] / so["median"],
-        "workers": workers,
-        "wall_per_simulated_s": wall / simulated if simulated > 0 else float("nan"),
+        ours.run(scenario)
+        theirs.run(scenario)
+    mine = ours.row(scenario, scenario.controller.solver.backend)
+    other = theirs.row(scenario, baseline)
+    iterations = np.array(theirs.iterations, dtype=float)
+    other["iterations"] = {
+        "median": float(np.median(iterations)),
+        "p95": float(np.percentile(iterations, 95)),
+        "max": float(np.max(iterations)),
     }
+    other["ratio_step_median"] = other["step_time_ms"]["median"] / mine["step_time_ms"]["median"]
+    other["ratio_solver_median"] = (
+        other["solver_time_ms"]["median"] / mine["solver_time_ms"]["median"]
+    )
+    return mine, other
 
 
 def table(rows: list[dict]) -> str:
@@ -108,6 +218,48 @@ def table(rows: list[dict]) -> str:
         else:
             lines.append(f"{'':<26}{wall} with {r['workers']} workers (phases not measured)")
     return "\n".join(lines)
+
+
+def baseline_table(rows: list[dict]) -> str:
+    """The baselines' lines: step and solver medians and p95, IPOPT iterations and the
+    ratio of step medians over ours (same run)."""
+    head = (
+        f"{'baseline':<12}{'scenario':<12}{'M':>4}{'N':>4}{'step med':>10}{'step p95':>10}"
+        f"{'solver med':>11}{'solver p95':>11}{'iters':>7}{'x ours':>8}"
+        "   (ms per robot-step; iters = median; x ours = step medians, baseline / ours)"
+    )
+    lines = [head]
+    for r in rows:
+        st, so = r["step_time_ms"], r["solver_time_ms"]
+        lines.append(
+            f"{r['solver']:<12}{r['scenario']:<12}{r['robots']:>4}{r['horizon']:>4}"
+            f"{st['median']:>10.3f}{st['p95']:>10.3f}{so['median']:>11.3f}{so['p95']:>11.3f}"
+            f"{r['iterations']['median']:>7.0f}{r['ratio_step_median']:>8.1f}"
+        )
+    return "\n".join(lines)
+
+
+def baseline_markdown(rows: list[dict]) -> str:
+    """The baselines' markdown table (appended to ``markdown``'s)."""
+    head = (
+        "| baseline | scenario | M | N | step median (ms) | step p95 (ms) "
+        "| solver median (ms) | solver p95 (ms) | iterations (median / p95) "
+        "| step median / ours |\n|---|---|---|---|---|---|---|---|---|---|\n"
+    )
+    lines = [
+        f"| {r['solver']} | {r['scenario']} | {r['robots']} | {r['horizon']} "
+        f"| {r['step_time_ms']['median']:.3f} | {r['step_time_ms']['p95']:.3f} "
+        f"| {r['solver_time_ms']['median']:.3f} | {r['solver_time_ms']['p95']:.3f} "
+        f"| {r['iterations']['median']:.0f} / {r['iterations']['p95']:.0f} "
+        f"| {r['ratio_step_median']:.1f} |"
+        for r in rows
+    ]
+    return (
+        "\nThe baseline, timed in the same run (alternating runs):\n\n"
+        + head
+        + "\n".join(lines)
+        + "\n"
+    )
 
 
 def _has_phases(row: dict) -> bool:

@@ -123,6 +123,12 @@ def _parser() -> argparse.ArgumentParser:
         default=1,
         help="processes stepping the robots (as run --workers; phases then not measured)",
     )
+    bench.add_argument(
+        "--baseline",
+        choices=["casadi", "casadi-jit"],
+        help="also time the thesis's method with CasADi + IPOPT (needs casadi; -jit compiles "
+        "its graph with a C compiler), alternating runs with ours, and print the ratio",
+    )
     bench.add_argument("--json", type=Path, help="write the results as JSON")
     bench.add_argument("--markdown", type=Path, help="write the results as a markdown table")
 
@@ -428,6 +434,8 @@ def _bench(args) -> int:
 
     if args.repeats < 1:
         raise ConfigError("repeats", f"must be >= 1, got {args.repeats}")
+    if args.baseline is not None:
+        return _bench_baseline(args)
     settings = []
     horizons = args.horizon or ([20] if args.robots else [20, 40])
     args.horizon = None  # applied per setting below
@@ -446,6 +454,42 @@ def _bench(args) -> int:
         args.json.write_text(json.dumps({"machine": machine(), "results": rows}, indent=2) + "\n")
     if args.markdown:
         args.markdown.write_text(markdown(rows, machine()))
+    return 0
+
+
+def _bench_baseline(args) -> int:
+    """``bench --baseline``: ours and the baseline alternately on every setting."""
+    from sims.bench import (
+        baseline_factory,
+        baseline_markdown,
+        baseline_table,
+        bench_baseline,
+        machine,
+        markdown,
+        table,
+    )
+
+    if args.workers != 1:
+        raise ConfigError(
+            "baseline", f"times both in this process: needs --workers 1, got {args.workers}"
+        )
+    horizons = args.horizon or ([20] if args.robots else [20, 40])
+    args.horizon = None  # applied per setting below
+    settings = [
+        _load(args, robots=m).with_overrides(horizon=n)
+        for m in args.robots or [None]
+        for n in horizons
+    ]
+    baseline_factory(settings[0], args.baseline)  # casadi missing: one line, before any run
+    pairs = [bench_baseline(scenario, args.repeats, args.baseline) for scenario in settings]
+    rows, baselines = [p[0] for p in pairs], [p[1] for p in pairs]
+    print(table(rows))
+    print(baseline_table(baselines))
+    if args.json:
+        record = {"machine": machine(), "results": rows, "baselines": baselines}
+        args.json.write_text(json.dumps(record, indent=2) + "\n")
+    if args.markdown:
+        args.markdown.write_text(markdown(rows, machine()) + baseline_markdown(baselines))
     return 0
 
 

@@ -43,7 +43,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from linearize.angles import wrap_angle
 from sqp_formation.config import ControllerConfig
 from sqp_formation.errors import ConfigError, DimensionError
 from sqp_formation.reference import ReferenceController
@@ -686,14 +685,7 @@ class CasadiController(ReferenceController):
             config.solver.residual_tolerance,
             warm,
         )
-        if solution.z is None:
-            return solution.status, None, None, solution.iterations, solution.solver_time
-        X, U, _ = nlp.unpack(solution.z)
-        U = U.copy()
-        if self.polar:
-            U[:, 1] = wrap_angle(U[:, 1])
-        U = np.clip(U, self.u_min, self.u_max)
-        return solution.status, X.copy(), U, solution.iterations, solution.solver_time
+        return self._unpacked(nlp, solution)
 
 
 __all__ = [

@@ -211,6 +211,12 @@ class ReferenceController(ControllerBase):
         nlp = NLP_CLASSES[self.transcription](config, self.model, state, cost, rows)
         U0 = untangle_rest(cost, X0, U0, config.mpc.speed_floor)
         solution = solve_nlp(nlp, nlp.pack(X0, U0), self.settings, config.solver)
+        return self._unpacked(nlp, solution)
+
+    def _unpacked(self, nlp, solution):
+        """A solve's (status, states, inputs, iterations, solver time): the plan (N+1, nx),
+        (N, nu) unpacked from ``solution.z``, φ wrapped and the inputs clipped to the
+        model's bounds; None, None when the solve gave no point."""
         if solution.z is None:
             return solution.status, None, None, solution.iterations, solution.solver_time
         X, U, _ = nlp.unpack(solution.z)

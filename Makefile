@@ -31,6 +31,8 @@ bench: $(BIN)/sqp-formation
 		--json out/bench/piqp.json --markdown out/bench/piqp.md
 	$(BIN)/sqp-formation bench swap4 --horizon 20 --repeats 1 --solver clarabel \
 		--json out/bench/clarabel.json --markdown out/bench/clarabel.md
+	$(BIN)/sqp-formation bench swap4 --horizon 20 --repeats 3 --baseline casadi \
+		--json out/bench/casadi.json --markdown out/bench/casadi.md
 	$(BIN)/sqp-formation compare swap4 --json out/bench/compare_swap4.json \
 		--plot out/bench/compare_swap4.png | tee out/bench/compare_swap4.txt
 	cat out/bench/*.md

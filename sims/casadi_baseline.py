@@ -471,17 +471,11 @@ class CasadiProgram:
         -------
         (objective, dynamics rows (nlp.nX,), inequality rows (nlp.m,)).
         """
-        x, *_ = self._write(nlp, z)
-        N, Kc = self.N, self.slots.circles
+        x, _, _, row_slack, _ = self._write(nlp, z)
         f, g = self._functions(x, self._p)
         g = np.asarray(g, dtype=float).ravel()
-        rows = nlp.rows
-        circle_slot = _slot_of(rows.c_stage, Kc) if Kc else np.zeros(0, dtype=int)
-        line_slot = (
-            _slot_of(rows.l_stage, self.slots.lines) if self.slots.lines else circle_slot[:0]
-        )
-        order = np.concatenate([self.nX + circle_slot, self.nX + N * Kc + line_slot])
-        return float(f), g[: self.nX], g[order]
+        # a row's slot has its slack at variable nX + nU + slot and its row at nX + slot
+        return float(f), g[: self.nX], g[row_slack - self.nU]
 
     def _write_cost(self, state: np.ndarray, cost: Cost) -> None:
         """Write the step's cost weights and references into the parameter buffer."""

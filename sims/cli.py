@@ -430,12 +430,16 @@ def _pct(x) -> str:
 
 
 def _bench(args) -> int:
-    from sims.bench import bench_scenario, machine, markdown, table
+    from sims import bench
 
     if args.repeats < 1:
         raise ConfigError("repeats", f"must be >= 1, got {args.repeats}")
-    if args.baseline is not None:
-        return _bench_baseline(args)
+    if args.workers < 1:
+        raise ConfigError("workers", f"must be >= 1, got {args.workers}")
+    if args.baseline is not None and args.workers != 1:
+        raise ConfigError(
+            "baseline", f"times both in this process: needs --workers 1, got {args.workers}"
+        )
     settings = []
     horizons = args.horizon or ([20] if args.robots else [20, 40])
     args.horizon = None  # applied per setting below
@@ -443,53 +447,24 @@ def _bench(args) -> int:
         base = _load(args, robots=m)
         for n in horizons:
             settings.append(base.with_overrides(horizon=n))
-    if args.workers < 1:
-        raise ConfigError("workers", f"must be >= 1, got {args.workers}")
-    rows = [
-        bench_scenario(scenario, repeats=args.repeats, workers=args.workers)
-        for scenario in settings
-    ]
-    print(table(rows))
+    baselines = []
+    if args.baseline is None:
+        rows = [bench.bench_scenario(s, args.repeats, args.workers) for s in settings]
+    else:  # ours and the baseline alternately on every setting
+        bench.baseline_factory(settings[0], args.baseline)  # casadi missing: before any run
+        pairs = [bench.bench_baseline(s, args.repeats, args.baseline) for s in settings]
+        rows, baselines = [p[0] for p in pairs], [p[1] for p in pairs]
+    print(bench.table(rows))
+    record = {"machine": bench.machine(), "results": rows}
+    text = bench.markdown(rows, record["machine"])
+    if baselines:
+        print(bench.baseline_table(baselines))
+        record["baselines"] = baselines
+        text += bench.baseline_markdown(baselines)
     if args.json:
-        args.json.write_text(json.dumps({"machine": machine(), "results": rows}, indent=2) + "\n")
-    if args.markdown:
-        args.markdown.write_text(markdown(rows, machine()))
-    return 0
-
-
-def _bench_baseline(args) -> int:
-    """``bench --baseline``: ours and the baseline alternately on every setting."""
-    from sims.bench import (
-        baseline_factory,
-        baseline_markdown,
-        baseline_table,
-        bench_baseline,
-        machine,
-        markdown,
-        table,
-    )
-
-    if args.workers != 1:
-        raise ConfigError(
-            "baseline", f"times both in this process: needs --workers 1, got {args.workers}"
-        )
-    horizons = args.horizon or ([20] if args.robots else [20, 40])
-    args.horizon = None  # applied per setting below
-    settings = [
-        _load(args, robots=m).with_overrides(horizon=n)
-        for m in args.robots or [None]
-        for n in horizons
-    ]
-    baseline_factory(settings[0], args.baseline)  # casadi missing: one line, before any run
-    pairs = [bench_baseline(scenario, args.repeats, args.baseline) for scenario in settings]
-    rows, baselines = [p[0] for p in pairs], [p[1] for p in pairs]
-    print(table(rows))
-    print(baseline_table(baselines))
-    if args.json:
-        record = {"machine": machine(), "results": rows, "baselines": baselines}
         args.json.write_text(json.dumps(record, indent=2) + "\n")
     if args.markdown:
-        args.markdown.write_text(markdown(rows, machine()) + baseline_markdown(baselines))
+        args.markdown.write_text(text)
     return 0
 
 

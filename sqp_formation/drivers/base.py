@@ -46,12 +46,12 @@ class TermSetup:
         """Tracking, ``bounds``, the polar input costs and ``polar_terms`` (polar robot
         only), obstacles, robots and formation: the order their blocks take in the QP."""
         cfg, N = self.config, self.config.mpc.horizon
-        keep_out = cfg.robot.safety_radius  # obstacles; robots keep cfg.robot_keep_out
         terms: list[Term] = [Tracking(self.dynamics, self.polar), bounds]
         if self.polar:
             terms += [PolarInputCosts(cfg.mpc), *polar_terms]
         terms += [
-            ObstacleHalfPlanes(cfg.max_obstacles, N, keep_out),
+            # obstacles keep r_safety, robots r_safety + avoidance.safety_margin
+            ObstacleHalfPlanes(cfg.max_obstacles, N, cfg.robot.safety_radius),
             RobotHalfPlanes(
                 cfg.avoidance, self.robot_id, cfg.avoidance.slots, N, cfg.robot_keep_out
             ),

@@ -180,7 +180,7 @@ def circle_scenario(robots: int = 8, seed: int = 0) -> Scenario:
         )
         goal = (-radius * math.cos(a), -radius * math.sin(a))
         specs.append(RobotSpec((*start, heading), (*goal, heading)))
-    controller = ControllerConfig()
+    controller = fitted_slots(ControllerConfig(), M, 0)
     _check_geometry(specs, [], controller)
     return Scenario(
         name="circle",
@@ -190,6 +190,36 @@ def circle_scenario(robots: int = 8, seed: int = 0) -> Scenario:
         controller=controller,
         duration=2 * radius / 0.4 + 20.0,
     )
+
+
+def fitted_slots(
+    controller: ControllerConfig, robots: int, obstacles: int, table: dict | None = None
+) -> ControllerConfig:
+    """``controller`` with no more QP slots than a scenario of ``robots`` robots and
+    ``obstacles`` obstacles can fill: ``max_obstacles`` at most ``obstacles`` and
+    ``avoidance.max_neighbours`` at most ``robots - 1``.
+
+    A slot nothing can fill is a block of rows with infinite bounds and their slack
+    variables (one per row and step): it never binds, so the QP's solution is the same
+    without it, but OSQP still scales, factorises and iterates over it (swap4 at N = 20:
+    80 obstacle rows and 80 slacks of a QP of n = 283, m = 523). A count the scenario's
+    ``[controller]`` ``table`` sets itself is kept. Neighbours that fall silent in the
+    runtime become obstacles; ``sims.world.with_silent_slots`` gives them slots there.
+
+    Parameters
+    ----------
+    controller : the configuration as parsed
+    robots, obstacles : the scenario's robot and obstacle (static and moving) counts
+    table : the scenario's ``[controller]`` table, or None (nothing set)
+    """
+    table = table or {}
+    changes: dict = {}
+    if "max_obstacles" not in table and controller.max_obstacles > obstacles:
+        changes["max_obstacles"] = obstacles
+    avoidance = controller.avoidance
+    if "max_neighbours" not in table.get("avoidance", {}) and avoidance.max_neighbours >= robots:
+        changes["avoidance"] = replace(avoidance, max_neighbours=robots - 1)
+    return replace(controller, **changes) if changes else controller
 
 
 RANDOM_SPACING = 1.0  # m between any two starts, and between any two goals
@@ -265,6 +295,7 @@ def random_scenario(
         for s, g, hs, hg in zip(starts, goals, headings[0], headings[1], strict=True)
     ]
     _check_geometry(specs, placed, controller)
+    controller = fitted_slots(controller, M, K)
     longest = float(np.max(np.hypot(*(goals - starts).T)))
     return Scenario(
         name="random",
@@ -482,10 +513,7 @@ def parse_scenario(data: dict, default_name: str = "scenario") -> Scenario:
         obstacles.append(_dataclass_from(Obstacle, entry, where))
 
     _check_geometry(robots, obstacles, controller)
-    avoidance_table = data.get("controller", {}).get("avoidance", {})
-    if len(robots) == 1 and "max_neighbours" not in avoidance_table:
-        # a lone robot has no neighbour: no robot slots in its QP
-        controller = replace(controller, avoidance=replace(controller.avoidance, max_neighbours=0))
+    controller = fitted_slots(controller, len(robots), len(obstacles), data.get("controller", {}))
     if formation is not None and controller.formation.max_neighbours == 0:
         form = replace(controller.formation, max_neighbours=min(len(robots) - 1, 6))
         controller = replace(controller, formation=form)

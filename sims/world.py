@@ -29,6 +29,7 @@ from sims.noise import ProcessNoise
 from sims.run_log import FormationPhase, RunLog
 from sims.scenario import Scenario
 from sims.simulator import _all_reached, _apply_formation, _run_complete, obstacles_at
+from sqp_formation.config import ControllerConfig
 from sqp_formation.errors import ConfigError
 from sqp_formation.messages import HEADER_SIZE
 from sqp_formation.model import make_model
@@ -115,9 +116,32 @@ def with_margin(scenario: Scenario, margin: float) -> Scenario:
     return replace(scenario, controller=replace(c, robot=robot))
 
 
+def with_silent_slots(scenario: Scenario) -> Scenario:
+    """``scenario`` with obstacle slots for the neighbours that fall silent.
+
+    In the runtime a neighbour not heard from (or whose agent died) is kept as an
+    obstacle (``runtime.align.silent_obstacle``, ``coasting_stop``), so the obstacle slots
+    that ``sims.scenario.fitted_slots`` sized to the scenario's obstacles are raised to
+    what the default configuration has for them and the other robots together:
+    min(``ControllerConfig().max_obstacles``, obstacles + robots - 1), never lowered.
+
+    Parameters
+    ----------
+    scenario : the scenario
+    """
+    c = scenario.controller
+    wanted = min(
+        ControllerConfig().max_obstacles, len(scenario.obstacles) + len(scenario.robots) - 1
+    )
+    if c.max_obstacles >= wanted:
+        return scenario
+    return replace(scenario, controller=replace(c, max_obstacles=wanted))
+
+
 def make_controller(scenario: Scenario, robot: int, factory=None, margin: float = 0.0):
     """Robot ``robot``'s controller with its goal and formation neighbours, configured
-    for real time (``runtime.agent.real_time_config``: its solver stops at half the period).
+    for real time (``runtime.agent.real_time_config``: its solver stops at half the period;
+    ``with_silent_slots``: obstacle slots for silent neighbours).
 
     Parameters
     ----------
@@ -126,7 +150,7 @@ def make_controller(scenario: Scenario, robot: int, factory=None, margin: float 
     factory : ``f(config, goal, robot_id)``; ``SQPController`` by default
     margin : added to the safety distance the controller keeps (m; ``with_margin``)
     """
-    scenario = with_margin(scenario, margin)
+    scenario = with_silent_slots(with_margin(scenario, margin))
     if factory is None:
         from sqp_formation.controller import SQPController
 

@@ -600,11 +600,14 @@ def test_slack_and_multipliers_per_class_are_those_of_the_solution_used():
         used += 1
         x, y = warm
         for name, (rows, slack) in ctl.qp.class_rows.items():
+            if not rows.size:  # a class without slots (swap4 has no obstacle): not reported
+                assert name not in result.multipliers and name not in result.slack
+                continue
             assert result.multipliers[name] == float(np.max(np.abs(y[rows])))
             if slack is not None:
                 expected = float(np.sum(np.maximum(x[slack], 0.0)))
                 assert result.slack[name] == pytest.approx(expected, rel=1e-12, abs=1e-15)
-        assert set(result.multipliers) == {"obstacle", "robot"}
+        assert set(result.multipliers) == {"robot"}
     assert used > 0 and any(r.multipliers["robot"] > 0 for _, r, _ in recorded)
 
 

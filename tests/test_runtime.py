@@ -136,6 +136,31 @@ def test_a_silent_neighbour_keeps_the_safety_margin():
     assert silent[0].radius == pytest.approx(cfg.robot.safety_radius + 0.08 + inflation)
 
 
+def test_a_runtime_controller_plans_around_a_silent_neighbour():
+    """swap2's QP has no obstacle slot (the scenario has no obstacle), but in the runtime a
+    silent neighbour is an obstacle: the agent's controller gets slots for it
+    (``with_silent_slots``) and plans around it."""
+    from sims.world import with_silent_slots
+    from sqp_formation.obstacles import Obstacle
+
+    scenario = load_scenario("swap2")
+    assert scenario.controller.max_obstacles == 0
+    assert with_silent_slots(scenario).controller.max_obstacles == 1
+    r = scenario.controller.robot.safety_radius
+    silent = Obstacle((-1.2, 0.05), r)  # on robot 0's straight path to its goal
+    from sqp_formation.controller import SQPController
+
+    # without the slots (the simulator's configuration) the obstacle is not in the QP
+    bare = SQPController(scenario.controller, scenario.robots[0].goal, 0)
+    for controller, keeps_clear in ((make_controller(scenario, 0), True), (bare, False)):
+        start = np.array(scenario.robots[0].start)
+        result = controller.step(start, obstacles=[silent], k=0)
+        for _ in range(5):
+            result = controller.step(result.plan_states[1], obstacles=[silent])
+        distance = np.hypot(*(result.plan_states[:, :2] - silent.position).T)
+        assert (distance.min() >= 2 * r - 0.02) == keeps_clear, distance.min()
+
+
 def test_a_restarted_agent_listens_before_it_moves():
     scenario, net, _, other = _agent_with_neighbour()
     cfg = scenario.controller

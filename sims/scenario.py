@@ -195,9 +195,9 @@ def circle_scenario(robots: int = 8, seed: int = 0) -> Scenario:
 def fitted_slots(
     controller: ControllerConfig, robots: int, obstacles: int, table: dict | None = None
 ) -> ControllerConfig:
-    """``controller`` with no more QP slots than a scenario of ``robots`` robots and
-    ``obstacles`` obstacles can fill: ``max_obstacles`` at most ``obstacles`` and
-    ``avoidance.max_neighbours`` at most ``robots - 1``.
+    """``controller`` with no QP slot that a scenario of ``robots`` robots and
+    ``obstacles`` obstacles (static and moving) leaves empty for certain: ``max_obstacles``
+    at most ``obstacles``, and no neighbour slot for a lone robot.
 
     A slot nothing can fill is a block of rows with infinite bounds and their slack
     variables (one per row and step): it never binds, so the QP's solution is the same
@@ -206,19 +206,21 @@ def fitted_slots(
     ``[controller]`` ``table`` sets itself is kept. Neighbours that fall silent in the
     runtime become obstacles; ``sims.world.with_silent_slots`` gives them slots there.
 
+    Neighbour slots beyond M - 1 are kept: fitting them too moves the closed loops that
+    OSQP's inexact iterates decide (docs/benchmarks.md, "QP slots fitted to the scenario").
+
     Parameters
     ----------
     controller : the configuration as parsed
-    robots, obstacles : the scenario's robot and obstacle (static and moving) counts
+    robots, obstacles : the scenario's robot and obstacle counts
     table : the scenario's ``[controller]`` table, or None (nothing set)
     """
     table = table or {}
     changes: dict = {}
     if "max_obstacles" not in table and controller.max_obstacles > obstacles:
         changes["max_obstacles"] = obstacles
-    avoidance = controller.avoidance
-    if "max_neighbours" not in table.get("avoidance", {}) and avoidance.max_neighbours >= robots:
-        changes["avoidance"] = replace(avoidance, max_neighbours=robots - 1)
+    if robots == 1 and "max_neighbours" not in table.get("avoidance", {}):
+        changes["avoidance"] = replace(controller.avoidance, max_neighbours=0)
     return replace(controller, **changes) if changes else controller
 
 

@@ -220,12 +220,12 @@ def test_only_random_takes_a_density():
 
 def test_qp_slots_are_fitted_to_what_the_scenario_can_fill():
     swap4 = load_scenario("swap4").controller
-    assert (swap4.max_obstacles, swap4.avoidance.max_neighbours) == (0, 3)
+    assert (swap4.max_obstacles, swap4.avoidance.max_neighbours) == (0, 4)
     lone = load_scenario("obstacle").controller
     assert (lone.max_obstacles, lone.avoidance.max_neighbours) == (1, 0)
-    assert load_scenario("circle", robots=3).controller.max_obstacles == 0
+    assert load_scenario("narrow_passage").controller.max_obstacles == 2
     crowd = load_scenario("circle", robots=16).controller
-    assert (crowd.max_obstacles, crowd.avoidance.max_neighbours) == (0, 4)  # the defaults
+    assert (crowd.max_obstacles, crowd.avoidance.max_neighbours) == (0, 4)
     assert load_scenario("random", robots=4, obstacles=2).controller.max_obstacles == 2
     assert load_scenario("random", robots=4, obstacles=6).controller.max_obstacles == 4
     # a count the scenario's table sets is kept, and so is one set afterwards
@@ -248,10 +248,10 @@ def test_unfillable_slots_do_not_change_the_step():
 
     fitted = load_scenario("swap4").with_solver("clarabel", eps_abs=1e-10, eps_rel=1e-10)
     fitted = replace(fitted, duration=5.0)
-    wide = fitted.with_settings(["max_obstacles=4", "avoidance.max_neighbours=4"])
+    wide = fitted.with_settings(["max_obstacles=4"])
     assert wide.controller.max_obstacles == 4
     a, b = simulate(fitted), simulate(wide)
     assert a.states.shape == b.states.shape == (26, 4, 3)
-    # at the solver's precision (with one neighbour slot fewer the states differ by 0.27 m)
+    # at the solver's precision (with 1 neighbour slot instead of 4 they differ by 0.27 m)
     np.testing.assert_allclose(a.states, b.states, rtol=0, atol=1e-6)
     np.testing.assert_allclose(a.plans[..., :2], b.plans[..., :2], rtol=0, atol=1e-5)

@@ -40,8 +40,9 @@ class _Recorder(OSQPBackend):
 _OSQP_SOLUTIONS: dict[int, list] = {}  # id(qp) -> OSQP's solutions in the closed loop
 
 
-def _capture(name: str):
-    """Robot 0's QP object and the values of every QP it solved in a closed loop."""
+def _capture(name: str, settings: tuple = ()):
+    """Robot 0's QP object and the values of every QP it solved in a closed loop of
+    scenario ``name`` with ``settings`` (``--set`` assignments)."""
     log, qps, solutions = [], [], []
 
     def factory(config, goal, robot_id):
@@ -53,7 +54,7 @@ def _capture(name: str):
 
         return SQPController(config, goal, robot_id, backend=backend)
 
-    simulate(load_scenario(name), controller_factory=factory)
+    simulate(load_scenario(name).with_settings(list(settings)), controller_factory=factory)
     assert len(qps) == 1 and len(log) > 10
     _OSQP_SOLUTIONS[id(qps[0])] = solutions
     return qps[0], log
@@ -187,8 +188,14 @@ def test_an_infeasible_qp_is_primal_infeasible(captured):
     assert backend.solve(None, None, hessian_changed=True).status is SolveStatus.SOLVED
 
 
-def test_rows_without_bounds_give_no_warning_on_stderr(captured, capfd):
-    qp, log = captured
+@pytest.mark.parametrize(
+    "name, settings",
+    # the obstacle scenario's QP has one slot for its one obstacle; with 4, three are empty
+    [("swap4", ()), ("pentagon", ()), ("obstacle", ("max_obstacles=4",))],
+)
+def test_rows_without_bounds_give_no_warning_on_stderr(name, settings, capfd):
+    qp, log = _capture(name, settings)
+    capfd.readouterr()  # the capture's own output
     backend = PIQPBackend(qp, qp.config.solver)
     free_rows = 0
     for values in log:

@@ -456,15 +456,14 @@ def _bench(args) -> int:
         rows, baselines = [p[0] for p in pairs], [p[1] for p in pairs]
     print(bench.table(rows))
     record = {"machine": bench.machine(), "results": rows}
-    text = bench.markdown(rows, record["machine"])
     if baselines:
         print(bench.baseline_table(baselines))
         record["baselines"] = baselines
-        text += bench.baseline_markdown(baselines)
     if args.json:
         args.json.write_text(json.dumps(record, indent=2) + "\n")
     if args.markdown:
-        args.markdown.write_text(text)
+        text = bench.markdown(rows, record["machine"])
+        args.markdown.write_text(text + (bench.baseline_markdown(baselines) if baselines else ""))
     return 0
 
 

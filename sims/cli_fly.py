@@ -158,16 +158,12 @@ def _fly(args) -> int:
             "crazyflie", f"flying needs cflib ({err}): pip install 'sqp-formation[crazyflie]'"
         ) from None
 
-    from sims.world import with_margin, with_silent_slots
-    from sqp_formation.runtime.agent import real_time_config
+    from sims.world import runtime_config
 
     if not (math.isfinite(args.margin) and args.margin >= 0):
         raise ConfigError("margin", f"must be a number >= 0 (m), got {args.margin}")
     # the metrics keep the scenario's safety distance; the controllers keep a margin more
-    cfg = real_time_config(
-        with_silent_slots(with_margin(scenario, args.margin)).controller,
-        scenario.controller.mpc.dt,
-    )
+    cfg = runtime_config(scenario, args.margin)
     starts = np.array([r.start for r in scenario.robots], dtype=float)
     goals = np.array([r.goal for r in scenario.robots], dtype=float)
     bridge = _bridge_transport(args) if args.bridge else None

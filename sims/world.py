@@ -138,10 +138,24 @@ def with_silent_slots(scenario: Scenario) -> Scenario:
     return replace(scenario, controller=replace(c, max_obstacles=wanted))
 
 
+def runtime_config(scenario: Scenario, margin: float = 0.0):
+    """The ``ControllerConfig`` a robot of ``scenario`` runs in real time (the agents,
+    ``fly``): ``margin`` (m) more safety distance (``with_margin``), obstacle slots for
+    silent neighbours (``with_silent_slots``), and a solver that stops at half the period
+    (``runtime.agent.real_time_config``).
+
+    Parameters
+    ----------
+    scenario : the scenario
+    margin : extra safety distance (m), >= 0
+    """
+    config = with_silent_slots(with_margin(scenario, margin)).controller
+    return real_time_config(config, config.mpc.dt)
+
+
 def make_controller(scenario: Scenario, robot: int, factory=None, margin: float = 0.0):
     """Robot ``robot``'s controller with its goal and formation neighbours, configured
-    for real time (``runtime.agent.real_time_config``: its solver stops at half the period;
-    ``with_silent_slots``: obstacle slots for silent neighbours).
+    for real time (``runtime_config``).
 
     Parameters
     ----------
@@ -150,14 +164,12 @@ def make_controller(scenario: Scenario, robot: int, factory=None, margin: float 
     factory : ``f(config, goal, robot_id)``; ``SQPController`` by default
     margin : added to the safety distance the controller keeps (m; ``with_margin``)
     """
-    scenario = with_silent_slots(with_margin(scenario, margin))
     if factory is None:
         from sqp_formation.controller import SQPController
 
         factory = SQPController
     goals, neighbours, _ = formation_setup(scenario)
-    config = real_time_config(scenario.controller, scenario.controller.mpc.dt)
-    controller = factory(config, goals[robot], robot)
+    controller = factory(runtime_config(scenario, margin), goals[robot], robot)
     if neighbours[robot]:
         controller.set_formation(neighbours[robot])
     return controller

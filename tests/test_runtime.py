@@ -141,6 +141,7 @@ def test_a_runtime_controller_plans_around_a_silent_neighbour():
     silent neighbour is an obstacle: the agent's controller gets slots for it
     (``with_silent_slots``) and plans around it."""
     from sims.world import with_silent_slots
+    from sqp_formation.controller import SQPController
     from sqp_formation.obstacles import Obstacle
 
     scenario = load_scenario("swap2")
@@ -148,8 +149,6 @@ def test_a_runtime_controller_plans_around_a_silent_neighbour():
     assert with_silent_slots(scenario).controller.max_obstacles == 1
     r = scenario.controller.robot.safety_radius
     silent = Obstacle((-1.2, 0.05), r)  # on robot 0's straight path to its goal
-    from sqp_formation.controller import SQPController
-
     # without the slots (the simulator's configuration) the obstacle is not in the QP
     bare = SQPController(scenario.controller, scenario.robots[0].goal, 0)
     for controller, keeps_clear in ((make_controller(scenario, 0), True), (bare, False)):

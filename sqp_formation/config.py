@@ -161,6 +161,8 @@ class SolverConfig:
     max_abs_value : a solution with a larger entry is rejected
     origin : QP coordinates: ``"world"``, or ``"robot"`` (centred on the robot)
     refine_eps_rel : an early "solved" resumes to this ``eps_rel``; 0 turns it off
+    refine_check_termination : OSQP's ADMM iterations between termination checks in that
+        continuation: it stops at the first multiple that meets ``refine_eps_rel``
     """
 
     backend: str = "osqp"
@@ -177,6 +179,7 @@ class SolverConfig:
     max_abs_value: float = 1e5
     origin: str = "world"
     refine_eps_rel: float = 2e-4
+    refine_check_termination: int = 25
 
     def __post_init__(self):
         choice("origin", self.origin, ("world", "robot"))
@@ -188,6 +191,7 @@ class SolverConfig:
         integer("max_iter", self.max_iter, minimum=1)
         integer("scaling", self.scaling, minimum=0)
         integer("check_termination", self.check_termination, minimum=1)
+        integer("refine_check_termination", self.refine_check_termination, minimum=1)
         positive("rho", self.rho)
         positive("time_limit", self.time_limit, allow_zero=True)
         positive("residual_tolerance", self.residual_tolerance)

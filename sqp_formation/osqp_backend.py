@@ -155,7 +155,11 @@ class OSQPBackend:
         if self._refine and self._early(info):
             # go on from the last iterate at refine_eps_rel (within what is left of the time
             # limit); keep this solution unless the continuation solves too
-            self._send_settings(self.settings.refine_eps_rel, self.settings.time_limit - run_time)
+            self._send_settings(
+                self.settings.refine_eps_rel,
+                self.settings.time_limit - run_time,
+                self.settings.refine_check_termination,
+            )
             # the same q again: it resets OSQP's status, which a bare second solve keeps at
             # "solved" when it ends at max_iter (osqp 1.1.3)
             if ext is None:
@@ -163,7 +167,7 @@ class OSQPBackend:
             else:
                 ext.update_data_vec(q=qp.q, l=None, u=None)
             x2, y2, more = self._run()  # warm_starting: ADMM resumes from its last iterate
-            self._send_settings(self.settings.eps_rel, self.settings.time_limit)
+            self._send_settings(self.settings.eps_rel, self.settings.time_limit, self._first_check)
             iterations, run_time = iterations + more.iter, run_time + more.run_time
             if more.status_val == _SOLVED:
                 x, y = x2, y2
@@ -207,16 +211,20 @@ class OSQPBackend:
         limit = self.settings.time_limit
         return limit <= 0 or info.run_time < limit
 
-    def _send_settings(self, eps_rel: float, time_limit: float) -> None:
-        """Change OSQP's ``eps_rel`` (and its ``time_limit`` when one is set)."""
+    def _send_settings(self, eps_rel: float, time_limit: float, check_termination: int) -> None:
+        """Change OSQP's ``eps_rel``, its termination-check interval (and its
+        ``time_limit`` when one is set)."""
         s = self._solver.settings
         s.eps_rel = eps_rel
+        s.check_termination = check_termination
         if self.settings.time_limit > 0:
             s.time_limit = time_limit
         if self._ext is not None:
             self._ext.update_settings(s)
         else:  # the public call loops over every setting
-            self._solver.update_settings(eps_rel=s.eps_rel, time_limit=s.time_limit)
+            self._solver.update_settings(
+                eps_rel=s.eps_rel, check_termination=check_termination, time_limit=s.time_limit
+            )
 
 
 def check_solution(qp, settings, x, y, status, iterations, solver_time, solve_time):

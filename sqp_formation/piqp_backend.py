@@ -93,8 +93,9 @@ class PIQPBackend:
         ``eps_abs`` and ``eps_rel`` are PIQP's residual and duality-gap tolerances;
         ``max_iter`` lowers PIQP's own limit (250 interior-point iterations);
         ``residual_tolerance`` and ``max_abs_value`` drive our acceptance test. The
-        OSQP-only settings (``polish``, ``adaptive_rho``, ``refine_eps_rel``) do not apply,
-        and ``time_limit`` is not enforced: PIQP 0.7 has no time limit.
+        OSQP-only settings (``polish``, ``adaptive_rho``, ``refine_eps_rel`` and
+        ``refine_check_termination``) do not apply, and ``time_limit`` is not enforced:
+        PIQP 0.7 has no time limit.
 
     Attributes
     ----------

@@ -114,6 +114,51 @@ def test_refine_continues_only_the_qps_that_stop_at_the_first_termination_check(
         assert ia == ib and np.array_equal(xa, xb)
 
 
+def test_the_continuation_checks_termination_every_refine_check_termination_iterations():
+    # the same QPs along a run, each solved by a new back-end, continued with a check every
+    # 5 and every 25 iterations: ADMM's iterates are the same, so the 5-check stops at the
+    # first multiple of 5 past 25 that meets refine_eps_rel, never after the 25-check; a
+    # QP that is not continued (more than 25 iterations at eps_rel) is checked every 25, as
+    # without refinement, and a back-end kept over the run checks the next QP at 25 again
+    loose = SolverConfig(refine_eps_rel=0.0)
+    often = SolverConfig(refine_eps_rel=1e-4, refine_check_termination=5)
+    rarely = SolverConfig(refine_eps_rel=1e-4, refine_check_termination=25)
+    obstacles = [Obstacle((2.0, 0.05), 0.5)]
+    ctl = SQPController(ControllerConfig(solver=loose), (4.0, 0.0, 0.0))
+    kept = OSQPBackend(ctl.qp, often)  # one back-end for the whole run
+    q = np.zeros(3)
+    early, late, kept_iterations = [], [], []
+    for k in range(30):
+        if k >= 3:
+            ctl.qp.write(ctl.subproblem(q, obstacles))
+            warm = ctl.warm_start(*ctl.start_point(q))
+            kept_iterations.append(kept.solve(warm[0].copy(), warm[1], True).iterations)
+            inside = kept._solver._solver.get_settings()  # the compiled solver's own copy
+            assert (inside.check_termination, inside.eps_rel) == (25, often.eps_rel)
+            a, b, c = (
+                OSQPBackend(ctl.qp, s).solve(warm[0].copy(), warm[1], True)
+                for s in (loose, often, rarely)
+            )
+            assert a.status is b.status is c.status is SolveStatus.SOLVED
+            (early if a.iterations <= 25 else late).append((b.iterations, c.iterations))
+            if a.iterations > 25:
+                assert a.iterations == b.iterations == c.iterations
+                np.testing.assert_array_equal(a.x, b.x)
+        r = ctl.step(q, obstacles)
+        q = ctl.model.step(q, r.command)
+    assert len(early) >= 5 and late
+    often_iterations, rarely_iterations = np.array(early).T
+    assert np.all(often_iterations > 25) and np.all(often_iterations % 5 == 0)
+    assert np.all(often_iterations <= rarely_iterations)
+    assert np.any(often_iterations % 25 != 0)  # stopped between two 25-checks
+    assert any(i % 25 for i in kept_iterations)  # the kept back-end continued too
+
+
+def test_refine_check_termination_must_be_a_positive_integer():
+    with pytest.raises(ConfigError, match="refine_check_termination"):
+        SolverConfig(refine_check_termination=0)
+
+
 def test_refine_eps_rel_must_not_be_negative():
     with pytest.raises(ConfigError, match="refine_eps_rel"):
         SolverConfig(refine_eps_rel=-1e-4)

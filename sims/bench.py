@@ -8,6 +8,12 @@ ratio is the Python overhead factor. For the QP controller each step is also spl
 its phases (``StepResult.phases``): linearise, write, solve, check and the rest; "outside"
 is everything but the solver (step time minus solver time).
 
+A closed loop is deterministic, so every run of a setting steps the same robot-steps in
+the same order. Each robot-step's fastest time over the runs (its per-step minimum) is
+then what it costs with the machine's noise taken out, and the median and p95 of those
+minima are reported beside the pooled statistics: on a shared machine the pooled median of
+identical runs can move by 40 % within minutes, their per-step minimum by a few per cent.
+
 ``bench_baseline`` times our controller and a baseline (the thesis's method with CasADi +
 IPOPT, ``sims.casadi_baseline``) in the same process, alternating their runs, and gives
 the ratio of their medians.
@@ -45,6 +51,7 @@ class _Timings:
         self.solver: list[float] = []
         self.iterations: list[int] = []
         self.phases: dict[str, list[float]] = {name: [] for name in PHASES}
+        self.runs: list[int] = []  # robot-steps recorded by each run
         self.wall = self.simulated = 0.0
 
     def factory(self, config, goal, robot_id):
@@ -66,6 +73,7 @@ class _Timings:
 
     def run(self, scenario: Scenario, workers: int = 1) -> None:
         """One closed-loop run of ``scenario``, its robot-steps added."""
+        before = len(self.step)
         started = time.perf_counter()
         if workers == 1:
             log = simulate(scenario, controller_factory=self.factory)
@@ -77,6 +85,30 @@ class _Timings:
                 self.phases[name].extend(np.full(log.step_time.size, np.nan))
         self.wall += time.perf_counter() - started
         self.simulated += float(log.times[-1])
+        self.runs.append(len(self.step) - before)
+
+    def per_step_minimum(self) -> dict | None:
+        """Statistics of each robot-step's fastest time over the runs: ``runs`` and
+        ``step_time_ms``, ``solver_time_ms``, ``outside_solver_ms`` (each the minimum of
+        that quantity over the runs, then ``summary_stats``). None with fewer than two runs,
+        or where the runs did not step the same robot-steps: different lengths or solver
+        iterations (a solver time limit, say, can make runs differ)."""
+        runs = self.runs
+        if len(runs) < 2 or len(set(runs)) != 1:
+            return None
+        shape = (len(runs), runs[0])
+        if len(self.iterations) == len(self.step):  # not recorded with several workers
+            iterations = np.array(self.iterations).reshape(shape)
+            if not (iterations == iterations[0]).all():
+                return None
+        step = np.array(self.step).reshape(shape)
+        solver = np.array(self.solver).reshape(shape)
+        return {
+            "runs": len(runs),
+            "step_time_ms": summary_stats(step.min(axis=0)),
+            "solver_time_ms": summary_stats(solver.min(axis=0)),
+            "outside_solver_ms": summary_stats((step - solver).min(axis=0)),
+        }
 
     def row(self, scenario: Scenario, solver: str, workers: int = 1) -> dict:
         """The statistics over every recorded robot-step (``bench_scenario``'s layout)."""
@@ -94,6 +126,7 @@ class _Timings:
             "outside_solver_ms": summary_stats(step_s - solver_s),
             "phases_ms": {name: summary_stats(values) for name, values in self.phases.items()},
             "overhead_ratio_median": st["median"] / so["median"],
+            "per_step_min": self.per_step_minimum(),
             "workers": workers,
             "wall_per_simulated_s": (
                 self.wall / self.simulated if self.simulated > 0 else float("nan")
@@ -170,7 +203,8 @@ def bench_baseline(
     -------
     (ours, theirs): ours in ``bench_scenario``'s layout; theirs too (its ``solver`` is the
     baseline's name, its phases NaN), with ``iterations`` (IPOPT's per robot-step: median,
-    p95, max) and ``ratio_step_median`` / ``ratio_solver_median``, its medians over ours.
+    p95, max) and ``ratio_step_median`` / ``ratio_solver_median``, its medians over ours,
+    and ``ratio_step_min_median``, the same of the per-step minima (NaN below two runs).
     """
     make = baseline_factory(scenario, baseline)
     first = scenario.robots[0]
@@ -191,6 +225,12 @@ def bench_baseline(
     other["ratio_solver_median"] = (
         other["solver_time_ms"]["median"] / mine["solver_time_ms"]["median"]
     )
+    both = mine["per_step_min"], other["per_step_min"]
+    other["ratio_step_min_median"] = (
+        both[1]["step_time_ms"]["median"] / both[0]["step_time_ms"]["median"]
+        if None not in both
+        else float("nan")
+    )
     return mine, other
 
 
@@ -210,6 +250,15 @@ def table(rows: list[dict]) -> str:
             f"{r['outside_solver_ms']['median']:>9.3f}{r['overhead_ratio_median']:>7.2f}"
         )
         wall = f"wall {r['wall_per_simulated_s']:.2f} s per simulated second"
+        least = r["per_step_min"]
+        if least is not None:
+            lines.append(
+                f"{'':<26}per-step minimum of {least['runs']} runs: "
+                f"step median/p95 {least['step_time_ms']['median']:.3f}/"
+                f"{least['step_time_ms']['p95']:.3f}, "
+                f"solver {least['solver_time_ms']['median']:.3f}, "
+                f"outside {least['outside_solver_ms']['median']:.3f}"
+            )
         if _has_phases(r):
             parts = ", ".join(
                 f"{name} {p['median']:.3f}/{p['p95']:.3f}" for name, p in r["phases_ms"].items()
@@ -225,8 +274,9 @@ def baseline_table(rows: list[dict]) -> str:
     ratio of step medians over ours (same run)."""
     head = (
         f"{'baseline':<12}{'scenario':<12}{'M':>4}{'N':>4}{'step med':>10}{'step p95':>10}"
-        f"{'solver med':>11}{'solver p95':>11}{'iters':>7}{'x ours':>8}"
-        "   (ms per robot-step; iters = median; x ours = step medians, baseline / ours)"
+        f"{'solver med':>11}{'solver p95':>11}{'iters':>7}{'x ours':>8}{'x (min)':>9}"
+        "   (ms per robot-step; iters = median; x ours = step medians, baseline / ours;"
+        " (min) = of the per-step minima)"
     )
     lines = [head]
     for r in rows:
@@ -235,6 +285,7 @@ def baseline_table(rows: list[dict]) -> str:
             f"{r['solver']:<12}{r['scenario']:<12}{r['robots']:>4}{r['horizon']:>4}"
             f"{st['median']:>10.3f}{st['p95']:>10.3f}{so['median']:>11.3f}{so['p95']:>11.3f}"
             f"{r['iterations']['median']:>7.0f}{r['ratio_step_median']:>8.1f}"
+            f"{r['ratio_step_min_median']:>9.1f}"
         )
     return "\n".join(lines)
 
@@ -244,14 +295,15 @@ def baseline_markdown(rows: list[dict]) -> str:
     head = (
         "| baseline | scenario | M | N | step median (ms) | step p95 (ms) "
         "| solver median (ms) | solver p95 (ms) | iterations (median / p95) "
-        "| step median / ours |\n|---|---|---|---|---|---|---|---|---|---|\n"
+        "| step median / ours | the same, per-step minima |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = [
         f"| {r['solver']} | {r['scenario']} | {r['robots']} | {r['horizon']} "
         f"| {r['step_time_ms']['median']:.3f} | {r['step_time_ms']['p95']:.3f} "
         f"| {r['solver_time_ms']['median']:.3f} | {r['solver_time_ms']['p95']:.3f} "
         f"| {r['iterations']['median']:.0f} / {r['iterations']['p95']:.0f} "
-        f"| {r['ratio_step_median']:.1f} |"
+        f"| {r['ratio_step_median']:.1f} | {r['ratio_step_min_median']:.1f} |"
         for r in rows
     ]
     return (
@@ -302,8 +354,23 @@ def markdown(rows: list[dict], info: dict) -> str:
         for r in rows
         if _has_phases(r)
     ]
+    least_lines = [
+        f"| {r['scenario']} | {r['solver']} | {r['robots']} | {r['horizon']} "
+        f"| {least['runs']} | {least['step_time_ms']['median']:.3f} "
+        f"| {least['step_time_ms']['p95']:.3f} | {least['solver_time_ms']['median']:.3f} "
+        f"| {least['outside_solver_ms']['median']:.3f} |"
+        for r in rows
+        if (least := r["per_step_min"]) is not None
+    ]
     where = f"{info['processor']}, {info['cpus']} cores, Python {info['python']}"
     text = f"Measured on {where}.\n\n" + head + "\n".join(lines) + "\n"
+    if least_lines:
+        text += (
+            "\nEach robot-step's fastest time over the identical runs (per-step minimum):\n\n"
+            "| scenario | solver | M | N | runs | step median (ms) | step p95 (ms) "
+            "| solver median (ms) | outside solver median (ms) |\n"
+            "|---|---|---|---|---|---|---|---|---|\n" + "\n".join(least_lines) + "\n"
+        )
     if phase_lines:  # none with several workers
         text += "\nThe same steps by phase:\n\n" + phase_head + "\n".join(phase_lines) + "\n"
     return text

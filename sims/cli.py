@@ -129,6 +129,15 @@ def _parser() -> argparse.ArgumentParser:
         help="also time the thesis's method with CasADi + IPOPT (needs casadi; -jit compiles "
         "its graph with a C compiler), alternating runs with ours, and print the ratio",
     )
+    bench.add_argument(
+        "--against",
+        metavar="REV",
+        help="also run this benchmark at git revision REV (exported from this checkout), "
+        "alternating whole runs, and print the ratio of step medians per round",
+    )
+    bench.add_argument(
+        "--rounds", type=int, default=3, help="--against: alternated rounds (default 3)"
+    )
     bench.add_argument("--json", type=Path, help="write the results as JSON")
     bench.add_argument("--markdown", type=Path, help="write the results as a markdown table")
 
@@ -179,6 +188,7 @@ def _str_list(text: str) -> list[str]:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # bench --against repeats them
     commands = {"run": _run, "compare": _compare, "sweep": _sweep, "report": _report}
     try:
         code = (getattr(args, "func", None) or commands.get(args.command, _bench))(args)
@@ -440,6 +450,8 @@ def _bench(args) -> int:
         raise ConfigError(
             "baseline", f"times both in this process: needs --workers 1, got {args.workers}"
         )
+    if args.against is not None:
+        return _bench_against(args)
     settings = []
     horizons = args.horizon or ([20] if args.robots else [20, 40])
     args.horizon = None  # applied per setting below
@@ -464,6 +476,23 @@ def _bench(args) -> int:
     if args.markdown:
         text = bench.markdown(rows, record["machine"])
         args.markdown.write_text(text + (bench.baseline_markdown(baselines) if baselines else ""))
+    return 0
+
+
+def _bench_against(args) -> int:
+    from sims import bench_against
+
+    if args.baseline is not None:
+        raise ConfigError("against", "compares two versions of ours: leave out --baseline")
+    # a bad scenario or setting gives its one-line error here, before any export
+    _load(args, robots=(args.robots or [None])[0], horizon=(args.horizon or [20])[0])
+    argv = bench_against.without_options(args.argv[1:])  # after "bench"
+    result = bench_against.compare(args.against, argv, args.rounds)
+    print(bench_against.table(result))
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    if args.markdown:
+        args.markdown.write_text(bench_against.markdown(result))
     return 0
 
 

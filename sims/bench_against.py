@@ -1,0 +1,214 @@
+"""``bench --against REV``: the same benchmark at a git revision and here, alternated.
+
+A ratio of two benchmark runs made minutes apart on a shared machine says little: the
+same ``bench swap4`` moved by 40 % within minutes here. Issue 20's "before and after,
+alternated back to back" is this: the revision's tree is exported (``git archive``, no
+work tree left behind), and its own ``sqp-formation bench`` and this one run the same
+arguments in turn, ``rounds`` times, each in a fresh process. Each round's ratio of step
+medians (here / there) is reported, and their median; where both sides report the
+per-step minimum (``sims.bench``) its ratio too.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import tarfile
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from sqp_formation.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parent.parent
+"""The directory holding ``sims``, ``sqp_formation`` and ``linearize`` (a git checkout for
+``--against``)."""
+
+OWN_OPTIONS = ("--against", "--rounds", "--json", "--markdown")
+"""``bench`` options that belong to the comparison, not to the benchmark it repeats."""
+
+
+def without_options(argv: list[str], options=OWN_OPTIONS) -> list[str]:
+    """``argv`` without ``options`` and their values (``--opt V`` and ``--opt=V``)."""
+    out, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg in options:
+            skip = True
+        elif not any(arg.startswith(f"{o}=") for o in options):
+            out.append(arg)
+    return out
+
+
+def resolve(revision: str, root: Path = ROOT) -> str:
+    """The commit id of ``revision`` in the checkout at ``root``, or a ConfigError naming
+    ``against``."""
+    try:
+        found = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--verify", "--quiet", f"{revision}^{{commit}}"],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+    except (OSError, subprocess.TimeoutExpired) as err:
+        raise ConfigError("against", f"git is needed to export {revision!r}: {err}") from None
+    if found.returncode != 0:
+        raise ConfigError("against", f"{revision!r} is not a commit of the checkout at {root}")
+    return found.stdout.strip()
+
+
+def export(commit: str, into: Path, root: Path = ROOT) -> Path:
+    """The tree of ``commit`` written below ``into`` (``git archive``); returns its root."""
+    tree = into / commit[:12]
+    tree.mkdir(parents=True)
+    archive = into / "tree.tar"
+    with archive.open("wb") as f:
+        done = subprocess.run(
+            ["git", "-C", str(root), "archive", "--format=tar", commit],
+            stdout=f,
+            stderr=subprocess.PIPE,
+            timeout=120,
+        )
+    if done.returncode != 0:
+        raise ConfigError("against", f"git archive {commit[:12]} failed: {done.stderr.decode()}")
+    with tarfile.open(archive) as tar:
+        tar.extractall(tree, filter="data")
+    archive.unlink()
+    return tree
+
+
+def _absolute_scenario(argv: list[str]) -> list[str]:
+    """``argv`` with a scenario file given by a relative path made absolute (the
+    revision's process runs in its own tree)."""
+    return [
+        str(Path(a).resolve()) if a.endswith(".toml") and Path(a).is_file() else a for a in argv
+    ]
+
+
+def _bench_once(tree: Path | None, argv: list[str], out: Path) -> list[dict]:
+    """One ``bench`` process (the revision's with ``tree``, this one's with None); its
+    result rows."""
+    command = [sys.executable, "-m", "sims.cli", "bench", *argv, "--json", str(out)]
+    env, cwd = None, ROOT
+    if tree is not None:  # the revision's code first on the path, and its working directory
+        env, cwd = {**os.environ, "PYTHONPATH": str(tree)}, tree
+    done = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True)
+    if done.returncode != 0:
+        where = "the revision" if tree is not None else "this version"
+        last = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
+        raise ConfigError("against", f"bench of {where} failed: {last}")
+    return json.loads(out.read_text())["results"]
+
+
+def _key(row: dict) -> tuple:
+    return row["scenario"], row["robots"], row["horizon"], row["solver"]
+
+
+def _least_ratio(there: dict, here: dict) -> float | None:
+    """The ratio of the per-step-minimum step medians, here / there, or None where a side
+    has none (one repeat, or a revision older than it)."""
+    a, b = there.get("per_step_min"), here.get("per_step_min")
+    if not a or not b:
+        return None
+    return b["step_time_ms"]["median"] / a["step_time_ms"]["median"]
+
+
+def compare(revision: str, argv: list[str], rounds: int = 3) -> dict:
+    """Run ``bench argv`` at ``revision`` and here, alternated ``rounds`` times.
+
+    Parameters
+    ----------
+    revision : a git revision of the checkout this code is in (a commit, tag, branch)
+    argv : ``bench``'s arguments, without ``OWN_OPTIONS``
+    rounds : rounds of one run each, the revision first
+
+    Returns
+    -------
+    ``{"against": commit, "rounds": rounds, "settings": [...]}``, one entry per setting
+    (scenario, robots, horizon, solver) with per round the two step medians and p95s, the
+    solver medians and the ratio here / there, and ``ratio_median``, the median of the
+    rounds' ratios (and ``ratio_min_median`` of the per-step minima where both have them).
+    """
+    if rounds < 1:
+        raise ConfigError("rounds", f"must be >= 1, got {rounds}")
+    commit = resolve(revision)
+    argv = _absolute_scenario(argv)
+    per: dict[tuple, list] = {}
+    with tempfile.TemporaryDirectory(prefix="sqp-bench-against-") as tmp:
+        tree = export(commit, Path(tmp))
+        for r in range(rounds):
+            theirs = _bench_once(tree, argv, Path(tmp) / f"there_{r}.json")
+            ours = _bench_once(None, argv, Path(tmp) / f"here_{r}.json")
+            mine = {_key(row): row for row in ours}
+            for row in theirs:
+                if _key(row) in mine:
+                    per.setdefault(_key(row), []).append((row, mine[_key(row)]))
+    settings = []
+    for (scenario, robots, horizon, solver), pairs in per.items():
+        entries = [
+            {
+                "there_step_median_ms": a["step_time_ms"]["median"],
+                "there_step_p95_ms": a["step_time_ms"]["p95"],
+                "there_solver_median_ms": a["solver_time_ms"]["median"],
+                "here_step_median_ms": b["step_time_ms"]["median"],
+                "here_step_p95_ms": b["step_time_ms"]["p95"],
+                "here_solver_median_ms": b["solver_time_ms"]["median"],
+                "ratio": b["step_time_ms"]["median"] / a["step_time_ms"]["median"],
+                "ratio_min": _least_ratio(a, b),
+            }
+            for a, b in pairs
+        ]
+        least = [e["ratio_min"] for e in entries]
+        settings.append(
+            {
+                "scenario": scenario,
+                "robots": robots,
+                "horizon": horizon,
+                "solver": solver,
+                "rounds": entries,
+                "ratio_median": float(np.median([e["ratio"] for e in entries])),
+                "ratio_min_median": None if None in least else float(np.median(least)),
+            }
+        )
+    return {"against": commit, "rounds": rounds, "settings": settings}
+
+
+def table(result: dict) -> str:
+    """The terminal table: per setting and round the revision's and this version's step
+    median / p95 and the ratio, then the median ratio."""
+    lines = [
+        f"against {result['against'][:12]}, {result['rounds']} rounds alternated (the revision "
+        "first); ms per robot-step; ratio = step medians, here / there"
+    ]
+    for s in result["settings"]:
+        name = f"{s['scenario']} M={s['robots']} N={s['horizon']} {s['solver']}"
+        for i, e in enumerate(s["rounds"], 1):
+            lines.append(
+                f"  {name} round {i}: there {e['there_step_median_ms']:.3f} / "
+                f"{e['there_step_p95_ms']:.3f}, here {e['here_step_median_ms']:.3f} / "
+                f"{e['here_step_p95_ms']:.3f}, ratio {e['ratio']:.2f}"
+            )
+        least = s["ratio_min_median"]
+        extra = "" if least is None else f", of the per-step minima {least:.2f}"
+        lines.append(f"  {name}: median ratio {s['ratio_median']:.2f}{extra}")
+    return "\n".join(lines)
+
+
+def markdown(result: dict) -> str:
+    """The markdown table of ``table``'s rounds."""
+    head = (
+        f"Against {result['against'][:12]}, {result['rounds']} rounds alternated:\n\n"
+        "| scenario | M | N | solver | round | there: step median / p95 (ms) "
+        "| here: step median / p95 (ms) | here / there |\n"
+        "|---|---|---|---|---|---|---|---|\n"
+    )
+    lines = [
+        f"| {s['scenario']} | {s['robots']} | {s['horizon']} | {s['solver']} | {i} "
+        f"| {e['there_step_median_ms']:.3f} / {e['there_step_p95_ms']:.3f} "
+        f"| {e['here_step_median_ms']:.3f} / {e['here_step_p95_ms']:.3f} | {e['ratio']:.2f} |"
+        for s in result["settings"]
+        for i, e in enumerate(s["rounds"], 1)
+    ]
+    return head + "\n".join(lines) + "\n"

@@ -1,0 +1,79 @@
+"""``bench --against REV``: the same benchmark at a git revision and here, alternated."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from sims.bench_against import ROOT, without_options
+
+
+def _cli(*args, cwd, tmpdir):
+    exe = os.path.join(os.path.dirname(sys.executable), "sqp-formation")
+    env = {**os.environ, "TMPDIR": str(tmpdir), "OMP_NUM_THREADS": "1"}
+    return subprocess.run(
+        [exe, *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=600
+    )
+
+
+def _in_a_checkout() -> bool:
+    try:
+        found = subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "--verify", "HEAD"],
+            capture_output=True,
+            timeout=30,
+        )
+    except OSError:
+        return False
+    return found.returncode == 0
+
+
+checkout = pytest.mark.skipif(not _in_a_checkout(), reason="needs the project's git checkout")
+
+
+def test_the_comparisons_own_options_are_not_passed_on():
+    argv = ["obstacle", "--horizon", "20", "--against", "HEAD~1", "--rounds=2", "--json", "a"]
+    argv += ["--markdown=b.md", "--set", "solver.rho=0.2"]
+    assert without_options(argv) == ["obstacle", "--horizon", "20", "--set", "solver.rho=0.2"]
+
+
+@checkout
+def test_against_head_runs_both_and_leaves_nothing_behind(tmp_path):
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    args = ["bench", "single", "--horizon", "10", "--repeats", "2", "--against", "HEAD"]
+    out = _cli(*args, "--rounds", "2", "--json", "a.json", cwd=tmp_path, tmpdir=temp)
+    assert out.returncode == 0, out.stderr
+    result = json.loads((tmp_path / "a.json").read_text())
+    head = subprocess.run(
+        ["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    assert result["against"] == head and result["rounds"] == 2
+    (setting,) = result["settings"]
+    assert (setting["scenario"], setting["horizon"], setting["solver"]) == ("single", 10, "osqp")
+    assert len(setting["rounds"]) == 2
+    for r in setting["rounds"]:
+        assert r["there_step_median_ms"] > 0 and r["here_step_median_ms"] > 0
+        assert r["ratio"] == pytest.approx(r["here_step_median_ms"] / r["there_step_median_ms"])
+        assert r["ratio_min"] > 0  # both sides report the per-step minimum
+    assert "median ratio" in out.stdout and head[:12] in out.stdout
+    assert list(temp.iterdir()) == []  # the exported tree is removed
+
+
+@checkout
+@pytest.mark.parametrize(
+    ("extra", "field"),
+    [
+        (["--against", "no-such-revision-anywhere"], "against"),
+        (["--against", "HEAD", "--baseline", "casadi"], "against"),
+        (["--against", "HEAD", "--rounds", "0"], "rounds"),
+        (["--against", "HEAD", "--set", "solver.rho=-1"], "rho"),
+    ],
+)
+def test_bad_against_options_are_one_line_exit_2(tmp_path, extra, field):
+    out = _cli("bench", "single", "--repeats", "1", *extra, cwd=tmp_path, tmpdir=tmp_path)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and field in lines[0], out.stderr
+    assert "Traceback" not in out.stderr

@@ -103,7 +103,8 @@ def _bench_once(tree: Path | None, argv: list[str], out: Path) -> list[dict]:
 
 
 def _key(row: dict) -> tuple:
-    return row["scenario"], row["robots"], row["horizon"], row["solver"]
+    """A result row's setting (older revisions' rows may lack a field: None then)."""
+    return tuple(row.get(name) for name in ("scenario", "robots", "horizon", "solver"))
 
 
 def _least_ratio(there: dict, here: dict) -> float | None:

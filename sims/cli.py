@@ -486,7 +486,7 @@ def _bench_against(args) -> int:
         raise ConfigError("against", "compares two versions of ours: leave out --baseline")
     # a bad scenario or setting gives its one-line error here, before any export
     _load(args, robots=(args.robots or [None])[0], horizon=(args.horizon or [20])[0])
-    argv = bench_against.without_options(args.argv[1:])  # after "bench"
+    argv = bench_against.without_options(args.argv[args.argv.index("bench") + 1 :])
     result = bench_against.compare(args.against, argv, args.rounds)
     print(bench_against.table(result))
     if args.json:

@@ -88,11 +88,15 @@ class _Timings:
         self.runs.append(len(self.step) - before)
 
     def per_step_minimum(self) -> dict | None:
-        """Statistics of each robot-step's fastest time over the runs: ``runs`` and
-        ``step_time_ms``, ``solver_time_ms``, ``outside_solver_ms`` (each the minimum of
-        that quantity over the runs, then ``summary_stats``). None with fewer than two runs,
-        or where the runs did not step the same robot-steps: different lengths or solver
-        iterations (a solver time limit, say, can make runs differ)."""
+        """Statistics of each robot-step's fastest time over the runs recorded so far.
+
+        Returns
+        -------
+        ``runs`` and ``step_time_ms``, ``solver_time_ms``, ``outside_solver_ms`` (each the
+        minimum of that quantity over the runs, then ``summary_stats``); None with fewer
+        than two runs, or where the runs did not step the same robot-steps: different
+        lengths or (one worker) solver iterations, as a solver time limit can make them.
+        """
         runs = self.runs
         if len(runs) < 2 or len(set(runs)) != 1:
             return None
@@ -204,7 +208,7 @@ def bench_baseline(
     (ours, theirs): ours in ``bench_scenario``'s layout; theirs too (its ``solver`` is the
     baseline's name, its phases NaN), with ``iterations`` (IPOPT's per robot-step: median,
     p95, max) and ``ratio_step_median`` / ``ratio_solver_median``, its medians over ours,
-    and ``ratio_step_min_median``, the same of the per-step minima (NaN below two runs).
+    and ``ratio_step_min_median``, the same of the per-step minima (None below two runs).
     """
     make = baseline_factory(scenario, baseline)
     first = scenario.robots[0]
@@ -229,7 +233,7 @@ def bench_baseline(
     other["ratio_step_min_median"] = (
         both[1]["step_time_ms"]["median"] / both[0]["step_time_ms"]["median"]
         if None not in both
-        else float("nan")
+        else None
     )
     return mine, other
 
@@ -285,7 +289,7 @@ def baseline_table(rows: list[dict]) -> str:
             f"{r['solver']:<12}{r['scenario']:<12}{r['robots']:>4}{r['horizon']:>4}"
             f"{st['median']:>10.3f}{st['p95']:>10.3f}{so['median']:>11.3f}{so['p95']:>11.3f}"
             f"{r['iterations']['median']:>7.0f}{r['ratio_step_median']:>8.1f}"
-            f"{r['ratio_step_min_median']:>9.1f}"
+            f"{_ratio(r['ratio_step_min_median']):>9}"
         )
     return "\n".join(lines)
 
@@ -303,7 +307,7 @@ def baseline_markdown(rows: list[dict]) -> str:
         f"| {r['step_time_ms']['median']:.3f} | {r['step_time_ms']['p95']:.3f} "
         f"| {r['solver_time_ms']['median']:.3f} | {r['solver_time_ms']['p95']:.3f} "
         f"| {r['iterations']['median']:.0f} / {r['iterations']['p95']:.0f} "
-        f"| {r['ratio_step_median']:.1f} | {r['ratio_step_min_median']:.1f} |"
+        f"| {r['ratio_step_median']:.1f} | {_ratio(r['ratio_step_min_median'])} |"
         for r in rows
     ]
     return (
@@ -312,6 +316,11 @@ def baseline_markdown(rows: list[dict]) -> str:
         + "\n".join(lines)
         + "\n"
     )
+
+
+def _ratio(value: float | None) -> str:
+    """A ratio with one decimal, or "n/a" for None."""
+    return "n/a" if value is None else f"{value:.1f}"
 
 
 def _has_phases(row: dict) -> bool:

@@ -30,14 +30,28 @@ OWN_OPTIONS = ("--against", "--rounds", "--json", "--markdown")
 
 
 def without_options(argv: list[str], options=OWN_OPTIONS) -> list[str]:
-    """``argv`` without ``options`` and their values (``--opt V`` and ``--opt=V``)."""
+    """``argv`` without ``options`` and their values.
+
+    Parameters
+    ----------
+    argv : ``bench``'s arguments as given
+    options : long options to drop, with their values (``--opt V`` and ``--opt=V``); a
+        prefix of one counts as that option, as argparse reads it (``--rou 2``; no other
+        ``bench`` option starts like them)
+
+    Returns
+    -------
+    The remaining arguments, in their order.
+    """
     out, skip = [], False
     for arg in argv:
+        name = arg.split("=", 1)[0]
+        ours = len(name) > 2 and name.startswith("--") and any(o.startswith(name) for o in options)
         if skip:
             skip = False
-        elif arg in options:
-            skip = True
-        elif not any(arg.startswith(f"{o}=") for o in options):
+        elif ours:
+            skip = "=" not in arg
+        else:
             out.append(arg)
     return out
 
@@ -60,7 +74,18 @@ def resolve(revision: str, root: Path = ROOT) -> str:
 
 
 def export(commit: str, into: Path, root: Path = ROOT) -> Path:
-    """The tree of ``commit`` written below ``into`` (``git archive``); returns its root."""
+    """The tree of ``commit`` written below ``into`` (``git archive``).
+
+    Parameters
+    ----------
+    commit : a commit id of the checkout at ``root``
+    into : an existing directory (a temporary one: nothing else cleans it up)
+    root : the checkout
+
+    Returns
+    -------
+    The exported tree's root directory.
+    """
     tree = into / commit[:12]
     tree.mkdir(parents=True)
     archive = into / "tree.tar"
@@ -72,24 +97,38 @@ def export(commit: str, into: Path, root: Path = ROOT) -> Path:
             timeout=120,
         )
     if done.returncode != 0:
-        raise ConfigError("against", f"git archive {commit[:12]} failed: {done.stderr.decode()}")
+        said = (done.stderr.decode().strip().splitlines() or ["(no output)"])[-1]
+        raise ConfigError("against", f"git archive {commit[:12]} failed: {said}")
     with tarfile.open(archive) as tar:
-        tar.extractall(tree, filter="data")
+        if hasattr(tarfile, "data_filter"):  # Python 3.11.4 and later
+            tar.extractall(tree, filter="data")
+        else:  # git archive of our own checkout: no links out of the tree
+            tar.extractall(tree)
     archive.unlink()
     return tree
 
 
-def _absolute_scenario(argv: list[str]) -> list[str]:
-    """``argv`` with a scenario file given by a relative path made absolute (the
-    revision's process runs in its own tree)."""
-    return [
-        str(Path(a).resolve()) if a.endswith(".toml") and Path(a).is_file() else a for a in argv
-    ]
+def _absolute_scenario(argv: list[str], scenario: str | None) -> list[str]:
+    """``argv`` with the ``scenario`` argument made absolute where it is a file's path
+    (both processes run in another directory)."""
+    if scenario is None or not Path(scenario).exists():
+        return argv
+    return [str(Path(a).resolve()) if a == scenario else a for a in argv]
 
 
 def _bench_once(tree: Path | None, argv: list[str], out: Path) -> list[dict]:
-    """One ``bench`` process (the revision's with ``tree``, this one's with None); its
-    result rows."""
+    """One ``bench`` process.
+
+    Parameters
+    ----------
+    tree : the revision's exported tree, or None for this version
+    argv : ``bench``'s arguments
+    out : where the process writes its JSON
+
+    Returns
+    -------
+    Its result rows (``sims.bench`` layout).
+    """
     command = [sys.executable, "-m", "sims.cli", "bench", *argv, "--json", str(out)]
     env, cwd = None, ROOT
     if tree is not None:  # the revision's code first on the path, and its working directory
@@ -102,9 +141,18 @@ def _bench_once(tree: Path | None, argv: list[str], out: Path) -> list[dict]:
     return json.loads(out.read_text())["results"]
 
 
-def _key(row: dict) -> tuple:
-    """A result row's setting (older revisions' rows may lack a field: None then)."""
-    return tuple(row.get(name) for name in ("scenario", "robots", "horizon", "solver"))
+SETTING = ("scenario", "robots", "horizon", "solver")
+"""The fields of a result row that name its setting."""
+
+
+def _match(row: dict, rows: list[dict]) -> dict | None:
+    """The row of ``rows`` with ``row``'s setting, on the fields both have (an older
+    revision's rows may lack some), or None."""
+    for other in rows:
+        common = [f for f in SETTING if f in row and f in other]
+        if "scenario" in common and all(row[f] == other[f] for f in common):
+            return other
+    return None
 
 
 def _least_ratio(there: dict, here: dict) -> float | None:
@@ -116,7 +164,7 @@ def _least_ratio(there: dict, here: dict) -> float | None:
     return b["step_time_ms"]["median"] / a["step_time_ms"]["median"]
 
 
-def compare(revision: str, argv: list[str], rounds: int = 3) -> dict:
+def compare(revision: str, argv: list[str], rounds: int = 3, scenario: str | None = None) -> dict:
     """Run ``bench argv`` at ``revision`` and here, alternated ``rounds`` times.
 
     Parameters
@@ -124,6 +172,7 @@ def compare(revision: str, argv: list[str], rounds: int = 3) -> dict:
     revision : a git revision of the checkout this code is in (a commit, tag, branch)
     argv : ``bench``'s arguments, without ``OWN_OPTIONS``
     rounds : rounds of one run each, the revision first
+    scenario : the scenario argument among ``argv``, made absolute if it is a file
 
     Returns
     -------
@@ -135,17 +184,20 @@ def compare(revision: str, argv: list[str], rounds: int = 3) -> dict:
     if rounds < 1:
         raise ConfigError("rounds", f"must be >= 1, got {rounds}")
     commit = resolve(revision)
-    argv = _absolute_scenario(argv)
+    argv = _absolute_scenario(argv, scenario)
     per: dict[tuple, list] = {}
     with tempfile.TemporaryDirectory(prefix="sqp-bench-against-") as tmp:
         tree = export(commit, Path(tmp))
         for r in range(rounds):
             theirs = _bench_once(tree, argv, Path(tmp) / f"there_{r}.json")
             ours = _bench_once(None, argv, Path(tmp) / f"here_{r}.json")
-            mine = {_key(row): row for row in ours}
-            for row in theirs:
-                if _key(row) in mine:
-                    per.setdefault(_key(row), []).append((row, mine[_key(row)]))
+            for row in ours:
+                other = _match(row, theirs)
+                if other is not None:
+                    key = tuple(row.get(f) for f in SETTING)
+                    per.setdefault(key, []).append((other, row))
+    if not per:
+        raise ConfigError("against", f"{revision!r} reported no setting that this bench ran")
     settings = []
     for (scenario, robots, horizon, solver), pairs in per.items():
         entries = [
@@ -180,8 +232,8 @@ def table(result: dict) -> str:
     """The terminal table: per setting and round the revision's and this version's step
     median / p95 and the ratio, then the median ratio."""
     lines = [
-        f"against {result['against'][:12]}, {result['rounds']} rounds alternated (the revision "
-        "first); ms per robot-step; ratio = step medians, here / there"
+        f"against {result['against'][:12]}, {_rounds(result['rounds'])} alternated (the "
+        "revision first); ms per robot-step; ratio = step medians, here / there"
     ]
     for s in result["settings"]:
         name = f"{s['scenario']} M={s['robots']} N={s['horizon']} {s['solver']}"
@@ -197,10 +249,14 @@ def table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _rounds(count: int) -> str:
+    return f"{count} round" if count == 1 else f"{count} rounds"
+
+
 def markdown(result: dict) -> str:
-    """The markdown table of ``table``'s rounds."""
+    """The markdown table of ``table``'s rounds, then each setting's median ratio."""
     head = (
-        f"Against {result['against'][:12]}, {result['rounds']} rounds alternated:\n\n"
+        f"Against {result['against'][:12]}, {_rounds(result['rounds'])} alternated:\n\n"
         "| scenario | M | N | solver | round | there: step median / p95 (ms) "
         "| here: step median / p95 (ms) | here / there |\n"
         "|---|---|---|---|---|---|---|---|\n"
@@ -212,4 +268,14 @@ def markdown(result: dict) -> str:
         for s in result["settings"]
         for i, e in enumerate(s["rounds"], 1)
     ]
-    return head + "\n".join(lines) + "\n"
+    medians = [
+        f"- {s['scenario']}, M = {s['robots']}, N = {s['horizon']}: median ratio "
+        f"{s['ratio_median']:.2f}"
+        + (
+            ""
+            if s["ratio_min_median"] is None
+            else f", of the per-step minima {s['ratio_min_median']:.2f}"
+        )
+        for s in result["settings"]
+    ]
+    return head + "\n".join(lines) + "\n\n" + "\n".join(medians) + "\n"

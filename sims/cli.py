@@ -485,9 +485,15 @@ def _bench_against(args) -> int:
     if args.baseline is not None:
         raise ConfigError("against", "compares two versions of ours: leave out --baseline")
     # a bad scenario or setting gives its one-line error here, before any export
-    _load(args, robots=(args.robots or [None])[0], horizon=(args.horizon or [20])[0])
+    for m in args.robots or [None]:
+        for n in args.horizon or [20]:
+            _load(args, robots=m, horizon=n)
     argv = bench_against.without_options(args.argv[args.argv.index("bench") + 1 :])
-    result = bench_against.compare(args.against, argv, args.rounds)
+    try:
+        result = bench_against.compare(args.against, argv, args.rounds, args.scenario)
+    except KeyboardInterrupt:
+        print("sqp-formation: bench --against interrupted; nothing written", file=sys.stderr)
+        return 130
     print(bench_against.table(result))
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")

@@ -162,7 +162,8 @@ class SolverConfig:
     origin : QP coordinates: ``"world"``, or ``"robot"`` (centred on the robot)
     refine_eps_rel : an early "solved" resumes to this ``eps_rel``; 0 turns it off
     refine_check_termination : OSQP's ADMM iterations between termination checks in that
-        continuation: it stops at the first multiple that meets ``refine_eps_rel``
+        continuation (it stops at the first multiple that meets ``refine_eps_rel``); None
+        for ``check_termination``'s
     """
 
     backend: str = "osqp"
@@ -179,7 +180,7 @@ class SolverConfig:
     max_abs_value: float = 1e5
     origin: str = "world"
     refine_eps_rel: float = 2e-4
-    refine_check_termination: int = 25
+    refine_check_termination: int | None = None
 
     def __post_init__(self):
         choice("origin", self.origin, ("world", "robot"))
@@ -191,7 +192,8 @@ class SolverConfig:
         integer("max_iter", self.max_iter, minimum=1)
         integer("scaling", self.scaling, minimum=0)
         integer("check_termination", self.check_termination, minimum=1)
-        integer("refine_check_termination", self.refine_check_termination, minimum=1)
+        if self.refine_check_termination is not None:
+            integer("refine_check_termination", self.refine_check_termination, minimum=1)
         positive("rho", self.rho)
         positive("time_limit", self.time_limit, allow_zero=True)
         positive("residual_tolerance", self.residual_tolerance)

@@ -117,6 +117,8 @@ class OSQPBackend:
         # public methods
         self._ext = _compiled.osqp_extension(self._solver)
         self._first_check = int(self._solver.settings.check_termination)
+        refine_check = settings.refine_check_termination
+        self._refine_check = self._first_check if refine_check is None else refine_check
         self._refine = 0 < settings.refine_eps_rel < settings.eps_rel
         if float(self._solver.constant("OSQP_INFTY")) != INF:
             self._ext = None  # bounds would need clipping: use the public interface
@@ -158,16 +160,20 @@ class OSQPBackend:
             self._send_settings(
                 self.settings.refine_eps_rel,
                 self.settings.time_limit - run_time,
-                self.settings.refine_check_termination,
+                self._refine_check,
             )
-            # the same q again: it resets OSQP's status, which a bare second solve keeps at
-            # "solved" when it ends at max_iter (osqp 1.1.3)
-            if ext is None:
-                self._solver.update(q=qp.q)
-            else:
-                ext.update_data_vec(q=qp.q, l=None, u=None)
-            x2, y2, more = self._run()  # warm_starting: ADMM resumes from its last iterate
-            self._send_settings(self.settings.eps_rel, self.settings.time_limit, self._first_check)
+            try:
+                # the same q again: it resets OSQP's status, which a bare second solve keeps
+                # at "solved" when it ends at max_iter (osqp 1.1.3)
+                if ext is None:
+                    self._solver.update(q=qp.q)
+                else:
+                    ext.update_data_vec(q=qp.q, l=None, u=None)
+                x2, y2, more = self._run()  # warm_starting: ADMM resumes from its last iterate
+            finally:  # the next QP starts with the configured settings, even after a raise
+                self._send_settings(
+                    self.settings.eps_rel, self.settings.time_limit, self._first_check
+                )
             iterations, run_time = iterations + more.iter, run_time + more.run_time
             if more.status_val == _SOLVED:
                 x, y = x2, y2
@@ -212,8 +218,14 @@ class OSQPBackend:
         return limit <= 0 or info.run_time < limit
 
     def _send_settings(self, eps_rel: float, time_limit: float, check_termination: int) -> None:
-        """Change OSQP's ``eps_rel``, its termination-check interval (and its
-        ``time_limit`` when one is set)."""
+        """Change OSQP's settings for the next solve.
+
+        Parameters
+        ----------
+        eps_rel : OSQP's relative tolerance
+        time_limit : its time limit (s), sent only when ``SolverConfig.time_limit`` is set
+        check_termination : its ADMM iterations between termination checks
+        """
         s = self._solver.settings
         s.eps_rel = eps_rel
         s.check_termination = check_termination

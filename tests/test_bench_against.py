@@ -37,6 +37,9 @@ def test_the_comparisons_own_options_are_not_passed_on():
     argv = ["obstacle", "--horizon", "20", "--against", "HEAD~1", "--rounds=2", "--json", "a"]
     argv += ["--markdown=b.md", "--set", "solver.rho=0.2"]
     assert without_options(argv) == ["obstacle", "--horizon", "20", "--set", "solver.rho=0.2"]
+    # argparse takes a unique prefix for the option: so does the filter
+    argv = ["obstacle", "--again", "HEAD", "--rou", "2", "--mark", "m.md", "--repeats", "2"]
+    assert without_options(argv) == ["obstacle", "--repeats", "2"]
 
 
 @checkout
@@ -63,6 +66,20 @@ def test_against_head_runs_both_and_leaves_nothing_behind(tmp_path):
 
 
 @checkout
+def test_against_a_revision_without_the_per_step_minimum(tmp_path):
+    # f9163b6 predates bench's per-step minimum: its rows still pair with ours, by their
+    # setting, and the per-step ratio is absent rather than made up
+    args = ["bench", "single", "--horizon", "10", "--repeats", "2", "--against", "f9163b6"]
+    out = _cli(*args, "--rounds", "1", "--json", "a.json", cwd=tmp_path, tmpdir=tmp_path)
+    if out.returncode == 2 and "is not a commit" in out.stderr:
+        pytest.skip("the checkout does not have f9163b6 (a shallow clone)")
+    assert out.returncode == 0, out.stderr
+    (setting,) = json.loads((tmp_path / "a.json").read_text())["settings"]
+    assert setting["rounds"][0]["ratio_min"] is None and setting["ratio_min_median"] is None
+    assert setting["rounds"][0]["there_step_median_ms"] > 0
+
+
+@checkout
 @pytest.mark.parametrize(
     ("extra", "field"),
     [
@@ -70,6 +87,7 @@ def test_against_head_runs_both_and_leaves_nothing_behind(tmp_path):
         (["--against", "HEAD", "--baseline", "casadi"], "against"),
         (["--against", "HEAD", "--rounds", "0"], "rounds"),
         (["--against", "HEAD", "--set", "solver.rho=-1"], "rho"),
+        (["--against", "HEAD", "--horizon", "10", "--horizon", "0"], "horizon"),
     ],
 )
 def test_bad_against_options_are_one_line_exit_2(tmp_path, extra, field):

@@ -115,13 +115,20 @@ def _run(scenario, public: bool, monkeypatch) -> list:
     return results
 
 
-@pytest.mark.parametrize("refine", [False, True], ids=["plain", "refined"])
-def test_compiled_and_public_osqp_give_the_same_steps(refine, monkeypatch):
+@pytest.mark.parametrize(
+    ("refine", "check"), [(False, None), (True, None), (True, 5)], ids=["plain", "refined", "5"]
+)
+def test_compiled_and_public_osqp_give_the_same_steps(refine, check, monkeypatch):
     """The obstacle scenario, 15 steps, both ways: identical commands, plans and
-    iterations (the refined setting runs the continuation with changed settings too)."""
+    iterations (the refined settings run the continuation with changed settings too, and
+    with ``refine_check_termination`` 5 its check interval must be restored after it)."""
     scenario = load_scenario("obstacle")
     c = scenario.controller
-    solver = replace(c.solver, refine_eps_rel=c.solver.refine_eps_rel if refine else 0.0)
+    solver = replace(
+        c.solver,
+        refine_eps_rel=c.solver.refine_eps_rel if refine else 0.0,
+        refine_check_termination=check,
+    )
     scenario = replace(scenario, controller=replace(c, solver=solver), duration=15 * c.mpc.dt)
     compiled = _run(scenario, False, monkeypatch)
     public = _run(scenario, True, monkeypatch)

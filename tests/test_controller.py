@@ -154,6 +154,25 @@ def test_the_continuation_checks_termination_every_refine_check_termination_iter
     assert any(i % 25 for i in kept_iterations)  # the kept back-end continued too
 
 
+def test_the_continuation_checks_as_often_as_the_first_phase_unless_told():
+    # refine_check_termination None (the default) follows check_termination, as the
+    # continuation did before the setting existed: the same runs as 50 given explicitly
+    def run(**solver):
+        config = ControllerConfig(solver=SolverConfig(check_termination=50, **solver))
+        ctl = SQPController(config, (4.0, 0.0, 0.0))
+        q, out = np.zeros(3), []
+        for _ in range(20):
+            r = ctl.step(q, [Obstacle((2.0, 0.05), 0.5)])
+            out.append((r.qp_iterations, *r.command))
+            q = ctl.model.step(q, r.command)
+        return out
+
+    assert SolverConfig().refine_check_termination is None
+    default = run()
+    assert default == run(refine_check_termination=50)
+    assert default != run(refine_check_termination=25)  # some QPs are continued
+
+
 def test_refine_check_termination_must_be_a_positive_integer():
     with pytest.raises(ConfigError, match="refine_check_termination"):
         SolverConfig(refine_check_termination=0)

@@ -229,13 +229,17 @@ def bench_baseline(
     other["ratio_solver_median"] = (
         other["solver_time_ms"]["median"] / mine["solver_time_ms"]["median"]
     )
-    both = mine["per_step_min"], other["per_step_min"]
-    other["ratio_step_min_median"] = (
-        both[1]["step_time_ms"]["median"] / both[0]["step_time_ms"]["median"]
-        if None not in both
-        else None
-    )
+    other["ratio_step_min_median"] = ratio_of_minima(mine, other)
     return mine, other
+
+
+def ratio_of_minima(base: dict, other: dict) -> float | None:
+    """``other``'s per-step-minimum step median over ``base``'s (two result rows), or None
+    where either has none (one repeat, runs that differ, or a row from before it)."""
+    a, b = base.get("per_step_min"), other.get("per_step_min")
+    if not a or not b:
+        return None
+    return b["step_time_ms"]["median"] / a["step_time_ms"]["median"]
 
 
 def table(rows: list[dict]) -> str:

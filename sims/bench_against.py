@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sims.bench import ratio_of_minima
 from sqp_formation.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -155,15 +156,6 @@ def _match(row: dict, rows: list[dict]) -> dict | None:
     return None
 
 
-def _least_ratio(there: dict, here: dict) -> float | None:
-    """The ratio of the per-step-minimum step medians, here / there, or None where a side
-    has none (one repeat, or a revision older than it)."""
-    a, b = there.get("per_step_min"), here.get("per_step_min")
-    if not a or not b:
-        return None
-    return b["step_time_ms"]["median"] / a["step_time_ms"]["median"]
-
-
 def compare(revision: str, argv: list[str], rounds: int = 3, scenario: str | None = None) -> dict:
     """Run ``bench argv`` at ``revision`` and here, alternated ``rounds`` times.
 
@@ -194,7 +186,7 @@ def compare(revision: str, argv: list[str], rounds: int = 3, scenario: str | Non
             for row in ours:
                 other = _match(row, theirs)
                 if other is not None:
-                    key = tuple(row.get(f) for f in SETTING)
+                    key = tuple(row[f] for f in SETTING)
                     per.setdefault(key, []).append((other, row))
     if not per:
         raise ConfigError("against", f"{revision!r} reported no setting that this bench ran")
@@ -209,7 +201,7 @@ def compare(revision: str, argv: list[str], rounds: int = 3, scenario: str | Non
                 "here_step_p95_ms": b["step_time_ms"]["p95"],
                 "here_solver_median_ms": b["solver_time_ms"]["median"],
                 "ratio": b["step_time_ms"]["median"] / a["step_time_ms"]["median"],
-                "ratio_min": _least_ratio(a, b),
+                "ratio_min": ratio_of_minima(a, b),
             }
             for a, b in pairs
         ]
@@ -243,10 +235,15 @@ def table(result: dict) -> str:
                 f"{e['there_step_p95_ms']:.3f}, here {e['here_step_median_ms']:.3f} / "
                 f"{e['here_step_p95_ms']:.3f}, ratio {e['ratio']:.2f}"
             )
-        least = s["ratio_min_median"]
-        extra = "" if least is None else f", of the per-step minima {least:.2f}"
-        lines.append(f"  {name}: median ratio {s['ratio_median']:.2f}{extra}")
+        lines.append(f"  {name}: {_summary(s)}")
     return "\n".join(lines)
+
+
+def _summary(setting: dict) -> str:
+    """A setting's median ratio, and that of the per-step minima where there is one."""
+    least = setting["ratio_min_median"]
+    extra = "" if least is None else f", of the per-step minima {least:.2f}"
+    return f"median ratio {setting['ratio_median']:.2f}{extra}"
 
 
 def _rounds(count: int) -> str:
@@ -269,13 +266,7 @@ def markdown(result: dict) -> str:
         for i, e in enumerate(s["rounds"], 1)
     ]
     medians = [
-        f"- {s['scenario']}, M = {s['robots']}, N = {s['horizon']}: median ratio "
-        f"{s['ratio_median']:.2f}"
-        + (
-            ""
-            if s["ratio_min_median"] is None
-            else f", of the per-step minima {s['ratio_min_median']:.2f}"
-        )
+        f"- {s['scenario']}, M = {s['robots']}, N = {s['horizon']}: {_summary(s)}"
         for s in result["settings"]
     ]
     return head + "\n".join(lines) + "\n\n" + "\n".join(medians) + "\n"

@@ -450,15 +450,9 @@ def _bench(args) -> int:
         raise ConfigError(
             "baseline", f"times both in this process: needs --workers 1, got {args.workers}"
         )
+    settings = _bench_settings(args)  # a bad scenario or setting fails here, before any run
     if args.against is not None:
         return _bench_against(args)
-    settings = []
-    horizons = args.horizon or ([20] if args.robots else [20, 40])
-    args.horizon = None  # applied per setting below
-    for m in args.robots or [None]:
-        base = _load(args, robots=m)
-        for n in horizons:
-            settings.append(base.with_overrides(horizon=n))
     baselines = []
     if args.baseline is None:
         rows = [bench.bench_scenario(s, args.repeats, args.workers) for s in settings]
@@ -479,15 +473,25 @@ def _bench(args) -> int:
     return 0
 
 
+def _bench_settings(args) -> list:
+    """``bench``'s scenarios: every ``--robots`` count at every ``--horizon`` (20 with
+    ``--robots``, else 20 and 40)."""
+    settings = []
+    horizons = args.horizon or ([20] if args.robots else [20, 40])
+    args.horizon = None  # applied per setting below
+    for m in args.robots or [None]:
+        base = _load(args, robots=m)
+        for n in horizons:
+            settings.append(base.with_overrides(horizon=n))
+    return settings
+
+
 def _bench_against(args) -> int:
+    """``bench --against``: ``_bench``'s arguments, checked, run at a revision and here."""
     from sims import bench_against
 
     if args.baseline is not None:
         raise ConfigError("against", "compares two versions of ours: leave out --baseline")
-    # a bad scenario or setting gives its one-line error here, before any export
-    for m in args.robots or [None]:
-        for n in args.horizon or [20]:
-            _load(args, robots=m, horizon=n)
     argv = bench_against.without_options(args.argv[args.argv.index("bench") + 1 :])
     try:
         result = bench_against.compare(args.against, argv, args.rounds, args.scenario)

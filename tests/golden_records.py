@@ -9,7 +9,11 @@ that says, with numbers, why the closed loops move).
 
 Bit-identity holds for one platform: numpy's SIMD math (``arctan2``, ``hypot``) and BLAS
 differ in the last bits between CPUs and library versions. Each record stores the
-``platform()`` it was made on; on another platform the test compares within a tolerance.
+``platform()`` it was made on, less AVX-512: records are always made with numpy's AVX-512
+loops off (``without_avx512``; the command re-runs itself so on such a CPU), so a CPU with
+and one without AVX-512 reproduce the same bits. ``python -m tests.golden_records --into
+DIR`` records afresh into DIR, as the test does. On any other platform the test compares
+within a tolerance.
 """
 
 import platform as _platform
@@ -137,11 +141,67 @@ def platform() -> str:
     )
 
 
+AVX512 = ",avx512f"  # the last entry of ``platform()``'s vector extensions, when present
+
+
+def emulable(recorded_on: str) -> bool:
+    """Whether this machine reproduces a record made on ``recorded_on`` (a ``platform()``)
+    with numpy's AVX-512 loops off: the same libraries and CPU model, with AVX-512 only
+    here."""
+    here = platform()
+    return here.endswith(AVX512) and recorded_on == here[: -len(AVX512)]
+
+
+def _numpy_cpu() -> tuple[dict, list]:
+    """numpy's run-time CPU features (name -> usable) and its dispatch targets."""
+    try:
+        from numpy._core import _multiarray_umath as umath
+    except ImportError:  # numpy < 2
+        from numpy.core import _multiarray_umath as umath
+    return umath.__cpu_features__, list(umath.__cpu_dispatch__)
+
+
+def _avx512_targets() -> list[str]:
+    """This numpy's AVX-512 dispatch targets (``X86_V4``, ``AVX512_ICL``, ... by version)."""
+    return [t for t in _numpy_cpu()[1] if t.startswith("AVX512") or t == "X86_V4"]
+
+
+def without_avx512() -> dict[str, str]:
+    """The environment under which numpy, imported afresh, dispatches none of its AVX-512
+    loops."""
+    return {"NPY_DISABLE_CPU_FEATURES": " ".join(_avx512_targets())}
+
+
+def avx512_dispatched() -> bool:
+    """Whether this process's numpy may run its AVX-512 loops."""
+    features = _numpy_cpu()[0]
+    return any(features.get(t, False) for t in _avx512_targets())
+
+
+def write(case: str, directory: Path, recorded_on: str) -> None:
+    """Record ``case`` into ``directory`` (``path``'s file name), marked ``recorded_on``."""
+    arrays = record(case)
+    np.savez_compressed(directory / path(case).name, platform=np.array(recorded_on), **arrays)
+    print(case, {k: v.shape for k, v in arrays.items() if not k.endswith("_sizes")})
+
+
 if __name__ == "__main__":
+    import os
     import sys
 
-    DIRECTORY.mkdir(exist_ok=True)
-    for case in sys.argv[1:] or CASES:  # the cases named, else all
-        arrays = record(case)
-        np.savez_compressed(path(case), platform=np.array(platform()), **arrays)
-        print(case, {k: v.shape for k, v in arrays.items() if not k.endswith("_sizes")})
+    args = sys.argv[1:]
+    off = without_avx512()
+    # record as a CPU without AVX-512 does (once: numpy may not honour the variable)
+    if (
+        avx512_dispatched()
+        and os.environ.get("NPY_DISABLE_CPU_FEATURES") != off["NPY_DISABLE_CPU_FEATURES"]
+    ):
+        env = {**os.environ, **off}
+        os.execve(sys.executable, [sys.executable, "-m", "tests.golden_records", *args], env)
+    here = platform()
+    off_here = here.endswith(AVX512) and not avx512_dispatched()
+    recorded_on = here[: -len(AVX512)] if off_here else here
+    into, cases = (Path(args[1]), args[2:]) if args[:1] == ["--into"] else (DIRECTORY, args)
+    into.mkdir(exist_ok=True)
+    for case in cases or CASES:  # the cases named, else all
+        write(case, into, recorded_on)

@@ -4,9 +4,12 @@ A ratio of two benchmark runs made minutes apart on a shared machine says little
 same ``bench swap4`` moved by 40 % within minutes here. Issue 20's "before and after,
 alternated back to back" is this: the revision's tree is exported (``git archive``, no
 work tree left behind), and its own ``sqp-formation bench`` and this one run the same
-arguments in turn, ``rounds`` times, each in a fresh process. Each round's ratio of step
-medians (here / there) is reported, and their median; where both sides report the
-per-step minimum (``sims.bench``) its ratio too.
+arguments in turn, ``rounds`` times, each in a fresh process. The order alternates (the
+revision first in odd rounds, this version in even ones): on a machine whose speed drifts
+within minutes a fixed order biases every round the same way. Each round's ratio of step
+medians (here / there) is reported, their median, and the ratio of the two sides' fastest
+rounds (the machine's slow phases taken out); where both sides report the per-step minimum
+(``sims.bench``) its ratio too.
 """
 
 import json
@@ -163,15 +166,18 @@ def compare(revision: str, argv: list[str], rounds: int = 3, scenario: str | Non
     ----------
     revision : a git revision of the checkout this code is in (a commit, tag, branch)
     argv : ``bench``'s arguments, without ``OWN_OPTIONS``
-    rounds : rounds of one run each, the revision first
+    rounds : rounds of one run each, the revision first in odd rounds, this version in
+        even ones
     scenario : the scenario argument among ``argv``, made absolute if it is a file
 
     Returns
     -------
     ``{"against": commit, "rounds": rounds, "settings": [...]}``, one entry per setting
-    (scenario, robots, horizon, solver) with per round the two step medians and p95s, the
-    solver medians and the ratio here / there, and ``ratio_median``, the median of the
-    rounds' ratios (and ``ratio_min_median`` of the per-step minima where both have them).
+    (scenario, robots, horizon, solver) with per round which side ran first, the two step
+    medians and p95s, the solver medians and the ratio here / there; ``ratio_median``, the
+    median of the rounds' ratios; ``ratio_fastest``, this version's fastest round's step
+    median over the revision's; and ``ratio_min_median`` of the per-step minima where both
+    have them.
     """
     if rounds < 1:
         raise ConfigError("rounds", f"must be >= 1, got {rounds}")
@@ -181,19 +187,24 @@ def compare(revision: str, argv: list[str], rounds: int = 3, scenario: str | Non
     with tempfile.TemporaryDirectory(prefix="sqp-bench-against-") as tmp:
         tree = export(commit, Path(tmp))
         for r in range(rounds):
-            theirs = _bench_once(tree, argv, Path(tmp) / f"there_{r}.json")
-            ours = _bench_once(None, argv, Path(tmp) / f"here_{r}.json")
-            for row in ours:
-                other = _match(row, theirs)
+            revision_first = r % 2 == 0
+            sides = [(tree, "there"), (None, "here")]
+            results = {}
+            for side_tree, side in sides if revision_first else sides[::-1]:
+                results[side] = _bench_once(side_tree, argv, Path(tmp) / f"{side}_{r}.json")
+            first = "there" if revision_first else "here"
+            for row in results["here"]:
+                other = _match(row, results["there"])
                 if other is not None:
                     key = tuple(row[f] for f in SETTING)
-                    per.setdefault(key, []).append((other, row))
+                    per.setdefault(key, []).append((other, row, first))
     if not per:
         raise ConfigError("against", f"{revision!r} reported no setting that this bench ran")
     settings = []
     for (scenario, robots, horizon, solver), pairs in per.items():
         entries = [
             {
+                "first": first,
                 "there_step_median_ms": a["step_time_ms"]["median"],
                 "there_step_p95_ms": a["step_time_ms"]["p95"],
                 "there_solver_median_ms": a["solver_time_ms"]["median"],
@@ -203,9 +214,12 @@ def compare(revision: str, argv: list[str], rounds: int = 3, scenario: str | Non
                 "ratio": b["step_time_ms"]["median"] / a["step_time_ms"]["median"],
                 "ratio_min": ratio_of_minima(a, b),
             }
-            for a, b in pairs
+            for a, b, first in pairs
         ]
         least = [e["ratio_min"] for e in entries]
+        fastest = min(e["here_step_median_ms"] for e in entries) / min(
+            e["there_step_median_ms"] for e in entries
+        )
         settings.append(
             {
                 "scenario": scenario,
@@ -214,6 +228,7 @@ def compare(revision: str, argv: list[str], rounds: int = 3, scenario: str | Non
                 "solver": solver,
                 "rounds": entries,
                 "ratio_median": float(np.median([e["ratio"] for e in entries])),
+                "ratio_fastest": float(fastest),
                 "ratio_min_median": None if None in least else float(np.median(least)),
             }
         )
@@ -225,7 +240,7 @@ def table(result: dict) -> str:
     median / p95 and the ratio, then the median ratio."""
     lines = [
         f"against {result['against'][:12]}, {_rounds(result['rounds'])} alternated (the "
-        "revision first); ms per robot-step; ratio = step medians, here / there"
+        "revision first in odd rounds); ms per robot-step; ratio = step medians, here / there"
     ]
     for s in result["settings"]:
         name = f"{s['scenario']} M={s['robots']} N={s['horizon']} {s['solver']}"
@@ -233,17 +248,26 @@ def table(result: dict) -> str:
             lines.append(
                 f"  {name} round {i}: there {e['there_step_median_ms']:.3f} / "
                 f"{e['there_step_p95_ms']:.3f}, here {e['here_step_median_ms']:.3f} / "
-                f"{e['here_step_p95_ms']:.3f}, ratio {e['ratio']:.2f}"
+                f"{e['here_step_p95_ms']:.3f}, ratio {e['ratio']:.2f} ({_first(e)})"
             )
         lines.append(f"  {name}: {_summary(s)}")
     return "\n".join(lines)
 
 
 def _summary(setting: dict) -> str:
-    """A setting's median ratio, and that of the per-step minima where there is one."""
+    """A setting's median ratio, that of the fastest rounds, and that of the per-step
+    minima where there is one."""
     least = setting["ratio_min_median"]
     extra = "" if least is None else f", of the per-step minima {least:.2f}"
-    return f"median ratio {setting['ratio_median']:.2f}{extra}"
+    return (
+        f"median ratio {setting['ratio_median']:.2f}, of the fastest rounds "
+        f"{setting['ratio_fastest']:.2f}{extra}"
+    )
+
+
+def _first(entry: dict) -> str:
+    """Which side of a round ran first, in words."""
+    return "revision first" if entry["first"] == "there" else "this first"
 
 
 def _rounds(count: int) -> str:
@@ -259,7 +283,7 @@ def markdown(result: dict) -> str:
         "|---|---|---|---|---|---|---|---|\n"
     )
     lines = [
-        f"| {s['scenario']} | {s['robots']} | {s['horizon']} | {s['solver']} | {i} "
+        f"| {s['scenario']} | {s['robots']} | {s['horizon']} | {s['solver']} | {i} ({_first(e)}) "
         f"| {e['there_step_median_ms']:.3f} / {e['there_step_p95_ms']:.3f} "
         f"| {e['here_step_median_ms']:.3f} / {e['here_step_p95_ms']:.3f} | {e['ratio']:.2f} |"
         for s in result["settings"]

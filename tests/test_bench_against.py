@@ -57,6 +57,13 @@ def test_against_head_runs_both_and_leaves_nothing_behind(tmp_path):
     (setting,) = result["settings"]
     assert (setting["scenario"], setting["horizon"], setting["solver"]) == ("single", 10, "osqp")
     assert len(setting["rounds"]) == 2
+    # the order alternates: a drifting machine does not favour one side in every round
+    assert [r["first"] for r in setting["rounds"]] == ["there", "here"]
+    assert "(revision first)" in out.stdout and "(this first)" in out.stdout
+    fastest = min(r["here_step_median_ms"] for r in setting["rounds"]) / min(
+        r["there_step_median_ms"] for r in setting["rounds"]
+    )
+    assert setting["ratio_fastest"] == pytest.approx(fastest)
     for r in setting["rounds"]:
         assert r["there_step_median_ms"] > 0 and r["here_step_median_ms"] > 0
         assert r["ratio"] == pytest.approx(r["here_step_median_ms"] / r["there_step_median_ms"])

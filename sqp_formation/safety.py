@@ -390,7 +390,7 @@ class SafetyLayer:
         gap = others - position
         dist = np.hypot(gap[:, 0], gap[:, 1])
         near = dist <= self.reach + margin
-        normals, offsets = np.zeros((0, 2)), np.zeros(0)
+        normals, offsets = _NO_NORMALS, _NO_OFFSETS
         if near.any():
             slide = None
             if self.slide and mine is not None:
@@ -403,7 +403,10 @@ class SafetyLayer:
         walls = 0
         if obstacles is not None and len(obstacles[1]):
             n_obs, o_obs = obstacle_halfplanes(position, *obstacles, self.v_max * self.dt)
-            normals, offsets = np.vstack([normals, n_obs]), np.concatenate([offsets, o_obs])
+            if offsets.size:
+                normals, offsets = np.vstack([normals, n_obs]), np.concatenate([offsets, o_obs])
+            else:  # no neighbour's line: the obstacles' arrays as they are (new ones)
+                normals, offsets = n_obs, o_obs
             walls = o_obs.size
         if self._yielding is not None:  # still giving way: back off until it is out of reach
             other = np.flatnonzero(near & (senders == self._yielding) & (dist > 1e-9))
@@ -433,6 +436,12 @@ class SafetyLayer:
                             position, velocity, normals, offsets, self.dt, self.v_max
                         )
         return safe
+
+
+_NO_NORMALS = np.zeros((0, 2))  # no line: read-only, shared by every step without one
+_NO_NORMALS.setflags(write=False)
+_NO_OFFSETS = np.zeros(0)
+_NO_OFFSETS.setflags(write=False)
 
 
 def _give_way(position, speed, gap, normals, offsets, layer) -> np.ndarray:

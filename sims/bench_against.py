@@ -8,8 +8,13 @@ arguments in turn, ``rounds`` times, each in a fresh process. The order alternat
 revision first in odd rounds, this version in even ones): on a machine whose speed drifts
 within minutes a fixed order biases every round the same way. Each round's ratio of step
 medians (here / there) is reported, their median, and the ratio of the two sides' fastest
-rounds (the machine's slow phases taken out); where both sides report the per-step minimum
-(``sims.bench``) its ratio too.
+rounds (the machine's slow phases taken out).
+
+Both benches run under ``sims/bench_recorder.py``, which keeps every closed loop's
+robot-step times, so the per-step minimum (``sims.bench``: each robot-step's fastest run,
+the machine's noise taken out) is taken for both sides, also for a revision whose bench
+predates it: per round, and over all rounds of a side (every run of a side steps the same
+closed loop).
 """
 
 import json
@@ -22,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sims.bench import ratio_of_minima
+from sims.metrics import summary_stats
 from sqp_formation.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -120,29 +125,67 @@ def _absolute_scenario(argv: list[str], scenario: str | None) -> list[str]:
     return [str(Path(a).resolve()) if a == scenario else a for a in argv]
 
 
-def _bench_once(tree: Path | None, argv: list[str], out: Path) -> list[dict]:
-    """One ``bench`` process.
+RECORDER = Path(__file__).resolve().parent / "bench_recorder.py"
+"""The script both sides' benches run under (it keeps their runs' step times)."""
+
+
+def _bench_once(tree: Path | None, argv: list[str], out: Path) -> tuple[list[dict], list[dict]]:
+    """One ``bench`` process, under ``RECORDER``.
 
     Parameters
     ----------
     tree : the revision's exported tree, or None for this version
     argv : ``bench``'s arguments
-    out : where the process writes its JSON
+    out : where the process writes its JSON (its runs' times beside it, ``.runs.json``)
 
     Returns
     -------
-    Its result rows (``sims.bench`` layout).
+    Its result rows (``sims.bench`` layout) and its runs (``bench_recorder``'s layout).
     """
-    command = [sys.executable, "-m", "sims.cli", "bench", *argv, "--json", str(out)]
-    env, cwd = None, ROOT
-    if tree is not None:  # the revision's code first on the path, and its working directory
-        env, cwd = {**os.environ, "PYTHONPATH": str(tree)}, tree
-    done = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True)
+    root = ROOT if tree is None else tree
+    raw = out.with_suffix(".runs.json")
+    command = [sys.executable, str(RECORDER), str(root), str(raw), *argv, "--json", str(out)]
+    # the side's code first on the path, and its working directory
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    done = subprocess.run(command, cwd=root, env=env, capture_output=True, text=True)
     if done.returncode != 0:
         where = "the revision" if tree is not None else "this version"
         last = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
         raise ConfigError("against", f"bench of {where} failed: {last}")
-    return json.loads(out.read_text())["results"]
+    return json.loads(out.read_text())["results"], json.loads(raw.read_text())["runs"]
+
+
+def _runs_of(row: dict, runs: list[dict]) -> list[dict]:
+    """The recorded runs of ``row``'s setting (scenario, robots, horizon)."""
+    return [
+        r
+        for r in runs
+        if r["scenario"] == row["scenario"]
+        and r["robots"] == row.get("robots", r["robots"])
+        and r["horizon"] == row.get("horizon", r["horizon"])
+    ]
+
+
+def step_minima(runs: list[dict]) -> dict | None:
+    """Each robot-step's fastest time over ``runs`` (``bench_recorder``'s), summarised:
+    ``runs``, ``step_time_ms`` and ``outside_solver_ms`` (``summary_stats`` of the minima);
+    None for fewer than two runs or runs of different lengths (not the same closed loop)."""
+    if len(runs) < 2 or len({len(r["step"]) for r in runs}) != 1:
+        return None
+    step = np.array([r["step"] for r in runs])
+    outside = step - np.array([r["solver"] for r in runs])
+    return {
+        "runs": len(runs),
+        "step_time_ms": summary_stats(step.min(axis=0)),
+        "outside_solver_ms": summary_stats(outside.min(axis=0)),
+    }
+
+
+def _ratio(there: dict | None, here: dict | None) -> float | None:
+    """Here's per-step-minimum step median over there's, or None where either has none."""
+    if there is None or here is None:
+        return None
+    return here["step_time_ms"]["median"] / there["step_time_ms"]["median"]
 
 
 SETTING = ("scenario", "robots", "horizon", "solver")
@@ -176,8 +219,9 @@ def compare(revision: str, argv: list[str], rounds: int = 3, scenario: str | Non
     (scenario, robots, horizon, solver) with per round which side ran first, the two step
     medians and p95s, the solver medians and the ratio here / there; ``ratio_median``, the
     median of the rounds' ratios; ``ratio_fastest``, this version's fastest round's step
-    median over the revision's; and ``ratio_min_median`` of the per-step minima where both
-    have them.
+    median over the revision's; ``ratio_min_median``, the median of the rounds' ratios of
+    per-step minima (``ratio_min``; None with one repeat); ``step_min``, each side's per-step
+    minima over all its runs (``step_minima``), and ``ratio_min_all``, their ratio.
     """
     if rounds < 1:
         raise ConfigError("rounds", f"must be >= 1, got {rounds}")
@@ -193,11 +237,13 @@ def compare(revision: str, argv: list[str], rounds: int = 3, scenario: str | Non
             for side_tree, side in sides if revision_first else sides[::-1]:
                 results[side] = _bench_once(side_tree, argv, Path(tmp) / f"{side}_{r}.json")
             first = "there" if revision_first else "here"
-            for row in results["here"]:
-                other = _match(row, results["there"])
+            (there_rows, there_runs), (here_rows, here_runs) = results["there"], results["here"]
+            for row in here_rows:
+                other = _match(row, there_rows)
                 if other is not None:
                     key = tuple(row[f] for f in SETTING)
-                    per.setdefault(key, []).append((other, row, first))
+                    runs = (_runs_of(other, there_runs), _runs_of(row, here_runs))
+                    per.setdefault(key, []).append((other, row, first, runs))
     if not per:
         raise ConfigError("against", f"{revision!r} reported no setting that this bench ran")
     settings = []
@@ -212,10 +258,15 @@ def compare(revision: str, argv: list[str], rounds: int = 3, scenario: str | Non
                 "here_step_p95_ms": b["step_time_ms"]["p95"],
                 "here_solver_median_ms": b["solver_time_ms"]["median"],
                 "ratio": b["step_time_ms"]["median"] / a["step_time_ms"]["median"],
-                "ratio_min": ratio_of_minima(a, b),
+                "ratio_min": _ratio(step_minima(runs[0]), step_minima(runs[1])),
             }
-            for a, b, first in pairs
+            for a, b, first, runs in pairs
         ]
+        # every run of a side, all rounds together: the same closed loop each time
+        overall = {
+            side: step_minima([r for *_, runs in pairs for r in runs[i]])
+            for i, side in enumerate(("there", "here"))
+        }
         least = [e["ratio_min"] for e in entries]
         fastest = min(e["here_step_median_ms"] for e in entries) / min(
             e["there_step_median_ms"] for e in entries
@@ -229,6 +280,8 @@ def compare(revision: str, argv: list[str], rounds: int = 3, scenario: str | Non
                 "rounds": entries,
                 "ratio_median": float(np.median([e["ratio"] for e in entries])),
                 "ratio_fastest": float(fastest),
+                "step_min": overall,
+                "ratio_min_all": _ratio(overall["there"], overall["here"]),
                 "ratio_min_median": None if None in least else float(np.median(least)),
             }
         )
@@ -256,13 +309,25 @@ def table(result: dict) -> str:
 
 def _summary(setting: dict) -> str:
     """A setting's median ratio, that of the fastest rounds, and that of the per-step
-    minima where there is one."""
-    least = setting["ratio_min_median"]
-    extra = "" if least is None else f", of the per-step minima {least:.2f}"
-    return (
+    minima over all rounds where there is one (with both sides' medians and p95s)."""
+    text = (
         f"median ratio {setting['ratio_median']:.2f}, of the fastest rounds "
-        f"{setting['ratio_fastest']:.2f}{extra}"
+        f"{setting['ratio_fastest']:.2f}"
     )
+    least = setting["ratio_min_all"]
+    if least is None:
+        return text
+    there, here = setting["step_min"]["there"], setting["step_min"]["here"]
+    return (
+        f"{text}, of the per-step minima over all rounds {least:.2f} (step median / p95, "
+        f"outside the solver: there {_minima(there)}; here {_minima(here)})"
+    )
+
+
+def _minima(side: dict) -> str:
+    """One side's per-step minima in words: step median / p95, outside the solver (ms)."""
+    step = side["step_time_ms"]
+    return f"{step['median']:.3f} / {step['p95']:.3f}, {side['outside_solver_ms']['median']:.3f}"
 
 
 def _first(entry: dict) -> str:

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from sims.bench_against import ROOT, without_options
+from sims.bench_against import ROOT, step_minima, without_options
 
 
 def _cli(*args, cwd, tmpdir):
@@ -67,23 +67,43 @@ def test_against_head_runs_both_and_leaves_nothing_behind(tmp_path):
     for r in setting["rounds"]:
         assert r["there_step_median_ms"] > 0 and r["here_step_median_ms"] > 0
         assert r["ratio"] == pytest.approx(r["here_step_median_ms"] / r["there_step_median_ms"])
-        assert r["ratio_min"] > 0  # both sides report the per-step minimum
+        assert r["ratio_min"] > 0  # each side's two repeats give a per-step minimum
+    for side in ("there", "here"):  # over both rounds: four runs of one closed loop
+        assert setting["step_min"][side]["runs"] == 4
+    there, here = (setting["step_min"][s]["step_time_ms"]["median"] for s in ("there", "here"))
+    assert setting["ratio_min_all"] == pytest.approx(here / there)
     assert "median ratio" in out.stdout and head[:12] in out.stdout
+    assert "of the per-step minima over all rounds" in out.stdout
     assert list(temp.iterdir()) == []  # the exported tree is removed
 
 
 @checkout
 def test_against_a_revision_without_the_per_step_minimum(tmp_path):
     # f9163b6 predates bench's per-step minimum: its rows still pair with ours, by their
-    # setting, and the per-step ratio is absent rather than made up
+    # setting, and the recorder's runs give its per-step minimum all the same
     args = ["bench", "single", "--horizon", "10", "--repeats", "2", "--against", "f9163b6"]
     out = _cli(*args, "--rounds", "1", "--json", "a.json", cwd=tmp_path, tmpdir=tmp_path)
     if out.returncode == 2 and "is not a commit" in out.stderr:
         pytest.skip("the checkout does not have f9163b6 (a shallow clone)")
     assert out.returncode == 0, out.stderr
     (setting,) = json.loads((tmp_path / "a.json").read_text())["settings"]
-    assert setting["rounds"][0]["ratio_min"] is None and setting["ratio_min_median"] is None
     assert setting["rounds"][0]["there_step_median_ms"] > 0
+    assert setting["step_min"]["there"]["runs"] == 2
+    assert setting["rounds"][0]["ratio_min"] == pytest.approx(setting["ratio_min_all"])
+
+
+def test_step_minima_are_each_robot_steps_fastest_run():
+    runs = [
+        {"step": [3e-3, 1e-3, 2e-3], "solver": [1e-3, 0.5e-3, 1e-3]},
+        {"step": [2e-3, 2e-3, 2e-3], "solver": [1e-3, 1e-3, 0.5e-3]},
+    ]
+    minima = step_minima(runs)
+    assert minima["runs"] == 2
+    assert minima["step_time_ms"]["median"] == pytest.approx(2.0)  # of 2, 1, 2 ms
+    assert minima["outside_solver_ms"]["median"] == pytest.approx(1.0)  # of 1, 0.5, 1
+    # one run is no minimum, and runs of different lengths are not one closed loop
+    assert step_minima(runs[:1]) is None
+    assert step_minima([runs[0], {"step": [1e-3], "solver": [0.0]}]) is None
 
 
 @checkout

@@ -105,14 +105,9 @@ class _Timings:
             iterations = np.array(self.iterations).reshape(shape)
             if not (iterations == iterations[0]).all():
                 return None
-        step = np.array(self.step).reshape(shape)
-        solver = np.array(self.solver).reshape(shape)
-        return {
-            "runs": len(runs),
-            "step_time_ms": summary_stats(step.min(axis=0)),
-            "solver_time_ms": summary_stats(solver.min(axis=0)),
-            "outside_solver_ms": summary_stats((step - solver).min(axis=0)),
-        }
+        return per_step_minima(
+            np.array(self.step).reshape(shape), np.array(self.solver).reshape(shape)
+        )
 
     def row(self, scenario: Scenario, solver: str, workers: int = 1) -> dict:
         """The statistics over every recorded robot-step (``bench_scenario``'s layout)."""
@@ -136,6 +131,26 @@ class _Timings:
                 self.wall / self.simulated if self.simulated > 0 else float("nan")
             ),
         }
+
+
+def per_step_minima(step: np.ndarray, solver: np.ndarray) -> dict:
+    """Each robot-step's fastest time over R runs of one closed loop, summarised.
+
+    Parameters
+    ----------
+    step, solver : (R, S) step and solver times (s) of the S robot-steps of each run
+
+    Returns
+    -------
+    ``runs`` (R) and ``step_time_ms``, ``solver_time_ms``, ``outside_solver_ms``: the
+    minimum of that quantity over the runs, per robot-step, then ``summary_stats``.
+    """
+    return {
+        "runs": int(step.shape[0]),
+        "step_time_ms": summary_stats(step.min(axis=0)),
+        "solver_time_ms": summary_stats(solver.min(axis=0)),
+        "outside_solver_ms": summary_stats((step - solver).min(axis=0)),
+    }
 
 
 def bench_scenario(scenario: Scenario, repeats: int = 5, workers: int = 1) -> dict:

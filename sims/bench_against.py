@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sims.metrics import summary_stats
+from sims.bench import per_step_minima, ratio_of_minima
 from sqp_formation.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -145,8 +145,9 @@ def _bench_once(tree: Path | None, argv: list[str], out: Path) -> tuple[list[dic
     root = ROOT if tree is None else tree
     raw = out.with_suffix(".runs.json")
     command = [sys.executable, str(RECORDER), str(root), str(raw), *argv, "--json", str(out)]
-    # the side's code first on the path, and its working directory
-    env = {**os.environ, "PYTHONPATH": str(root)}
+    # the side's code first on the path (before the user's own), and its working directory
+    path = os.pathsep.join(p for p in (str(root), os.environ.get("PYTHONPATH", "")) if p)
+    env = {**os.environ, "PYTHONPATH": path}
     done = subprocess.run(command, cwd=root, env=env, capture_output=True, text=True)
     if done.returncode != 0:
         where = "the revision" if tree is not None else "this version"
@@ -167,25 +168,23 @@ def _runs_of(row: dict, runs: list[dict]) -> list[dict]:
 
 
 def step_minima(runs: list[dict]) -> dict | None:
-    """Each robot-step's fastest time over ``runs`` (``bench_recorder``'s), summarised:
-    ``runs``, ``step_time_ms`` and ``outside_solver_ms`` (``summary_stats`` of the minima);
-    None for fewer than two runs or runs of different lengths (not the same closed loop)."""
+    """Each robot-step's fastest time over ``runs`` (``bench_recorder``'s), summarised as
+    ``sims.bench.per_step_minima`` does; None for fewer than two runs, or runs that are not
+    one closed loop: different lengths or different trajectories (``fingerprint``), as a
+    solver time limit can make them. A run without a fingerprint (the recorder could not
+    take one) is no closed loop to compare."""
     if len(runs) < 2 or len({len(r["step"]) for r in runs}) != 1:
         return None
+    prints = {r.get("fingerprint") for r in runs}
+    if len(prints) != 1 or None in prints:
+        return None
     step = np.array([r["step"] for r in runs])
-    outside = step - np.array([r["solver"] for r in runs])
-    return {
-        "runs": len(runs),
-        "step_time_ms": summary_stats(step.min(axis=0)),
-        "outside_solver_ms": summary_stats(outside.min(axis=0)),
-    }
+    return per_step_minima(step, np.array([r["solver"] for r in runs]))
 
 
 def _ratio(there: dict | None, here: dict | None) -> float | None:
     """Here's per-step-minimum step median over there's, or None where either has none."""
-    if there is None or here is None:
-        return None
-    return here["step_time_ms"]["median"] / there["step_time_ms"]["median"]
+    return ratio_of_minima({"per_step_min": there}, {"per_step_min": here})
 
 
 SETTING = ("scenario", "robots", "horizon", "solver")
@@ -210,7 +209,7 @@ def compare(revision: str, argv: list[str], rounds: int = 3, scenario: str | Non
     revision : a git revision of the checkout this code is in (a commit, tag, branch)
     argv : ``bench``'s arguments, without ``OWN_OPTIONS``
     rounds : rounds of one run each, the revision first in odd rounds, this version in
-        even ones
+        even ones (an even count balances the order)
     scenario : the scenario argument among ``argv``, made absolute if it is a file
 
     Returns
@@ -290,7 +289,7 @@ def compare(revision: str, argv: list[str], rounds: int = 3, scenario: str | Non
 
 def table(result: dict) -> str:
     """The terminal table: per setting and round the revision's and this version's step
-    median / p95 and the ratio, then the median ratio."""
+    median / p95, the ratio and which ran first, then the setting's summary (``_summary``)."""
     lines = [
         f"against {result['against'][:12]}, {_rounds(result['rounds'])} alternated (the "
         "revision first in odd rounds); ms per robot-step; ratio = step medians, here / there"
@@ -340,7 +339,7 @@ def _rounds(count: int) -> str:
 
 
 def markdown(result: dict) -> str:
-    """The markdown table of ``table``'s rounds, then each setting's median ratio."""
+    """The markdown table of ``table``'s rounds, then each setting's summary (``_summary``)."""
     head = (
         f"Against {result['against'][:12]}, {_rounds(result['rounds'])} alternated:\n\n"
         "| scenario | M | N | solver | round | there: step median / p95 (ms) "

@@ -133,10 +133,14 @@ def _parser() -> argparse.ArgumentParser:
         "--against",
         metavar="REV",
         help="also run this benchmark at git revision REV (exported from this checkout), "
-        "alternating whole runs, and print the ratio of step medians per round",
+        "alternating whole runs (REV first in odd rounds), and print the ratios of step "
+        "medians per round, of the fastest rounds and of the per-step minima",
     )
     bench.add_argument(
-        "--rounds", type=int, default=3, help="--against: alternated rounds (default 3)"
+        "--rounds",
+        type=int,
+        default=4,
+        help="--against: alternated rounds (default 4: each side first in two)",
     )
     bench.add_argument("--json", type=Path, help="write the results as JSON")
     bench.add_argument("--markdown", type=Path, help="write the results as a markdown table")

@@ -146,8 +146,8 @@ AVX512 = ",avx512f"  # the last entry of ``platform()``'s vector extensions, whe
 
 def emulable(recorded_on: str) -> bool:
     """Whether this machine reproduces a record made on ``recorded_on`` (a ``platform()``)
-    with numpy's AVX-512 loops off: the same libraries and CPU model, with AVX-512 only
-    here."""
+    with numpy's AVX-512 loops off: the same libraries and the same CPU model name (as
+    /proc/cpuinfo gives it), with AVX-512 only here."""
     here = platform()
     return here.endswith(AVX512) and recorded_on == here[: -len(AVX512)]
 
@@ -186,10 +186,21 @@ def write(case: str, directory: Path, recorded_on: str) -> None:
 
 
 if __name__ == "__main__":
+    import argparse
     import os
     import sys
 
-    args = sys.argv[1:]
+    parser = argparse.ArgumentParser(
+        description="Rewrite the golden records (or write them elsewhere)."
+    )
+    parser.add_argument(
+        "cases", nargs="*", help=f"cases to record (default all: {', '.join(CASES)})"
+    )
+    parser.add_argument("--into", type=Path, help="write the records here, not into tests/golden")
+    args = parser.parse_args()
+    unknown = sorted(set(args.cases) - set(CASES))
+    if unknown:
+        parser.error(f"unknown case(s): {', '.join(unknown)}")
     off = without_avx512()
     # record as a CPU without AVX-512 does (once: numpy may not honour the variable)
     if (
@@ -197,11 +208,12 @@ if __name__ == "__main__":
         and os.environ.get("NPY_DISABLE_CPU_FEATURES") != off["NPY_DISABLE_CPU_FEATURES"]
     ):
         env = {**os.environ, **off}
-        os.execve(sys.executable, [sys.executable, "-m", "tests.golden_records", *args], env)
+        command = [sys.executable, "-m", "tests.golden_records", *sys.argv[1:]]
+        os.execve(sys.executable, command, env)
     here = platform()
     off_here = here.endswith(AVX512) and not avx512_dispatched()
     recorded_on = here[: -len(AVX512)] if off_here else here
-    into, cases = (Path(args[1]), args[2:]) if args[:1] == ["--into"] else (DIRECTORY, args)
+    into = args.into or DIRECTORY
     into.mkdir(exist_ok=True)
-    for case in cases or CASES:  # the cases named, else all
+    for case in args.cases or CASES:  # the cases named, else all
         write(case, into, recorded_on)

@@ -94,16 +94,19 @@ def test_against_a_revision_without_the_per_step_minimum(tmp_path):
 
 def test_step_minima_are_each_robot_steps_fastest_run():
     runs = [
-        {"step": [3e-3, 1e-3, 2e-3], "solver": [1e-3, 0.5e-3, 1e-3]},
-        {"step": [2e-3, 2e-3, 2e-3], "solver": [1e-3, 1e-3, 0.5e-3]},
+        {"step": [3e-3, 1e-3, 2e-3], "solver": [1e-3, 0.5e-3, 1e-3], "fingerprint": "a"},
+        {"step": [2e-3, 2e-3, 2e-3], "solver": [1e-3, 1e-3, 0.5e-3], "fingerprint": "a"},
     ]
     minima = step_minima(runs)
     assert minima["runs"] == 2
     assert minima["step_time_ms"]["median"] == pytest.approx(2.0)  # of 2, 1, 2 ms
     assert minima["outside_solver_ms"]["median"] == pytest.approx(1.0)  # of 1, 0.5, 1
-    # one run is no minimum, and runs of different lengths are not one closed loop
+    # one run is no minimum; runs of different lengths or trajectories are not one closed
+    # loop, and a run without a fingerprint cannot be said to be
     assert step_minima(runs[:1]) is None
-    assert step_minima([runs[0], {"step": [1e-3], "solver": [0.0]}]) is None
+    assert step_minima([runs[0], {"step": [1e-3], "solver": [0.0], "fingerprint": "a"}]) is None
+    assert step_minima([runs[0], {**runs[1], "fingerprint": "b"}]) is None
+    assert step_minima([runs[0], {k: v for k, v in runs[1].items() if k != "fingerprint"}]) is None
 
 
 @checkout

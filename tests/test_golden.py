@@ -9,12 +9,14 @@ with numbers, in its commit.
 Bit for bit holds on the platform the records were made on (``golden_records.platform``),
 and on a CPU that adds only AVX-512 to it: the records are then made afresh in a process
 whose numpy dispatches no AVX-512 loop (``golden_records.without_avx512``), which gives
-the recording platform's bits. With its AVX-512 loops numpy's ``arctan2`` and ``hypot``
-round differently in the last bit, and 40 closed-loop steps amplify that: circle 8's
+the recording platform's bits. With its AVX-512 loops numpy's ``arctan2`` rounds
+differently in the last bit, and 40 closed-loop steps amplify that: circle 8's
 iteration counts part from step 31 on, the converged driver's on swap4 from step 19.
 Elsewhere (another CPU or library version) only the first ``FOREIGN_STEPS`` steps are
-compared: their discrete fields (status, fallback, iteration counts) exactly, their floats
-within ``ATOL``, the QP values and message bytes not at all.
+compared, before the amplification: their discrete fields (status, fallback, iteration
+counts) exactly, their floats within ``ATOL``, the QP values and message bytes not at all.
+That is weaker than bit for bit, on purpose: a record cannot say more on a platform whose
+last bits differ.
 """
 
 import os

@@ -307,19 +307,23 @@ def table(result: dict) -> str:
 
 
 def _summary(setting: dict) -> str:
-    """A setting's median ratio, that of the fastest rounds, and that of the per-step
-    minima over all rounds where there is one (with both sides' medians and p95s)."""
+    """A setting's median ratio, that of the fastest rounds, the median of the rounds'
+    per-step-minimum ratios, and the per-step minima over all rounds (both sides' medians
+    and p95s), where there are some."""
     text = (
         f"median ratio {setting['ratio_median']:.2f}, of the fastest rounds "
         f"{setting['ratio_fastest']:.2f}"
     )
+    per_round = setting["ratio_min_median"]
+    if per_round is not None:
+        text += f", of the rounds' per-step minima {per_round:.2f}"
     least = setting["ratio_min_all"]
     if least is None:
         return text
     there, here = setting["step_min"]["there"], setting["step_min"]["here"]
     return (
-        f"{text}, of the per-step minima over all rounds {least:.2f} (step median / p95, "
-        f"outside the solver: there {_minima(there)}; here {_minima(here)})"
+        f"{text}; per-step minima over all rounds {least:.2f} (step median / p95, outside "
+        f"the solver: there {_minima(there)}; here {_minima(here)})"
     )
 
 

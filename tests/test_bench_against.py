@@ -73,7 +73,8 @@ def test_against_head_runs_both_and_leaves_nothing_behind(tmp_path):
     there, here = (setting["step_min"][s]["step_time_ms"]["median"] for s in ("there", "here"))
     assert setting["ratio_min_all"] == pytest.approx(here / there)
     assert "median ratio" in out.stdout and head[:12] in out.stdout
-    assert "of the per-step minima over all rounds" in out.stdout
+    assert "of the rounds' per-step minima" in out.stdout
+    assert "per-step minima over all rounds" in out.stdout
     assert list(temp.iterdir()) == []  # the exported tree is removed
 
 

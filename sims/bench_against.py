@@ -201,7 +201,7 @@ def _match(row: dict, rows: list[dict]) -> dict | None:
     return None
 
 
-def compare(revision: str, argv: list[str], rounds: int = 3, scenario: str | None = None) -> dict:
+def compare(revision: str, argv: list[str], rounds: int = 4, scenario: str | None = None) -> dict:
     """Run ``bench argv`` at ``revision`` and here, alternated ``rounds`` times.
 
     Parameters

@@ -10,10 +10,10 @@ that says, with numbers, why the closed loops move).
 Bit-identity holds for one platform: numpy's SIMD math (``arctan2``, ``hypot``) and BLAS
 differ in the last bits between CPUs and library versions. Each record stores the
 ``platform()`` it was made on, less AVX-512: records are always made with numpy's AVX-512
-loops off (``without_avx512``; the command re-runs itself so on such a CPU), so a CPU with
-and one without AVX-512 reproduce the same bits. ``python -m tests.golden_records --into
-DIR`` records afresh into DIR, as the test does. On any other platform the test compares
-within a tolerance.
+loops off (``without_avx512``; on a CPU with AVX-512 the command re-runs itself that way),
+so a CPU with and one without AVX-512 reproduce the same bits. ``python -m
+tests.golden_records --into DIR`` records afresh into DIR, as the test does. On any other
+platform the test compares within a tolerance.
 """
 
 import platform as _platform

@@ -224,7 +224,9 @@ def right_hand_step(
 
     Each candidate is ``safe_step`` of the planned speed (at most v_max) in a direction
     turned clockwise by a multiple of 2 pi / ``turns`` from ``velocity``'s: a point of the
-    cell within v_max dt of me, so any of them keeps the cell's guarantee.
+    cell within v_max dt of me, so any of them keeps the cell's guarantee. All candidates
+    are computed at once (``_safe_steps``, the same arithmetic as ``safe_step`` candidate
+    by candidate), then the first that keeps enough is taken.
 
     Parameters
     ----------
@@ -238,17 +240,65 @@ def right_hand_step(
     """
     speed = min(float(np.hypot(velocity[0], velocity[1])), v_max)
     heading = np.arctan2(velocity[1], velocity[0]) - 2.0 * np.pi * np.arange(turns) / turns
-    best, best_length = np.zeros(2), 0.0
-    corners = cell_corners(normals, offsets)  # one cell for every try
-    for angle in heading:
-        v = speed * np.array([np.cos(angle), np.sin(angle)])
-        step = safe_step(position, v, normals, offsets, dt, v_max, corners)
-        length = float(np.hypot(step[0], step[1]))
-        if length >= least * speed:
-            return step
-        if length > best_length:
-            best, best_length = step, length
-    return best
+    tries = np.empty((turns, 2))
+    np.cos(heading, out=tries[:, 0])
+    np.sin(heading, out=tries[:, 1])
+    tries *= speed
+    steps = _safe_steps(position, tries, normals, offsets, dt, v_max)
+    lengths = np.hypot(steps[:, 0], steps[:, 1])
+    enough = lengths >= least * speed
+    if enough.any():  # the first direction, turning right, that keeps enough
+        return steps[enough.argmax()].copy()
+    longest = int(lengths.argmax())  # else the first of the longest steps, if any moves
+    return steps[longest].copy() if lengths[longest] > 0.0 else np.zeros(2)
+
+
+def _safe_steps(
+    position: np.ndarray,
+    velocities: np.ndarray,
+    normals: np.ndarray,
+    offsets: np.ndarray,
+    dt: float,
+    v_max: float,
+) -> np.ndarray:
+    """``safe_step`` of each of ``velocities`` (T, 2) in one cell: (T, 2).
+
+    The same operations as ``safe_step`` and ``bvc.project_into_cell`` row by row, stacked:
+    numpy's stacked matmul gives each row the bits of the row's own product (a plain 2-D
+    product of all rows rounds differently), so every row equals ``safe_step``'s answer
+    bit for bit (``tests/test_safety.py`` checks it).
+    """
+    targets = position + dt * velocities
+    if normals.shape[0] == 0:
+        return velocities.copy()
+    # normals @ target, per target (T, K)
+    along = (normals[None] @ targets[:, :, None])[..., 0]
+    steps = velocities.copy()
+    outside = ~(along <= offsets).all(axis=1)
+    if not outside.any():
+        return steps
+    goals, along = targets[outside], along[outside]
+    K = normals.shape[0]
+    corners = cell_corners(normals, offsets)
+    # per goal: the goal, its projections on each face's line, the cell's corners
+    points = np.empty((goals.shape[0], 1 + K + corners.shape[0], 2))
+    points[:, 0] = goals
+    points[:, 1 : 1 + K] = goals[:, None] - (along - offsets)[:, :, None] * normals
+    points[:, 1 + K :] = corners
+    excess = (points @ normals.T - offsets).max(axis=2)
+    feasible = excess <= 1e-9
+    away = points - goals[:, None]
+    distance = np.where(feasible, np.sqrt(np.add.reduce(away * away, axis=2)), np.inf)
+    # the nearest feasible point, or the least violating one where none is feasible
+    pick = np.where(feasible.any(axis=1), distance.argmin(axis=1), excess.argmin(axis=1))
+    move = points[np.arange(pick.size), pick] - position
+    length = np.hypot(move[:, 0], move[:, 1])
+    reach = v_max * dt
+    far = length > reach
+    if far.any():
+        move[far] *= (reach / length[far])[:, None]
+    steps[outside] = move / dt
+    return steps
 
 
 class SafetyLayer:

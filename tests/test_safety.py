@@ -1,6 +1,7 @@
 """The safety layer's guarantee (``sqp_formation.safety``): synchronous, noise-free, exact
 positions, every robot layered: a pair at least 2 r_safety apart stays so after a step."""
 
+import platform
 from dataclasses import replace
 
 import numpy as np
@@ -490,6 +491,57 @@ def test_a_robot_pinned_in_its_cells_corner_is_moved_along_the_edge_on_its_right
     np.testing.assert_array_equal(flown, right_hand_step(me, planned, normals, offsets, DT, V_MAX))
     still = SafetyLayer(0, R_SAFETY, DT, V_MAX, bias=0.2, resolve=False)  # the old layer
     assert np.hypot(*still.velocity(me, planned, messages, 7)) < 1e-9
+
+
+def _right_hand_one_by_one(position, velocity, normals, offsets, dt, v_max, least=0.5, turns=36):
+    """The right-hand rule as it was first written: ``safe_step`` direction by direction."""
+    speed = min(float(np.hypot(velocity[0], velocity[1])), v_max)
+    heading = np.arctan2(velocity[1], velocity[0]) - 2.0 * np.pi * np.arange(turns) / turns
+    best, best_length = np.zeros(2), 0.0
+    for angle in heading:
+        v = speed * np.array([np.cos(angle), np.sin(angle)])
+        step = safe_step(position, v, normals, offsets, dt, v_max)
+        length = float(np.hypot(step[0], step[1]))
+        if length >= least * speed:
+            return step
+        if length > best_length:
+            best, best_length = step, length
+    return best
+
+
+# numpy's wheels for x86-64 Linux: the stacked matmul rounds each row as the row's own
+# product (elsewhere another BLAS may not, and the two agree to rounding)
+_SAME_BLAS = platform.machine() == "x86_64" and platform.system() == "Linux"
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.integers(0, 2**32 - 1),
+    st.integers(1, 8),
+    st.floats(0.05, 1.0),
+    st.booleans(),
+)
+def test_the_right_hand_rule_flies_what_safe_step_gives_direction_by_direction(
+    seed, faces, speed, pinned
+):
+    """All directions at once (``_safe_steps``) give the step the one-by-one rule gives:
+    bit for bit, in cells around me, some with a corner at my position (pinned)."""
+    rng = np.random.default_rng(seed)
+    me = rng.uniform(-2.0, 2.0, 2)
+    angles = rng.uniform(-np.pi, np.pi, faces)
+    normals = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    gaps = rng.uniform(0.0, 0.3, faces)
+    if pinned:
+        gaps[: min(2, faces)] = 0.0  # faces through my position
+    offsets = normals @ me + gaps
+    heading = rng.uniform(-np.pi, np.pi)
+    planned = speed * np.array([np.cos(heading), np.sin(heading)])
+    flown = right_hand_step(me, planned, normals, offsets, DT, V_MAX)
+    expected = _right_hand_one_by_one(me, planned, normals, offsets, DT, V_MAX)
+    if _SAME_BLAS:
+        np.testing.assert_array_equal(flown, expected)
+    else:
+        np.testing.assert_allclose(flown, expected, rtol=0.0, atol=1e-12)
 
 
 def test_the_resolution_keeps_the_distance_when_every_robot_of_the_wedge_steps():

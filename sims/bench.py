@@ -251,10 +251,15 @@ def bench_baseline(
 def ratio_of_minima(base: dict, other: dict) -> float | None:
     """``other``'s per-step-minimum step median over ``base``'s (two result rows), or None
     where either has none (one repeat, runs that differ, or a row from before it)."""
-    a, b = base.get("per_step_min"), other.get("per_step_min")
-    if not a or not b:
+    return minima_ratio(base.get("per_step_min"), other.get("per_step_min"))
+
+
+def minima_ratio(base: dict | None, other: dict | None) -> float | None:
+    """``other``'s step median over ``base``'s (two ``per_step_minima``), or None where
+    either is None."""
+    if not base or not other:
         return None
-    return b["step_time_ms"]["median"] / a["step_time_ms"]["median"]
+    return other["step_time_ms"]["median"] / base["step_time_ms"]["median"]
 
 
 def table(rows: list[dict]) -> str:

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sims.bench import per_step_minima, ratio_of_minima
+from sims.bench import minima_ratio, per_step_minima
 from sqp_formation.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -182,11 +182,6 @@ def step_minima(runs: list[dict]) -> dict | None:
     return per_step_minima(step, np.array([r["solver"] for r in runs]))
 
 
-def _ratio(there: dict | None, here: dict | None) -> float | None:
-    """Here's per-step-minimum step median over there's, or None where either has none."""
-    return ratio_of_minima({"per_step_min": there}, {"per_step_min": here})
-
-
 SETTING = ("scenario", "robots", "horizon", "solver")
 """The fields of a result row that name its setting."""
 
@@ -257,7 +252,7 @@ def compare(revision: str, argv: list[str], rounds: int = 4, scenario: str | Non
                 "here_step_p95_ms": b["step_time_ms"]["p95"],
                 "here_solver_median_ms": b["solver_time_ms"]["median"],
                 "ratio": b["step_time_ms"]["median"] / a["step_time_ms"]["median"],
-                "ratio_min": _ratio(step_minima(runs[0]), step_minima(runs[1])),
+                "ratio_min": minima_ratio(step_minima(runs[0]), step_minima(runs[1])),
             }
             for a, b, first, runs in pairs
         ]
@@ -280,7 +275,7 @@ def compare(revision: str, argv: list[str], rounds: int = 4, scenario: str | Non
                 "ratio_median": float(np.median([e["ratio"] for e in entries])),
                 "ratio_fastest": float(fastest),
                 "step_min": overall,
-                "ratio_min_all": _ratio(overall["there"], overall["here"]),
+                "ratio_min_all": minima_ratio(overall["there"], overall["here"]),
                 "ratio_min_median": None if None in least else float(np.median(least)),
             }
         )

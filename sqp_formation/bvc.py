@@ -88,39 +88,52 @@ def _solve_2x2(a11, a12, a21, a22, b1, b2) -> np.ndarray:
     return out
 
 
-def project_into_cell(
-    goal: np.ndarray, normals: np.ndarray, offsets: np.ndarray, corners: np.ndarray | None = None
-) -> np.ndarray:
-    """Closest point to ``goal`` (2,) in {p : normals @ p <= offsets}, normals (K, 2).
-
-    Exact for the 2-D polygon: the goal itself, its projection on a face, or a vertex
-    (two faces), whichever is feasible and nearest. Returns ``goal`` when K = 0; when the
-    cell is empty (cannot happen for a robot inside its own cell) the least-violating
-    candidate.
+def project_into_cell(goal: np.ndarray, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Closest point to ``goal`` (2,) in {p : normals @ p <= offsets}, normals (K, 2):
+    ``project_into_cells`` of one goal; ``goal`` itself (a copy) when K = 0.
 
     Parameters
     ----------
     goal : (2,) the point to project (m)
     normals : (K, 2) the cell's face normals, pointing out of the cell
     offsets : (K,) the faces' offsets (m): the cell is normals @ p <= offsets
-    corners : the cell's ``cell_corners``, when several points go into one cell (computed
-        here otherwise)
     """
     if normals.shape[0] == 0:
         return goal.copy()
-    tol = 1e-9
-    shift = (normals @ goal - offsets)[:, None] * normals  # to each face's line
-    if corners is None:
-        corners = cell_corners(normals, offsets)
-    points = np.concatenate([goal[None], goal[None] - shift, corners])
-    excess = (points @ normals.T - offsets).max(axis=1)
-    feasible = excess <= tol
-    if not feasible.any():
-        return points[excess.argmin()]
-    candidates = points[feasible]
-    away = candidates - goal
-    # np.linalg.norm(away, axis=1), without its dispatch
-    return candidates[np.sqrt(np.add.reduce(away * away, axis=1)).argmin()]
+    return project_into_cells(goal[None], normals, offsets)[0]
+
+
+def project_into_cells(goals: np.ndarray, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Closest points (G, 2) to ``goals`` (G, 2) in one cell {p : normals @ p <= offsets},
+    normals (K, 2), K >= 1.
+
+    Exact for the 2-D polygon: each goal itself, its projection on a face, or a vertex
+    (two faces), whichever is feasible and nearest; where the cell is empty (cannot happen
+    for a robot inside its own cell) the least-violating candidate. The goals are stacked
+    (numpy's stacked matmul rounds each goal's products as that goal's own), so a goal
+    gets the same bits alone as among others.
+
+    Parameters
+    ----------
+    goals : (G, 2) the points to project (m)
+    normals : (K, 2) the cell's face normals, pointing out of the cell
+    offsets : (K,) the faces' offsets (m): the cell is normals @ p <= offsets
+    """
+    K = normals.shape[0]
+    corners = cell_corners(normals, offsets)  # one cell for every goal
+    along = (normals[None] @ goals[:, :, None])[..., 0]  # normals @ goal, (G, K)
+    # per goal: the goal, its projections on each face's line, the cell's corners
+    points = np.empty((goals.shape[0], 1 + K + corners.shape[0], 2))
+    points[:, 0] = goals
+    points[:, 1 : 1 + K] = goals[:, None] - (along - offsets)[:, :, None] * normals
+    points[:, 1 + K :] = corners
+    excess = (points @ normals.T - offsets).max(axis=2)
+    feasible = excess <= 1e-9
+    away = points - goals[:, None]
+    # np.linalg.norm(away, axis=2), without its dispatch; infeasible points never nearest
+    distance = np.where(feasible, np.sqrt(np.add.reduce(away * away, axis=2)), np.inf)
+    pick = np.where(feasible.any(axis=1), distance.argmin(axis=1), excess.argmin(axis=1))
+    return points[np.arange(pick.size), pick]
 
 
 def _predicted(obstacles, horizon: int, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -4,7 +4,7 @@ Every robot within reach of me in one period (both of us at v_max) adds the half
 its buffered Voronoi cell boundary, n . p <= n . (p_i + p_j) / 2 - r_safety with
 n = (p_j - p_i) / ||p_j - p_i||, taken from our positions at this step. If the applied
 command's next position p_i + dt w_0 leaves that cell, it is replaced by the cell's point
-nearest to it (``bvc.project_into_cell``), scaled back towards p_i to at most v_max dt
+nearest to it (``bvc.project_into_cells``), scaled back towards p_i to at most v_max dt
 (the cell is convex and holds p_i, so the scaled point stays in it). The robot's plan is
 rolled out again from the new first input, so the message it shares says where the
 applied command takes it.
@@ -88,7 +88,7 @@ from bisect import bisect_right
 import numpy as np
 
 from linearize import circle_halfplanes
-from sqp_formation.bvc import cell_corners, project_into_cell
+from sqp_formation.bvc import project_into_cells
 from sqp_formation.messages import PlanMessage, layout_groups
 
 
@@ -182,7 +182,6 @@ def safe_step(
     offsets: np.ndarray,
     dt: float,
     v_max: float,
-    corners: np.ndarray | None = None,
 ) -> np.ndarray:
     """The velocity (2,) whose step ``dt`` stays in the cell: ``velocity`` itself when its
     next position ``position + dt velocity`` is in it, else the projection's, at most
@@ -195,16 +194,22 @@ def safe_step(
     normals, offsets : the cell (``buffered_cell``)
     dt : the period (s)
     v_max : speed bound (m/s)
-    corners : the cell's ``bvc.cell_corners`` (computed when needed otherwise)
     """
     target = position + dt * velocity
     if normals.shape[0] == 0 or np.all(normals @ target <= offsets):
         return velocity
-    move = project_into_cell(target, normals, offsets, corners) - position
-    length = float(np.hypot(move[0], move[1]))
+    return _projected_steps(position, target[None], normals, offsets, dt, v_max)[0]
+
+
+def _projected_steps(position, targets, normals, offsets, dt: float, v_max: float):
+    """The velocities (G, 2) of the steps from ``position`` to ``targets`` (G, 2) projected
+    into the cell (``bvc.project_into_cells``), each scaled back to at most v_max dt."""
+    move = project_into_cells(targets, normals, offsets) - position
+    length = np.hypot(move[:, 0], move[:, 1])
     reach = v_max * dt
-    if length > reach:
-        move *= reach / length
+    far = length > reach
+    if far.any():
+        move[far] *= (reach / length[far])[:, None]
     return move / dt
 
 
@@ -261,43 +266,19 @@ def _safe_steps(
     dt: float,
     v_max: float,
 ) -> np.ndarray:
-    """``safe_step`` of each of ``velocities`` (T, 2) in one cell: (T, 2).
+    """``safe_step`` of each of ``velocities`` (T, 2) in one cell, stacked: (T, 2).
 
-    The same operations as ``safe_step`` and ``bvc.project_into_cell`` row by row, stacked:
     numpy's stacked matmul gives each row the bits of the row's own product (a plain 2-D
     product of all rows rounds differently), so every row equals ``safe_step``'s answer
     bit for bit (``tests/test_safety.py`` checks it).
     """
-    targets = position + dt * velocities
-    if normals.shape[0] == 0:
-        return velocities.copy()
-    # normals @ target, per target (T, K)
-    along = (normals[None] @ targets[:, :, None])[..., 0]
     steps = velocities.copy()
-    outside = ~(along <= offsets).all(axis=1)
-    if not outside.any():
+    if normals.shape[0] == 0:
         return steps
-    goals, along = targets[outside], along[outside]
-    K = normals.shape[0]
-    corners = cell_corners(normals, offsets)
-    # per goal: the goal, its projections on each face's line, the cell's corners
-    points = np.empty((goals.shape[0], 1 + K + corners.shape[0], 2))
-    points[:, 0] = goals
-    points[:, 1 : 1 + K] = goals[:, None] - (along - offsets)[:, :, None] * normals
-    points[:, 1 + K :] = corners
-    excess = (points @ normals.T - offsets).max(axis=2)
-    feasible = excess <= 1e-9
-    away = points - goals[:, None]
-    distance = np.where(feasible, np.sqrt(np.add.reduce(away * away, axis=2)), np.inf)
-    # the nearest feasible point, or the least violating one where none is feasible
-    pick = np.where(feasible.any(axis=1), distance.argmin(axis=1), excess.argmin(axis=1))
-    move = points[np.arange(pick.size), pick] - position
-    length = np.hypot(move[:, 0], move[:, 1])
-    reach = v_max * dt
-    far = length > reach
-    if far.any():
-        move[far] *= (reach / length[far])[:, None]
-    steps[outside] = move / dt
+    targets = position + dt * velocities
+    outside = ~((normals[None] @ targets[:, :, None])[..., 0] <= offsets).all(axis=1)
+    if outside.any():
+        steps[outside] = _projected_steps(position, targets[outside], normals, offsets, dt, v_max)
     return steps
 
 

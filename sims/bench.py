@@ -53,10 +53,13 @@ class _Timings:
         self.phases: dict[str, list[float]] = {name: [] for name in PHASES}
         self.runs: list[int] = []  # robot-steps recorded by each run
         self.wall = self.simulated = 0.0
+        self.controllers: list = []  # every controller made (one worker only)
+        self.qps = 0  # QPs solved in the recorded robot-steps
 
     def factory(self, config, goal, robot_id):
         """A controller from ``make`` whose ``step`` records its result's times."""
         controller = self.make(config, goal, robot_id)
+        self.controllers.append(controller)
         inner = controller.step
 
         def timed_step(*args, **kwargs):
@@ -64,6 +67,7 @@ class _Timings:
             self.step.append(result.step_time)
             self.solver.append(result.solver_time)
             self.iterations.append(result.qp_iterations)
+            self.qps += result.sqp_iterations
             for name in PHASES:
                 self.phases[name].append(result.phases.get(name, np.nan))
             return result
@@ -109,6 +113,14 @@ class _Timings:
             np.array(self.step).reshape(shape), np.array(self.solver).reshape(shape)
         )
 
+    def handovers(self) -> dict | None:
+        """``{"qps", "to_piqp"}``: the QPs solved and those the ``"osqp+piqp"`` back-end
+        handed to PIQP; None for other back-ends, or with several workers."""
+        counts = [getattr(getattr(c, "backend", None), "handovers", None) for c in self.controllers]
+        if not counts or None in counts:
+            return None
+        return {"qps": self.qps, "to_piqp": int(sum(counts))}
+
     def row(self, scenario: Scenario, solver: str, workers: int = 1) -> dict:
         """The statistics over every recorded robot-step (``bench_scenario``'s layout)."""
         step_s, solver_s = np.array(self.step), np.array(self.solver)
@@ -126,6 +138,7 @@ class _Timings:
             "phases_ms": {name: summary_stats(values) for name, values in self.phases.items()},
             "overhead_ratio_median": st["median"] / so["median"],
             "per_step_min": self.per_step_minimum(),
+            "handovers": self.handovers(),
             "workers": workers,
             "wall_per_simulated_s": (
                 self.wall / self.simulated if self.simulated > 0 else float("nan")
@@ -278,6 +291,8 @@ def table(rows: list[dict]) -> str:
             f"{r['outside_solver_ms']['median']:>9.3f}{r['overhead_ratio_median']:>7.2f}"
         )
         wall = f"wall {r['wall_per_simulated_s']:.2f} s per simulated second"
+        if (handed := r.get("handovers")) is not None:
+            wall += f"; PIQP took {handed['to_piqp']} of {handed['qps']} QPs"
         least = r["per_step_min"]
         if least is not None:
             lines.append(

@@ -47,7 +47,11 @@ def _scenario_options(p: argparse.ArgumentParser, names: str, horizons: bool = F
     p.add_argument(
         "--alignment", choices=["skip", "interpolate"], help="steps a neighbour did not send"
     )
-    p.add_argument("--solver", help="QP solver: osqp (native, default) or one qpsolvers has")
+    p.add_argument(
+        "--solver",
+        help="QP solver: osqp (native, default), piqp, osqp+piqp (OSQP, and PIQP for the "
+        "QPs OSQP has not solved in solver.handover_iterations) or one qpsolvers has",
+    )
     p.add_argument(
         "--set",
         action="append",

@@ -147,7 +147,9 @@ class SolverConfig:
 
     Attributes
     ----------
-    backend : ``"osqp"``, ``"piqp"`` (value updates) or a qpsolvers name, e.g. ``"clarabel"``
+    backend : ``"osqp"``, ``"piqp"``, ``"osqp+piqp"`` (value updates; the last hands the QPs
+        OSQP has not solved within ``handover_iterations`` to PIQP) or a qpsolvers name,
+        e.g. ``"clarabel"``
     eps_abs, eps_rel : OSQP's absolute and relative termination tolerances
     max_iter : OSQP's ADMM iteration limit per QP
     polish : OSQP's solution polishing
@@ -164,6 +166,8 @@ class SolverConfig:
     refine_check_termination : OSQP's ADMM iterations between termination checks in that
         continuation (it stops at the first multiple that meets ``refine_eps_rel``); None
         for ``check_termination``'s
+    handover_iterations : ``"osqp+piqp"``: OSQP's ADMM iterations per solve before PIQP
+        takes the QP
     """
 
     backend: str = "osqp"
@@ -181,6 +185,7 @@ class SolverConfig:
     origin: str = "world"
     refine_eps_rel: float = 2e-4
     refine_check_termination: int | None = None
+    handover_iterations: int = 50
 
     def __post_init__(self):
         choice("origin", self.origin, ("world", "robot"))
@@ -192,6 +197,7 @@ class SolverConfig:
         integer("max_iter", self.max_iter, minimum=1)
         integer("scaling", self.scaling, minimum=0)
         integer("check_termination", self.check_termination, minimum=1)
+        integer("handover_iterations", self.handover_iterations, minimum=1)
         if self.refine_check_termination is not None:
             integer("refine_check_termination", self.refine_check_termination, minimum=1)
         positive("rho", self.rho)

@@ -59,9 +59,13 @@ _TINY_SPEED = np.array(1e-12)
 
 def _native_backend(name: str):
     """The back-end factory ``f(qp, solver_config)`` for ``SolverConfig.backend``: our
-    persistent OSQP or PIQP back-ends, else qpsolvers' solver of that name."""
+    persistent OSQP, PIQP or OSQP-then-PIQP back-ends, else qpsolvers' solver of that name."""
     if name == "osqp":
         return OSQPBackend
+    if name == "osqp+piqp":
+        from sqp_formation.handover_backend import HandoverBackend
+
+        return HandoverBackend
     if name == "piqp":
         from sqp_formation.piqp_backend import PIQPBackend
 

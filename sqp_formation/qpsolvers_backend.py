@@ -19,10 +19,14 @@ from sqp_formation.status import SolveStatus
 
 
 def installed_solvers() -> list[str]:
-    """Names of the QP solvers qpsolvers finds installed, plus our native ``osqp``."""
+    """Names of the QP solvers qpsolvers finds installed, plus our native ``osqp`` and,
+    with PIQP installed, ``osqp+piqp``."""
     import qpsolvers
 
-    return sorted(set(qpsolvers.available_solvers) | {"osqp"})
+    names = set(qpsolvers.available_solvers) | {"osqp"}
+    if "piqp" in names:
+        names.add("osqp+piqp")
+    return sorted(names)
 
 
 def check_solver_name(name: str) -> str:

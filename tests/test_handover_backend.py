@@ -1,0 +1,184 @@
+"""OSQP, then PIQP on the QPs OSQP has not solved within ``handover_iterations``: on the
+QPs of real closed loops, replayed with their warm starts, a QP OSQP solves is OSQP's
+answer bit for bit, every other is PIQP's; time limits, interrupts, failing and raising
+PIQP solves keep OSQP's answer; a closed loop flies with it."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sims.metrics import run_metrics
+from sims.scenario import load_scenario
+from sims.simulator import simulate
+from sqp_formation.config import SolverConfig
+from sqp_formation.controller import SQPController
+from sqp_formation.errors import ConfigError
+from sqp_formation.handover_backend import HandoverBackend
+from sqp_formation.osqp_backend import OSQPBackend
+from sqp_formation.piqp_backend import PIQPBackend
+from sqp_formation.status import SolveStatus
+
+
+class _Recorder(OSQPBackend):
+    """OSQP as the closed loop runs it, keeping every QP's values, warm start and
+    Hessian flag."""
+
+    def __init__(self, qp, settings, log):
+        super().__init__(qp, settings)
+        self.log = log
+
+    def solve(self, warm_x, warm_y, hessian_changed):
+        qp = self.qp
+        values = (qp.P.data.copy(), qp.q.copy(), qp.A.data.copy(), qp.l.copy(), qp.u.copy())
+        warm_y = None if warm_y is None else warm_y.copy()
+        self.log.append((values, warm_x.copy(), warm_y, hessian_changed))
+        return super().solve(warm_x, warm_y, hessian_changed)
+
+
+def _capture(name: str):
+    """Robot 0's QP object and its log of (values, warm_x, warm_y, hessian_changed) from a
+    closed loop of scenario ``name`` at the defaults (plain OSQP)."""
+    log, qps = [], []
+
+    def factory(config, goal, robot_id):
+        def backend(qp, settings):
+            if robot_id == 0:
+                qps.append(qp)
+                return _Recorder(qp, settings, log)
+            return OSQPBackend(qp, settings)
+
+        return SQPController(config, goal, robot_id, backend=backend)
+
+    scenario = load_scenario(name).with_solver("osqp")
+    simulate(scenario, controller_factory=factory)
+    assert len(qps) == 1 and len(log) > 10
+    return qps[0], log
+
+
+@pytest.fixture(scope="module", params=["swap4", "pentagon"])
+def captured(request):
+    return _capture(request.param)
+
+
+def _load(qp, values) -> None:
+    P, q, A, lower, upper = values
+    qp.P.data[:], qp.q[:], qp.A.data[:], qp.l[:], qp.u[:] = P, q, A, lower, upper
+
+
+def test_solved_qps_are_osqps_and_the_others_piqps(captured):
+    qp, log = captured
+    settings = dataclasses.replace(qp.config.solver, handover_iterations=50)
+    handover = HandoverBackend(qp, settings)
+    osqp_alone = OSQPBackend(qp, dataclasses.replace(settings, max_iter=50))
+    piqp_alone = PIQPBackend(qp, settings)
+    handed, piqp_p_current = 0, False
+    for values, warm_x, warm_y, hessian in log:
+        _load(qp, values)
+        ours = handover.solve(warm_x, warm_y, hessian)
+        osqp = osqp_alone.solve(warm_x, warm_y, hessian)
+        piqp_p_current &= not hessian
+        if osqp.status is SolveStatus.SOLVED:
+            np.testing.assert_array_equal(ours.x, osqp.x)
+            np.testing.assert_array_equal(ours.y, osqp.y)
+            assert ours.iterations == osqp.iterations
+            continue
+        handed += 1
+        piqp = piqp_alone.solve(None, None, not piqp_p_current)
+        piqp_p_current = True
+        assert piqp.status.usable
+        np.testing.assert_array_equal(ours.x, piqp.x)
+        np.testing.assert_array_equal(ours.y, piqp.y)
+        assert ours.iterations == osqp.iterations + piqp.iterations
+        assert ours.solver_time >= piqp.solver_time
+    assert handed == handover.handovers
+    assert 0 < handed < len(log)  # both paths taken (swap4: 8 of 48, pentagon: 3 of 62)
+
+
+def test_piqp_gets_the_hessian_that_changed_while_osqp_solved(captured):
+    """A hand-over after QPs OSQP solved alone sends PIQP the Hessian of now: its answer
+    is the one of a PIQP set up afresh on this QP (formation terms rewrite P)."""
+    qp, log = captured
+    handover = HandoverBackend(qp, dataclasses.replace(qp.config.solver, handover_iterations=50))
+    compared = 0
+    for values, warm_x, warm_y, hessian in log:
+        _load(qp, values)
+        before = handover.handovers
+        ours = handover.solve(warm_x, warm_y, hessian)
+        if handover.handovers == before or ours.status is not SolveStatus.SOLVED:
+            continue
+        fresh = PIQPBackend(qp, qp.config.solver).solve(None, None, True)
+        scale = max(1.0, np.abs(fresh.x).max())
+        assert np.abs(ours.x - fresh.x).max() <= 1e-8 * scale
+        compared += 1
+    assert compared > 0
+
+
+def _one_hard_qp(captured):
+    """Load the first QP of the log that OSQP does not solve within 25 iterations."""
+    qp, log = captured
+    settings = dataclasses.replace(qp.config.solver, handover_iterations=25)
+    for values, warm_x, warm_y, _hessian in log:
+        _load(qp, values)
+        if (
+            OSQPBackend(qp, dataclasses.replace(settings, max_iter=25))
+            .solve(warm_x, warm_y, True)
+            .status
+            is not SolveStatus.SOLVED
+        ):
+            return qp, settings, warm_x, warm_y
+    pytest.fail("no QP of the closed loop needs more than 25 ADMM iterations")
+
+
+def test_a_piqp_that_raises_or_fails_leaves_osqps_answer(captured, monkeypatch):
+    qp, settings, warm_x, warm_y = _one_hard_qp(captured)
+    osqp = OSQPBackend(qp, dataclasses.replace(settings, max_iter=25)).solve(warm_x, warm_y, True)
+
+    def raises(self, *args):
+        raise RuntimeError("PIQP failed")
+
+    def fails(self, *args):
+        return dataclasses.replace(osqp, status=SolveStatus.NUMERICAL_ERROR, x=osqp.x * np.nan)
+
+    for broken in (raises, fails):
+        monkeypatch.setattr(PIQPBackend, "solve", broken)
+        backend = HandoverBackend(qp, settings)
+        ours = backend.solve(warm_x, warm_y, True)
+        assert backend.handovers == 1
+        assert ours.status is osqp.status
+        np.testing.assert_array_equal(ours.x, osqp.x)
+
+
+def test_a_time_limit_or_an_interrupt_ends_the_solve(captured, monkeypatch):
+    qp, settings, warm_x, warm_y = _one_hard_qp(captured)
+    backend = HandoverBackend(qp, dataclasses.replace(settings, time_limit=1e-9))
+    assert backend.solve(warm_x, warm_y, True).status is SolveStatus.TIME_LIMIT
+    answer = backend.osqp.solve(warm_x, warm_y, True)
+    monkeypatch.setattr(
+        OSQPBackend, "solve", lambda *a: dataclasses.replace(answer, status=SolveStatus.INTERRUPTED)
+    )
+    assert backend.solve(warm_x, warm_y, True).status is SolveStatus.INTERRUPTED
+    # OSQP stopped at its iteration limit with the time used up: no time left for PIQP
+    late = dataclasses.replace(answer, status=SolveStatus.MAX_ITER, solver_time=1.0)
+    monkeypatch.setattr(OSQPBackend, "solve", lambda *a: late)
+    assert backend.solve(warm_x, warm_y, True) is late
+    assert backend.handovers == 0
+
+
+def test_handover_iterations_is_validated():
+    with pytest.raises(ConfigError, match="handover_iterations"):
+        SolverConfig(handover_iterations=0)
+
+
+def test_swap4_flies_with_the_handover_like_with_osqp():
+    metrics = {}
+    for backend in ("osqp", "osqp+piqp"):
+        scenario = load_scenario("swap4").with_solver(backend)
+        log = simulate(scenario)
+        assert not np.any(log.fallbacks)
+        metrics[backend] = run_metrics(log, scenario.controller.mpc.input_weight)
+    o, h = metrics["osqp"], metrics["osqp+piqp"]
+    assert o["reached"] and h["reached"]
+    assert o["collisions"] == h["collisions"] == 0
+    path = o["mean_path_length_m"]
+    assert abs(h["mean_path_length_m"] - path) <= 0.02 * path

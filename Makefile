@@ -29,6 +29,10 @@ bench: $(BIN)/sqp-formation
 		--markdown out/bench/osqp.md
 	$(BIN)/sqp-formation bench swap4 --horizon 20 --repeats 3 --solver piqp \
 		--json out/bench/piqp.json --markdown out/bench/piqp.md
+	$(BIN)/sqp-formation bench swap4 --horizon 20 --repeats 3 --solver osqp+piqp \
+		--json out/bench/handover.json --markdown out/bench/handover.md
+	$(BIN)/sqp-formation bench obstacle --horizon 20 --repeats 10 --solver osqp+piqp \
+		--json out/bench/handover_obstacle.json --markdown out/bench/handover_obstacle.md
 	$(BIN)/sqp-formation bench swap4 --horizon 20 --repeats 1 --solver clarabel \
 		--json out/bench/clarabel.json --markdown out/bench/clarabel.md
 	$(BIN)/sqp-formation bench swap4 --horizon 20 --repeats 3 --baseline casadi \

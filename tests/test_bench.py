@@ -51,6 +51,16 @@ def test_no_per_step_minimum_from_one_run_or_runs_that_differ():
     assert same_length.per_step_minimum()["runs"] == 2
 
 
+def test_bench_counts_the_qps_handed_to_piqp():
+    scenario = _short("swap4", steps=20).with_solver("osqp+piqp")
+    row = bench.bench_scenario(scenario, repeats=1)
+    handed = row["handovers"]
+    assert handed["qps"] == row["samples"]  # one QP per robot-step (real-time iteration)
+    assert 0 < handed["to_piqp"] < handed["qps"]
+    assert f"PIQP took {handed['to_piqp']} of {handed['qps']} QPs" in bench.table([row])
+    assert bench.bench_scenario(_short(), repeats=1)["handovers"] is None  # plain OSQP
+
+
 def test_bench_tables_show_the_per_step_minimum():
     row = bench.bench_scenario(_short(), repeats=2)
     assert row["per_step_min"]["runs"] == 2

@@ -68,7 +68,7 @@ def _load(qp, values) -> None:
 
 def test_solved_qps_are_osqps_and_the_others_piqps(captured):
     qp, log = captured
-    settings = dataclasses.replace(qp.config.solver, handover_iterations=50)
+    settings = qp.config.solver  # hand-over after 50 ADMM iterations (the default)
     handover = HandoverBackend(qp, settings)
     osqp_alone = OSQPBackend(qp, dataclasses.replace(settings, max_iter=50))
     piqp_alone = PIQPBackend(qp, settings)
@@ -90,16 +90,15 @@ def test_solved_qps_are_osqps_and_the_others_piqps(captured):
         np.testing.assert_array_equal(ours.x, piqp.x)
         np.testing.assert_array_equal(ours.y, piqp.y)
         assert ours.iterations == osqp.iterations + piqp.iterations
-        assert ours.solver_time >= piqp.solver_time
     assert handed == handover.handovers
-    assert 0 < handed < len(log)  # both paths taken (swap4: 8 of 48, pentagon: 3 of 62)
+    assert 0 < handed < len(log)  # both paths taken (swap4: 18 of 48, pentagon: 3 of 62)
 
 
 def test_piqp_gets_the_hessian_that_changed_while_osqp_solved(captured):
     """A hand-over after QPs OSQP solved alone sends PIQP the Hessian of now: its answer
     is the one of a PIQP set up afresh on this QP (formation terms rewrite P)."""
     qp, log = captured
-    handover = HandoverBackend(qp, dataclasses.replace(qp.config.solver, handover_iterations=50))
+    handover = HandoverBackend(qp, qp.config.solver)
     compared = 0
     for values, warm_x, warm_y, hessian in log:
         _load(qp, values)

@@ -53,13 +53,16 @@ class _Timings:
         self.phases: dict[str, list[float]] = {name: [] for name in PHASES}
         self.runs: list[int] = []  # robot-steps recorded by each run
         self.wall = self.simulated = 0.0
-        self.controllers: list = []  # every controller made (one worker only)
+        self._made: list = []  # the controllers of the run going on (one worker only)
         self.qps = 0  # QPs solved in the recorded robot-steps
+        # QPs the "osqp+piqp" back-ends handed to PIQP and PIQP answers used; None once a
+        # run had another back-end or several workers
+        self.handed: dict | None = {"to_piqp": 0, "piqp_used": 0}
 
     def factory(self, config, goal, robot_id):
         """A controller from ``make`` whose ``step`` records its result's times."""
         controller = self.make(config, goal, robot_id)
-        self.controllers.append(controller)
+        self._made.append(controller)
         inner = controller.step
 
         def timed_step(*args, **kwargs):
@@ -90,6 +93,19 @@ class _Timings:
         self.wall += time.perf_counter() - started
         self.simulated += float(log.times[-1])
         self.runs.append(len(self.step) - before)
+        self._count_handovers(workers)
+
+    def _count_handovers(self, workers: int) -> None:
+        """Add the run's hand-overs to ``handed`` and let its controllers go."""
+        backends = [getattr(c, "backend", None) for c in self._made]
+        self._made = []
+        if self.handed is None:
+            return
+        if workers != 1 or not backends or not all(hasattr(b, "handovers") for b in backends):
+            self.handed = None
+            return
+        self.handed["to_piqp"] += sum(b.handovers for b in backends)
+        self.handed["piqp_used"] += sum(b.piqp_answers for b in backends)
 
     def per_step_minimum(self) -> dict | None:
         """Statistics of each robot-step's fastest time over the runs recorded so far.
@@ -114,12 +130,13 @@ class _Timings:
         )
 
     def handovers(self) -> dict | None:
-        """``{"qps", "to_piqp"}``: the QPs solved and those the ``"osqp+piqp"`` back-end
-        handed to PIQP; None for other back-ends, or with several workers."""
-        counts = [getattr(getattr(c, "backend", None), "handovers", None) for c in self.controllers]
-        if not counts or None in counts:
+        """``{"qps", "to_piqp", "piqp_used"}``: the QPs solved, the hand-overs of the
+        ``"osqp+piqp"`` back-ends to PIQP (a QP solved again centred on the robot can be
+        handed over twice) and the PIQP answers used; None for other back-ends, or with
+        several workers."""
+        if self.handed is None or not self.runs:
             return None
-        return {"qps": self.qps, "to_piqp": int(sum(counts))}
+        return {"qps": self.qps, **self.handed}
 
     def row(self, scenario: Scenario, solver: str, workers: int = 1) -> dict:
         """The statistics over every recorded robot-step (``bench_scenario``'s layout)."""
@@ -292,7 +309,10 @@ def table(rows: list[dict]) -> str:
         )
         wall = f"wall {r['wall_per_simulated_s']:.2f} s per simulated second"
         if (handed := r.get("handovers")) is not None:
-            wall += f"; PIQP took {handed['to_piqp']} of {handed['qps']} QPs"
+            wall += (
+                f"; {handed['to_piqp']} of {handed['qps']} QPs handed to PIQP "
+                f"({handed['piqp_used']} answers used)"
+            )
         least = r["per_step_min"]
         if least is not None:
             lines.append(

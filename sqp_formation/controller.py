@@ -471,7 +471,8 @@ class SQPController(ControllerBase, Operations):
         OSQP calls solved can fail our residual check for no other reason. Then a
         world-coordinate solve that fails the check is solved once more centred on the
         robot (the same QP); its times and iterations are added to the first's. Under
-        ``solver.time_limit`` each of the two solves has that limit.
+        ``solver.time_limit`` each of the two solves has that limit (with ``"osqp+piqp"``
+        its OSQP part: a PIQP solve after it is not limited).
         """
         qp = self.qp
         if not self._robot_origin:

@@ -56,8 +56,9 @@ def test_bench_counts_the_qps_handed_to_piqp():
     row = bench.bench_scenario(scenario, repeats=1)
     handed = row["handovers"]
     assert handed["qps"] == row["samples"]  # one QP per robot-step (real-time iteration)
-    assert 0 < handed["to_piqp"] < handed["qps"]
-    assert f"PIQP took {handed['to_piqp']} of {handed['qps']} QPs" in bench.table([row])
+    assert 0 < handed["piqp_used"] <= handed["to_piqp"] < handed["qps"]
+    line = f"{handed['to_piqp']} of {handed['qps']} QPs handed to PIQP ({handed['piqp_used']}"
+    assert line in bench.table([row])
     assert bench.bench_scenario(_short(), repeats=1)["handovers"] is None  # plain OSQP
 
 

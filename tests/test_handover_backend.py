@@ -13,7 +13,7 @@ from sims.scenario import load_scenario
 from sims.simulator import simulate
 from sqp_formation.config import SolverConfig
 from sqp_formation.controller import SQPController
-from sqp_formation.errors import ConfigError
+from sqp_formation.errors import ConfigError, DimensionError
 from sqp_formation.handover_backend import HandoverBackend
 from sqp_formation.osqp_backend import OSQPBackend
 from sqp_formation.piqp_backend import PIQPBackend
@@ -90,7 +90,7 @@ def test_solved_qps_are_osqps_and_the_others_piqps(captured):
         np.testing.assert_array_equal(ours.x, piqp.x)
         np.testing.assert_array_equal(ours.y, piqp.y)
         assert ours.iterations == osqp.iterations + piqp.iterations
-    assert handed == handover.handovers
+    assert handed == handover.handovers == handover.piqp_answers
     assert 0 < handed < len(log)  # both paths taken (swap4: 18 of 48, pentagon: 3 of 62)
 
 
@@ -139,29 +139,73 @@ def test_a_piqp_that_raises_or_fails_leaves_osqps_answer(captured, monkeypatch):
     def fails(self, *args):
         return dataclasses.replace(osqp, status=SolveStatus.NUMERICAL_ERROR, x=osqp.x * np.nan)
 
-    for broken in (raises, fails):
+    for broken, piqp_iterations in ((raises, 0), (fails, osqp.iterations)):
         monkeypatch.setattr(PIQPBackend, "solve", broken)
         backend = HandoverBackend(qp, settings)
         ours = backend.solve(warm_x, warm_y, True)
-        assert backend.handovers == 1
+        assert backend.handovers == 1 and backend.piqp_answers == 0
         assert ours.status is osqp.status
         np.testing.assert_array_equal(ours.x, osqp.x)
+        assert ours.iterations == osqp.iterations + piqp_iterations  # PIQP's work counted
+
+
+def test_a_piqp_that_finds_the_structure_broken_raises(captured, monkeypatch):
+    qp, settings, warm_x, warm_y = _one_hard_qp(captured)
+
+    def broken(self, *args):
+        raise DimensionError("a variable-bound row of A no longer has coefficient 1")
+
+    monkeypatch.setattr(PIQPBackend, "solve", broken)
+    with pytest.raises(DimensionError):
+        HandoverBackend(qp, settings).solve(warm_x, warm_y, True)
+
+
+def _patched_osqp(monkeypatch, answer, statuses, solver_time=None):
+    """OSQPBackend.solve returning ``answer`` with the next of ``statuses`` each call."""
+    queue = list(statuses)
+
+    def solve(self, *args):
+        status = queue.pop(0)
+        time = answer.solver_time if solver_time is None else solver_time
+        return dataclasses.replace(answer, status=status, solver_time=time)
+
+    monkeypatch.setattr(OSQPBackend, "solve", solve)
 
 
 def test_a_time_limit_or_an_interrupt_ends_the_solve(captured, monkeypatch):
     qp, settings, warm_x, warm_y = _one_hard_qp(captured)
-    backend = HandoverBackend(qp, dataclasses.replace(settings, time_limit=1e-9))
+    answer = OSQPBackend(qp, settings).solve(warm_x, warm_y, True)
+    backend = HandoverBackend(qp, settings)  # no time limit
+    _patched_osqp(monkeypatch, answer, [SolveStatus.TIME_LIMIT, SolveStatus.INTERRUPTED])
     assert backend.solve(warm_x, warm_y, True).status is SolveStatus.TIME_LIMIT
-    answer = backend.osqp.solve(warm_x, warm_y, True)
-    monkeypatch.setattr(
-        OSQPBackend, "solve", lambda *a: dataclasses.replace(answer, status=SolveStatus.INTERRUPTED)
-    )
     assert backend.solve(warm_x, warm_y, True).status is SolveStatus.INTERRUPTED
-    # OSQP stopped at its iteration limit with the time used up: no time left for PIQP
-    late = dataclasses.replace(answer, status=SolveStatus.MAX_ITER, solver_time=1.0)
-    monkeypatch.setattr(OSQPBackend, "solve", lambda *a: late)
-    assert backend.solve(warm_x, warm_y, True) is late
     assert backend.handovers == 0
+    # under a time limit: no hand-over once OSQP has used it up, one while time is left
+    limited = HandoverBackend(qp, dataclasses.replace(settings, time_limit=0.5))
+    _patched_osqp(monkeypatch, answer, [SolveStatus.MAX_ITER], solver_time=0.5)
+    assert limited.solve(warm_x, warm_y, True).status is SolveStatus.MAX_ITER
+    assert limited.handovers == 0
+    _patched_osqp(monkeypatch, answer, [SolveStatus.MAX_ITER], solver_time=0.1)
+    assert limited.solve(warm_x, warm_y, True).status is SolveStatus.SOLVED
+    assert limited.handovers == limited.piqp_answers == 1
+
+
+def test_piqp_gets_a_hessian_rewritten_while_osqp_solved(captured, monkeypatch):
+    """Hand-over, then a QP OSQP solves with a new P, then a hand-over whose own flag says
+    P is unchanged: PIQP must still get the new P (its answer is a fresh PIQP's)."""
+    qp, settings, warm_x, warm_y = _one_hard_qp(captured)
+    answer = OSQPBackend(qp, settings).solve(warm_x, warm_y, True)
+    backend = HandoverBackend(qp, settings)
+    _patched_osqp(monkeypatch, answer, [SolveStatus.MAX_ITER, SolveStatus.SOLVED] * 2)
+    before = backend.solve(warm_x, warm_y, True).x
+    qp.P.data *= 4.0  # still convex; a different optimum
+    backend.solve(warm_x, warm_y, True)  # OSQP "solves": PIQP does not see this P
+    ours = backend.solve(warm_x, warm_y, False)
+    assert backend.handovers == 2
+    fresh = PIQPBackend(qp, settings).solve(None, None, True)
+    scale = max(1.0, np.abs(fresh.x).max())
+    assert np.abs(fresh.x - before).max() > 1e-3 * scale  # the new P moves the optimum
+    assert np.abs(ours.x - fresh.x).max() <= 1e-8 * scale
 
 
 def test_handover_iterations_is_validated():

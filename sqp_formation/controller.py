@@ -25,6 +25,7 @@ thesis's costs on phi, Delta v and Delta phi become Gauss–Newton terms
 (``terms.polar``); commands and plans are reported in the thesis's inputs.
 """
 
+import importlib.util
 import time
 from collections.abc import Sequence
 from dataclasses import replace
@@ -37,6 +38,7 @@ from sqp_formation.config import ControllerConfig
 from sqp_formation.controller_base import ControllerBase
 from sqp_formation.drivers import DRIVERS, Drive, TermSetup
 from sqp_formation.drivers.base import Operations
+from sqp_formation.errors import ConfigError
 from sqp_formation.messages import PlanMessage
 from sqp_formation.mpc_qp import MPCQuadraticProgram
 from sqp_formation.neighbours import NeighbourPlans
@@ -59,9 +61,19 @@ _TINY_SPEED = np.array(1e-12)
 
 def _native_backend(name: str):
     """The back-end factory ``f(qp, solver_config)`` for ``SolverConfig.backend``: our
-    persistent OSQP, PIQP or OSQP-then-PIQP back-ends, else qpsolvers' solver of that name."""
+    persistent OSQP, PIQP or OSQP-then-PIQP back-ends, else qpsolvers' solver of that name.
+
+    Raises
+    ------
+    ConfigError : ``backend`` names PIQP (``"piqp"``, ``"osqp+piqp"``) and PIQP is not
+        installed
+    """
     if name == "osqp":
         return OSQPBackend
+    if name in ("piqp", "osqp+piqp") and importlib.util.find_spec("piqp") is None:
+        raise ConfigError(
+            "solver.backend", f"{name!r} needs PIQP: pip install 'sqp-formation[solvers]'"
+        )
     if name == "osqp+piqp":
         from sqp_formation.handover_backend import HandoverBackend
 

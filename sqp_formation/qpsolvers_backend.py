@@ -6,6 +6,7 @@ solver sets itself up anew, without warm start. The solution then goes through t
 acceptance test as OSQP's (``osqp_backend.check_solution``).
 """
 
+import importlib.util
 import time
 
 import numpy as np
@@ -19,14 +20,17 @@ from sqp_formation.status import SolveStatus
 
 
 def installed_solvers() -> list[str]:
-    """Names of the QP solvers qpsolvers finds installed, plus our native ``osqp`` and,
-    with PIQP installed, ``osqp+piqp``."""
-    import qpsolvers
-
-    names = set(qpsolvers.available_solvers) | {"osqp"}
-    if "piqp" in names:
-        names.add("osqp+piqp")
-    return sorted(names)
+    """Names of the QP back-ends installed: our native ``osqp``; ``piqp`` and
+    ``osqp+piqp`` when PIQP is installed; every solver qpsolvers finds, when qpsolvers is
+    (both are the ``[solvers]`` extra)."""
+    names = {"osqp"}
+    if importlib.util.find_spec("piqp") is not None:
+        names |= {"piqp", "osqp+piqp"}
+    try:
+        import qpsolvers
+    except ImportError:
+        return sorted(names)
+    return sorted(names | set(qpsolvers.available_solvers))
 
 
 def check_solver_name(name: str) -> str:
@@ -50,12 +54,12 @@ class QpsolversBackend:
     """
 
     def __init__(self, qp: MPCQuadraticProgram, settings: SolverConfig, solver: str):
+        self.name = check_solver_name(solver)  # before the import: qpsolvers may be absent
         import qpsolvers
 
         self._qpsolvers = qpsolvers
         self.qp = qp
         self.settings = settings
-        self.name = check_solver_name(solver)
         self._options = {}
         if solver == "clarabel":
             eps = min(settings.eps_abs, 1e-6)

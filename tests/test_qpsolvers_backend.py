@@ -47,3 +47,25 @@ def test_unknown_solver_is_an_error_listing_the_installed_ones():
     )
     assert out.returncode == 2
     assert len(out.stderr.strip().splitlines()) == 1 and "installed:" in out.stderr
+
+
+def test_without_the_solvers_extra_only_osqp_is_installed(monkeypatch, capsys):
+    """The core install (numpy, scipy, osqp): ``--solver`` still works for osqp and names
+    the field for the others, without a traceback."""
+    from sims.cli import main
+    from sqp_formation import ControllerConfig, SolverConfig, SQPController
+
+    monkeypatch.setitem(sys.modules, "qpsolvers", None)  # import raises ImportError
+    monkeypatch.setitem(sys.modules, "piqp", None)
+    assert installed_solvers() == ["osqp"]
+    with pytest.raises(ConfigError, match=r"^solver: unknown or not installed: 'clarabel'"):
+        check_solver_name("clarabel")
+    for name in ("piqp", "osqp+piqp"):
+        config = ControllerConfig(solver=SolverConfig(backend=name))
+        with pytest.raises(ConfigError, match=r"^solver\.backend: .*needs PIQP"):
+            SQPController(config, goal=(1.0, 0.0, 0.0))
+    with pytest.raises(ConfigError, match=r"^solver: .*'clarabel'"):
+        SQPController(ControllerConfig(solver=SolverConfig(backend="clarabel")), (1.0, 0.0, 0.0))
+    assert main(["run", "single", "--solver", "osqp+piqp"]) == 2
+    assert "osqp+piqp" in capsys.readouterr().err
+    assert main(["run", "single", "--solver", "osqp"]) == 0

@@ -274,19 +274,13 @@ def bench_baseline(
     other["ratio_solver_median"] = (
         other["solver_time_ms"]["median"] / mine["solver_time_ms"]["median"]
     )
-    other["ratio_step_min_median"] = ratio_of_minima(mine, other)
+    other["ratio_step_min_median"] = minima_ratio(mine["per_step_min"], other["per_step_min"])
     return mine, other
-
-
-def ratio_of_minima(base: dict, other: dict) -> float | None:
-    """``other``'s per-step-minimum step median over ``base``'s (two result rows), or None
-    where either has none (one repeat, runs that differ, or a row from before it)."""
-    return minima_ratio(base.get("per_step_min"), other.get("per_step_min"))
 
 
 def minima_ratio(base: dict | None, other: dict | None) -> float | None:
     """``other``'s step median over ``base``'s (two ``per_step_minima``), or None where
-    either is None."""
+    either is None (one repeat, or runs that are not one closed loop)."""
     if not base or not other:
         return None
     return other["step_time_ms"]["median"] / base["step_time_ms"]["median"]

@@ -12,58 +12,18 @@ from sims.metrics import run_metrics
 from sims.scenario import load_scenario
 from sims.simulator import simulate
 from sqp_formation.config import SolverConfig
-from sqp_formation.controller import SQPController
 from sqp_formation.errors import ConfigError, DimensionError
 from sqp_formation.handover_backend import HandoverBackend
 from sqp_formation.osqp_backend import OSQPBackend
 from sqp_formation.piqp_backend import PIQPBackend
 from sqp_formation.status import SolveStatus
-
-
-class _Recorder(OSQPBackend):
-    """OSQP as the closed loop runs it, keeping every QP's values, warm start and
-    Hessian flag."""
-
-    def __init__(self, qp, settings, log):
-        super().__init__(qp, settings)
-        self.log = log
-
-    def solve(self, warm_x, warm_y, hessian_changed):
-        qp = self.qp
-        values = (qp.P.data.copy(), qp.q.copy(), qp.A.data.copy(), qp.l.copy(), qp.u.copy())
-        warm_y = None if warm_y is None else warm_y.copy()
-        self.log.append((values, warm_x.copy(), warm_y, hessian_changed))
-        return super().solve(warm_x, warm_y, hessian_changed)
-
-
-def _capture(name: str):
-    """Robot 0's QP object and its log of (values, warm_x, warm_y, hessian_changed) from a
-    closed loop of scenario ``name`` at the defaults (plain OSQP)."""
-    log, qps = [], []
-
-    def factory(config, goal, robot_id):
-        def backend(qp, settings):
-            if robot_id == 0:
-                qps.append(qp)
-                return _Recorder(qp, settings, log)
-            return OSQPBackend(qp, settings)
-
-        return SQPController(config, goal, robot_id, backend=backend)
-
-    scenario = load_scenario(name).with_solver("osqp")
-    simulate(scenario, controller_factory=factory)
-    assert len(qps) == 1 and len(log) > 10
-    return qps[0], log
+from tests.closed_loop_qps import capture, load
 
 
 @pytest.fixture(scope="module", params=["swap4", "pentagon"])
 def captured(request):
-    return _capture(request.param)
-
-
-def _load(qp, values) -> None:
-    P, q, A, lower, upper = values
-    qp.P.data[:], qp.q[:], qp.A.data[:], qp.l[:], qp.u[:] = P, q, A, lower, upper
+    qp, log, _ = capture(request.param)
+    return qp, log
 
 
 def test_solved_qps_are_osqps_and_the_others_piqps(captured):
@@ -74,7 +34,7 @@ def test_solved_qps_are_osqps_and_the_others_piqps(captured):
     piqp_alone = PIQPBackend(qp, settings)
     handed, piqp_p_current = 0, False
     for values, warm_x, warm_y, hessian in log:
-        _load(qp, values)
+        load(qp, values)
         ours = handover.solve(warm_x, warm_y, hessian)
         osqp = osqp_alone.solve(warm_x, warm_y, hessian)
         piqp_p_current &= not hessian
@@ -101,7 +61,7 @@ def test_piqp_gets_the_hessian_that_changed_while_osqp_solved(captured):
     handover = HandoverBackend(qp, qp.config.solver)
     compared = 0
     for values, warm_x, warm_y, hessian in log:
-        _load(qp, values)
+        load(qp, values)
         before = handover.handovers
         ours = handover.solve(warm_x, warm_y, hessian)
         if handover.handovers == before or ours.status is not SolveStatus.SOLVED:
@@ -118,7 +78,7 @@ def _one_hard_qp(captured):
     qp, log = captured
     settings = dataclasses.replace(qp.config.solver, handover_iterations=25)
     for values, warm_x, warm_y, _hessian in log:
-        _load(qp, values)
+        load(qp, values)
         if (
             OSQPBackend(qp, dataclasses.replace(settings, max_iter=25))
             .solve(warm_x, warm_y, True)

@@ -17,24 +17,9 @@ from sqp_formation.osqp_backend import OSQPBackend
 from sqp_formation.piqp_backend import PIQPBackend, map_status
 from sqp_formation.qpsolvers_backend import QpsolversBackend
 from sqp_formation.status import SolveStatus
+from tests.closed_loop_qps import capture, load
 
 TIGHT = SolverConfig(eps_abs=1e-8, eps_rel=1e-8, max_iter=200000, refine_eps_rel=0.0)
-
-
-class _Recorder(OSQPBackend):
-    """OSQP as the closed loop uses it (warm-started), keeping a copy of every QP it is
-    given and of its solution."""
-
-    def __init__(self, qp, settings, log, solutions):
-        super().__init__(qp, settings)
-        self.log, self.solutions = log, solutions
-
-    def solve(self, warm_x, warm_y, hessian_changed):
-        qp = self.qp
-        self.log.append((qp.P.data.copy(), qp.q.copy(), qp.A.data.copy(), qp.l.copy(), qp.u.copy()))
-        solution = super().solve(warm_x, warm_y, hessian_changed)
-        self.solutions.append(solution)
-        return solution
 
 
 _OSQP_SOLUTIONS: dict[int, list] = {}  # id(qp) -> OSQP's solutions in the closed loop
@@ -43,31 +28,14 @@ _OSQP_SOLUTIONS: dict[int, list] = {}  # id(qp) -> OSQP's solutions in the close
 def _capture(name: str, settings: tuple = ()):
     """Robot 0's QP object and the values of every QP it solved in a closed loop of
     scenario ``name`` with ``settings`` (``--set`` assignments)."""
-    log, qps, solutions = [], [], []
-
-    def factory(config, goal, robot_id):
-        def backend(qp, settings):
-            if robot_id == 0:
-                qps.append(qp)
-                return _Recorder(qp, settings, log, solutions)
-            return OSQPBackend(qp, settings)
-
-        return SQPController(config, goal, robot_id, backend=backend)
-
-    simulate(load_scenario(name).with_settings(list(settings)), controller_factory=factory)
-    assert len(qps) == 1 and len(log) > 10
-    _OSQP_SOLUTIONS[id(qps[0])] = solutions
-    return qps[0], log
+    qp, log, solutions = capture(name, settings)
+    _OSQP_SOLUTIONS[id(qp)] = solutions
+    return qp, [entry.values for entry in log]
 
 
 @pytest.fixture(scope="module", params=["swap4", "obstacle", "pentagon"])
 def captured(request):
     return _capture(request.param)
-
-
-def _load(qp, values) -> None:
-    P, q, A, lower, upper = values
-    qp.P.data[:], qp.q[:], qp.A.data[:], qp.l[:], qp.u[:] = P, q, A, lower, upper
 
 
 def _objective(qp, z) -> float:
@@ -93,7 +61,7 @@ def test_matches_clarabel_on_closed_loop_qps(captured):
     piqp_backend = PIQPBackend(qp, TIGHT)
     clarabel = QpsolversBackend(qp, TIGHT, "clarabel")
     for values in log:
-        _load(qp, values)
+        load(qp, values)
         ours = piqp_backend.solve(None, None, hessian_changed=True)
         reference = clarabel.solve(None, None, hessian_changed=True)
         assert ours.status is SolveStatus.SOLVED and reference.status is SolveStatus.SOLVED
@@ -108,7 +76,7 @@ def test_default_settings_are_close_to_the_optimum(captured):
     clarabel = QpsolversBackend(qp, TIGHT, "clarabel")
     gaps = {"piqp": [], "osqp": []}
     for values, theirs in zip(log, _OSQP_SOLUTIONS[id(qp)], strict=True):
-        _load(qp, values)
+        load(qp, values)
         ours = piqp_backend.solve(None, None, hessian_changed=True)
         assert ours.status is SolveStatus.SOLVED and theirs.status.usable
         assert ours.iterations <= 30
@@ -125,7 +93,7 @@ def test_duals_are_in_our_row_order_with_osqp_signs(captured):
     qp, log = captured
     piqp_backend, osqp_backend = PIQPBackend(qp, TIGHT), OSQPBackend(qp, TIGHT)
     for values in log[::4]:
-        _load(qp, values)
+        load(qp, values)
         ours = piqp_backend.solve(None, None, hessian_changed=True)
         theirs = osqp_backend.solve(np.zeros(qp.n), None, hessian_changed=True)
         z, y = ours.x, ours.y
@@ -149,7 +117,7 @@ def test_update_after_setup_equals_a_fresh_setup(captured):
     qp, log = captured
     persistent = PIQPBackend(qp, qp.config.solver)
     for values in log:
-        _load(qp, values)
+        load(qp, values)
         updated = persistent.solve(None, None, hessian_changed=True)
         fresh = PIQPBackend(qp, qp.config.solver).solve(None, None, hessian_changed=True)
         assert updated.status is fresh.status is SolveStatus.SOLVED
@@ -162,7 +130,7 @@ def test_update_after_setup_equals_a_fresh_setup(captured):
 def test_an_unchanged_hessian_is_not_resent(captured):
     qp, log = captured
     backend = PIQPBackend(qp, TIGHT)
-    _load(qp, log[-1])
+    load(qp, log[-1])
     first = backend.solve(None, None, hessian_changed=True)
     P_values = qp.P.data.copy()
     qp.P.data[:] *= 2.0  # not sent: PIQP keeps the P of the first solve
@@ -176,7 +144,7 @@ def test_an_unchanged_hessian_is_not_resent(captured):
 def test_an_infeasible_qp_is_primal_infeasible(captured):
     qp, log = captured
     backend = PIQPBackend(qp, qp.config.solver)
-    _load(qp, log[len(log) // 2])
+    load(qp, log[len(log) // 2])
     assert backend.solve(None, None, hessian_changed=True).status is SolveStatus.SOLVED
     # one speed-polygon row asks for 100 m/s while the input bounds allow v_max
     row = qp.speed_rows[0, 0]
@@ -184,7 +152,7 @@ def test_an_infeasible_qp_is_primal_infeasible(captured):
     result = backend.solve(None, None, hessian_changed=True)
     assert result.status is SolveStatus.PRIMAL_INFEASIBLE
     assert not result.status.usable
-    _load(qp, log[len(log) // 2])  # and the next feasible QP solves again
+    load(qp, log[len(log) // 2])  # and the next feasible QP solves again
     assert backend.solve(None, None, hessian_changed=True).status is SolveStatus.SOLVED
 
 
@@ -199,7 +167,7 @@ def test_rows_without_bounds_give_no_warning_on_stderr(name, settings, capfd):
     backend = PIQPBackend(qp, qp.config.solver)
     free_rows = 0
     for values in log:
-        _load(qp, values)
+        load(qp, values)
         free_rows += int(np.sum((qp.l <= -INF) & (qp.u >= INF)))
         assert backend.solve(None, None, hessian_changed=True).status is SolveStatus.SOLVED
     assert free_rows > 0  # inactive half-plane slots: PIQP would warn at every update
@@ -210,16 +178,16 @@ def test_rows_without_bounds_give_no_warning_on_stderr(name, settings, capfd):
 def test_misuse_is_an_error(captured):
     qp, log = captured
     backend = PIQPBackend(qp, qp.config.solver)
-    _load(qp, log[0])
+    load(qp, log[0])
     row = qp.dyn_rows[0, 0]
     qp.u[row] = qp.l[row] + 1.0  # a dynamics row may not become an inequality
     with pytest.raises(DimensionError, match="not an equality"):
         backend.solve(None, None, hessian_changed=True)
-    _load(qp, log[0])
+    load(qp, log[0])
     qp.A.data[backend._bound_position[0]] = 2.0
     with pytest.raises(DimensionError, match="coefficient 1"):
         backend.solve(None, None, hessian_changed=True)
-    _load(qp, log[0])
+    load(qp, log[0])
 
 
 def test_every_piqp_status_has_ours():
@@ -242,7 +210,7 @@ def test_every_piqp_status_has_ours():
 def test_max_iter_is_a_status_not_an_error(captured):
     qp, log = captured
     backend = PIQPBackend(qp, SolverConfig(eps_abs=1e-9, eps_rel=1e-9, max_iter=2))
-    _load(qp, log[-1])
+    load(qp, log[-1])
     result = backend.solve(None, None, hessian_changed=True)
     assert result.status is SolveStatus.MAX_ITER and result.iterations == 2
 
@@ -270,7 +238,7 @@ def test_the_robot_centred_qp_gives_the_same_optimum(captured):
     qp, log = captured
     world, centred = PIQPBackend(qp, TIGHT), PIQPBackend(qp, TIGHT)
     for values in log[::5]:
-        _load(qp, values)
+        load(qp, values)
         reference = world.solve(None, None, hessian_changed=True)
         offset = qp.origin_offset(qp.l[qp.init_rows[:2]])  # the measured position
         with qp.shifted(offset):

@@ -168,6 +168,10 @@ class SolverConfig:
         for ``check_termination``'s
     handover_iterations : ``"osqp+piqp"``: OSQP's ADMM iterations per solve before PIQP
         takes the QP
+    piqp_eps : PIQP's tolerances (``"piqp"`` and ``"osqp+piqp"``): its absolute and
+        relative residual and duality-gap tolerances all take this value. Tighter than
+        ``eps_abs``: an interior-point answer at 1e-3 can wander along directions the
+        linearised cost hardly charges and the true cost does
     """
 
     backend: str = "osqp"
@@ -186,6 +190,7 @@ class SolverConfig:
     refine_eps_rel: float = 2e-4
     refine_check_termination: int | None = None
     handover_iterations: int = 50
+    piqp_eps: float = 1e-6
 
     def __post_init__(self):
         choice("origin", self.origin, ("world", "robot"))
@@ -198,6 +203,7 @@ class SolverConfig:
         integer("scaling", self.scaling, minimum=0)
         integer("check_termination", self.check_termination, minimum=1)
         integer("handover_iterations", self.handover_iterations, minimum=1)
+        positive("piqp_eps", self.piqp_eps)
         if self.refine_check_termination is not None:
             integer("refine_check_termination", self.refine_check_termination, minimum=1)
         positive("rho", self.rho)

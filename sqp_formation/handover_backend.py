@@ -50,8 +50,8 @@ class HandoverBackend:
     ----------
     qp : the QP whose pattern is fixed; both back-ends read its value buffers
     settings : as for ``OSQPBackend``; OSQP's ``max_iter`` becomes
-        ``min(max_iter, handover_iterations)``, PIQP reads ``eps_abs``, ``eps_rel``,
-        ``max_iter`` and the acceptance test's settings
+        ``min(max_iter, handover_iterations)``, PIQP reads ``piqp_eps``, ``max_iter``
+        and the acceptance test's settings
 
     Attributes
     ----------

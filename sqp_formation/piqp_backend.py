@@ -90,7 +90,7 @@ class PIQPBackend:
         The fixed-pattern QP whose value buffers (``P.data``, ``q``, ``A.data``, ``l``,
         ``u``) are read at every solve.
     settings : SolverConfig
-        ``eps_abs`` and ``eps_rel`` are PIQP's residual and duality-gap tolerances;
+        ``piqp_eps`` is PIQP's residual and duality-gap tolerance (absolute and relative);
         ``max_iter`` lowers PIQP's own limit (250 interior-point iterations);
         ``residual_tolerance`` and ``max_abs_value`` drive our acceptance test. The
         OSQP-only settings (``polish``, ``adaptive_rho``, ``refine_eps_rel`` and
@@ -150,10 +150,9 @@ class PIQPBackend:
         piqp_settings = self._solver.settings
         piqp_settings.verbose = False
         piqp_settings.compute_timings = True
-        piqp_settings.eps_abs = settings.eps_abs
-        piqp_settings.eps_rel = settings.eps_rel
-        piqp_settings.eps_duality_gap_abs = settings.eps_abs
-        piqp_settings.eps_duality_gap_rel = settings.eps_rel
+        eps = settings.piqp_eps
+        piqp_settings.eps_abs = piqp_settings.eps_rel = eps
+        piqp_settings.eps_duality_gap_abs = piqp_settings.eps_duality_gap_rel = eps
         piqp_settings.max_iter = min(int(settings.max_iter), PIQP_MAX_ITER)
         # PIQP re-runs its Ruiz scaling at every update (``preconditioner_reuse_on_update``
         # off): keeping the first QP's scaling saved no time per solve on captured swap4

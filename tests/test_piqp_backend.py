@@ -19,7 +19,7 @@ from sqp_formation.qpsolvers_backend import QpsolversBackend
 from sqp_formation.status import SolveStatus
 from tests.closed_loop_qps import capture, load
 
-TIGHT = SolverConfig(eps_abs=1e-8, eps_rel=1e-8, max_iter=200000, refine_eps_rel=0.0)
+TIGHT = SolverConfig(eps_abs=1e-8, eps_rel=1e-8, max_iter=200000, refine_eps_rel=0.0, piqp_eps=1e-8)
 
 
 _OSQP_SOLUTIONS: dict[int, list] = {}  # id(qp) -> OSQP's solutions in the closed loop
@@ -84,9 +84,10 @@ def test_default_settings_are_close_to_the_optimum(captured):
         f_ref = _objective(qp, clarabel.solve(None, None, True).x)
         for name, solution in (("piqp", ours), ("osqp", theirs)):
             gaps[name].append(abs(_objective(qp, solution.x) - f_ref) / max(1.0, abs(f_ref)))
-    # PIQP at eps 1e-3 within 0.5 % of the optimal cost on every QP (measured: 3.3e-3 at
-    # worst); OSQP as the loop ran it (warm-started), for scale, reaches 2 % on one
-    assert max(gaps["piqp"]) <= 5e-3
+    # PIQP at piqp_eps (1e-6) within 5e-6 of the optimal cost on every QP (measured: 7e-7
+    # at worst; at 1e-3, 1.6e-3); OSQP as the loop ran it (warm-started), for scale,
+    # reaches 2 % on one
+    assert max(gaps["piqp"]) <= 5e-6
 
 
 def test_duals_are_in_our_row_order_with_osqp_signs(captured):
@@ -122,9 +123,11 @@ def test_update_after_setup_equals_a_fresh_setup(captured):
         fresh = PIQPBackend(qp, qp.config.solver).solve(None, None, hessian_changed=True)
         assert updated.status is fresh.status is SolveStatus.SOLVED
         assert updated.iterations == fresh.iterations
-        # the same factorisation up to rounding: multipliers of ~1e3 differ in their last bits
-        np.testing.assert_allclose(updated.x, fresh.x, rtol=1e-10, atol=1e-9)
-        np.testing.assert_allclose(updated.y, fresh.y, rtol=1e-10, atol=1e-9)
+        # the same factorisation up to rounding, which the interior point's last, ill-
+        # conditioned iterations amplify in the multipliers: at piqp_eps 1e-6 swap4's
+        # differ by up to 2.1e-7 (7.9e-9 of their size); x within 1e-9
+        np.testing.assert_allclose(updated.x, fresh.x, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(updated.y, fresh.y, rtol=1e-7, atol=1e-6)
 
 
 def test_an_unchanged_hessian_is_not_resent(captured):
@@ -209,7 +212,7 @@ def test_every_piqp_status_has_ours():
 
 def test_max_iter_is_a_status_not_an_error(captured):
     qp, log = captured
-    backend = PIQPBackend(qp, SolverConfig(eps_abs=1e-9, eps_rel=1e-9, max_iter=2))
+    backend = PIQPBackend(qp, SolverConfig(piqp_eps=1e-9, max_iter=2))
     load(qp, log[-1])
     result = backend.solve(None, None, hessian_changed=True)
     assert result.status is SolveStatus.MAX_ITER and result.iterations == 2
@@ -249,3 +252,28 @@ def test_the_robot_centred_qp_gives_the_same_optimum(captured):
         assert abs(_objective(qp, z) - f_ref) <= 1e-6 * max(1.0, abs(f_ref))
         Az = qp.matvec(z)
         assert max(0.0, float(np.max(np.maximum(qp.l - Az, Az - qp.u)))) <= 1e-6
+
+
+def test_piqp_eps_sets_piqps_tolerances_and_eps_abs_does_not():
+    qp, _ = _capture("obstacle")
+    settings = PIQPBackend(qp, SolverConfig(eps_abs=1e-2, eps_rel=1e-2, piqp_eps=3e-6))
+    s = settings._solver.settings
+    assert s.eps_abs == s.eps_rel == s.eps_duality_gap_abs == s.eps_duality_gap_rel == 3e-6
+    with pytest.raises(Exception, match="piqp_eps"):
+        SolverConfig(piqp_eps=0.0)
+
+
+def test_the_real_time_iteration_with_piqp_is_within_5_percent_where_robots_arrive():
+    """``compare swap4 --solver piqp``'s samples at steps 2 and 42 (robots about to arrive).
+    At OSQP's tolerance (1e-3) PIQP's plan for robot 0 at step 42 turned its direction of
+    travel by up to 3.18 rad between stages: a true cost 9 x the reference's, for a QP
+    objective 0.03 % above the QP's optimum (Clarabel's), so the linearised cost hardly
+    charges that turn. At ``piqp_eps`` every sampled plan is within 5 %."""
+    from sims.compare import open_loop
+
+    rows = open_loop(load_scenario("swap4").with_solver("piqp"), every=40, samples=2)
+    assert len(rows) == 8
+    solved = [row for row in rows if row["reference"]["status"] == "solved"]
+    assert len(solved) >= 6
+    for row in solved:
+        assert row["rti"]["cost_gap"] < 0.05, row

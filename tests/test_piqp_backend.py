@@ -11,7 +11,7 @@ from sims.scenario import load_scenario
 from sims.simulator import simulate
 from sqp_formation.config import SolverConfig
 from sqp_formation.controller import SQPController
-from sqp_formation.errors import DimensionError
+from sqp_formation.errors import ConfigError, DimensionError
 from sqp_formation.mpc_qp import INF
 from sqp_formation.osqp_backend import OSQPBackend
 from sqp_formation.piqp_backend import PIQPBackend, map_status
@@ -256,10 +256,10 @@ def test_the_robot_centred_qp_gives_the_same_optimum(captured):
 
 def test_piqp_eps_sets_piqps_tolerances_and_eps_abs_does_not():
     qp, _ = _capture("obstacle")
-    settings = PIQPBackend(qp, SolverConfig(eps_abs=1e-2, eps_rel=1e-2, piqp_eps=3e-6))
-    s = settings._solver.settings
+    backend = PIQPBackend(qp, SolverConfig(eps_abs=1e-2, eps_rel=1e-2, piqp_eps=3e-6))
+    s = backend._solver.settings
     assert s.eps_abs == s.eps_rel == s.eps_duality_gap_abs == s.eps_duality_gap_rel == 3e-6
-    with pytest.raises(Exception, match="piqp_eps"):
+    with pytest.raises(ConfigError, match="piqp_eps"):
         SolverConfig(piqp_eps=0.0)
 
 

@@ -258,7 +258,8 @@ def test_infeasible_hard_problem_uses_the_previous_plan_then_brakes():
     blocked = [Obstacle((q[0] + 0.05, q[1]), 0.5)]
     r = ctl.step(q, blocked)
     assert r.fallback == "shifted_plan" and not r.status.usable
-    np.testing.assert_allclose(r.command, good.plan_inputs[1])
+    # atol: a plan's steering angle of -4e-16 is flown as 0 (seen with osqp+piqp)
+    np.testing.assert_allclose(r.command, good.plan_inputs[1], atol=1e-12)
     fallbacks = [ctl.step(q, blocked).fallback for _ in range(5)]
     assert fallbacks[-1] == "brake"
     assert ctl.step(q, blocked).command[0] == 0.0

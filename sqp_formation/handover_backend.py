@@ -3,10 +3,11 @@
 OSQP's warm-started ADMM solves most of our QPs at its first or second termination check
 (25 or 50 iterations), but the QPs where the active set changes (a neighbour or an
 obstacle coming into reach, a crossing) take 100 to 600 iterations: the tail of the
-control step. PIQP's interior-point method takes 5 to 10 iterations on every QP, at a
-nearly constant cost close to OSQP's median one. So OSQP gets ``handover_iterations``
-iterations (its ``max_iter``, in each of its calls: the refinement continuation too); a
-QP it has not *solved* by then goes to a persistent PIQP back-end with the same values.
+control step. PIQP's interior-point method takes about 10 iterations (up to 14) on every
+QP at ``piqp_eps`` 1e-6, at a nearly constant cost close to OSQP's median one. So OSQP
+gets ``handover_iterations`` iterations (its ``max_iter``, in each of its calls: the
+refinement continuation too); a QP it has not *solved* by then goes to a persistent PIQP
+back-end with the same values.
 The others pay those iterations plus one PIQP solve, which bounds the step's tail.
 
 A QP OSQP solves in time is solved exactly as ``OSQPBackend`` with that ``max_iter``

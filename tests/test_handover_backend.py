@@ -168,6 +168,15 @@ def test_piqp_gets_a_hessian_rewritten_while_osqp_solved(captured, monkeypatch):
     assert np.abs(ours.x - fresh.x).max() <= 1e-8 * scale
 
 
+def test_piqp_runs_at_piqp_eps_and_osqp_at_eps_abs(captured):
+    qp, _ = captured
+    settings = SolverConfig(eps_abs=2e-3, eps_rel=2e-3, piqp_eps=3e-6)
+    backend = HandoverBackend(qp, settings)
+    s = backend.piqp._solver.settings
+    assert s.eps_abs == s.eps_rel == s.eps_duality_gap_abs == s.eps_duality_gap_rel == 3e-6
+    assert backend.osqp._solver.settings.eps_abs == 2e-3
+
+
 def test_handover_iterations_is_validated():
     with pytest.raises(ConfigError, match="handover_iterations"):
         SolverConfig(handover_iterations=0)

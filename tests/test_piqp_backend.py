@@ -124,8 +124,9 @@ def test_update_after_setup_equals_a_fresh_setup(captured):
         assert updated.status is fresh.status is SolveStatus.SOLVED
         assert updated.iterations == fresh.iterations
         # the same factorisation up to rounding, which the interior point's last, ill-
-        # conditioned iterations amplify in the multipliers: at piqp_eps 1e-6 swap4's
-        # differ by up to 2.1e-7 (7.9e-9 of their size); x within 1e-9
+        # conditioned iterations amplify in the multipliers: at piqp_eps 1e-6 they differ
+        # by up to 2.1e-7 (swap4), and one of obstacle's by 5e-7 of its size, so atol 1e-6
+        # decides; x agrees within 1e-9
         np.testing.assert_allclose(updated.x, fresh.x, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(updated.y, fresh.y, rtol=1e-7, atol=1e-6)
 

@@ -25,7 +25,6 @@ thesis's costs on phi, Delta v and Delta phi become Gauss–Newton terms
 (``terms.polar``); commands and plans are reported in the thesis's inputs.
 """
 
-import importlib.util
 import time
 from collections.abc import Sequence
 from dataclasses import replace
@@ -70,21 +69,21 @@ def _native_backend(name: str):
     """
     if name == "osqp":
         return OSQPBackend
-    if name in ("piqp", "osqp+piqp") and importlib.util.find_spec("piqp") is None:
+    from sqp_formation.qpsolvers_backend import PIQP_BACKENDS, QpsolversBackend, piqp_installed
+
+    if name not in PIQP_BACKENDS:
+        return lambda qp, settings: QpsolversBackend(qp, settings, name)
+    if not piqp_installed():
         raise ConfigError(
             "solver.backend", f"{name!r} needs PIQP: pip install 'sqp-formation[solvers]'"
         )
-    if name == "osqp+piqp":
-        from sqp_formation.handover_backend import HandoverBackend
-
-        return HandoverBackend
     if name == "piqp":
         from sqp_formation.piqp_backend import PIQPBackend
 
         return PIQPBackend
-    from sqp_formation.qpsolvers_backend import QpsolversBackend
+    from sqp_formation.handover_backend import HandoverBackend
 
-    return lambda qp, settings: QpsolversBackend(qp, settings, name)
+    return HandoverBackend
 
 
 def _dual_maps(qp: MPCQuadraticProgram) -> tuple:

@@ -18,14 +18,20 @@ from sqp_formation.mpc_qp import INF, MPCQuadraticProgram
 from sqp_formation.osqp_backend import check_solution
 from sqp_formation.status import SolveStatus
 
+PIQP_BACKENDS = ("piqp", "osqp+piqp")
+"""Our back-ends built on PIQP (``piqp_backend``, ``handover_backend``)."""
+
+
+def piqp_installed() -> bool:
+    """Whether PIQP (the ``[solvers]`` extra) can be imported."""
+    return importlib.util.find_spec("piqp") is not None
+
 
 def installed_solvers() -> list[str]:
     """Names of the QP back-ends installed: our native ``osqp``; ``piqp`` and
     ``osqp+piqp`` when PIQP is installed; every solver qpsolvers finds, when qpsolvers is
     (both are the ``[solvers]`` extra)."""
-    names = {"osqp"}
-    if importlib.util.find_spec("piqp") is not None:
-        names |= {"piqp", "osqp+piqp"}
+    names = {"osqp", *PIQP_BACKENDS} if piqp_installed() else {"osqp"}
     try:
         import qpsolvers
     except ImportError:

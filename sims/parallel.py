@@ -45,6 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sqp_formation.messages import MessageBatch
 from sqp_formation.validation import integer
 
 #: the longest wait for one reply of a worker (s); no control step of any controller comes
@@ -120,7 +121,9 @@ class SerialControllers(ControllerGroup):
 
 def _step_all(controllers: Sequence, k: int, states, obstacles, messages, active) -> list:
     """``controllers[j].step`` at step ``k`` with row j of ``states`` for every j with
-    ``active[j]`` (None for the others), in order: the serial group's and a worker's step."""
+    ``active[j]`` (None for the others), in order: the serial group's and a worker's step.
+    The controllers share one ``MessageBatch`` of ``messages`` (stacked once for all)."""
+    messages = MessageBatch(messages)
     return [
         ctl.step(states[j], obstacles, messages, k) if active[j] else None
         for j, ctl in enumerate(controllers)

@@ -30,6 +30,7 @@ numbers. ``PlanMessage.from_bytes`` rejects anything else with a one-line ``Valu
 """
 
 import struct
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -440,6 +441,91 @@ def _one_group(messages: list) -> bool:
             if m.indices.tobytes() != key:
                 return False
     return True
+
+
+STACKED_FROM = 16
+"""Receivers read a batch of at least this many messages through its stacked arrays
+(``MessageBatch``), a smaller one message by message, which is cheaper there."""
+
+
+class MessageBatch(Sequence):
+    """One step's received messages, read-only, with the arrays every receiver reads
+    stacked once.
+
+    A simulator stepping many robots in one process hands each of them the same messages;
+    each robot would read every message in Python (to cull them by distance, and in the
+    safety layer). A batch stacks, on first use and then for all of them:
+
+    - ``senders`` (C,): the sender ids;
+    - ``positions`` (C, 2): each message's first sample (x, y) (m);
+    - ``position_samples`` (C, K, 2): every sample's position, when all messages share one
+      layout (the same step and indices, ``layout_groups``); else None.
+
+    The arrays are read-only copies of the messages' values, so a computation on them gives
+    the same bits as one on the messages. Whatever takes messages takes any sequence of
+    ``PlanMessage``; ``as_batch`` wraps one.
+
+    Parameters
+    ----------
+    messages : the ``PlanMessage`` objects received this step, in the order received
+    """
+
+    __slots__ = ("_messages", "_one_layout", "_positions", "_samples", "_senders")
+
+    def __init__(self, messages: Iterable["PlanMessage"] = ()):
+        self._messages = tuple(messages)
+        self._senders = self._positions = self._samples = self._one_layout = None
+
+    def __len__(self) -> int:
+        return len(self._messages)
+
+    def __getitem__(self, index):
+        return self._messages[index]
+
+    def __iter__(self):
+        return iter(self._messages)
+
+    @property
+    def senders(self) -> np.ndarray:
+        """(C,) int64 sender ids."""
+        if self._senders is None:
+            self._senders = _read_only(
+                np.fromiter((m.sender for m in self._messages), np.int64, len(self._messages))
+            )
+        return self._senders
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(C, 2) each message's first sample (x, y) (m)."""
+        if self._positions is None:
+            first = [m.states[0, :2] for m in self._messages]
+            self._positions = _read_only(np.array(first) if first else np.zeros((0, 2)))
+        return self._positions
+
+    @property
+    def one_layout(self) -> bool:
+        """Whether every message has the first one's step and indices (True when empty)."""
+        if self._one_layout is None:
+            self._one_layout = not self._messages or _one_group(list(self._messages))
+        return self._one_layout
+
+    @property
+    def position_samples(self) -> np.ndarray | None:
+        """(C, K, 2) every sample's position (m) when ``one_layout`` and C > 0, else None."""
+        if self._samples is None and self._messages and self.one_layout:
+            self._samples = _read_only(np.array([m.states[:, :2] for m in self._messages]))
+        return self._samples
+
+
+def as_batch(messages: Iterable["PlanMessage"]) -> MessageBatch:
+    """``messages`` as a ``MessageBatch``: itself if it is one, else a new batch of them."""
+    return messages if isinstance(messages, MessageBatch) else MessageBatch(messages)
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    """``array``, made read-only."""
+    array.flags.writeable = False
+    return array
 
 
 @lru_cache(maxsize=256)

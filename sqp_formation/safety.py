@@ -89,7 +89,7 @@ import numpy as np
 
 from linearize import circle_halfplanes
 from sqp_formation.bvc import project_into_cells
-from sqp_formation.messages import PlanMessage, layout_groups
+from sqp_formation.messages import STACKED_FROM, PlanMessage, as_batch, layout_groups
 
 
 def buffered_cell(
@@ -381,14 +381,24 @@ class SafetyLayer:
 
     def _gather(self, messages, k: int):
         """``neighbours`` and the senders' ids (C,)."""
-        others = [m for m in messages if m.sender != self.robot_id]
-        if not others:
-            return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros(0, dtype=int)
         step = self.v_max * self.dt
-        groups = layout_groups(others)
+        batch = as_batch(messages)
+        if len(batch) >= STACKED_FROM:
+            samples = batch.position_samples  # one policy, all sent at the same step
+            others = batch.senders != self.robot_id
+            if samples is not None and others.any():
+                head = batch[int(np.argmax(others))]
+                return _group_positions(head, samples[others], batch.senders[others], k, step)
+        group = [m for m in batch if m.sender != self.robot_id]
+        if not group:
+            return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros(0, dtype=int)
+        groups = layout_groups(group)
         if len(groups) == 1:  # the usual case: one policy, all sent at the same step
-            return _group_positions(others, k, step)
-        parts = [_group_positions([others[c] for c in rows], k, step) for rows in groups]
+            return _group_positions(group[0], *_stacked(group), k, step)
+        parts = [
+            _group_positions(group[rows[0]], *_stacked([group[c] for c in rows]), k, step)
+            for rows in groups
+        ]
         return tuple(np.concatenate(column) for column in zip(*parts, strict=True))
 
     def velocity(
@@ -563,21 +573,27 @@ def _samples(message, k: int) -> tuple[int, int, int | None]:
     return i, age, j
 
 
-def _group_positions(group, k: int, step: float):
-    """``SafetyLayer._gather``'s figures for messages sent at the same step with the same
-    indices: positions (C, 2) at my step ``k``, margins (C,), shared positions at k + 1
-    (C, 2, NaN where none) and sender ids (C,); ``step`` is v_max dt (m)."""
-    i, age, j = _samples(group[0], k)
-    # (C, samples, 2): the positions only, so senders of another nx group together too
+def _stacked(group) -> tuple[np.ndarray, np.ndarray]:
+    """The positions of every sample (C, K, 2) and the sender ids (C,) of messages sharing
+    one layout: the positions only, so senders of another nx group together too."""
     states = np.array([m.states[:, :2] for m in group], dtype=float)
-    senders = np.array([m.sender for m in group])
-    later = _later_sample(group[0], i, k) if age else None
+    return states, np.array([m.sender for m in group])
+
+
+def _group_positions(head, states: np.ndarray, senders: np.ndarray, k: int, step: float):
+    """``SafetyLayer._gather``'s figures for messages sent at the same step with the same
+    indices as ``head``, their sample positions ``states`` (C, K, 2) and sender ids
+    ``senders`` (C,): positions (C, 2) at my step ``k``, margins (C,), shared positions at
+    k + 1 (C, 2, NaN where none) and sender ids (C,); ``step`` is v_max dt (m)."""
+    i, age, j = _samples(head, k)
+    C = states.shape[0]
+    later = _later_sample(head, i, k) if age else None
     if later is None:
-        positions, margins = states[:, i], np.full(len(group), step * age)
+        positions, margins = states[:, i], np.full(C, step * age)
     else:
         b, ahead = later
         positions, margins = lens_bound(states[:, i], step * age, states[:, b], step * ahead)
-    following = np.full((len(group), 2), np.nan) if j is None else states[:, j]
+    following = np.full((C, 2), np.nan) if j is None else states[:, j]
     return positions, margins, following, senders
 
 

@@ -30,9 +30,9 @@ numbers. ``PlanMessage.from_bytes`` rejects anything else with a one-line ``Valu
 """
 
 import struct
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -448,9 +448,9 @@ STACKED_FROM = 16
 (``MessageBatch``), a smaller one message by message, which is cheaper there."""
 
 
-class MessageBatch(Sequence):
-    """One step's received messages, read-only, with the arrays every receiver reads
-    stacked once.
+class MessageBatch(tuple):
+    """One step's received messages: a tuple of ``PlanMessage``, with the arrays every
+    receiver reads stacked once.
 
     A simulator stepping many robots in one process hands each of them the same messages;
     each robot would read every message in Python (to cull them by distance, and in the
@@ -470,51 +470,31 @@ class MessageBatch(Sequence):
     messages : the ``PlanMessage`` objects received this step, in the order received
     """
 
-    __slots__ = ("_messages", "_one_layout", "_positions", "_samples", "_senders")
+    def __new__(cls, messages: Iterable["PlanMessage"] = ()):
+        return super().__new__(cls, messages)
 
-    def __init__(self, messages: Iterable["PlanMessage"] = ()):
-        self._messages = tuple(messages)
-        self._senders = self._positions = self._samples = self._one_layout = None
-
-    def __len__(self) -> int:
-        return len(self._messages)
-
-    def __getitem__(self, index):
-        return self._messages[index]
-
-    def __iter__(self):
-        return iter(self._messages)
-
-    @property
+    @cached_property
     def senders(self) -> np.ndarray:
         """(C,) int64 sender ids."""
-        if self._senders is None:
-            self._senders = _read_only(
-                np.fromiter((m.sender for m in self._messages), np.int64, len(self._messages))
-            )
-        return self._senders
+        return _read_only(np.fromiter((m.sender for m in self), np.int64, len(self)))
 
-    @property
+    @cached_property
     def positions(self) -> np.ndarray:
         """(C, 2) each message's first sample (x, y) (m)."""
-        if self._positions is None:
-            first = [m.states[0, :2] for m in self._messages]
-            self._positions = _read_only(np.array(first) if first else np.zeros((0, 2)))
-        return self._positions
+        first = [m.states[0, :2] for m in self]
+        return _read_only(np.array(first) if first else np.zeros((0, 2)))
 
-    @property
+    @cached_property
     def one_layout(self) -> bool:
         """Whether every message has the first one's step and indices (True when empty)."""
-        if self._one_layout is None:
-            self._one_layout = not self._messages or _one_group(list(self._messages))
-        return self._one_layout
+        return not self or _one_group(list(self))
 
-    @property
+    @cached_property
     def position_samples(self) -> np.ndarray | None:
         """(C, K, 2) every sample's position (m) when ``one_layout`` and C > 0, else None."""
-        if self._samples is None and self._messages and self.one_layout:
-            self._samples = _read_only(np.array([m.states[:, :2] for m in self._messages]))
-        return self._samples
+        if not self or not self.one_layout:
+            return None
+        return _read_only(np.array([m.states[:, :2] for m in self]))
 
 
 def as_batch(messages: Iterable["PlanMessage"]) -> MessageBatch:

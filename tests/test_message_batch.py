@@ -46,7 +46,7 @@ def _crowd(seed: int, count: int, spread: float, mixed: bool, nx: int = 3) -> li
 @given(st.lists(random_messages(), max_size=6))
 def test_a_batch_is_the_sequence_it_was_made_of(received):
     batch = MessageBatch(received)
-    assert len(batch) == len(received) and list(batch) == received
+    assert isinstance(batch, tuple) and batch == tuple(received)
     assert all(batch[c] is m for c, m in enumerate(received))
     assert as_batch(batch) is batch and list(as_batch(received)) == received
     np.testing.assert_array_equal(batch.senders, [m.sender for m in received])
@@ -101,10 +101,10 @@ def test_a_crowd_is_culled_and_gathered_through_the_stacked_arrays():
     config = load_scenario("circle", robots=8).controller
     batch = MessageBatch(_crowd(3, 40, spread=20.0, mixed=False))
     plans = gather_neighbours(config.avoidance, 0, np.zeros(3), None, batch, 10, 20)
-    assert batch._positions is not None  # read through the stacked positions
+    assert "positions" in vars(batch)  # read through the stacked positions
     assert 0 < plans.count < 40
     positions, margins, following, senders = SafetyLayer.from_config(config, 0)._gather(batch, 10)
-    assert batch._samples is not None
+    assert "position_samples" in vars(batch)
     np.testing.assert_array_equal(senders, np.arange(1, 40))
     np.testing.assert_array_equal(positions, [m.states[1, :2] for m in batch[1:]])
     np.testing.assert_array_equal(following, [m.states[2, :2] for m in batch[1:]])
@@ -117,4 +117,4 @@ def test_a_small_batch_is_read_message_by_message(count):
     batch = MessageBatch(_crowd(1, count, spread=1.0, mixed=False))
     gather_neighbours(config.avoidance, 0, np.zeros(3), None, batch, 10, 20)
     SafetyLayer.from_config(config, 0)._gather(batch, 10)
-    assert batch._positions is None and batch._samples is None
+    assert "positions" not in vars(batch) and "position_samples" not in vars(batch)

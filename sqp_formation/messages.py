@@ -445,7 +445,8 @@ def _one_group(messages: list) -> bool:
 
 STACKED_FROM = 16
 """Receivers read a batch of at least this many messages through its stacked arrays
-(``MessageBatch``), a smaller one message by message, which is cheaper there."""
+(``MessageBatch``), a smaller one message by message: below about 10 messages that costs
+less than the arrays' per-call overhead (docs/benchmarks.md)."""
 
 
 class MessageBatch(tuple):

@@ -20,6 +20,7 @@ The half-planes follow the avoidance mode:
   I keep out of their plans.
 """
 
+from collections.abc import Collection
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -67,7 +68,7 @@ def gather_neighbours(
     messages,
     step: int,
     horizon: int,
-    always=(),
+    always: Collection[int] = (),
 ) -> NeighbourPlans:
     """Cull the received messages to the communication radius and align them.
 
@@ -92,19 +93,19 @@ def gather_neighbours(
     r2 = config.communication_radius**2
     x, y = float(my_position[0]), float(my_position[1])
     near = []
-    batch = as_batch(messages)
-    if config.slots and len(batch) >= STACKED_FROM:
+    received = as_batch(messages)
+    if config.slots and len(received) >= STACKED_FROM:
         # the batch's stacked positions, in one pass (the same bits as message by message)
-        positions, senders = batch.positions, batch.senders
+        positions, senders = received.positions, received.senders
         dx = positions[:, 0] - x
         dy = positions[:, 1] - y
         keep = dx * dx + dy * dy <= r2
         if always:
             keep |= np.isin(senders, np.fromiter(always, np.int64, len(always)))
         keep &= senders != my_id
-        near = [batch[c] for c in np.flatnonzero(keep).tolist()]
+        near = [received[c] for c in np.flatnonzero(keep).tolist()]
     elif config.slots:
-        for m in batch:
+        for m in received:
             if m.sender != my_id:
                 dx, dy = m.states[0, 0] - x, m.states[0, 1] - y
                 if dx * dx + dy * dy <= r2 or m.sender in always:

@@ -6,7 +6,7 @@ from contextlib import contextmanager
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from sims.scenario import load_scenario
@@ -28,15 +28,16 @@ def stacked_from(count: int):
         neighbours.STACKED_FROM, safety.STACKED_FROM = saved
 
 
-def _crowd(seed: int, count: int, spread: float, mixed: bool, nx: int = 3) -> list:
+def _crowd(seed: int, count: int, spread: float, mixed: bool) -> list:
     """``count`` plans sent at step 9 (full sharing, N = 20), positions within +-``spread``
-    m; with ``mixed``, every fifth sent at step 8 with every other index."""
+    m, states of 3 and 2 columns in turn; with ``mixed``, every fifth sent at step 8 with
+    every other index."""
     rng = np.random.default_rng(seed)
     out = []
     for i in range(count):
         late = mixed and i % 5 == 4
         indices = np.arange(0, 21, 2) if late else np.arange(21)
-        states = np.zeros((indices.size, nx))
+        states = np.zeros((indices.size, 3 - i % 2))
         states[:, :2] = rng.uniform(-spread, spread, 2) + rng.normal(0.0, 0.3, (indices.size, 2))
         out.append(PlanMessage(i, 8 if late else 9, 0.9, indices, states))
     return out
@@ -66,6 +67,7 @@ def test_a_batch_is_the_sequence_it_was_made_of(received):
 
 
 @settings(max_examples=40, deadline=None)
+@example(seed=0, count=STACKED_FROM, mixed=False, me=3, formation=[3, 5])  # I am in it
 @given(
     seed=st.integers(0, 2**31),
     count=st.integers(STACKED_FROM, 60),
@@ -80,7 +82,8 @@ def test_the_stacked_reads_give_the_bits_of_the_message_by_message_ones(
     received = _crowd(seed, count, spread=3.0 * np.sqrt(count), mixed=mixed)
     batch = MessageBatch(received)
     mine = received[me] if me < count else None
-    position = np.array([0.3, -0.2, 0.0])
+    # where my own message says I am (its first sample), as in a closed loop
+    position = mine.states[0] if mine is not None else np.array([0.3, -0.2, 0.0])
     always = {int(j): 1.0 for j in formation}
     results = []
     for threshold in (10**9, STACKED_FROM):  # message by message, then stacked

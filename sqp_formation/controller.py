@@ -2,9 +2,8 @@
 
 A control step, top to bottom (``SQPController.step``), in three parts:
 
-1. **gather**: the measured state and the neighbours' messages come in (any sequence;
-   ``problem.gather`` makes it a ``messages.MessageBatch``, which a simulator shares
-   between its robots); the obstacles
+1. **gather**: the measured state and the neighbours' messages come in (any sequence; a
+   simulator hands its robots one shared ``messages.MessageBatch``); the obstacles
    are predicted over the horizon and the nearest given a slot, the messages are aligned
    to my prediction times (``neighbours.gather_neighbours``, the formation neighbours'
    plans);

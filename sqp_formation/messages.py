@@ -444,9 +444,10 @@ def _one_group(messages: list) -> bool:
 
 
 STACKED_FROM = 16
-"""Receivers read a batch of at least this many messages through its stacked arrays
-(``MessageBatch``), a smaller one message by message: below about 10 messages that costs
-less than the arrays' per-call overhead (docs/benchmarks.md)."""
+"""Receivers read a ``MessageBatch`` of at least this many messages through its stacked
+arrays; a smaller one, and any other sequence, message by message. Below about 10 messages
+that costs less than the arrays' per-call overhead, and stacking for one receiver alone
+costs more than it saves (docs/benchmarks.md)."""
 
 
 class MessageBatch(tuple):
@@ -464,7 +465,7 @@ class MessageBatch(tuple):
 
     The arrays are read-only copies of the messages' values, so a computation on them gives
     the same bits as one on the messages. Whatever takes messages takes any sequence of
-    ``PlanMessage``; ``as_batch`` wraps one.
+    ``PlanMessage``; a batch is worth building where several receivers share it.
 
     Parameters
     ----------
@@ -496,11 +497,6 @@ class MessageBatch(tuple):
         if not self or not self.one_layout:
             return None
         return _read_only(np.array([m.states[:, :2] for m in self]))
-
-
-def as_batch(messages: Iterable["PlanMessage"]) -> MessageBatch:
-    """``messages`` as a ``MessageBatch``: itself if it is one, else a new batch of them."""
-    return messages if isinstance(messages, MessageBatch) else MessageBatch(messages)
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:

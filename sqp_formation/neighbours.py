@@ -28,7 +28,7 @@ import numpy as np
 
 from linearize import buffered_halfplanes, circle_halfplanes
 from sqp_formation.config import AvoidanceConfig
-from sqp_formation.messages import STACKED_FROM, PlanMessage, as_batch
+from sqp_formation.messages import STACKED_FROM, MessageBatch, PlanMessage
 from sqp_formation.messages import align_many as _align_many
 from sqp_formation.records import fast_init
 from sqp_formation.subproblem import HalfPlaneTerms
@@ -93,19 +93,18 @@ def gather_neighbours(
     r2 = config.communication_radius**2
     x, y = float(my_position[0]), float(my_position[1])
     near = []
-    received = as_batch(messages)
-    if config.slots and len(received) >= STACKED_FROM:
-        # the batch's stacked positions, in one pass (the same bits as message by message)
-        positions, senders = received.positions, received.senders
+    if config.slots and isinstance(messages, MessageBatch) and len(messages) >= STACKED_FROM:
+        # the shared batch's stacked positions, in one pass (the bits of message by message)
+        positions, senders = messages.positions, messages.senders
         dx = positions[:, 0] - x
         dy = positions[:, 1] - y
         keep = dx * dx + dy * dy <= r2
         if always:
             keep |= np.isin(senders, np.fromiter(always, np.int64, len(always)))
         keep &= senders != my_id
-        near = [received[c] for c in np.flatnonzero(keep).tolist()]
+        near = [messages[c] for c in np.flatnonzero(keep).tolist()]
     elif config.slots:
-        for m in received:
+        for m in messages:
             if m.sender != my_id:
                 dx, dy = m.states[0, 0] - x, m.states[0, 1] - y
                 if dx * dx + dy * dy <= r2 or m.sender in always:

@@ -14,7 +14,7 @@ import numpy as np
 
 from sqp_formation.config import ControllerConfig
 from sqp_formation.controller_base import ControllerBase
-from sqp_formation.messages import PlanMessage, align_many, as_batch
+from sqp_formation.messages import PlanMessage, align_many
 from sqp_formation.neighbours import NeighbourPlans
 from sqp_formation.obstacles import Obstacle, obstacle_arrays, predict_centres
 from sqp_formation.records import fast_init
@@ -143,7 +143,6 @@ def gather(
     k : my control step
     """
     config = controller.config
-    messages = as_batch(messages)  # one batch for the neighbours and the safety layer
     centres, velocities, radii = obstacle_arrays(obstacles)
     predicted = predict_centres(centres, velocities, controller.prediction_times)  # (K, N, 2)
     slots = controller._nearest(state, centres, radii)

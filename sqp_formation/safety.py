@@ -89,7 +89,7 @@ import numpy as np
 
 from linearize import circle_halfplanes
 from sqp_formation.bvc import project_into_cells
-from sqp_formation.messages import STACKED_FROM, PlanMessage, as_batch, layout_groups
+from sqp_formation.messages import STACKED_FROM, MessageBatch, PlanMessage, layout_groups
 
 
 def buffered_cell(
@@ -382,14 +382,13 @@ class SafetyLayer:
     def _gather(self, messages, k: int):
         """``neighbours`` and the senders' ids (C,)."""
         step = self.v_max * self.dt
-        batch = as_batch(messages)
-        if len(batch) >= STACKED_FROM:
-            samples = batch.position_samples  # one policy, all sent at the same step
-            others = batch.senders != self.robot_id
+        if isinstance(messages, MessageBatch) and len(messages) >= STACKED_FROM:
+            samples = messages.position_samples  # one policy, all sent at the same step
+            others = messages.senders != self.robot_id
             if samples is not None and others.any():
-                head = batch[int(np.argmax(others))]
-                return _group_positions(head, samples[others], batch.senders[others], k, step)
-        group = [m for m in batch if m.sender != self.robot_id]
+                head = messages[int(np.argmax(others))]
+                return _group_positions(head, samples[others], messages.senders[others], k, step)
+        group = [m for m in messages if m.sender != self.robot_id]
         if not group:
             return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros(0, dtype=int)
         groups = layout_groups(group)

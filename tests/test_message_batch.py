@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from sims.scenario import load_scenario
 from sqp_formation import neighbours, safety
-from sqp_formation.messages import STACKED_FROM, MessageBatch, PlanMessage, as_batch
+from sqp_formation.messages import STACKED_FROM, MessageBatch, PlanMessage
 from sqp_formation.neighbours import gather_neighbours
 from sqp_formation.safety import SafetyLayer
 from tests.test_messages import messages as random_messages
@@ -49,7 +49,6 @@ def test_a_batch_is_the_sequence_it_was_made_of(received):
     batch = MessageBatch(received)
     assert isinstance(batch, tuple) and batch == tuple(received)
     assert all(batch[c] is m for c, m in enumerate(received))
-    assert as_batch(batch) is batch and list(as_batch(received)) == received
     np.testing.assert_array_equal(batch.senders, [m.sender for m in received])
     assert batch.senders.dtype == np.int64
     expected = np.array([m.states[0, :2] for m in received]).reshape(-1, 2)
@@ -121,3 +120,22 @@ def test_a_small_batch_is_read_message_by_message(count):
     gather_neighbours(config.avoidance, 0, np.zeros(3), None, batch, 10, 20)
     SafetyLayer.from_config(config, 0)._gather(batch, 10)
     assert "positions" not in vars(batch) and "position_samples" not in vars(batch)
+
+
+def test_a_plain_list_is_read_message_by_message_and_gives_the_same():
+    """Only a shared ``MessageBatch`` is read through stacked arrays; a list (one robot per
+    process, as the runtime's agents receive them) is read as it always was."""
+    config = load_scenario("circle", robots=8).controller
+    received = _crowd(5, 40, spread=12.0, mixed=False)
+    batch = MessageBatch(received)
+    layer = SafetyLayer.from_config(config, 7)
+    here = received[7].states[0]
+    from_list = gather_neighbours(config.avoidance, 7, here, received[7], received, 10, 20)
+    from_batch = gather_neighbours(config.avoidance, 7, here, received[7], batch, 10, 20)
+    for a, b in zip(
+        (from_list.ids, from_list.positions, *layer._gather(received, 10)),
+        (from_batch.ids, from_batch.positions, *layer._gather(batch, 10)),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(a, b)
+    assert "positions" in vars(batch) and "position_samples" in vars(batch)

@@ -445,9 +445,9 @@ def _one_group(messages: list) -> bool:
 
 STACKED_FROM = 16
 """Receivers read a ``MessageBatch`` of at least this many messages through its stacked
-arrays; a smaller one, and any other sequence, message by message. Below about 10 messages
-that costs less than the arrays' per-call overhead, and stacking for one receiver alone
-costs more than it saves (docs/benchmarks.md)."""
+arrays (``shared_batch``); a smaller one, and any other sequence, message by message. Below
+about 10 messages that costs less than the arrays' per-call overhead, and stacking for one
+receiver alone costs more than it saves (docs/benchmarks.md)."""
 
 
 class MessageBatch(tuple):
@@ -496,7 +496,21 @@ class MessageBatch(tuple):
         """(C, K, 2) every sample's position (m) when ``one_layout`` and C > 0, else None."""
         if not self or not self.one_layout:
             return None
-        return _read_only(np.array([m.states[:, :2] for m in self]))
+        return _read_only(sample_positions(self))
+
+
+def shared_batch(messages) -> MessageBatch | None:
+    """``messages`` if it is a ``MessageBatch`` worth reading through its stacked arrays
+    (``STACKED_FROM`` messages or more), else None: read them message by message."""
+    if isinstance(messages, MessageBatch) and len(messages) >= STACKED_FROM:
+        return messages
+    return None
+
+
+def sample_positions(messages) -> np.ndarray:
+    """(C, K, 2) the positions of every sample of ``messages``, C >= 1 sharing one layout
+    (m); the positions only, so messages of another nx stack together too."""
+    return np.array([m.states[:, :2] for m in messages])
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:

@@ -28,7 +28,7 @@ import numpy as np
 
 from linearize import buffered_halfplanes, circle_halfplanes
 from sqp_formation.config import AvoidanceConfig
-from sqp_formation.messages import STACKED_FROM, MessageBatch, PlanMessage
+from sqp_formation.messages import PlanMessage, shared_batch
 from sqp_formation.messages import align_many as _align_many
 from sqp_formation.records import fast_init
 from sqp_formation.subproblem import HalfPlaneTerms
@@ -93,16 +93,17 @@ def gather_neighbours(
     r2 = config.communication_radius**2
     x, y = float(my_position[0]), float(my_position[1])
     near = []
-    if config.slots and isinstance(messages, MessageBatch) and len(messages) >= STACKED_FROM:
+    batch = shared_batch(messages) if config.slots else None
+    if batch is not None:
         # the shared batch's stacked positions, in one pass (the bits of message by message)
-        positions, senders = messages.positions, messages.senders
+        positions, senders = batch.positions, batch.senders
         dx = positions[:, 0] - x
         dy = positions[:, 1] - y
         keep = dx * dx + dy * dy <= r2
         if always:
             keep |= np.isin(senders, np.fromiter(always, np.int64, len(always)))
         keep &= senders != my_id
-        near = [messages[c] for c in np.flatnonzero(keep).tolist()]
+        near = [batch[c] for c in np.flatnonzero(keep).tolist()]
     elif config.slots:
         for m in messages:
             if m.sender != my_id:
@@ -110,10 +111,10 @@ def gather_neighbours(
                 if dx * dx + dy * dy <= r2 or m.sender in always:
                     near.append(m)
     with_mine = config.mode == "buffered" and my_message is not None and bool(near)
-    batch = [*near, my_message] if with_mine else near
-    if not batch:
+    aligned = [*near, my_message] if with_mine else near
+    if not aligned:
         return _no_neighbours(N)
-    states, valid = _align_many(batch, step, N, config.interpolate, columns=2)
+    states, valid = _align_many(aligned, step, N, config.interpolate, columns=2)
     mine = mine_valid = None
     if with_mine:
         mine, mine_valid = states[-1, 1:], valid[-1, 1:]

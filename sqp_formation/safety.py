@@ -89,7 +89,7 @@ import numpy as np
 
 from linearize import circle_halfplanes
 from sqp_formation.bvc import project_into_cells
-from sqp_formation.messages import STACKED_FROM, MessageBatch, PlanMessage, layout_groups
+from sqp_formation.messages import PlanMessage, layout_groups, sample_positions, shared_batch
 
 
 def buffered_cell(
@@ -382,12 +382,14 @@ class SafetyLayer:
     def _gather(self, messages, k: int):
         """``neighbours`` and the senders' ids (C,)."""
         step = self.v_max * self.dt
-        if isinstance(messages, MessageBatch) and len(messages) >= STACKED_FROM:
-            samples = messages.position_samples  # one policy, all sent at the same step
-            others = messages.senders != self.robot_id
-            if samples is not None and others.any():
-                head = messages[int(np.argmax(others))]
-                return _group_positions(head, samples[others], messages.senders[others], k, step)
+        batch = shared_batch(messages)
+        if batch is not None and batch.position_samples is not None:  # one policy, one step
+            others = batch.senders != self.robot_id
+            if others.any():
+                head = batch[int(np.argmax(others))]
+                return _group_positions(
+                    head, batch.position_samples[others], batch.senders[others], k, step
+                )
         group = [m for m in messages if m.sender != self.robot_id]
         if not group:
             return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros(0, dtype=int)
@@ -574,9 +576,8 @@ def _samples(message, k: int) -> tuple[int, int, int | None]:
 
 def _stacked(group) -> tuple[np.ndarray, np.ndarray]:
     """The positions of every sample (C, K, 2) and the sender ids (C,) of messages sharing
-    one layout: the positions only, so senders of another nx group together too."""
-    states = np.array([m.states[:, :2] for m in group], dtype=float)
-    return states, np.array([m.sender for m in group])
+    one layout."""
+    return sample_positions(group), np.array([m.sender for m in group])
 
 
 def _group_positions(head, states: np.ndarray, senders: np.ndarray, k: int, step: float):

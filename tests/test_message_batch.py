@@ -10,7 +10,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from sims.scenario import load_scenario
-from sqp_formation import neighbours, safety
+from sqp_formation import messages as messages_module
 from sqp_formation.messages import STACKED_FROM, MessageBatch, PlanMessage
 from sqp_formation.neighbours import gather_neighbours
 from sqp_formation.safety import SafetyLayer
@@ -20,12 +20,12 @@ from tests.test_messages import messages as random_messages
 @contextmanager
 def stacked_from(count: int):
     """Receivers read batches of ``count`` messages or more through the stacked arrays."""
-    saved = neighbours.STACKED_FROM, safety.STACKED_FROM
-    neighbours.STACKED_FROM = safety.STACKED_FROM = count
+    saved = messages_module.STACKED_FROM
+    messages_module.STACKED_FROM = count
     try:
         yield
     finally:
-        neighbours.STACKED_FROM, safety.STACKED_FROM = saved
+        messages_module.STACKED_FROM = saved
 
 
 def _crowd(seed: int, count: int, spread: float, mixed: bool) -> list:

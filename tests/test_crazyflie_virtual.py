@@ -8,6 +8,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -147,6 +148,24 @@ def test_the_watchdog_levels_out_at_500_ms_and_cuts_the_motors_at_2_s(one_drone)
     assert 0.5 <= level < 0.6
     assert 2.0 <= off < 2.1
     assert drone.crashed
+
+
+def test_the_latency_pings_stop_before_the_socket_closes(one_drone):
+    """cflib's ping thread sends every 0.1 s; a ping on the just-closed socket made its
+    error callback join the ping thread from itself (a thread exception at disconnect)."""
+    _, plant = one_drone
+    link = plant.links[0].cf.link
+    assert wait_for(lambda: any(t.name == "ping_thread" for t in threading.enumerate()))
+    alive_at_close = []
+    close = link.close
+
+    def recording_close():
+        alive_at_close.append(any(t.name == "ping_thread" for t in threading.enumerate()))
+        close()
+
+    link.close = recording_close
+    plant.close(timeout=3.0)
+    assert alive_at_close == [False]
 
 
 def test_connect_times_out_on_a_peer_that_never_answers(tmp_path):

@@ -306,6 +306,12 @@ class CrazyflieSwarm:
 
             def close_one(link=link):
                 try:
+                    # cflib's latency pings run on their own thread; stopped only by the
+                    # disconnect that follows the socket's close, a ping can hit the closed
+                    # socket, whose error callback then joins the ping thread from itself
+                    stats = getattr(link.cf, "link_statistics", None)
+                    if stats is not None:
+                        stats.stop()
                     if link.logconf is not None:
                         link.logconf.data_received_cb.remove_callback(link._on_log)
                     if link.scf.is_link_open():

@@ -7,6 +7,7 @@ results file it runs only what is missing. A trial that raises is recorded as a 
 """
 
 import csv
+import io
 import math
 import os
 import platform
@@ -173,18 +174,22 @@ class ResultsFile:
 
     def _repair_and_read(self) -> None:
         data = self.path.read_bytes()
+        # the file must be one of ours before anything in it is changed
+        try:
+            header = next(csv.reader(io.StringIO(data.decode("utf-8"))), [])
+        except (UnicodeDecodeError, csv.Error):
+            header = []
+        if tuple(header) != COLUMNS or b"\n" not in data:  # no complete header of ours
+            raise ConfigError(
+                "results",
+                f"{self.path} has other columns than this version writes; give a new results file",
+            )
         if not data.endswith(b"\n"):  # killed in the middle of a row: drop the fragment
             cut = data.rfind(b"\n") + 1
             with self.path.open("r+b") as f:
                 f.truncate(cut)
-        with self.path.open(newline="") as f:
+        with self.path.open(newline="", encoding="utf-8", errors="replace") as f:
             reader = csv.DictReader(f)
-            if tuple(reader.fieldnames or ()) != COLUMNS:
-                raise ConfigError(
-                    "results",
-                    f"{self.path} has other columns than this version writes; "
-                    "give a new results file",
-                )
             for row in reader:
                 if row.get("status") in ("ok", "error"):
                     self.done[row["trial_id"]] = row["status"]

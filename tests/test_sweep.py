@@ -162,11 +162,22 @@ def test_torn_last_row_is_dropped_and_rerun(tmp_path):
     assert len(rows) == 8 and len({r["trial_id"] for r in rows}) == 8
 
 
-def test_results_file_with_other_columns_is_refused(tmp_path):
+@pytest.mark.parametrize(
+    "content",
+    [
+        b"a,b\n1,2\n",
+        b"my notes\nline two without a newline",  # not ours: its last line must survive
+        b"one line without a newline",
+        b"\xff\xfe not UTF-8\nat all",
+        ",".join(COLUMNS).encode(),  # our header, torn before its newline
+    ],
+)
+def test_results_file_with_other_columns_is_refused_and_left_as_it_was(tmp_path, content):
     path = tmp_path / "r.csv"
-    path.write_text("a,b\n1,2\n")
+    path.write_bytes(content)
     with pytest.raises(ConfigError, match="results"):
         ResultsFile(path)
+    assert path.read_bytes() == content
 
 
 def test_killed_sweep_resumes_without_redoing_trials(tmp_path):

@@ -194,11 +194,72 @@ def _str_list(text: str) -> list[str]:
     return [v.strip() for v in text.split(",") if v.strip()]
 
 
+OUTPUT_FILES = (
+    "json",
+    "markdown",
+    "trace",
+    "stats",
+    "plot",
+    "distance_plot",
+    "animate",
+    "formation_plot",
+    "graph_plot",
+)
+"""The options that name a file a command writes (when it has them)."""
+
+FIGURES = ("plot", "distance_plot", "formation_plot", "graph_plot")
+"""Those written by matplotlib's ``savefig``, whose format is the file's suffix."""
+
+
+def _figure_formats() -> set[str]:
+    try:
+        from matplotlib.backend_bases import FigureCanvasBase
+    except ImportError:  # the plot itself will say that matplotlib is missing
+        return set()
+    return set(FigureCanvasBase.get_supported_filetypes())
+
+
+def check_output_files(args) -> None:
+    """Refuse, before anything runs, an output file that cannot be written.
+
+    A long run (a flight, a world with its agents) must not end by losing its results to a
+    typo in a path. Each file named is opened for appending (created and removed again if
+    it did not exist), so a missing directory, a directory given as the file, an
+    unwritable place or a figure format matplotlib does not write is a ``ConfigError``
+    naming the option.
+    """
+    formats = None
+    for name in OUTPUT_FILES:
+        value = getattr(args, name, None)
+        if value is None:
+            continue
+        option = name.replace("_", "-")
+        path = Path(value)
+        if str(value) == "" or path.is_dir():
+            raise ConfigError(option, f"needs a file name, got {str(value)!r}")
+        if name in FIGURES:
+            formats = _figure_formats() if formats is None else formats
+            suffix = path.suffix.lower().lstrip(".")
+            if formats and suffix not in formats:
+                raise ConfigError(
+                    option, f"{path}: a figure format one of {', '.join(sorted(formats))}"
+                )
+        existed = path.exists()
+        try:
+            with path.open("a"):
+                pass
+        except OSError as err:
+            raise ConfigError(option, f"{path}: cannot be written ({err.strerror})") from None
+        if not existed:
+            path.unlink()
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)  # bench --against repeats them
     commands = {"run": _run, "compare": _compare, "sweep": _sweep, "report": _report}
     try:
+        check_output_files(args)
         code = (getattr(args, "func", None) or commands.get(args.command, _bench))(args)
         sys.stdout.flush()  # inside the try: a reader gone by now is caught below
         return code

@@ -367,11 +367,13 @@ def _agent(args) -> int:
         agent.run(until=t0 + scenario.duration + 5.0, stop=stop)
     finally:
         stop.set()
-        if agent is not None and args.stats is not None:
-            record = agent_record(agent)
-            record["phase"] = phase
-            args.stats.write_text(json.dumps(record) + "\n")
-        transport.close()
+        try:
+            if agent is not None and args.stats is not None:
+                record = agent_record(agent)
+                record["phase"] = phase
+                args.stats.write_text(json.dumps(record) + "\n")
+        finally:  # Zenoh's threads keep the process alive until the session closes
+            transport.close()
     return 0
 
 
@@ -461,11 +463,13 @@ def _launch(args) -> int:
     import tempfile
 
     from sims import cli
+    from sims.noise import ProcessNoise
     from sims.world import aggregate, check_runtime_scenario
     from sqp_formation.runtime import zenoh_transport as zt
 
     scenario = cli._load(args, robots=args.robots)
     check_runtime_scenario(scenario)
+    ProcessNoise(args.noise, args.seed)  # the world checks it too, after the start
     _faults_from(args, args.seed)
     _max_age(args)
     _margin(args)
@@ -536,6 +540,7 @@ def _launch(args) -> int:
     stop_key, start_key = zt.control_key(swarm, "stop"), zt.control_key(swarm, "start")
     world_json = folder / "world.json"
     failure = None
+    status = 1  # of a failed launch: 2 when a process refused its input
     wall = time.perf_counter()
     try:
         hub_transport.subscribe(start_key)
@@ -557,6 +562,7 @@ def _launch(args) -> int:
                 "--quiet",
                 "--start-timeout",
                 str(timeout),
+                *(["--trace", str(args.trace)] if args.trace is not None else []),
             ],
         )
         for robot in range(M):
@@ -571,6 +577,7 @@ def _launch(args) -> int:
             dead = [n for n, p in procs.items() if p.poll() is not None]
             if dead:
                 failure = f"{dead[0]} exited before the start: {_tail(folder, dead[0])}"
+                status = 2 if procs[dead[0]].returncode == 2 else 1
                 break
             if time.monotonic() > end:
                 failure = f"the processes did not connect within {timeout:g} s"
@@ -615,7 +622,7 @@ def _launch(args) -> int:
     if failure is not None and not world_json.exists():
         tmp.cleanup()
         print(f"sqp-formation: error: launch: {failure}", file=sys.stderr)
-        return 1
+        return status
     world_metrics = json.loads(world_json.read_text())
     records = [json.loads(f.read_text()) for f in stats_files if f.exists()]
     tmp.cleanup()

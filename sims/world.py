@@ -645,6 +645,7 @@ def run_virtual(
             max_message_age,
             factory,
             margin,
+            fail_every=fail_every,
             restarted=incarnation[i] > 0,
         )
         phase_of[i] = phase

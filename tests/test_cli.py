@@ -76,6 +76,34 @@ def test_bad_option_is_one_line_exit_2():
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize(
+    ("args", "option"),
+    [
+        (["run", "single", "--horizon", "5", "--json", "{tmp}/missing/m.json"], "json"),
+        (["run", "single", "--horizon", "5", "--plot", "{tmp}/a.txt"], "plot"),
+        (["run", "single", "--horizon", "5", "--plot", ""], "plot"),
+        (["compare", "single", "--horizon", "5", "--plot", "{tmp}/c.xyz"], "plot"),
+        (["agent", "--id", "0", "swap2", "--stats", "/proc/x.json"], "stats"),
+        (["world", "swap2", "--trace", "{tmp}/missing/w.npz"], "trace"),
+        (["fly", "swap2", "--crazyflies", "{tmp}/cf.yaml", "--json", "{tmp}/no/f.json"], "json"),
+    ],
+)
+def test_an_output_file_that_cannot_be_written_is_refused_before_the_run(tmp_path, args, option):
+    """A flight or a world with its agents must not end by losing its results to a typo in a
+    path (the agent used to hang on an unwritable --stats; world and fly wrote last)."""
+    out = cli(*[a.replace("{tmp}", str(tmp_path)) for a in args], cwd=tmp_path)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"sqp-formation: error: {option}:"), out.stderr
+    assert list(tmp_path.iterdir()) == []  # nothing left behind, not even an empty file
+
+
+def test_a_writable_output_file_is_not_created_by_the_check(tmp_path):
+    out = cli("run", "single", "--horizon", "5", "--json", str(tmp_path / "m.json"))
+    assert out.returncode == 0, out.stderr
+    assert json.loads((tmp_path / "m.json").read_text())["reached"] in (True, False)
+
+
 def test_missing_file_is_one_line_exit_2(tmp_path):
     out = cli("run", str(tmp_path / "absent.toml"))
     assert out.returncode == 2 and "absent.toml" in out.stderr

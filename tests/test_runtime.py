@@ -366,6 +366,13 @@ def test_run_async_bad_input_is_one_line_exit_2(extra, field):
     assert len(lines) == 1 and field in lines[0], out.stderr
 
 
+def test_run_async_fail_every_makes_failed_steps_not_crashes():
+    """``run --async --fail-every`` reaches the agents (it used to be dropped on the way)."""
+    metrics, _, _ = run_virtual(load_scenario("swap2"), seed=0, fail_every=4)
+    assert metrics["failed_steps"] > 0
+    assert metrics["collisions"] == 0
+
+
 def test_run_async_cli_prints_the_runtime_keys(tmp_path):
     import json
 

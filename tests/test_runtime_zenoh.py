@@ -95,11 +95,12 @@ def test_two_transports_exchange_latest_only_and_close():
 
 
 def test_launch_swap2_over_zenoh_reaches_and_leaves_no_process(tmp_path):
-    path = tmp_path / "m.json"
-    code, out, err = _run(["launch", "swap2", "--json", str(path)])
+    path, trace = tmp_path / "m.json", tmp_path / "t.npz"
+    code, out, err = _run(["launch", "swap2", "--json", str(path), "--trace", str(trace)])
     assert code == 0, err
     m = json.loads(path.read_text())
     assert m["reached"] and m["collisions"] == 0
+    assert trace.exists()  # handed to the world, which writes the true trajectory
     assert m["processes"] == 3 and len(m["pids"]) == 3
     assert all(_gone(pid) for pid in m["pids"])
     for key in (
@@ -145,6 +146,7 @@ def test_injected_controller_exceptions_over_zenoh_are_failed_steps_not_crashes(
         (["--kill", "1@x"], "kill"),
         (["--restart", "1@3"], "restart"),
         (["--fail-every", "-1"], "fail-every"),
+        (["--noise", "9"], "noise"),
     ],
 )
 def test_launch_bad_input_is_one_line_exit_2(extra, field):

@@ -7,6 +7,7 @@ statistics helpers see only the rows they are given (completed or reached trials
 """
 
 import csv
+import io
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,7 @@ import numpy as np
 from sims.sweep import COLUMN_TYPES
 from sims.sweep import KEY_COLUMNS as TRIAL_KEY
 from sqp_formation.errors import ConfigError
+from sqp_formation.validation import read_text
 
 Row = dict[str, Any]
 CellKey = tuple[str, str, int, int]  # scenario, method, horizon, noise
@@ -152,7 +154,7 @@ def load_rows(path: Path | str) -> list[Row]:
     path = Path(path)
     if not path.is_file():
         raise ConfigError("results_csv", f"no such file: {path}")
-    with path.open(newline="") as handle:
+    with io.StringIO(read_text("results_csv", path), newline="") as handle:
         reader = csv.DictReader(handle)
         header = reader.fieldnames
         if not header:

@@ -33,7 +33,7 @@ Every value is checked on loading; an error names the field by its dotted path.
 import math
 import tomllib
 from collections.abc import Sequence
-from dataclasses import dataclass, fields, is_dataclass, replace
+from dataclasses import MISSING, dataclass, fields, is_dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +52,7 @@ from sqp_formation.config import (
 )
 from sqp_formation.errors import ConfigError
 from sqp_formation.obstacles import Obstacle
-from sqp_formation.validation import positive, vector
+from sqp_formation.validation import positive, read_text, vector
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 _CONTROLLER_SECTIONS = {
@@ -249,6 +249,10 @@ def _scatter(rng: np.random.Generator, count: int, side: float, spacing: float, 
     return points
 
 
+MAX_DENSITY = 1e6
+"""Largest ``random`` density (m^2 per robot): a kilometre square each."""
+
+
 def random_scenario(
     robots: int = 8, density: float = 4.0, seed: int = 0, obstacles: int = 0
 ) -> Scenario:
@@ -271,6 +275,8 @@ def random_scenario(
     K = integer("obstacles", obstacles, minimum=0)
     if isinstance(density, bool) or not isinstance(density, int | float) or not density > 0:
         raise ConfigError("density", f"must be a positive number (m^2 per robot), got {density!r}")
+    if not density <= MAX_DENSITY:  # inf, or a square too large to sample in
+        raise ConfigError("density", f"at most {MAX_DENSITY:g} m^2 per robot, got {density!r}")
     seed = integer("seed", seed, minimum=0)
     rng = np.random.default_rng(seed)
     side = math.sqrt(M * density)
@@ -372,7 +378,7 @@ def load_scenario(
     if path.suffix == ".toml" or path.exists():
         if not path.is_file():
             raise ConfigError("scenario", f"no such scenario file: {name_or_path}")
-        text = path.read_text()
+        text = read_text("scenario", path)
     elif name_or_path in builtin_names():
         text = (SCENARIO_DIR / f"{name_or_path}.toml").read_text()
     else:
@@ -395,6 +401,9 @@ def _dataclass_from(kind, data, where: str):
     for key in data:
         if key not in known:
             raise ConfigError(f"{where}.{key}", f"unknown key (known: {', '.join(sorted(known))})")
+    for f in fields(kind):
+        if f.default is MISSING and f.default_factory is MISSING and f.name not in data:
+            raise ConfigError(f"{where}.{f.name}", "missing")
     try:
         return kind(**data)
     except ConfigError as err:
@@ -510,7 +519,12 @@ def parse_scenario(data: dict, default_name: str = "scenario") -> Scenario:
         robots.append(RobotSpec(start=start, goal=goal))
 
     obstacles = []
-    for i, entry in enumerate(data.get("obstacles", [])):
+    obstacles_data = data.get("obstacles", [])
+    if not isinstance(obstacles_data, list):
+        raise ConfigError(
+            "obstacles", f"expected [[obstacles]] tables, got {type(obstacles_data).__name__}"
+        )
+    for i, entry in enumerate(obstacles_data):
         where = f"obstacles[{i}]"
         obstacles.append(_dataclass_from(Obstacle, entry, where))
 

@@ -10,9 +10,12 @@ from sims.parallel import controller_group
 from sims.run_log import QP_CLASSES, FormationPhase, RunLog
 from sims.scenario import Scenario
 from sqp_formation.controller import SQPController
+from sqp_formation.errors import ConfigError
 from sqp_formation.model import make_model
 from sqp_formation.obstacles import Obstacle, obstacle_arrays
 
+MAX_STEPS = 10**7
+"""Most control steps a run may have (its logs are allocated up front)."""
 STALL_PROGRESS_M = 0.1  # summed distance-to-goal gain (m) that counts as progress
 
 
@@ -66,7 +69,12 @@ def simulate(
     M = len(scenario.robots)
     goals = np.array([r.goal for r in scenario.robots], dtype=float)
     noise = noise or ProcessNoise(0, 0)
-    steps = int(np.ceil(scenario.duration / dt - 1e-9))
+    span = scenario.duration / dt if dt > 0 else np.inf
+    if not span <= MAX_STEPS:  # inf and NaN too: the logs are preallocated
+        raise ConfigError(
+            "duration", f"{scenario.duration:g} s at dt {dt:g} s is over {MAX_STEPS} control steps"
+        )
+    steps = int(np.ceil(span - 1e-9))
     states = np.zeros((steps + 1, M, model.nx))
     states[0] = [r.start for r in scenario.robots]
     commands = np.zeros((steps, M, model.nu))

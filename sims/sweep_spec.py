@@ -41,6 +41,7 @@ from pathlib import Path
 from sims.noise import LEVELS
 from sims.scenario import builtin_names
 from sqp_formation.errors import ConfigError
+from sqp_formation.validation import read_text
 
 SWEEP_DIR = Path(__file__).parent / "sweeps"
 
@@ -275,7 +276,7 @@ def load_sweep(name_or_path: str) -> Sweep:
                 f"(built-in: {', '.join(builtin_sweeps())})",
             )
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(read_text("sweep", path))
     except tomllib.TOMLDecodeError as err:
         raise ConfigError("sweep", f"{path}: not valid TOML: {err}") from None
     return parse_sweep(data, default_name=path.stem)

@@ -12,6 +12,10 @@ from sqp_formation.messages import SharingPolicy
 from sqp_formation.validation import choice, finite_number, integer, positive, vector
 
 MODELS = ("polar", "single_integrator")
+MAX_DT = 10.0
+"""Longest control period accepted (s)."""
+C_INT_MAX = 2**31 - 1
+"""Largest iteration count or interval the solvers take (a C int)."""
 MODES = ("hard", "soft")
 CONSTRAINT_CLASSES = ("obstacle", "map", "robot", "formation")
 
@@ -48,6 +52,8 @@ class MPCConfig:
 
     def __post_init__(self):
         positive("dt", self.dt)
+        if self.dt > MAX_DT:
+            raise ConfigError("dt", f"must be <= {MAX_DT:g} s (a control period), got {self.dt!r}")
         integer("horizon", self.horizon, minimum=1)
         choice("model", self.model, MODELS)
         for name in ("state_weight", "terminal_weight", "input_weight", "effort_weight"):
@@ -199,13 +205,19 @@ class SolverConfig:
         positive("eps_abs", self.eps_abs)
         positive("eps_rel", self.eps_rel, allow_zero=True)
         positive("refine_eps_rel", self.refine_eps_rel, allow_zero=True)
-        integer("max_iter", self.max_iter, minimum=1)
-        integer("scaling", self.scaling, minimum=0)
-        integer("check_termination", self.check_termination, minimum=1)
-        integer("handover_iterations", self.handover_iterations, minimum=1)
+        # the solvers hold these in C ints
+        integer("max_iter", self.max_iter, minimum=1, maximum=C_INT_MAX)
+        integer("scaling", self.scaling, minimum=0, maximum=C_INT_MAX)
+        integer("check_termination", self.check_termination, minimum=1, maximum=C_INT_MAX)
+        integer("handover_iterations", self.handover_iterations, minimum=1, maximum=C_INT_MAX)
         positive("piqp_eps", self.piqp_eps)
         if self.refine_check_termination is not None:
-            integer("refine_check_termination", self.refine_check_termination, minimum=1)
+            integer(
+                "refine_check_termination",
+                self.refine_check_termination,
+                minimum=1,
+                maximum=C_INT_MAX,
+            )
         positive("rho", self.rho)
         positive("time_limit", self.time_limit, allow_zero=True)
         positive("residual_tolerance", self.residual_tolerance)

@@ -2,6 +2,7 @@
 
 import math
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -37,13 +38,15 @@ def positive(field: str, value, allow_zero: bool = False) -> float:
     return value
 
 
-def integer(field: str, value, minimum: int | None = None) -> int:
-    """Return ``value`` as an int (not a bool), at least ``minimum`` when given, or raise
-    ConfigError naming ``field``."""
+def integer(field: str, value, minimum: int | None = None, maximum: int | None = None) -> int:
+    """Return ``value`` as an int (not a bool), within ``minimum`` and ``maximum`` when
+    given, or raise ConfigError naming ``field``."""
     if isinstance(value, bool) or not isinstance(value, int):
         raise ConfigError(field, f"expected an integer, got {type(value).__name__} {value!r}")
     if minimum is not None and value < minimum:
         raise ConfigError(field, f"must be >= {minimum}, got {value}")
+    if maximum is not None and value > maximum:
+        raise ConfigError(field, f"must be <= {maximum}, got {value}")
     return int(value)
 
 
@@ -66,3 +69,14 @@ def choice(field: str, value, options: Sequence[str]) -> str:
     if value not in options:
         raise ConfigError(field, f"must be one of {', '.join(map(repr, options))}, got {value!r}")
     return value
+
+
+def read_text(field: str, path: Path) -> str:
+    """The UTF-8 text of the input file ``path``, or a ConfigError naming ``field`` when it
+    is not UTF-8 (a binary or a Latin-1 file given by mistake). OSError propagates."""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise ConfigError(
+            field, f"{path}: not UTF-8 text (byte {err.start}: {err.object[err.start]:#04x})"
+        ) from None

@@ -52,6 +52,13 @@ goal = [1.0, 0.0, 0.0]
         (GOOD, ["--set", "relaxation.robot.mode=squishy"], "--set relaxation.robot.mode"),
         (GOOD, ["--set", "formation=1"], "--set formation: is a section"),
         (GOOD, ["--set", "eps_rel"], "--set: expected KEY=VALUE"),
+        ("obstacles = 5\n" + GOOD, [], "obstacles: expected [[obstacles]] tables"),
+        (GOOD + "[obstacles]\nposition = [3.0, 0.0]\nradius = 0.3\n", [], "obstacles: expected"),
+        (GOOD + "[[obstacles]]\nradius = 0.3\n", [], "obstacles[0].position: missing"),
+        ("duration = 1e12\n" + GOOD, [], "duration"),
+        (GOOD, ["--set", "dt=1e-300"], "duration"),
+        (GOOD, ["--set", "dt=1e300"], "--set dt"),
+        (GOOD, ["--set", "solver.max_iter=99999999999999999999"], "--set solver.max_iter"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_naming_the_field(tmp_path, text, extra, field):
@@ -102,6 +109,24 @@ def test_a_writable_output_file_is_not_created_by_the_check(tmp_path):
     out = cli("run", "single", "--horizon", "5", "--json", str(tmp_path / "m.json"))
     assert out.returncode == 0, out.stderr
     assert json.loads((tmp_path / "m.json").read_text())["reached"] in (True, False)
+
+
+@pytest.mark.parametrize(
+    ("args", "field"),
+    [
+        (["run", "{bad}"], "scenario"),
+        (["sweep", "{bad}", "--results", "{tmp}/r.csv"], "sweep"),
+        (["report", "{bad}"], "results_csv"),
+        (["fly", "swap2", "--crazyflies", "{bad}"], "crazyflies"),
+    ],
+)
+def test_an_input_file_that_is_not_utf8_is_one_line_exit_2(tmp_path, args, field):
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes("name = 'Müller'\n".encode("latin-1"))
+    out = cli(*[a.replace("{bad}", str(bad)).replace("{tmp}", str(tmp_path)) for a in args])
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"{field}: " in lines[0] and "not UTF-8" in lines[0], out.stderr
 
 
 def test_missing_file_is_one_line_exit_2(tmp_path):
@@ -192,6 +217,8 @@ def test_bench_refuses_bad_workers():
         (["run", "circle", "--robots", "0"], "robots"),
         (["run", "random", "--robots", "0"], "robots"),
         (["run", "random", "--density", "-1"], "density"),
+        (["run", "random", "--robots", "2", "--density", "inf"], "density"),
+        (["run", "random", "--robots", "2", "--density", "1e300"], "density"),
         (["run", "random", "--robots", "50", "--density", "0.5"], "density"),
         (["run", "swap2", "--robots", "3"], "robots"),
         (["run", "swap2", "--sharing", "gossip"], "controller.avoidance.sharing"),

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sqp_formation.errors import ConfigError
+from sqp_formation.validation import read_text
 
 _URI_SCHEMES = ("radio://", "udp://", "usb://", "tcp://")
 _ENTRY_KEYS = {"enabled", "uri", "robot", "initial_position", "initial_yaw_deg", "type"}
@@ -77,7 +78,7 @@ def load_swarm_file(path, robots: int | None = None) -> tuple[CrazyflieEntry, ..
             "crazyflies", "reading a swarm file needs PyYAML: pip install sqp-formation[crazyflie]"
         ) from None
     try:
-        text = path.read_text()
+        text = read_text("crazyflies", path)
     except OSError as err:
         raise ConfigError("crazyflies", f"cannot read {path}: {err.strerror}") from None
     try:

@@ -317,8 +317,8 @@ def parse_grid(table: dict, where: str = "grid") -> Grid:
                 "for M robots on the circle, randomM for random transitions of M robots, "
                 "or a file)",
             )
-        if generated and not Path(s).is_file():
-            try:  # a robot count it cannot make fails here, before any trial runs
+        if generated or Path(s).is_file():
+            try:  # a file or a robot count it cannot make fails here, before any trial runs
                 load_trial_scenario(s)
             except ConfigError as err:
                 raise ConfigError(f"{where}.scenarios", f"{s}: {err}") from None

@@ -180,6 +180,23 @@ def test_results_file_with_other_columns_is_refused_and_left_as_it_was(tmp_path,
     assert path.read_bytes() == content
 
 
+def test_a_bad_scenario_file_in_the_grid_is_refused_before_any_trial(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(
+        "[[robots]]\nstart = [0.0, 0.0, 0.0]\ngoal = [1.0, 0.0, 0.0]\n[[obstacles]]\n"
+        "position = [3.0, 0.0]\nradius = -0.3\n"
+    )
+    grid = {
+        "scenarios": [str(bad)],
+        "methods": ["position"],
+        "horizons": [5],
+        "noise": [0],
+        "seeds": 1,
+    }
+    with pytest.raises(ConfigError, match=r"scenarios.*obstacles\[0\]\.radius"):
+        parse_sweep({"name": "s", "grid": [grid]})
+
+
 def test_killed_sweep_resumes_without_redoing_trials(tmp_path):
     sweep_file = tmp_path / "s.toml"
     sweep_file.write_text(

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sims.cli_runtime import count, seconds, swarm_name
 from sqp_formation.errors import ConfigError
 
 DEFAULT_CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "sqp-formation"
@@ -36,7 +37,7 @@ def register(subparsers) -> None:
     fly.add_argument(
         "--start-tolerance", type=float, default=0.3, help="pre-flight: most off the start (m)"
     )
-    fly.add_argument("--connect-timeout", type=float, default=5.0, help="per swarm (s)")
+    fly.add_argument("--connect-timeout", type=seconds, default=5.0, help="per swarm (s)")
     fly.add_argument(
         "--margin",
         type=float,
@@ -65,12 +66,15 @@ def register(subparsers) -> None:
     )
     fly.add_argument("--listen", help="with --bridge: Zenoh listen endpoint")
     fly.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
-    fly.add_argument("--swarm", default="swarm", help="with --bridge: swarm name")
+    fly.add_argument("--swarm", type=swarm_name, default="swarm", help="with --bridge: swarm name")
     fly.add_argument(
         "--clock", choices=["monotonic", "wall"], default="monotonic", help="with --bridge"
     )
     fly.add_argument(
-        "--start-timeout", type=float, default=60.0, help="with --bridge: wait for the agents (s)"
+        "--start-timeout",
+        type=seconds,
+        default=60.0,
+        help="with --bridge: wait for the agents (s)",
     )
     fly.set_defaults(func=_fly)
 
@@ -103,8 +107,8 @@ def register(subparsers) -> None:
         metavar="ID@DX,DY",
         help="position estimate off the truth (m)",
     )
-    virtual.add_argument("--seed", type=int, default=0, help="seed of the loss draws")
-    virtual.add_argument("--duration", type=float, help="serve this long (s); default: until ^C")
+    virtual.add_argument("--seed", type=count, default=0, help="seed of the loss draws")
+    virtual.add_argument("--duration", type=seconds, help="serve this long (s); default: until ^C")
     virtual.add_argument("--json", type=Path, help="write what the drones saw, on exit")
     virtual.set_defaults(func=_virtual)
 

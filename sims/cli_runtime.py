@@ -8,6 +8,7 @@ clock). ``register`` adds them to the ``sqp-formation`` parser of ``sims.cli``.
 
 import argparse
 import json
+import math
 import time
 from pathlib import Path
 
@@ -49,9 +50,9 @@ def register(subparsers) -> None:
     _zenoh_options(agent)
     agent.add_argument("--seed", type=int, default=0, help="seed of faults and phase")
     agent.add_argument("--stats", type=Path, help="write the agent's statistics as JSON")
-    agent.add_argument("--incarnation", type=int, default=0, help="restart count (phase seed)")
+    agent.add_argument("--incarnation", type=count, default=0, help="restart count (phase seed)")
     agent.add_argument(
-        "--start-timeout", type=float, default=60.0, help="wait this long for peers (s)"
+        "--start-timeout", type=seconds, default=60.0, help="wait this long for peers (s)"
     )
     agent.set_defaults(func=_agent)
 
@@ -65,7 +66,7 @@ def register(subparsers) -> None:
     world.add_argument("--json", type=Path, help="write the metrics as JSON")
     world.add_argument("--hold", type=float, default=0.0, help="run at least this long (s)")
     world.add_argument(
-        "--start-timeout", type=float, default=60.0, help="wait this long for the agents (s)"
+        "--start-timeout", type=seconds, default=60.0, help="wait this long for the agents (s)"
     )
     world.add_argument("--quiet", action="store_true", help="print nothing")
     world.add_argument("--trace", type=Path, help="write the true trajectory (.npz)")
@@ -102,6 +103,38 @@ def _fault_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jitter", type=float, help="extra delay, uniform in [0, JITTER] (ms)")
 
 
+def swarm_name(text: str) -> str:
+    """argparse type: a swarm name Zenoh takes literally (one key segment)."""
+    from sqp_formation.runtime.wire import check_swarm
+
+    try:
+        return check_swarm(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err).removeprefix("swarm: ")) from None
+
+
+def seconds(text: str) -> float:
+    """argparse type: a finite positive duration (s)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a finite time > 0 s, got {text!r}")
+    return value
+
+
+def count(text: str) -> int:
+    """argparse type: an integer >= 0 (a seed, a restart count)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
 def _agent_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-message-age", type=float, help="drop plans older than this (s)")
     p.add_argument(
@@ -122,7 +155,9 @@ def _agent_options(p: argparse.ArgumentParser) -> None:
 def _zenoh_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--listen", help="Zenoh listen endpoint, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="peer or hub")
-    p.add_argument("--swarm", default="swarm", help="swarm name in the key expressions")
+    p.add_argument(
+        "--swarm", type=swarm_name, default="swarm", help="swarm name in the key expressions"
+    )
     p.add_argument(
         "--clock",
         choices=["monotonic", "wall"],

@@ -129,6 +129,30 @@ def test_an_input_file_that_is_not_utf8_is_one_line_exit_2(tmp_path, args, field
     assert len(lines) == 1 and f"{field}: " in lines[0] and "not UTF-8" in lines[0], out.stderr
 
 
+@pytest.mark.parametrize(
+    ("args", "option"),
+    [
+        (["world", "swap2", "--swarm", "a/*/b"], "--swarm"),
+        (["world", "swap2", "--swarm", ""], "--swarm"),
+        (["agent", "swap2", "--id", "0", "--swarm", "x*"], "--swarm"),
+        (["agent", "swap2", "--id", "0", "--incarnation", "-1"], "--incarnation"),
+        (["world", "swap2", "--start-timeout", "nan"], "--start-timeout"),
+        (["virtual-crazyflie", "--count", "1", "--duration", "inf"], "--duration"),
+        (["virtual-crazyflie", "--count", "1", "--seed", "-1"], "--seed"),
+        (
+            ["fly", "swap2", "--crazyflies", "cf.yaml", "--connect-timeout", "inf"],
+            "--connect-timeout",
+        ),
+    ],
+)
+def test_bad_runtime_options_are_one_line_exit_2(args, option):
+    """These raised from inside Zenoh or the clock (a traceback), or ran on a NaN wait."""
+    out = cli(*args)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"argument {option}:" in lines[0], out.stderr
+
+
 def test_missing_file_is_one_line_exit_2(tmp_path):
     out = cli("run", str(tmp_path / "absent.toml"))
     assert out.returncode == 2 and "absent.toml" in out.stderr

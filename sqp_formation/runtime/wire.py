@@ -36,9 +36,14 @@ def topic(swarm: str, kind: str, robot: int) -> str:
     """
     if kind not in _KINDS:
         raise ValueError(f"kind: must be one of {_KINDS}, got {kind!r}")
+    return f"sqp/{check_swarm(swarm)}/{kind}/{int(robot)}"
+
+
+def check_swarm(swarm: str) -> str:
+    """``swarm`` if it is one key segment Zenoh takes literally, else ValueError."""
     if not swarm or any(c in swarm for c in "/*$#?"):
         raise ValueError(f"swarm: need a non-empty name without / * $ # ?, got {swarm!r}")
-    return f"sqp/{swarm}/{kind}/{int(robot)}"
+    return swarm
 
 
 def _encode(magic: bytes, robot: int, stamp: float, values: np.ndarray) -> bytes:

@@ -276,7 +276,19 @@ def main(argv=None) -> int:
         return 2
 
 
+def _check_exclusive(args) -> None:
+    """Options that contradict each other, instead of one of them silently winning."""
+    if args.no_avoidance and args.avoidance is not None:
+        raise ConfigError("avoidance", "--avoidance and --no-avoidance contradict each other")
+    controller = getattr(args, "controller", "qp")
+    if controller != "qp" and args.solver is not None:  # reference: SLSQP; bvc: a projection
+        raise ConfigError("solver", f"only with --controller qp, not {controller}")
+    if controller == "bvc" and args.sharing is not None:  # its cells need positions only
+        raise ConfigError("sharing", "not with --controller bvc (it shares positions)")
+
+
 def _load(args, robots=None, horizon=None, instance=None):
+    _check_exclusive(args)
     family = {key: getattr(args, key, None) for key in ("density", "obstacles")}
     if args.scenario == "random":
         family["seed"] = instance

@@ -172,10 +172,25 @@ def _run(args) -> int:
     if not args.async_:
         if any(getattr(args, k) is not None for k in ("loss", "delay", "jitter")):
             raise ConfigError("async", "--loss, --delay and --jitter need --async")
+        agent_only = {
+            "--fail-every": args.fail_every != 0,
+            "--async-margin": args.async_margin is not None,
+            "--max-message-age": args.max_message_age is not None,
+        }
+        given = [name for name, set_ in agent_only.items() if set_]
+        if given:
+            verb = "needs" if len(given) == 1 else "need"
+            raise ConfigError("async", f"{', '.join(given)} {verb} --async")
         return cli._run(args)
     if args.workers != 1:
         raise ConfigError("workers", "not with --async (its agents run in one process)")
     return run_async(args)
+
+
+MAX_DELAY_MS = 60_000.0
+"""Longest message delay or jitter the faults take (ms): a minute."""
+MAX_MARGIN_M = 1.0
+"""Largest ``--async-margin`` (m): more than a robot's own size."""
 
 
 def _faults_from(args, seed: int = 0) -> FaultConfig:
@@ -185,10 +200,10 @@ def _faults_from(args, seed: int = 0) -> FaultConfig:
     jitter = 0.0 if args.jitter is None else args.jitter
     if not 0.0 <= loss < 1.0:
         raise ConfigError("loss", f"must be a probability in [0, 1), got {loss:g}")
-    if not delay >= 0.0:
-        raise ConfigError("delay", f"must be >= 0 ms, got {delay:g}")
-    if not jitter >= 0.0:
-        raise ConfigError("jitter", f"must be >= 0 ms, got {jitter:g}")
+    if not 0.0 <= delay <= MAX_DELAY_MS:
+        raise ConfigError("delay", f"must be in [0, {MAX_DELAY_MS:g}] ms, got {delay:g}")
+    if not 0.0 <= jitter <= MAX_DELAY_MS:
+        raise ConfigError("jitter", f"must be in [0, {MAX_DELAY_MS:g}] ms, got {jitter:g}")
     return FaultConfig(loss=loss, delay=delay / 1e3, jitter=jitter / 1e3, seed=int(seed))
 
 
@@ -196,8 +211,8 @@ def _margin(args) -> float:
     from sims.world import ASYNC_MARGIN_M
 
     margin = ASYNC_MARGIN_M if args.async_margin is None else args.async_margin
-    if not margin >= 0:
-        raise ConfigError("async-margin", f"must be >= 0 m, got {margin:g}")
+    if not 0 <= margin <= MAX_MARGIN_M:
+        raise ConfigError("async-margin", f"must be in [0, {MAX_MARGIN_M:g}] m, got {margin:g}")
     return margin
 
 
@@ -209,8 +224,8 @@ def _fail_every(args) -> int:
 
 def _max_age(args) -> float | None:
     age = getattr(args, "max_message_age", None)
-    if age is not None and not age > 0:
-        raise ConfigError("max-message-age", f"must be > 0 s, got {age:g}")
+    if age is not None and not 0 < age < math.inf:
+        raise ConfigError("max-message-age", f"must be a finite time > 0 s, got {age:g}")
     return age
 
 

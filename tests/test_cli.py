@@ -250,6 +250,15 @@ def test_bench_refuses_bad_workers():
         (["run", "swap2", "--avoidance", "polite"], "controller.avoidance.mode"),
         (["run", "swap2", "--noise", "3"], "noise"),
         (["run", "swap2", "--seeds", "0"], "seeds"),
+        (["run", "swap2", "--no-avoidance", "--avoidance", "buffered"], "avoidance"),
+        (["run", "single", "--controller", "reference", "--solver", "piqp"], "solver"),
+        (["run", "swap2", "--controller", "bvc", "--sharing", "full"], "sharing"),
+        (["run", "swap2", "--fail-every", "3"], "async: --fail-every needs --async"),
+        (["run", "swap2", "--async-margin", "0.5"], "async"),
+        (["run", "swap2", "--max-message-age", "1"], "async"),
+        (["run", "swap2", "--async", "--delay", "1e300"], "delay"),
+        (["run", "swap2", "--async", "--async-margin", "1e300"], "async-margin"),
+        (["run", "swap2", "--async", "--max-message-age", "inf"], "max-message-age"),
     ],
 )
 def test_bad_multi_robot_options(args, field):

@@ -427,14 +427,30 @@ def _per_drone(values: list[str], option: str, count: int, parse) -> dict[int, o
             out[i] = parse(rest)
         except ValueError:
             raise ConfigError(
-                option, f"expected ID@VALUE with ID in 0..{count - 1}, got {text!r}"
+                option,
+                f"expected ID@VALUE with ID in 0..{count - 1} and a finite VALUE "
+                f"(not negative for times and voltages), got {text!r}",
             ) from None
     return out
 
 
+def _finite(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(text)
+    return value
+
+
+def _time(text: str) -> float:
+    value = _finite(text)
+    if value < 0:
+        raise ValueError(text)
+    return value
+
+
 def _pair(text: str) -> tuple[float, float]:
     x, y = text.split(",")
-    return float(x), float(y)
+    return _finite(x), _finite(y)
 
 
 def virtual_specs(args):
@@ -448,11 +464,12 @@ def virtual_specs(args):
         raise ConfigError("port", f"must leave {count} ports in 1024..65535, got {args.port}")
     if not 0.0 <= args.loss < 1.0:
         raise ConfigError("loss", f"must be in [0, 1), got {args.loss}")
-    if not args.tau > 0:
-        raise ConfigError("tau", f"must be > 0 s, got {args.tau}")
-    drops = _per_drone(args.drop_link, "drop-link", count, float)
-    batteries = _per_drone(args.battery, "battery", count, float)
-    sags = _per_drone(args.sag, "sag", count, float)
+    if not 0 < args.tau < math.inf:
+        raise ConfigError("tau", f"must be a finite time > 0 s, got {args.tau}")
+    # times and voltages finite, times not negative (a NaN or -1 never fires)
+    drops = _per_drone(args.drop_link, "drop-link", count, _time)
+    batteries = _per_drone(args.battery, "battery", count, _time)
+    sags = _per_drone(args.sag, "sag", count, _time)
     offsets = _per_drone(args.offset, "offset", count, _pair)
     places = {}
     if args.scenario:

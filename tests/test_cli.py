@@ -153,6 +153,25 @@ def test_bad_runtime_options_are_one_line_exit_2(args, option):
     assert len(lines) == 1 and f"argument {option}:" in lines[0], out.stderr
 
 
+@pytest.mark.parametrize(
+    ("extra", "field"),
+    [
+        (["--tau", "inf"], "tau"),
+        (["--battery", "0@-3"], "battery"),
+        (["--battery", "0@nan"], "battery"),
+        (["--sag", "0@inf"], "sag"),
+        (["--offset", "0@nan,1"], "offset"),
+        (["--drop-link", "0@-1"], "drop-link"),
+        (["--drop-link", "0@nan"], "drop-link"),
+    ],
+)
+def test_virtual_crazyflie_refuses_values_that_never_act(extra, field):
+    out = cli("virtual-crazyflie", "--count", "1", "--port", "29850", *extra)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"sqp-formation: error: {field}:"), out.stderr
+
+
 def test_missing_file_is_one_line_exit_2(tmp_path):
     out = cli("run", str(tmp_path / "absent.toml"))
     assert out.returncode == 2 and "absent.toml" in out.stderr

@@ -161,6 +161,7 @@ def parse_events(entries, robots: int) -> tuple[FormationEvent, ...]:
     if not isinstance(entries, list):
         raise ConfigError("events", "expected a list of [[events]] tables")
     out = []
+    removed: set[int] = set()
     for i, e in enumerate(entries):
         where = f"events[{i}]"
         if not isinstance(e, dict):
@@ -178,6 +179,11 @@ def parse_events(entries, robots: int) -> tuple[FormationEvent, ...]:
             robot = integer(f"{where}.robot", e.get("robot"), minimum=0)
             if robot >= robots:
                 raise ConfigError(f"{where}.robot", f"no robot {robot} (robots 0..{robots - 1})")
+            if robot in removed:
+                raise ConfigError(f"{where}.robot", f"robot {robot} is removed already")
+            removed.add(robot)
+            if len(removed) == robots:
+                raise ConfigError(f"{where}.robot", "would remove the last robot")
             out.append(FormationEvent(time, kind, robot=robot))
     times = [e.time for e in out]
     if times != sorted(times):

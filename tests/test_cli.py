@@ -27,6 +27,21 @@ GOOD = """
 start = [0.0, 0.0, 0.0]
 goal = [1.0, 0.0, 0.0]
 """
+TWO = """
+[[robots]]
+start = [0.0, 0.0, 0.0]
+[[robots]]
+start = [0.0, 2.0, 0.0]
+[formation]
+shape = "line"
+goal = [5.0, 1.0]
+"""
+REMOVE = """
+[[events]]
+time = {1}
+kind = "remove"
+robot = {0}
+"""
 
 
 @pytest.mark.parametrize(
@@ -59,6 +74,8 @@ goal = [1.0, 0.0, 0.0]
         (GOOD, ["--set", "dt=1e-300"], "duration"),
         (GOOD, ["--set", "dt=1e300"], "--set dt"),
         (GOOD, ["--set", "solver.max_iter=99999999999999999999"], "--set solver.max_iter"),
+        (TWO + REMOVE.format(0, 1.0) + REMOVE.format(0, 2.0), [], "events[1].robot: robot 0"),
+        (TWO + REMOVE.format(0, 1.0) + REMOVE.format(1, 2.0), [], "events[1].robot: would remove"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_naming_the_field(tmp_path, text, extra, field):

@@ -194,6 +194,9 @@ def _str_list(text: str) -> list[str]:
     return [v.strip() for v in text.split(",") if v.strip()]
 
 
+MAX_SEEDS = 10_000
+"""Most ``run --seeds``: one closed loop each, kept in memory for the summary."""
+
 OUTPUT_FILES = (
     "json",
     "markdown",
@@ -313,8 +316,8 @@ def _run(args) -> int:
     from sims.noise import ProcessNoise
     from sims.simulator import simulate
 
-    if args.seeds < 1:
-        raise ConfigError("seeds", f"must be >= 1, got {args.seeds}")
+    if not 1 <= args.seeds <= MAX_SEEDS:
+        raise ConfigError("seeds", f"must be 1..{MAX_SEEDS}, got {args.seeds}")
     if args.workers < 1:
         raise ConfigError("workers", f"must be >= 1, got {args.workers}")
     seeds = [args.seed + i for i in range(args.seeds)]

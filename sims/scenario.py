@@ -158,6 +158,14 @@ def builtin_names() -> list[str]:
     return sorted([p.stem for p in SCENARIO_DIR.glob("*.toml")] + [*GENERATED, "random"])
 
 
+MAX_ROBOTS = 65536
+"""Most robots a generated scenario has: a message's sender id is a u16."""
+MAX_OBSTACLES = 1000
+"""Most obstacles a ``random`` scenario places (each is a QP slot's candidate)."""
+MAX_DENSITY = 1e6
+"""Largest ``random`` density (m^2 per robot): a kilometre square each."""
+
+
 def circle_scenario(robots: int = 8, seed: int = 0) -> Scenario:
     """M robots on a circle of radius max(3.5, 0.45 M) swap to the antipode.
 
@@ -166,7 +174,7 @@ def circle_scenario(robots: int = 8, seed: int = 0) -> Scenario:
     """
     from sqp_formation.validation import integer
 
-    M = integer("robots", robots, minimum=1)
+    M = integer("robots", robots, minimum=1, maximum=MAX_ROBOTS)
     radius = max(3.5, 0.45 * M)
     angles = 2 * math.pi * np.arange(M) / M
     rng = np.random.default_rng(seed)
@@ -249,10 +257,6 @@ def _scatter(rng: np.random.Generator, count: int, side: float, spacing: float, 
     return points
 
 
-MAX_DENSITY = 1e6
-"""Largest ``random`` density (m^2 per robot): a kilometre square each."""
-
-
 def random_scenario(
     robots: int = 8, density: float = 4.0, seed: int = 0, obstacles: int = 0
 ) -> Scenario:
@@ -271,8 +275,8 @@ def random_scenario(
     """
     from sqp_formation.validation import integer
 
-    M = integer("robots", robots, minimum=1)
-    K = integer("obstacles", obstacles, minimum=0)
+    M = integer("robots", robots, minimum=1, maximum=MAX_ROBOTS)
+    K = integer("obstacles", obstacles, minimum=0, maximum=MAX_OBSTACLES)
     if isinstance(density, bool) or not isinstance(density, int | float) or not density > 0:
         raise ConfigError("density", f"must be a positive number (m^2 per robot), got {density!r}")
     if not density <= MAX_DENSITY:  # inf, or a square too large to sample in

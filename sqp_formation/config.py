@@ -8,7 +8,7 @@ import math
 from dataclasses import dataclass, field, fields
 
 from sqp_formation.errors import ConfigError
-from sqp_formation.messages import SharingPolicy
+from sqp_formation.messages import MAX_HORIZON, SharingPolicy
 from sqp_formation.validation import choice, finite_number, integer, positive, vector
 
 MODELS = ("polar", "single_integrator")
@@ -54,7 +54,7 @@ class MPCConfig:
         positive("dt", self.dt)
         if self.dt > MAX_DT:
             raise ConfigError("dt", f"must be <= {MAX_DT:g} s (a control period), got {self.dt!r}")
-        integer("horizon", self.horizon, minimum=1)
+        integer("horizon", self.horizon, minimum=1, maximum=MAX_HORIZON)
         choice("model", self.model, MODELS)
         for name in ("state_weight", "terminal_weight", "input_weight", "effort_weight"):
             object.__setattr__(self, name, vector(name, getattr(self, name), 3, nonneg=True))

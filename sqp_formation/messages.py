@@ -50,6 +50,8 @@ HEADING_COLUMN = 2
 """Column of the heading theta (rad) in 3-dimensional states (polar model: x, y, theta)."""
 
 _MAX_U8, _MAX_U16, _MAX_U32 = 2**8 - 1, 2**16 - 1, 2**32 - 1
+MAX_HORIZON = _MAX_U16
+"""The longest horizon a message carries (its prediction indices are u16)."""
 
 
 @dataclass(frozen=True)

@@ -143,7 +143,6 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--rounds",
         type=int,
-        default=4,
         help="--against: alternated rounds (default 4: each side first in two)",
     )
     bench.add_argument("--json", type=Path, help="write the results as JSON")
@@ -537,6 +536,8 @@ def _bench(args) -> int:
     settings = _bench_settings(args)  # a bad scenario or setting fails here, before any run
     if args.against is not None:
         return _bench_against(args)
+    if args.rounds is not None:
+        raise ConfigError("rounds", "only with --against")
     baselines = []
     if args.baseline is None:
         rows = [bench.bench_scenario(s, args.repeats, args.workers) for s in settings]
@@ -576,9 +577,10 @@ def _bench_against(args) -> int:
 
     if args.baseline is not None:
         raise ConfigError("against", "compares two versions of ours: leave out --baseline")
+    rounds = 4 if args.rounds is None else args.rounds
     argv = bench_against.without_options(args.argv[args.argv.index("bench") + 1 :])
     try:
-        result = bench_against.compare(args.against, argv, args.rounds, args.scenario)
+        result = bench_against.compare(args.against, argv, rounds, args.scenario)
     except KeyboardInterrupt:
         print("sqp-formation: bench --against interrupted; nothing written", file=sys.stderr)
         return 130

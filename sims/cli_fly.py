@@ -10,6 +10,7 @@ import logging
 import math
 import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -66,15 +67,11 @@ def register(subparsers) -> None:
     )
     fly.add_argument("--listen", help="with --bridge: Zenoh listen endpoint")
     fly.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
-    fly.add_argument("--swarm", type=swarm_name, default="swarm", help="with --bridge: swarm name")
+    # the --bridge options default to None, so that one given without --bridge is refused
+    fly.add_argument("--swarm", type=swarm_name, help="with --bridge: swarm name (swarm)")
+    fly.add_argument("--clock", choices=["monotonic", "wall"], help="with --bridge (monotonic)")
     fly.add_argument(
-        "--clock", choices=["monotonic", "wall"], default="monotonic", help="with --bridge"
-    )
-    fly.add_argument(
-        "--start-timeout",
-        type=seconds,
-        default=60.0,
-        help="with --bridge: wait for the agents (s)",
+        "--start-timeout", type=seconds, help="with --bridge: wait for the agents (s, 60)"
     )
     fly.set_defaults(func=_fly)
 
@@ -126,6 +123,13 @@ def _fly(args) -> int:
     from sqp_formation.runtime.faults import FaultConfig
     from sqp_formation.runtime.transport import InProcessNetwork
 
+    bridge_only = ("listen", "connect", "swarm", "clock", "start_timeout")
+    given = [f"--{n.replace('_', '-')}" for n in bridge_only if getattr(args, n) not in (None, [])]
+    if given and not args.bridge:
+        raise ConfigError("bridge", f"{', '.join(given)} only with --bridge")
+    for name, default in (("swarm", "swarm"), ("clock", "monotonic"), ("start_timeout", 60.0)):
+        if getattr(args, name) is None:
+            setattr(args, name, default)
     logging.getLogger("cflib").setLevel(logging.CRITICAL)  # its link errors are ours to report
     if hasattr(signal, "SIGUSR1"):  # `kill -USR1 PID` prints every thread's stack: a stuck
         faulthandler.register(signal.SIGUSR1, all_threads=True)  # flight can be diagnosed
@@ -524,8 +528,10 @@ def _virtual(args) -> int:
             swarm.start()
         except OSError as err:
             last = args.port + args.count - 1
+            # a name that does not resolve is the host's fault, a taken port the port's
+            field = "host" if isinstance(err, socket.gaierror) else "port"
             raise ConfigError(
-                "port", f"cannot bind {args.host}:{args.port}..{last}: {err.strerror}"
+                field, f"cannot bind {args.host}:{args.port}..{last}: {err.strerror}"
             ) from None
         last = args.port + args.count - 1
         print(

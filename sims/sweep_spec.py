@@ -173,6 +173,10 @@ class Trial:
         return [f"{k}={v}" for k, v in self.settings]
 
 
+MAX_SEEDS = 10_000
+"""Most seeds per grid cell (the trials are listed up front)."""
+
+
 def load_trial_scenario(name: str, seed: int = 0):
     """The scenario of a trial: a built-in name, a file, ``circleM`` (the circle with M
     robots) or ``randomM`` (random transitions of M robots at the default density, the
@@ -335,6 +339,8 @@ def parse_grid(table: dict, where: str = "grid") -> Grid:
     if any(level not in LEVELS for level in noise):
         raise ConfigError(f"{where}.noise", f"each must be one of {list(LEVELS)}, got {noise}")
     seeds = _integer(table, "seeds", where, minimum=1)
+    if seeds > MAX_SEEDS:
+        raise ConfigError(f"{where}.seeds", f"at most {MAX_SEEDS}, got {seeds}")
     first = _integer(table, "first_seed", where, minimum=0) if "first_seed" in table else 0
     settings = parse_settings(table["set"], scenarios, f"{where}.set") if "set" in table else ()
     loss = _faults(table, "loss", where, upper=1.0) if "loss" in table else (0.0,)

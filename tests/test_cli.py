@@ -299,6 +299,9 @@ def test_bench_refuses_bad_workers():
         (["run", "swap2", "--async", "--delay", "1e300"], "delay"),
         (["run", "swap2", "--async", "--async-margin", "1e300"], "async-margin"),
         (["run", "swap2", "--async", "--max-message-age", "inf"], "max-message-age"),
+        (["bench", "single", "--rounds", "0"], "rounds: only with --against"),
+        (["fly", "swap2", "--crazyflies", "cf.yaml", "--swarm", "abc"], "bridge: --swarm"),
+        (["fly", "swap2", "--crazyflies", "cf.yaml", "--listen", "x"], "bridge: --listen"),
     ],
 )
 def test_bad_multi_robot_options(args, field):

@@ -244,7 +244,8 @@ def check_output_files(args) -> None:
             suffix = path.suffix.lower().lstrip(".")
             if formats and suffix not in formats:
                 raise ConfigError(
-                    option, f"{path}: a figure format one of {', '.join(sorted(formats))}"
+                    option,
+                    f"{path}: the suffix must be a figure format ({', '.join(sorted(formats))})",
                 )
         existed = path.exists()
         try:

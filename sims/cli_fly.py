@@ -445,7 +445,7 @@ def _finite(text: str) -> float:
     return value
 
 
-def _time(text: str) -> float:
+def _nonneg(text: str) -> float:
     value = _finite(text)
     if value < 0:
         raise ValueError(text)
@@ -471,9 +471,9 @@ def virtual_specs(args):
     if not 0 < args.tau < math.inf:
         raise ConfigError("tau", f"must be a finite time > 0 s, got {args.tau}")
     # times and voltages finite, times not negative (a NaN or -1 never fires)
-    drops = _per_drone(args.drop_link, "drop-link", count, _time)
-    batteries = _per_drone(args.battery, "battery", count, _time)
-    sags = _per_drone(args.sag, "sag", count, _time)
+    drops = _per_drone(args.drop_link, "drop-link", count, _nonneg)
+    batteries = _per_drone(args.battery, "battery", count, _nonneg)
+    sags = _per_drone(args.sag, "sag", count, _nonneg)
     offsets = _per_drone(args.offset, "offset", count, _pair)
     places = {}
     if args.scenario:

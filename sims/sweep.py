@@ -175,8 +175,9 @@ class ResultsFile:
     def _repair_and_read(self) -> None:
         data = self.path.read_bytes()
         # the file must be one of ours before anything in it is changed
+        first_line = data.split(b"\n", 1)[0]  # a row torn mid-character must not count
         try:
-            header = next(csv.reader(io.StringIO(data.decode("utf-8"))), [])
+            header = next(csv.reader(io.StringIO(first_line.decode("utf-8"))), [])
         except (UnicodeDecodeError, csv.Error):
             header = []
         if tuple(header) != COLUMNS or b"\n" not in data:  # no complete header of ours

@@ -180,6 +180,14 @@ def test_results_file_with_other_columns_is_refused_and_left_as_it_was(tmp_path,
     assert path.read_bytes() == content
 
 
+def test_a_row_torn_inside_a_utf8_character_is_dropped_and_the_file_kept(tmp_path):
+    path = tmp_path / "r.csv"
+    header = (",".join(COLUMNS) + "\n").encode()
+    path.write_bytes(header + "error: é".encode()[:-1])  # killed between the é's two bytes
+    ResultsFile(path)
+    assert path.read_bytes() == header
+
+
 def test_a_bad_scenario_file_in_the_grid_is_refused_before_any_trial(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(

@@ -189,6 +189,15 @@ def test_virtual_crazyflie_refuses_values_that_never_act(extra, field):
     assert len(lines) == 1 and lines[0].startswith(f"sqp-formation: error: {field}:"), out.stderr
 
 
+def test_virtual_crazyflie_names_the_host_when_it_does_not_resolve():
+    out = cli(
+        "virtual-crazyflie", "--count", "1", "--port", "29850", "--host", "no.such.host.invalid"
+    )
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("sqp-formation: error: host:"), out.stderr
+
+
 def test_missing_file_is_one_line_exit_2(tmp_path):
     out = cli("run", str(tmp_path / "absent.toml"))
     assert out.returncode == 2 and "absent.toml" in out.stderr

@@ -180,6 +180,18 @@ def test_results_file_with_other_columns_is_refused_and_left_as_it_was(tmp_path,
     assert path.read_bytes() == content
 
 
+def test_a_grid_of_more_than_10000_seeds_per_cell_is_refused():
+    grid = {
+        "scenarios": ["swap2"],
+        "methods": ["position"],
+        "horizons": [5],
+        "noise": [0],
+        "seeds": 100_000_000_000,
+    }
+    with pytest.raises(ConfigError, match=r"seeds: at most 10000"):
+        parse_sweep({"name": "s", "grid": [grid]})
+
+
 def test_a_row_torn_inside_a_utf8_character_is_dropped_and_the_file_kept(tmp_path):
     path = tmp_path / "r.csv"
     header = (",".join(COLUMNS) + "\n").encode()

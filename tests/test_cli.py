@@ -16,6 +16,14 @@ def cli(*args, cwd=None):
     return subprocess.run([EXE, *args], capture_output=True, text=True, cwd=cwd, timeout=300)
 
 
+def error_line(out) -> str:
+    """The one line of a refused command (exit 2, stderr one line), for the caller to check."""
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1, out.stderr
+    return lines[0]
+
+
 def write(tmp_path, text, name="s.toml"):
     path = tmp_path / name
     path.write_text(text)
@@ -116,9 +124,8 @@ def test_an_output_file_that_cannot_be_written_is_refused_before_the_run(tmp_pat
     """A flight or a world with its agents must not end by losing its results to a typo in a
     path (the agent used to hang on an unwritable --stats; world and fly wrote last)."""
     out = cli(*[a.replace("{tmp}", str(tmp_path)) for a in args], cwd=tmp_path)
-    assert out.returncode == 2, out.stderr
-    lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(f"sqp-formation: error: {option}:"), out.stderr
+    line = error_line(out)
+    assert line.startswith(f"sqp-formation: error: {option}:"), out.stderr
     assert list(tmp_path.iterdir()) == []  # nothing left behind, not even an empty file
 
 
@@ -141,9 +148,8 @@ def test_an_input_file_that_is_not_utf8_is_one_line_exit_2(tmp_path, args, field
     bad = tmp_path / "latin1.toml"
     bad.write_bytes("name = 'Müller'\n".encode("latin-1"))
     out = cli(*[a.replace("{bad}", str(bad)).replace("{tmp}", str(tmp_path)) for a in args])
-    assert out.returncode == 2, out.stderr
-    lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and f"{field}: " in lines[0] and "not UTF-8" in lines[0], out.stderr
+    line = error_line(out)
+    assert f"{field}: " in line and "not UTF-8" in line, out.stderr
 
 
 @pytest.mark.parametrize(
@@ -165,9 +171,8 @@ def test_an_input_file_that_is_not_utf8_is_one_line_exit_2(tmp_path, args, field
 def test_bad_runtime_options_are_one_line_exit_2(args, option):
     """These raised from inside Zenoh or the clock (a traceback), or ran on a NaN wait."""
     out = cli(*args)
-    assert out.returncode == 2, out.stderr
-    lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and f"argument {option}:" in lines[0], out.stderr
+    line = error_line(out)
+    assert f"argument {option}:" in line, out.stderr
 
 
 @pytest.mark.parametrize(
@@ -184,18 +189,16 @@ def test_bad_runtime_options_are_one_line_exit_2(args, option):
 )
 def test_virtual_crazyflie_refuses_values_that_never_act(extra, field):
     out = cli("virtual-crazyflie", "--count", "1", "--port", "29850", *extra)
-    assert out.returncode == 2, out.stderr
-    lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(f"sqp-formation: error: {field}:"), out.stderr
+    line = error_line(out)
+    assert line.startswith(f"sqp-formation: error: {field}:"), out.stderr
 
 
 def test_virtual_crazyflie_names_the_host_when_it_does_not_resolve():
     out = cli(
         "virtual-crazyflie", "--count", "1", "--port", "29850", "--host", "no.such.host.invalid"
     )
-    assert out.returncode == 2, out.stderr
-    lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("sqp-formation: error: host:"), out.stderr
+    line = error_line(out)
+    assert line.startswith("sqp-formation: error: host:"), out.stderr
 
 
 def test_missing_file_is_one_line_exit_2(tmp_path):

@@ -180,16 +180,15 @@ def test_results_file_with_other_columns_is_refused_and_left_as_it_was(tmp_path,
     assert path.read_bytes() == content
 
 
+def _one_cell(scenario: str, seeds: int = 1) -> dict:
+    """A sweep table of one grid cell: ``scenario`` by position sharing at N = 5."""
+    grid = {"scenarios": [scenario], "methods": ["position"], "horizons": [5], "noise": [0]}
+    return {"name": "s", "grid": [{**grid, "seeds": seeds}]}
+
+
 def test_a_grid_of_more_than_10000_seeds_per_cell_is_refused():
-    grid = {
-        "scenarios": ["swap2"],
-        "methods": ["position"],
-        "horizons": [5],
-        "noise": [0],
-        "seeds": 100_000_000_000,
-    }
     with pytest.raises(ConfigError, match=r"seeds: at most 10000"):
-        parse_sweep({"name": "s", "grid": [grid]})
+        parse_sweep(_one_cell("swap2", seeds=100_000_000_000))
 
 
 def test_a_row_torn_inside_a_utf8_character_is_dropped_and_the_file_kept(tmp_path):
@@ -206,15 +205,8 @@ def test_a_bad_scenario_file_in_the_grid_is_refused_before_any_trial(tmp_path):
         "[[robots]]\nstart = [0.0, 0.0, 0.0]\ngoal = [1.0, 0.0, 0.0]\n[[obstacles]]\n"
         "position = [3.0, 0.0]\nradius = -0.3\n"
     )
-    grid = {
-        "scenarios": [str(bad)],
-        "methods": ["position"],
-        "horizons": [5],
-        "noise": [0],
-        "seeds": 1,
-    }
     with pytest.raises(ConfigError, match=r"scenarios.*obstacles\[0\]\.radius"):
-        parse_sweep({"name": "s", "grid": [grid]})
+        parse_sweep(_one_cell(str(bad)))
 
 
 def test_killed_sweep_resumes_without_redoing_trials(tmp_path):

@@ -192,7 +192,7 @@ def bench_scenario(scenario: Scenario, repeats: int = 5, workers: int = 1) -> di
     repeats : closed-loop runs; their robot-steps are pooled
     workers : processes stepping the robots (``simulate(workers=...)``); with more than
         one the step and solver times come from the run logs and the phases are not
-        measured (NaN: the results stay in the workers)
+        measured (NaN, null in the JSON: the results stay in the workers)
     """
     timings = _Timings()
     for _ in range(repeats):

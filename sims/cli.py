@@ -5,12 +5,12 @@ field, and exit status 2.
 """
 
 import argparse
-import json
 import os
 import sys
 import time
 from pathlib import Path
 
+from sims import json_out
 from sims.metrics import run_metrics, summarise_runs
 from sims.scenario import builtin_names, load_scenario
 from sqp_formation.errors import ConfigError, SqpFormationError
@@ -352,7 +352,7 @@ def _run(args) -> int:
     else:
         output = runs[0]
     if args.json:
-        args.json.write_text(json.dumps(output, indent=2) + "\n")
+        json_out.write(args.json, output)
     if first_log.formation:
         from sims import formation_plots
 
@@ -407,6 +407,11 @@ def _fmt(value, unit="", digits=3):
     return "n/a" if value is None else f"{value:.{digits}f}{unit}"
 
 
+def _percent(fraction):
+    """``fraction`` in per cent; None (n/a, as strict JSON reads back NaN) stays None."""
+    return None if fraction is None else 100 * fraction
+
+
 def _print_run(m: dict, seeded: bool = False) -> None:
     tt = _fmt(m["travel_time_s"], " s", 1) if m["reached"] else "not reached"
     head = f"{m['scenario']}" + (f" seed {m['seed']}" if seeded else "")
@@ -435,7 +440,7 @@ def _print_run(m: dict, seeded: bool = False) -> None:
             f"{_fmt(m['formation_rms_error_m'], ' m')}"
             f" (max {_fmt(m['formation_max_error_m'], ' m')}) after forming, final max error "
             f"{_fmt(m['final_formation_max_error_m'], ' m')} "
-            f"({100 * m['final_formation_max_rel_error']:.1f} %)"
+            f"({_fmt(_percent(m['final_formation_max_rel_error']), ' %', 1)})"
         )
     if m["robots"] > 1:
         print(
@@ -510,10 +515,7 @@ def _compare(args) -> int:
         f"(medians, same run): {summary['speed_ratio_reference_over_rti']:.0f}x"
     )
     if args.json:
-        args.json.write_text(
-            json.dumps({"open_loop": rows, "closed_loop": loops, "summary": summary}, indent=2)
-            + "\n"
-        )
+        json_out.write(args.json, {"open_loop": rows, "closed_loop": loops, "summary": summary})
     if args.plot:
         plot_comparison(rows, logs, str(args.plot))
     return 0
@@ -552,7 +554,7 @@ def _bench(args) -> int:
         print(bench.baseline_table(baselines))
         record["baselines"] = baselines
     if args.json:
-        args.json.write_text(json.dumps(record, indent=2) + "\n")
+        json_out.write(args.json, record)
     if args.markdown:
         text = bench.markdown(rows, record["machine"])
         args.markdown.write_text(text + (bench.baseline_markdown(baselines) if baselines else ""))
@@ -587,7 +589,7 @@ def _bench_against(args) -> int:
         return 130
     print(bench_against.table(result))
     if args.json:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        json_out.write(args.json, result)
     if args.markdown:
         args.markdown.write_text(bench_against.markdown(result))
     return 0

@@ -5,7 +5,6 @@ describes them.
 """
 
 import faulthandler
-import json
 import logging
 import math
 import os
@@ -18,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sims import json_out
 from sims.cli_runtime import count, seconds, swarm_name
 from sqp_formation.errors import ConfigError
 
@@ -257,7 +257,7 @@ def _fly(args) -> int:
     cli._print_run(metrics)
     _print_flight(metrics["flight"])
     if args.json:
-        args.json.write_text(json.dumps(metrics, indent=2) + "\n")
+        json_out.write(args.json, metrics)
     if args.plot:
         if log.formation:
             from sims import formation_plots
@@ -545,6 +545,6 @@ def _virtual(args) -> int:
         for s, handler in old.items():
             signal.signal(s, handler)
     if args.json:
-        args.json.write_text(json.dumps(virtual_report(swarm), indent=2) + "\n")
+        json_out.write(args.json, virtual_report(swarm))
     sys.stdout.flush()
     return 0

@@ -12,6 +12,7 @@ import math
 import time
 from pathlib import Path
 
+from sims import json_out
 from sqp_formation.errors import ConfigError
 from sqp_formation.runtime.faults import FaultConfig
 
@@ -282,7 +283,7 @@ def run_async(args) -> int:
     }
     print_runtime(metrics)
     if args.json:
-        args.json.write_text(json.dumps(metrics, indent=2) + "\n")
+        json_out.write(args.json, metrics)
     return 0
 
 
@@ -421,7 +422,7 @@ def _agent(args) -> int:
             if agent is not None and args.stats is not None:
                 record = agent_record(agent)
                 record["phase"] = phase
-                args.stats.write_text(json.dumps(record) + "\n")
+                json_out.write(args.stats, record, indent=None)
         finally:  # Zenoh's threads keep the process alive until the session closes
             transport.close()
     return 0
@@ -474,7 +475,7 @@ def _world(args) -> int:
     if metrics is None:
         return 0
     if args.json:
-        args.json.write_text(json.dumps(metrics, indent=2) + "\n")
+        json_out.write(args.json, metrics)
     if not args.quiet:
         cli._print_run(metrics)
     return 0
@@ -690,7 +691,7 @@ def _launch(args) -> int:
     }
     print_runtime(metrics)
     if args.json:
-        args.json.write_text(json.dumps(metrics, indent=2) + "\n")
+        json_out.write(args.json, metrics)
     if failure is not None:
         print(f"sqp-formation: error: launch: {failure}", file=sys.stderr)
         return 1
@@ -877,7 +878,7 @@ def _faults(args) -> int:
     print(text, end="")
     print(f"{len(rows)} runs in {time.perf_counter() - wall:.0f} s")
     if args.json:
-        args.json.write_text(json.dumps({"cells": cells, "runs": rows}, indent=2) + "\n")
+        json_out.write(args.json, {"cells": cells, "runs": rows})
     if args.markdown:
         args.markdown.write_text(text)
     return 0

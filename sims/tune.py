@@ -19,7 +19,6 @@ Each scenario runs with its own horizon and sharing method (as ``run`` would); t
 settings are applied with ``Scenario.with_settings`` (what ``--set`` does).
 """
 
-import json
 import math
 import tomllib
 from collections.abc import Sequence
@@ -28,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sims import json_out
 from sims.metrics import CONSTRAINT_CLASSES
 from sims.noise import LEVELS
 from sims.sweep_spec import Grid, Sweep, load_trial_scenario, parse_settings
@@ -585,7 +585,7 @@ def write_report(report: TuneReport, out: Path, results: Path, plot: bool = True
             for (sc, n), v in report.per_noise.items()
         ],
     }
-    (out / "tune.json").write_text(json.dumps(data, indent=2) + "\n")
+    json_out.write(out / "tune.json", data)
     return path
 
 

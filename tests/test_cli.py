@@ -6,7 +6,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 EXE = shutil.which("sqp-formation") or str(Path(sys.executable).with_name("sqp-formation"))
@@ -256,6 +255,11 @@ def test_bench_prints_both_horizons_and_writes_json(tmp_path):
     assert "ratio" in out.stdout and "phases median/p95" in out.stdout
 
 
+def _refuse_constant(token):
+    """``json.loads``'s hook for NaN, Infinity and -Infinity, which strict JSON has not."""
+    raise ValueError(f"not strict JSON: {token}")
+
+
 def test_bench_with_workers_times_the_same_robot_steps_and_reports_wall_time(tmp_path):
     rows = {}
     for workers in ("1", "2"):
@@ -264,14 +268,16 @@ def test_bench_with_workers_times_the_same_robot_steps_and_reports_wall_time(tmp
             "--json", f"w{workers}.json", "--markdown", f"w{workers}.md", cwd=tmp_path,
         )  # fmt: skip
         assert out.returncode == 0, out.stderr
-        rows[workers] = json.loads((tmp_path / f"w{workers}.json").read_text())["results"][0]
+        text = (tmp_path / f"w{workers}.json").read_text()
+        rows[workers] = json.loads(text, parse_constant=_refuse_constant)["results"][0]
         assert f"with {workers} workers" in out.stdout or workers == "1"
     serial, parallel = rows["1"], rows["2"]
     assert serial["samples"] == parallel["samples"] > 0  # the same closed loop
     for row in (serial, parallel):
         assert 0.0 < row["wall_per_simulated_s"] < 100.0
         assert row["step_time_ms"]["median"] > row["solver_time_ms"]["median"] > 0.0
-    assert parallel["workers"] == 2 and np.isnan(parallel["phases_ms"]["rest"]["median"])
+    # the phases stay in the workers: not measured, null in strict JSON (not a bare NaN)
+    assert parallel["workers"] == 2 and parallel["phases_ms"]["rest"]["median"] is None
     assert serial["phases_ms"]["rest"]["median"] > 0.0
     assert "by phase" in (tmp_path / "w1.md").read_text()
     assert "by phase" not in (tmp_path / "w2.md").read_text()

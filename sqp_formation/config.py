@@ -157,14 +157,16 @@ class SolverConfig:
         OSQP has not solved within ``handover_iterations`` to PIQP) or a qpsolvers name,
         e.g. ``"clarabel"``
     eps_abs, eps_rel : OSQP's absolute and relative termination tolerances
-    max_iter : OSQP's ADMM iteration limit per QP
+    max_iter : OSQP's ADMM iteration limit per QP; PIQP's, and the iteration limit of the
+        qpsolvers solvers that take one (``qpsolvers_backend.LIMIT_OPTIONS``)
     polish : OSQP's solution polishing
     adaptive_rho : OSQP's adaptive step size rho
     scaling : OSQP's Ruiz equilibration passes, re-run at every matrix update; 0 for none
     check_termination : OSQP's ADMM iterations between termination checks (its default,
         25); ``refine_eps_rel``'s continuation follows a "solved" at the first check
     rho : OSQP's initial ADMM step size (its default, 0.1; adapted when ``adaptive_rho``)
-    time_limit : OSQP's time limit per solve (s); 0 for none
+    time_limit : OSQP's time limit per solve (s), and that of the qpsolvers solvers that
+        take one (``qpsolvers_backend.LIMIT_OPTIONS``); 0 for none
     residual_tolerance : largest row violation accepted from a "solved" QP (row units)
     max_abs_value : a solution with a larger entry is rejected
     origin : QP coordinates: ``"world"``, or ``"robot"`` (centred on the robot)

@@ -21,6 +21,17 @@ from sqp_formation.status import SolveStatus
 PIQP_BACKENDS = ("piqp", "osqp+piqp")
 """Our back-ends built on PIQP (``piqp_backend``, ``handover_backend``)."""
 
+LIMIT_OPTIONS = {
+    "clarabel": ("max_iter", "time_limit"),
+    "highs": ("qp_iteration_limit", "time_limit"),
+    "osqp": ("max_iter", "time_limit"),
+    "scs": ("max_iters", "time_limit_secs"),
+}
+"""Per qpsolvers solver: its option names for ``SolverConfig.max_iter`` and
+``SolverConfig.time_limit`` (s), which qpsolvers forwards to it. Without them SCS runs to
+its own 100000 iterations and HiGHS's QP solver has no limit at all: a single QP could take
+tens of seconds, or never return. A solver not listed gets neither."""
+
 
 def piqp_installed() -> bool:
     """Whether PIQP (the ``[solvers]`` extra) can be imported."""
@@ -55,7 +66,9 @@ class QpsolversBackend:
     Parameters
     ----------
     qp : the fixed-pattern QP whose buffers are read at every solve
-    settings : tolerances are passed where the solver takes them (Clarabel, SCS)
+    settings : Clarabel gets tolerances (``eps_abs``, at most 1e-6); the solvers of
+        ``LIMIT_OPTIONS`` get ``max_iter`` as their iteration limit and a nonzero
+        ``time_limit`` as their time limit
     solver : a name from ``qpsolvers.available_solvers``
     """
 
@@ -70,6 +83,11 @@ class QpsolversBackend:
         if solver == "clarabel":
             eps = min(settings.eps_abs, 1e-6)
             self._options = {"tol_gap_abs": eps, "tol_gap_rel": eps, "tol_feas": eps}
+        if solver in LIMIT_OPTIONS:
+            iterations, seconds = LIMIT_OPTIONS[solver]
+            self._options[iterations] = settings.max_iter
+            if settings.time_limit > 0:
+                self._options[seconds] = settings.time_limit
 
     def _problem(self):
         qp = self.qp

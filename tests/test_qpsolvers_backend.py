@@ -69,3 +69,45 @@ def test_without_the_solvers_extra_only_osqp_is_installed(monkeypatch, capsys):
     assert main(["run", "single", "--solver", "osqp+piqp"]) == 2
     assert "osqp+piqp" in capsys.readouterr().err
     assert main(["run", "single", "--solver", "osqp"]) == 0
+
+
+@pytest.fixture(scope="module")
+def obstacle_qp():
+    """The obstacle robot's QP at its fifth step, as the closed loop gave it to OSQP."""
+    from tests.closed_loop_qps import capture, load
+
+    qp, log, _ = capture("obstacle")
+    load(qp, log[4].values)
+    return qp
+
+
+@pytest.mark.filterwarnings("ignore:.*(SCS returned|Clarabel.rs terminated)")
+@pytest.mark.parametrize("solver", ["scs", "highs", "clarabel"])
+def test_the_solvers_with_limits_get_max_iter_as_their_iteration_limit(obstacle_qp, solver):
+    """Without it SCS ran a QP for 20 s and HiGHS's QP solver never returned (no limit)."""
+    from dataclasses import replace
+
+    from sqp_formation.qpsolvers_backend import QpsolversBackend
+    from sqp_formation.status import SolveStatus
+
+    settings = obstacle_qp.config.solver
+    n = obstacle_qp.n
+    free = QpsolversBackend(obstacle_qp, settings, solver).solve(np.zeros(n), None, True)
+    one = QpsolversBackend(obstacle_qp, replace(settings, max_iter=1), solver)
+    assert free.status is SolveStatus.SOLVED
+    assert one.solve(np.zeros(n), None, True).status is not SolveStatus.SOLVED
+
+
+@pytest.mark.filterwarnings("ignore:.*(SCS returned|Clarabel.rs terminated)")
+@pytest.mark.parametrize("solver", ["scs", "highs", "clarabel"])
+def test_the_solvers_with_limits_stop_at_the_time_limit(obstacle_qp, solver):
+    from dataclasses import replace
+
+    from sqp_formation.qpsolvers_backend import QpsolversBackend
+    from sqp_formation.status import SolveStatus
+
+    settings = replace(obstacle_qp.config.solver, time_limit=1e-9)  # shorter than any solve
+    result = QpsolversBackend(obstacle_qp, settings, solver).solve(
+        np.zeros(obstacle_qp.n), None, True
+    )
+    assert result.status is not SolveStatus.SOLVED

@@ -15,7 +15,7 @@ offset      field               type                   meaning
 ==========  ==================  =====================  ===================================
 0           magic               4 bytes                ``b"SQPM"``
 4           version             u8                     format version, 1
-5           nx                  u8                     state dimension, >= 1
+5           nx                  u8                     state dimension, >= 2 (x, y first)
 6           sender              u16                    sending robot's id
 8           step                u32                    control step k the plan was made at
 12          time                f64                    time of that step (s)
@@ -131,7 +131,8 @@ class PlanMessage:
     step : control step k at which the plan was made, 0 .. 2**32 - 1
     time : time of step k (s); informational, ``align`` works on steps
     indices : (K,) int64 prediction indices n, strictly increasing, 0 .. 65535
-    states : (K, nx) float64 predicted states q(n|k) for each index, finite
+    states : (K, nx) float64 predicted states q(n|k) for each index, finite; nx >= 2,
+        the position (x, y) first (every receiver reads it)
 
     Both arrays are read-only copies. Two messages are equal when every field is equal,
     the states bit for bit.
@@ -169,8 +170,11 @@ class PlanMessage:
         if states.dtype.kind not in "iuf":
             raise DimensionError(f"states: expected numbers, got dtype {states.dtype}")
         states = states.astype(np.float64)
-        if states.ndim != 2 or states.shape[0] != indices.size or not 1 <= states.shape[1]:
-            raise DimensionError(f"states: expected shape ({indices.size}, nx), got {states.shape}")
+        if states.ndim != 2 or states.shape[0] != indices.size or not 2 <= states.shape[1]:
+            raise DimensionError(
+                f"states: expected shape ({indices.size}, nx) with nx >= 2 (x, y first), "
+                f"got {states.shape}"
+            )
         if states.shape[1] > _MAX_U8:
             raise DimensionError(f"states: nx must be <= {_MAX_U8}, got {states.shape[1]}")
         if not np.all(np.isfinite(states)):

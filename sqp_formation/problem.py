@@ -14,7 +14,7 @@ import numpy as np
 
 from sqp_formation.config import ControllerConfig
 from sqp_formation.controller_base import ControllerBase
-from sqp_formation.messages import PlanMessage, align_many
+from sqp_formation.messages import HEADING_COLUMN, PlanMessage, align_many
 from sqp_formation.neighbours import NeighbourPlans
 from sqp_formation.obstacles import Obstacle, obstacle_arrays, predict_centres
 from sqp_formation.records import fast_init
@@ -28,13 +28,20 @@ class FormationTargets(NamedTuple):
     Attributes
     ----------
     desired : (F,) desired distances d_ij (m)
-    states : (F, N, nx) the neighbours' predicted states at k+1..k+N (m, m, rad)
+    states : (F, N, nx) the neighbours' predicted states at k+1..k+N (m, m, rad); nx = 2
+        (positions only) when they do not all send the same state dimension
     valid : (F, N) bool, which of them are backed by what the neighbours sent
     """
 
     desired: np.ndarray
     states: np.ndarray
     valid: np.ndarray
+
+
+def has_heading(states: np.ndarray) -> bool:
+    """Whether formation ``states`` (F, N, nx) carry a heading (column ``HEADING_COLUMN``)
+    for the formation's heading term."""
+    return states.shape[-1] > HEADING_COLUMN
 
 
 @dataclass(frozen=True)
@@ -80,7 +87,11 @@ def formation_targets(
         return None
     ids = sorted(by_sender)
     N = config.mpc.horizon
-    states, valid = align_many([by_sender[j] for j in ids], k, N, config.avoidance.interpolate)
+    plans = [by_sender[j] for j in ids]
+    # neighbours of another model (a planar robot without a heading beside polar ones):
+    # their positions only, and no heading term (``has_heading``)
+    columns = None if len({m.nx for m in plans}) == 1 else 2
+    states, valid = align_many(plans, k, N, config.avoidance.interpolate, columns)
     desired = np.array([neighbours[j] for j in ids], dtype=float)
     return FormationTargets(desired, states[:, 1:], valid[:, 1:])
 

@@ -24,7 +24,8 @@ import numpy as np
 from linearize.angles import wrap_angle, wrap_float
 from sqp_formation.config import ControllerConfig, Relaxation
 from sqp_formation.errors import DimensionError
-from sqp_formation.problem import FormationTargets, RobotCircles
+from sqp_formation.messages import HEADING_COLUMN
+from sqp_formation.problem import FormationTargets, RobotCircles, has_heading
 from sqp_formation.subproblem import HalfPlaneTerms
 
 HARD_WEIGHT = 1e6
@@ -110,8 +111,8 @@ def make_cost(
         theirs = states[..., :2]
         desired = np.asarray(desired_, dtype=float).reshape(-1, 1)
         S0 = config.formation.weight * valid
-        if polar:
-            heading = states[..., 2]
+        if polar and has_heading(states):
+            heading = states[..., HEADING_COLUMN]
             S1 = config.formation.heading_weight * valid
     return Cost(
         polar,

@@ -169,3 +169,27 @@ def test_converged_pair_keeps_a_hard_formation_band():
             r.model.step(q, res.command) for r, q, res in zip(robots, states, results, strict=True)
         ]
     assert abs(np.hypot(*(states[0][:2] - states[1][:2])) - 1.0) <= 0.1 + 1e-3
+
+
+@pytest.mark.parametrize("neighbour_nx", [(2,), (3, 2), (2, 2)])
+def test_formation_neighbours_of_another_model_align_their_positions(neighbour_nx):
+    """A polar robot (nx = 3) in formation with planar teammates (nx = 2, no heading), or
+    with a mix: the step raised IndexError / ValueError; it now keeps the distance terms
+    (positions) and drops the heading term, with a finite command within the bounds."""
+    from sqp_formation import ControllerConfig, SQPController
+    from sqp_formation.config import FormationConfig
+    from sqp_formation.messages import PlanMessage
+
+    cfg = ControllerConfig(formation=FormationConfig(max_neighbours=2))
+    ctl = SQPController(cfg, (3.0, 0.0, 0.0), robot_id=0)
+    N = cfg.mpc.horizon
+    ctl.set_formation({j + 1: 1.0 for j in range(len(neighbour_nx))})
+    msgs = [
+        PlanMessage(j + 1, 0, 0.0, np.arange(N + 1), np.tile([0.5 * j, 1.0, 0.0][:nx], (N + 1, 1)))
+        for j, nx in enumerate(neighbour_nx)
+    ]
+    result = ctl.step(np.zeros(3), (), msgs, k=1)
+    assert np.all(np.isfinite(result.command))
+    assert np.all(result.command >= ctl.u_min) and np.all(result.command <= ctl.u_max)
+    alone = SQPController(cfg, (3.0, 0.0, 0.0), robot_id=0).step(np.zeros(3), (), msgs, k=1)
+    assert not np.allclose(result.command, alone.command, atol=1e-3)  # the formation acts

@@ -172,6 +172,7 @@ def test_make_message_checks_the_plan_shape():
         {"indices": [-1, 0]},
         {"states": [[0.0, np.nan], [1.0, 1.0]]},
         {"states": [[0.0, 0.0, 0.0]]},
+        {"states": [[0.0], [1.0]]},  # no position: every receiver reads x, y
         {"sender": -1},
         {"sender": 2**16},
         {"step": 2**32},

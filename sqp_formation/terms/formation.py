@@ -6,6 +6,7 @@ from linearize import GaussNewtonTerms
 from linearize.formation import distance_terms, heading_terms
 from sqp_formation.config import FormationConfig
 from sqp_formation.mpc_qp import GaussNewtonBlock
+from sqp_formation.problem import has_heading
 from sqp_formation.terms.base import LinearisationPoint, StructureBuilder, SubproblemParts, Term
 
 
@@ -74,7 +75,7 @@ class FormationTerms(Term):
         dist = distance_terms(mine, theirs.reshape(-1, 2), d.ravel(), weight.ravel())
         gn = parts.gauss_newton
         gn["form_dist"] = dist
-        if self.nx == 3:
+        if self.nx == 3 and has_heading(states):
             head = np.zeros((F, N))
             head[:C] = states[..., 2]
             hweight = np.zeros((F, N))

@@ -33,7 +33,7 @@ from sqp_formation.status import SolveStatus
 _POSITION = SharingPolicy("position")
 
 
-def cell_corners(normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+def cell_corners(normals: np.ndarray, offsets: np.ndarray, pairs=None) -> np.ndarray:
     """The intersections (P, 2) of every two non-parallel face lines of the cell
     {p : normals @ p <= offsets} (m), feasible or not: ``project_into_cell``'s vertex
     candidates, which depend on the cell only.
@@ -42,11 +42,12 @@ def cell_corners(normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     ----------
     normals : (K, 2) the cell's face normals
     offsets : (K,) the faces' offsets (m)
+    pairs : (i, j) int arrays (P,) of the face pairs to intersect; None: every pair i < j
     """
     K = normals.shape[0]
     if K < 2:
         return np.zeros((0, 2))
-    i, j = _pairs(K)
+    i, j = _pairs(K) if pairs is None else pairs
     # per pair the system [n_i; n_j] p = [o_i; o_j]
     first, second = normals[i], normals[j]
     a11, a12, a21, a22 = first[:, 0], first[:, 1], second[:, 0], second[:, 1]
@@ -56,6 +57,50 @@ def cell_corners(normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
             return np.zeros((0, 2))
         a11, a12, a21, a22, i, j = a11[ok], a12[ok], a21[ok], a22[ok], i[ok], j[ok]
     return _solve_2x2(a11, a12, a21, a22, offsets[i], offsets[j])
+
+
+def cell_ring(point: np.ndarray, radius: float, normals: np.ndarray, offsets: np.ndarray):
+    """The faces around the cell {p : normals @ p <= offsets} within the square of
+    half-width ``radius`` around ``point`` (m), in order: a list of face indices, -1 for
+    an edge of the square, or None when the cell has no point in the square.
+
+    The square is clipped by each face in turn (Sutherland-Hodgman, each edge of the
+    polygon tagged with the face it lies on). The polygon left is the cell within the
+    square, and it is the intersection of its own edges' half-planes: a face not in the
+    ring changes the cell nowhere in the square, and the cell's vertices in the square are
+    the intersections of consecutive faces of the ring. O(K V) for V vertices, against the
+    K^2 / 2 corners of ``cell_corners``.
+
+    Parameters
+    ----------
+    point : (2,) the square's centre (m)
+    radius : its half-width (m), > 0
+    normals : (K, 2) the cell's face normals, pointing out of the cell
+    offsets : (K,) the faces' offsets (m)
+    """
+    x, y = float(point[0]), float(point[1])
+    poly = [(x - radius, y - radius), (x + radius, y - radius)]
+    poly += [(x + radius, y + radius), (x - radius, y + radius)]
+    tags = [-1, -1, -1, -1]  # the face each edge (vertex i to i + 1) lies on
+    for f, ((nx, ny), o) in enumerate(zip(normals.tolist(), offsets.tolist(), strict=True)):
+        side = [nx * px + ny * py - o for px, py in poly]  # > 0: outside this face
+        if max(side) <= 0.0:
+            continue  # the polygon is inside: the face cuts nothing (yet)
+        if min(side) > 0.0:
+            return None  # nothing of the cell in the square
+        new, new_tags = [], []
+        for i, (a, sa) in enumerate(zip(poly, side, strict=True)):
+            j = (i + 1) % len(poly)
+            b, sb = poly[j], side[j]
+            if sa <= 0.0:
+                new.append(a)
+                new_tags.append(tags[i])
+            if (sa <= 0.0) != (sb <= 0.0):  # the edge crosses the face's line
+                t = sa / (sa - sb)
+                new.append((a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])))
+                new_tags.append(f if sa <= 0.0 else tags[i])  # leaving: along the face
+        poly, tags = new, new_tags
+    return tags
 
 
 @lru_cache(maxsize=64)
@@ -103,7 +148,9 @@ def project_into_cell(goal: np.ndarray, normals: np.ndarray, offsets: np.ndarray
     return project_into_cells(goal[None], normals, offsets)[0]
 
 
-def project_into_cells(goals: np.ndarray, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+def project_into_cells(
+    goals: np.ndarray, normals: np.ndarray, offsets: np.ndarray, corners=None
+) -> np.ndarray:
     """Closest points (G, 2) to ``goals`` (G, 2) in one cell {p : normals @ p <= offsets},
     normals (K, 2), K >= 1.
 
@@ -118,9 +165,12 @@ def project_into_cells(goals: np.ndarray, normals: np.ndarray, offsets: np.ndarr
     goals : (G, 2) the points to project (m)
     normals : (K, 2) the cell's face normals, pointing out of the cell
     offsets : (K,) the faces' offsets (m): the cell is normals @ p <= offsets
+    corners : (P, 2) the vertex candidates, if known to include the cell's vertices
+        (``cell_ring``); None: every pair's (``cell_corners``)
     """
     K = normals.shape[0]
-    corners = cell_corners(normals, offsets)  # one cell for every goal
+    if corners is None:
+        corners = cell_corners(normals, offsets)  # one cell for every goal
     along = (normals[None] @ goals[:, :, None])[..., 0]  # normals @ goal, (G, K)
     # per goal: the goal, its projections on each face's line, the cell's corners
     points = np.empty((goals.shape[0], 1 + K + corners.shape[0], 2))

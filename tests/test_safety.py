@@ -642,3 +642,53 @@ def test_a_safety_margin_widens_every_cell_line_by_it():
 def test_a_negative_safety_margin_is_refused():
     with pytest.raises(ConfigError, match="safety_margin"):
         AvoidanceConfig(safety_margin=-0.01)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.integers(25, 60),
+    st.integers(0, 2**32 - 1),
+)
+def test_a_cell_of_many_faces_projects_through_its_ring_as_through_every_corner(faces, seed):
+    """Above ``DIRECT_FACES`` faces the steps are projected through the faces and vertices
+    near the robot (``bvc.cell_ring``): the same steps as through every face and every
+    pair's corner."""
+    from sqp_formation import safety
+
+    rng = np.random.default_rng(seed)
+    angles = rng.uniform(-np.pi, np.pi, faces)
+    normals = np.column_stack([np.cos(angles), np.sin(angles)])
+    position = rng.uniform(-1.0, 1.0, 2)
+    offsets = normals @ position + rng.uniform(0.0, 0.3, faces)  # the robot is in its cell
+    targets = position + rng.uniform(-0.3, 0.3, (36, 2))
+    ring = safety._projected_steps(position, targets, normals, offsets, 0.1, 1.0)
+    direct = safety._scaled_back(
+        safety.project_into_cells(targets, normals, offsets) - position, 0.1, 1.0
+    )
+    np.testing.assert_allclose(ring, direct, rtol=0.0, atol=1e-12)
+
+
+def test_a_robot_penned_in_by_many_posts_steps_in_bounded_memory():
+    """200 posts around the robot, all within one step's reach: the right-hand rule's
+    projection through every pair's corner allocated 2.3 GB (and 134 GiB at 1000 posts);
+    through the cell's ring it stays small, with the same bounded command."""
+    import tracemalloc
+
+    from sqp_formation.obstacles import Obstacle
+
+    ctl = SQPController(ControllerConfig(), (5.0, 0.0, 0.0))
+    angles = np.linspace(-np.pi, np.pi, 200, endpoint=False)
+    posts = [Obstacle((0.43 * np.cos(a), 0.43 * np.sin(a)), 0.02) for a in angles]
+    q = np.zeros(3)
+    tracemalloc.start()
+    try:
+        for _ in range(3):
+            result = ctl.step(q, posts)
+            assert np.all(np.isfinite(result.command))
+            assert np.all(result.command >= ctl.u_min) and np.all(result.command <= ctl.u_max)
+            q = ctl.model.step(q, result.command)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert ctl.safety.resolutions >= 1  # the right-hand rule ran
+    assert peak < 100e6, f"peak {peak / 1e6:.0f} MB"

@@ -24,13 +24,13 @@ PIQP_BACKENDS = ("piqp", "osqp+piqp")
 LIMIT_OPTIONS = {
     "clarabel": ("max_iter", "time_limit"),
     "highs": ("qp_iteration_limit", "time_limit"),
-    "osqp": ("max_iter", "time_limit"),
     "scs": ("max_iters", "time_limit_secs"),
 }
 """Per qpsolvers solver: its option names for ``SolverConfig.max_iter`` and
 ``SolverConfig.time_limit`` (s), which qpsolvers forwards to it. Without them SCS runs to
 its own 100000 iterations and HiGHS's QP solver has no limit at all: a single QP could take
-tens of seconds, or never return. A solver not listed gets neither."""
+tens of seconds, or never return (Clarabel's own limit is 200 iterations). A solver not
+listed gets neither; ``"osqp"`` is always the native back-end."""
 
 
 def piqp_installed() -> bool:

@@ -37,8 +37,9 @@ SOLVER_TIME_FRACTION = 0.5
 
 
 def real_time_config(config, period: float, fraction: float = SOLVER_TIME_FRACTION):
-    """``config`` (a ``ControllerConfig``) as an agent runs it in real time: OSQP stops
-    after ``fraction`` of the control ``period`` (s) and the step falls back, so a solve
+    """``config`` (a ``ControllerConfig``) as an agent runs it in real time: the solver
+    (OSQP, or a qpsolvers solver that takes a time limit: ``qpsolvers_backend.LIMIT_OPTIONS``)
+    stops after ``fraction`` of the control ``period`` (s) and the step falls back, so a solve
     that would overrun returns in time (``solver.time_limit``). A configuration that sets
     its own ``solver.time_limit`` (> 0) keeps it. Simulations (``simulate``) keep none:
     there a wall-clock limit would make the closed loop depend on the machine's load.

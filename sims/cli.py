@@ -12,7 +12,7 @@ from pathlib import Path
 
 from sims import json_out
 from sims.metrics import run_metrics, summarise_runs
-from sims.scenario import builtin_names, load_scenario
+from sims.scenario import MAX_SEEDS, builtin_names, load_scenario
 from sqp_formation.errors import ConfigError, SqpFormationError
 
 
@@ -192,9 +192,6 @@ def _parser() -> argparse.ArgumentParser:
 def _str_list(text: str) -> list[str]:
     return [v.strip() for v in text.split(",") if v.strip()]
 
-
-MAX_SEEDS = 10_000
-"""Most ``run --seeds``: one closed loop each, kept in memory for the summary."""
 
 OUTPUT_FILES = (
     "json",

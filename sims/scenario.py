@@ -164,6 +164,9 @@ MAX_OBSTACLES = 1000
 """Most obstacles a ``random`` scenario places (each is a QP slot's candidate)."""
 MAX_DENSITY = 1e6
 """Largest ``random`` density (m^2 per robot): a kilometre square each."""
+MAX_SEEDS = 10_000
+"""Most seeds of one scenario a command runs (``run --seeds``, a sweep grid's cell): the
+runs or trials are listed, and run's closed loops kept, in memory."""
 
 
 def circle_scenario(robots: int = 8, seed: int = 0) -> Scenario:

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sims.noise import LEVELS
-from sims.scenario import builtin_names
+from sims.scenario import MAX_SEEDS, builtin_names
 from sqp_formation.errors import ConfigError
 from sqp_formation.validation import read_text
 
@@ -171,10 +171,6 @@ class Trial:
     def assignments(self) -> list[str]:
         """The settings as ``--set`` arguments, ``KEY=VALUE``."""
         return [f"{k}={v}" for k, v in self.settings]
-
-
-MAX_SEEDS = 10_000
-"""Most seeds per grid cell (the trials are listed up front)."""
 
 
 def load_trial_scenario(name: str, seed: int = 0):

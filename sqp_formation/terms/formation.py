@@ -5,6 +5,7 @@ import numpy as np
 from linearize import GaussNewtonTerms
 from linearize.formation import distance_terms, heading_terms
 from sqp_formation.config import FormationConfig
+from sqp_formation.messages import HEADING_COLUMN
 from sqp_formation.mpc_qp import GaussNewtonBlock
 from sqp_formation.problem import has_heading
 from sqp_formation.terms.base import LinearisationPoint, StructureBuilder, SubproblemParts, Term
@@ -77,7 +78,7 @@ class FormationTerms(Term):
         gn["form_dist"] = dist
         if self.nx == 3 and has_heading(states):
             head = np.zeros((F, N))
-            head[:C] = states[..., 2]
+            head[:C] = states[..., HEADING_COLUMN]
             hweight = np.zeros((F, N))
             hweight[:C] = cfg.heading_weight * valid
             mine_head = np.broadcast_to(xbar[1:, 2], (F, N)).ravel()

@@ -22,15 +22,20 @@ Robots are numbered 0..M-1 in the order of the points; every edge is stored once
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.optimize import linear_sum_assignment
-from scipy.spatial import Delaunay, QhullError, Voronoi
-from scipy.spatial.distance import pdist
 
 from sqp_formation.errors import ConfigError, DimensionError
 from sqp_formation.validation import choice, finite_number, integer, positive
+
+if TYPE_CHECKING:
+    from scipy.spatial import Voronoi
+
+# scipy.optimize and scipy.spatial are imported where they are used: together they are
+# about a third of the package's import time, and most processes (a robot's agent, a run
+# without a formation) never build a graph or an assignment.
 
 SHAPES = ("line", "triangle", "square", "pentagon", "hexagon", "grid", "circle")
 POLYGON_VERTICES = {"triangle": 3, "square": 4, "pentagon": 5, "hexagon": 6}
@@ -250,6 +255,8 @@ def _check_distinct(field: str, points: np.ndarray) -> None:
     if len(points) < 2:
         return
     spread = float(np.max(np.linalg.norm(points - points.mean(axis=0), axis=1)))
+    from scipy.spatial.distance import pdist
+
     gaps = pdist(points)  # condensed: pairs in np.triu_indices order
     k = int(np.argmin(gaps))
     if gaps[k] <= COLLINEAR_TOLERANCE * spread:
@@ -274,6 +281,8 @@ def _delaunay(field: str, points: ArrayLike) -> FormationGraph:
     _check_distinct(field, points)
     if len(points) < 3 or _collinear(points):
         return _path_graph(points)
+    from scipy.spatial import Delaunay, QhullError
+
     try:
         tri = Delaunay(points)
     except QhullError:  # nearly collinear beyond what the rank test caught
@@ -400,7 +409,7 @@ def graph_from_edges(edges, lengths, robots: int) -> FormationGraph:
     )
 
 
-def voronoi(points: ArrayLike) -> Voronoi | None:
+def voronoi(points: ArrayLike) -> "Voronoi | None":
     """Voronoi diagram of the points, for plotting (thesis Fig. 3.4, 5.6).
 
     Parameters
@@ -415,6 +424,8 @@ def voronoi(points: ArrayLike) -> Voronoi | None:
     points = _points("points", points)
     if len(points) < 3 or _collinear(points):
         return None
+    from scipy.spatial import QhullError, Voronoi
+
     try:
         return Voronoi(points)
     except QhullError:
@@ -427,6 +438,8 @@ def voronoi(points: ArrayLike) -> Voronoi | None:
 
 
 def _assignment_cost(positions: np.ndarray, slots: np.ndarray) -> tuple[np.ndarray, float]:
+    from scipy.optimize import linear_sum_assignment
+
     cost = np.sum((positions[:, None, :] - slots[None, :, :]) ** 2, axis=2)
     rows, cols = linear_sum_assignment(cost)
     assignment = np.empty(len(positions), dtype=np.intp)

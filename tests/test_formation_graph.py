@@ -392,3 +392,23 @@ def test_voronoi_only_for_non_collinear_points():
     assert voronoi(template_points("line", 4, 1.0)) is None
     diagram = voronoi(template_points("pentagon", 5, 1.0))
     assert diagram is not None and len(diagram.point_region) == 5
+
+
+def test_importing_the_controller_and_the_cli_leaves_scipy_optimize_and_spatial_unloaded():
+    """They are imported where a graph, a Voronoi diagram or an assignment is built: a
+    robot's agent, ``--help`` or a run without a formation never pays for them; building a
+    graph loads them."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, sims.cli, sqp_formation.runtime.agent\n"
+        "print(sorted(m for m in ('scipy.optimize', 'scipy.spatial') if m in sys.modules))\n"
+        "from sqp_formation.formation_graph import delaunay_graph\n"
+        "delaunay_graph([[0, 0], [1, 0], [0, 1]])\n"
+        "print('scipy.spatial' in sys.modules)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
+    )
+    assert out.stdout.split("\n")[:2] == ["[]", "True"], out.stdout + out.stderr

@@ -4,8 +4,10 @@ Each step robot i builds its buffered Voronoi cell from the neighbours' shared p
 for each neighbour j the half-plane n_ij . p <= n_ij . m_ij - r_safety (n_ij the unit vector
 towards j, m_ij the mid-point), and for each obstacle the half-plane tangent to its
 keep-out circle (r_obstacle + r_safety) facing the robot. The goal is projected into the
-cell (an exact 2-D projection over the cell's vertices and faces) and the robot flies
-straight at the projected point, as fast as ``v_max`` allows and without overshooting it.
+cell (an exact 2-D projection over the cell's vertices and faces; through the faces near
+the robot, ``project_into_large_cell``, for a cell of more than ``DIRECT_FACES`` faces) and
+the robot flies straight at the projected point, as fast as ``v_max`` allows and without
+overshooting it.
 If the robot is stuck on a face of its cell away from the goal for ``stuck_steps`` steps,
 the right-hand rule moves its target along that face to the right (the deadlock escape).
 
@@ -31,6 +33,26 @@ from sqp_formation.results import StepResult
 from sqp_formation.status import SolveStatus
 
 _POSITION = SharingPolicy("position")
+
+DIRECT_FACES = 24
+"""Faces up to which a cell is projected into through every face and every pair's corner
+(``project_into_cells``, K^3 / 2 numbers per target); a cell of more faces goes through
+``project_into_large_cell`` (memory O(K + G))."""
+
+TARGET_BATCH = 4
+"""Targets projected together by ``project_into_large_cell``."""
+
+FEASIBLE = 1e-9
+"""Largest face excess (m) of a point still counted as in the cell (``project_into_cells``)."""
+
+_BLOCK = 1 << 16
+"""Points x faces checked at once by ``_largest_excess`` (8 bytes each)."""
+
+_DEPTH = 1.0
+"""How deep inside every face (m) the feasibility LP of ``_cell_point`` looks at most."""
+
+_LIST_VERTICES = 32
+"""Vertices up to which ``cell_ring`` clips in Python lists (faster than numpy there)."""
 
 
 def cell_corners(normals: np.ndarray, offsets: np.ndarray, pairs=None) -> np.ndarray:
@@ -69,7 +91,8 @@ def cell_ring(point: np.ndarray, radius: float, normals: np.ndarray, offsets: np
     square, and it is the intersection of its own edges' half-planes: a face not in the
     ring changes the cell nowhere in the square, and the cell's vertices in the square are
     the intersections of consecutive faces of the ring. O(K V) for V vertices, against the
-    K^2 / 2 corners of ``cell_corners``.
+    K^2 / 2 corners of ``cell_corners`` (a polygon of more than ``_LIST_VERTICES`` vertices
+    is clipped by one pass of numpy per face).
 
     Parameters
     ----------
@@ -82,7 +105,10 @@ def cell_ring(point: np.ndarray, radius: float, normals: np.ndarray, offsets: np
     poly = [(x - radius, y - radius), (x + radius, y - radius)]
     poly += [(x + radius, y + radius), (x - radius, y + radius)]
     tags = [-1, -1, -1, -1]  # the face each edge (vertex i to i + 1) lies on
-    for f, ((nx, ny), o) in enumerate(zip(normals.tolist(), offsets.tolist(), strict=True)):
+    rows = list(zip(normals.tolist(), offsets.tolist(), strict=True))
+    for f, ((nx, ny), o) in enumerate(rows):
+        if len(poly) > _LIST_VERTICES:  # the rest with numpy, the same arithmetic
+            return _clipped_arrays(poly, tags, rows, f)
         side = [nx * px + ny * py - o for px, py in poly]  # > 0: outside this face
         if max(side) <= 0.0:
             continue  # the polygon is inside: the face cuts nothing (yet)
@@ -101,6 +127,44 @@ def cell_ring(point: np.ndarray, radius: float, normals: np.ndarray, offsets: np
                 new_tags.append(f if sa <= 0.0 else tags[i])  # leaving: along the face
         poly, tags = new, new_tags
     return tags
+
+
+def _clipped_arrays(poly, tags, rows, start: int):
+    """``cell_ring``'s clip of ``poly`` (vertices (x, y), the edges' ``tags``) by the faces
+    ``rows[start:]`` ((normal, offset) each), one pass of numpy per face: the same
+    arithmetic as the list loop, so the same bits."""
+    px, py = np.array([a for a, _ in poly]), np.array([b for _, b in poly])
+    tags = np.array(tags, dtype=np.int64)
+    for f in range(start, len(rows)):
+        (nx, ny), o = rows[f]
+        side = nx * px + ny * py - o  # > 0: outside this face
+        if side.max() <= 0.0:
+            continue
+        if side.min() > 0.0:
+            return None
+        n = px.size
+        keep = side <= 0.0
+        # the edges from vertex i to b = i + 1 that cross the face's line, and where
+        cross = np.empty(n, dtype=bool)
+        np.not_equal(keep[:-1], keep[1:], out=cross[:-1])
+        cross[-1] = keep[-1] != keep[0]
+        i = np.flatnonzero(cross)
+        b = i + 1
+        b[b == n] = 0
+        sa = side[i]
+        t = sa / (sa - side[b])
+        ax, ay = px[i], py[i]
+        # each vertex kept, then where its edge crosses (leaving: along the face from there)
+        slots = np.empty((n, 2), dtype=bool)
+        slots[:, 0], slots[:, 1] = keep, cross
+        slots = slots.ravel()
+        new_x, new_y, new_tags = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2), np.int64)
+        new_x[:, 0], new_y[:, 0], new_tags[:, 0] = px, py, tags
+        new_x[i, 1] = ax + t * (px[b] - ax)
+        new_y[i, 1] = ay + t * (py[b] - ay)
+        new_tags[i, 1] = np.where(keep[i], f, tags[i])
+        px, py, tags = new_x.ravel()[slots], new_y.ravel()[slots], new_tags.ravel()[slots]
+    return tags.tolist()
 
 
 @lru_cache(maxsize=64)
@@ -133,19 +197,186 @@ def _solve_2x2(a11, a12, a21, a22, b1, b2) -> np.ndarray:
     return out
 
 
-def project_into_cell(goal: np.ndarray, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+def project_into_cell(
+    goal: np.ndarray, normals: np.ndarray, offsets: np.ndarray, inside: np.ndarray | None = None
+) -> np.ndarray:
     """Closest point to ``goal`` (2,) in {p : normals @ p <= offsets}, normals (K, 2):
-    ``project_into_cells`` of one goal; ``goal`` itself (a copy) when K = 0.
+    ``project_into_cells`` of one goal for K <= ``DIRECT_FACES``, ``project_into_large_cell``
+    for more; ``goal`` itself (a copy) when K = 0.
 
     Parameters
     ----------
     goal : (2,) the point to project (m)
     normals : (K, 2) the cell's face normals, pointing out of the cell
     offsets : (K,) the faces' offsets (m): the cell is normals @ p <= offsets
+    inside : (2,) a point that may be in the cell (m), e.g. the robot's position, or None;
+        used for K > ``DIRECT_FACES`` only (``project_into_large_cell``)
     """
-    if normals.shape[0] == 0:
+    K = normals.shape[0]
+    if K == 0:
         return goal.copy()
+    if K > DIRECT_FACES:
+        return project_into_large_cell(goal[None], normals, offsets, inside)[0]
     return project_into_cells(goal[None], normals, offsets)[0]
+
+
+def project_into_large_cell(
+    targets: np.ndarray,
+    normals: np.ndarray,
+    offsets: np.ndarray,
+    inside: np.ndarray | None = None,
+) -> np.ndarray:
+    """Closest points (G, 2) to ``targets`` (G, 2) in the cell {p : normals @ p <= offsets}
+    of any number K of faces, in memory O(K + G): the answers of ``project_into_cells``
+    (whose K^3 / 2 numbers per target do not fit for hundreds of faces).
+
+    Why it is exact. Take any point c of the cell (below). The cell's point p* nearest a
+    target t is no farther from t than c is, so |p* - c| <= |p* - t| + |t - c| <= 2 |t - c|
+    <= 2 R, with R = max |t - c| over the targets: p* lies in the square S of half-width
+    2 R around c. ``cell_ring`` clips S by each face; the faces left on the polygon's edges
+    (the ring) make a cell C' that holds the cell and equals it within S. The point of C'
+    nearest t is no farther from t than p* is, so it lies in S too, hence in the cell: it
+    is p*. It is found as ``project_into_cells`` finds it, among t, its projections on the
+    ring's face lines and the corners of consecutive ring faces (C''s vertices in S), each
+    checked against the ring's faces, but in blocks: O(K) memory per batch of
+    ``TARGET_BATCH`` targets, O(K'^2) time per target for K' ring faces (plus the clip,
+    O(K V) for the polygon's V vertices).
+
+    The point c. ``inside`` where it is in the cell (normals @ inside <= offsets, exactly);
+    else the point of a small LP (``scipy.optimize.linprog``, HiGHS) on (p, s): minimise s
+    subject to normals @ p - s <= offsets and s >= -1 m, the cell's most interior point
+    (its largest inscribed circle's centre, or a point 1 m inside every face). The LP's
+    point counts as in the cell where its largest face excess is at most ``FEASIBLE``, the
+    tolerance of ``project_into_cells`` (HiGHS's own, 1e-7, matters only for cells less
+    than about 1e-7 m wide).
+
+    An empty cell (the LP's point is more than ``FEASIBLE`` outside some face): every
+    target gets the LP's point, which minimises the largest face excess (to HiGHS's
+    tolerance), so the answer does not depend on the target. If the LP fails (it is always
+    feasible and bounded, so only numerically), every target gets ``inside`` (or the
+    targets' mean where ``inside`` is None). If, by rounding, no candidate of a target is
+    feasible, it gets c, and so does every target where 2 R overflows. A non-finite target
+    is answered with itself (it has no nearest point). Where the cell is empty,
+    ``project_into_cells`` answers each target with its least-violating candidate instead.
+
+    Parameters
+    ----------
+    targets : (G, 2) the points to project (m)
+    normals : (K, 2) the cell's face normals (unit length: the excesses are in metres),
+        pointing out of the cell
+    offsets : (K,) the faces' offsets (m): the cell is normals @ p <= offsets
+    inside : (2,) a point that may be in the cell (m), e.g. the robot's position, or None;
+        it saves the LP where it is in the cell
+
+    Returns
+    -------
+    (G, 2) the cell's points nearest ``targets`` (m), a new array
+    """
+    targets = np.asarray(targets, dtype=float).reshape(-1, 2)
+    G = targets.shape[0]
+    if normals.shape[0] == 0 or G == 0:
+        return targets.copy()
+    finite = np.isfinite(targets).all(axis=1)
+    if not finite.all():  # a non-finite target is answered with itself
+        out = targets.copy()
+        if finite.any():
+            out[finite] = project_into_large_cell(targets[finite], normals, offsets, inside)
+        return out
+    centre, feasible = _cell_point(normals, offsets, targets, inside)
+    if not feasible:
+        return np.tile(centre, (G, 1))
+    gap = targets - centre
+    reach = float(np.max(np.hypot(gap[:, 0], gap[:, 1])))
+    if reach == 0.0:  # every target at c, which is in the cell
+        return targets.copy()
+    if not np.isfinite(2.0 * reach):  # coordinates near 1e308 m: no square to clip
+        return np.tile(centre, (G, 1))
+    ring = cell_ring(centre, 2.0 * reach, normals, offsets)
+    if ring is None:  # c within FEASIBLE of the cell and every target within ~1e-9 of it
+        return np.tile(centre, (G, 1))
+    used = sorted({f for f in ring if f >= 0})
+    if not used:  # no face bounds the cell within 2 R of c: every target is in it
+        return targets.copy()
+    local = {f: k for k, f in enumerate(used)}
+    after = [*ring[1:], ring[0]]
+    pairs = [(local[a], local[b]) for a, b in zip(ring, after, strict=True) if a >= 0 and b >= 0]
+    normals, offsets = normals[used], offsets[used]
+    i, j = np.array(pairs, dtype=np.int64).reshape(-1, 2).T
+    corners = cell_corners(normals, offsets, (i, j))
+    corners = corners[_largest_excess(corners, normals, offsets) <= FEASIBLE]  # once per cell
+    return np.concatenate(
+        [
+            _nearest_candidates(targets[b : b + TARGET_BATCH], normals, offsets, corners, centre)
+            for b in range(0, G, TARGET_BATCH)
+        ]
+    )
+
+
+def _cell_point(normals, offsets, targets, inside) -> tuple[np.ndarray, bool]:
+    """A point (2,) of the cell for ``project_into_large_cell`` and whether it is in the
+    cell (to ``FEASIBLE``): ``inside`` if it is in it, else the LP's point; where the LP
+    fails, ``inside`` (or the targets' mean) and False."""
+    if inside is not None:
+        inside = np.asarray(inside, dtype=float)
+        if np.all(normals @ inside <= offsets):
+            return inside, True
+        reference = inside
+    else:
+        reference = targets.mean(axis=0)
+    from scipy.optimize import linprog  # slow to import, and this path is rare
+
+    # in coordinates centred on the reference: a free p is then 0 there, not at the origin
+    K = normals.shape[0]
+    result = linprog(
+        np.array([0.0, 0.0, 1.0]),
+        A_ub=np.column_stack([normals, -np.ones(K)]),
+        b_ub=offsets - normals @ reference,
+        bounds=[(None, None), (None, None), (-_DEPTH, None)],
+        method="highs",
+    )
+    if result.status != 0 or result.x is None:
+        return reference, False
+    point = reference + result.x[:2]
+    return point, bool(np.max(normals @ point - offsets) <= FEASIBLE)
+
+
+def _largest_excess(points: np.ndarray, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """max_k (normals_k @ p - offsets_k) (M,) of each of ``points`` (M, 2) (m), ``_BLOCK``
+    points x faces at a time."""
+    K = normals.shape[0]
+    rows = max(1, _BLOCK // K)
+    out = np.empty(points.shape[0])
+    nx, ny = normals[:, 0], normals[:, 1]
+    for b in range(0, points.shape[0], rows):
+        x, y = points[b : b + rows, 0:1], points[b : b + rows, 1:2]
+        out[b : b + rows] = (x * nx + y * ny - offsets).max(axis=1)
+    return out
+
+
+def _nearest_candidates(goals, normals, offsets, corners, fallback) -> np.ndarray:
+    """``project_into_cells`` of ``goals`` (G, 2) with the vertex candidates ``corners``
+    (P, 2) already known to be feasible, the faces checked in blocks (``_largest_excess``);
+    ``fallback`` (2,) for a goal none of whose candidates is feasible."""
+    G, K = goals.shape[0], normals.shape[0]
+    along = (normals[None] @ goals[:, :, None])[..., 0]  # normals @ goal, (G, K)
+    feet = goals[:, None] - (along - offsets)[:, :, None] * normals  # on each face's line
+    # per goal: the goal, its feet, the corners (the order of project_into_cells's candidates)
+    distance = np.empty((G, 1 + K + corners.shape[0]))
+    distance[:, 0] = np.where(_largest_excess(goals, normals, offsets) <= FEASIBLE, 0.0, np.inf)
+    away = feet - goals[:, None]
+    feasible = (_largest_excess(feet.reshape(-1, 2), normals, offsets) <= FEASIBLE).reshape(G, K)
+    distance[:, 1 : 1 + K] = np.where(feasible, np.sqrt(np.add.reduce(away * away, axis=2)), np.inf)
+    away = corners[None] - goals[:, None]
+    distance[:, 1 + K :] = np.sqrt(np.add.reduce(away * away, axis=2))
+    pick = distance.argmin(axis=1)
+    out = np.empty((G, 2))
+    goal, foot = pick == 0, (pick >= 1) & (pick <= K)
+    corner = pick > K
+    out[goal] = goals[goal]
+    out[foot] = feet[foot, pick[foot] - 1]
+    out[corner] = corners[pick[corner] - 1 - K]
+    out[~np.isfinite(distance[np.arange(G), pick])] = fallback
+    return out
 
 
 def project_into_cells(
@@ -293,7 +524,7 @@ class BVCController(ControllerBase):
         p, g = state[:2], self.goal[:2]
         normals, offsets = self.cell(state, obstacles, messages)
         t_solve = time.perf_counter()
-        target = project_into_cell(g, normals, offsets)
+        target = project_into_cell(g, normals, offsets, p)
         to_goal = g - p
         far = np.hypot(*to_goal) > self.config.robot.radius
         if far and np.hypot(*(target - p)) < 0.05 * v_max * dt:
@@ -303,7 +534,7 @@ class BVCController(ControllerBase):
         if self._stuck >= self.stuck_steps and normals.shape[0]:
             # right-hand rule: along the blocking face, to the right of the goal direction
             right = np.array([to_goal[1], -to_goal[0]]) / np.hypot(*to_goal)
-            target = project_into_cell(p + v_max * dt * right, normals, offsets)
+            target = project_into_cell(p + v_max * dt * right, normals, offsets, p)
         solve_time = time.perf_counter() - t_solve
         move = target - p
         dist = float(np.hypot(*move))

@@ -88,16 +88,8 @@ from bisect import bisect_right
 import numpy as np
 
 from linearize import circle_halfplanes
-from sqp_formation.bvc import cell_corners, cell_ring, project_into_cells
+from sqp_formation.bvc import DIRECT_FACES, project_into_cells, project_into_large_cell
 from sqp_formation.messages import PlanMessage, layout_groups, sample_positions, shared_batch
-
-DIRECT_FACES = 24
-"""Faces up to which ``_projected_steps`` projects into the cell through every face and
-every pair's corner (more: through the faces and vertices near the robot, ``bvc.cell_ring``)."""
-
-TARGET_BATCH = 4
-"""Targets projected together through a cell of more than ``DIRECT_FACES`` faces (the
-projection's arrays grow as targets x faces^2)."""
 
 
 def buffered_cell(
@@ -211,41 +203,20 @@ def safe_step(
 
 def _projected_steps(position, targets, normals, offsets, dt: float, v_max: float):
     """The velocities (G, 2) of the steps from ``position`` to ``targets`` (G, 2) projected
-    into the cell (``bvc.project_into_cells``), each scaled back to at most v_max dt.
+    into the cell, each scaled back to at most v_max dt.
 
-    A cell of more than ``DIRECT_FACES`` faces, with ``position`` in it, is projected
-    into through its faces and vertices within twice the farthest target's distance R from
-    ``position`` (``bvc.cell_ring``), in batches of targets: the cell's point nearest a
-    target is no farther from it than ``position``, so within 2 R of ``position``, where
-    those faces make the same cell. (Every pair's corner and every face grow the
-    projection as K^3: a robot penned in by 200 posts took 5 s and 2.3 GB per step.)
+    A cell of up to ``bvc.DIRECT_FACES`` faces is projected into through every face and
+    every pair's corner (``bvc.project_into_cells``), one of more faces through the faces
+    and vertices near a point of the cell (``bvc.project_into_large_cell``), in memory
+    O(K + G) instead of K^3 / 2 numbers per target (a robot penned in by 200 posts took
+    2.3 GB). That point is ``position`` where I am in my cell, else an LP's (I am outside
+    it under noise, or with a neighbour closer than 2 r_safety); where the cell is empty,
+    every target goes to the LP's point, which violates the faces least.
     """
-    if normals.shape[0] > DIRECT_FACES and np.all(normals @ position <= offsets):
-        reach = float(np.max(np.hypot(*(targets - position).T)))
-        ring = cell_ring(position, 2.0 * reach, normals, offsets) if reach > 0 else None
-        if ring is not None:
-            return _ring_steps(position, targets, normals, offsets, ring, dt, v_max)
-    return _scaled_back(project_into_cells(targets, normals, offsets) - position, dt, v_max)
-
-
-def _ring_steps(position, targets, normals, offsets, ring, dt: float, v_max: float):
-    """``_projected_steps`` through the faces of ``ring`` (``bvc.cell_ring``) and the
-    corners of its consecutive faces, TARGET_BATCH targets at a time."""
-    used = sorted({f for f in ring if f >= 0})
-    if not used:  # no face bounds the cell near me: every target is in it
-        return _scaled_back(targets - position, dt, v_max)
-    local = {f: k for k, f in enumerate(used)}
-    after = [*ring[1:], ring[0]]
-    pairs = [(local[a], local[b]) for a, b in zip(ring, after, strict=True) if a >= 0 and b >= 0]
-    normals, offsets = normals[used], offsets[used]
-    i, j = np.array(pairs, dtype=np.int64).reshape(-1, 2).T
-    corners = cell_corners(normals, offsets, (i, j))
-    moves = np.concatenate(
-        [
-            project_into_cells(targets[b : b + TARGET_BATCH], normals, offsets, corners)
-            for b in range(0, targets.shape[0], TARGET_BATCH)
-        ]
-    )
+    if normals.shape[0] > DIRECT_FACES:
+        moves = project_into_large_cell(targets, normals, offsets, position)
+    else:
+        moves = project_into_cells(targets, normals, offsets)
     return _scaled_back(moves - position, dt, v_max)
 
 

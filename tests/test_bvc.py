@@ -8,7 +8,16 @@ from hypothesis import strategies as st
 from sims.metrics import run_metrics
 from sims.scenario import load_scenario
 from sims.simulator import simulate
-from sqp_formation.bvc import BVCController, cell_corners, project_into_cell
+from sqp_formation.bvc import (
+    DIRECT_FACES,
+    BVCController,
+    cell_corners,
+    project_into_cell,
+    project_into_cells,
+    project_into_large_cell,
+)
+from sqp_formation.config import ControllerConfig
+from sqp_formation.obstacles import Obstacle
 from tests.golden_records import path, platform
 
 coord = st.floats(-3, 3, allow_nan=False)
@@ -88,3 +97,101 @@ def test_bvc_swaps_without_intrusion_and_the_mpc_is_shorter_and_faster():
     # the thesis's finding (Table 5.5): MPC shorter and faster than BVC
     assert mpc["mean_path_length_m"] < bvc["mean_path_length_m"]
     assert mpc["travel_time_s"] < bvc["travel_time_s"]
+
+
+def _largest_excess(points, normals, offsets):
+    """The largest face excess (m) of each of ``points`` (G, 2)."""
+    return (points @ normals.T - offsets).max(axis=1)
+
+
+@settings(max_examples=120, deadline=None)
+@given(
+    st.integers(25, 60),
+    st.integers(0, 2**32 - 1),
+    st.sampled_from(["inside", "outside", "unknown"]),
+)
+def test_a_large_cell_projects_as_through_every_face_and_corner(faces, seed, where):
+    """``project_into_large_cell`` through the ring around a point of the cell (the given
+    position where it is in the cell, else an LP's) gives the full projection's answers,
+    in the cell, whether the position is in the cell, outside it, or not given."""
+    rng = np.random.default_rng(seed)
+    angles = rng.uniform(-np.pi, np.pi, faces)
+    normals = np.column_stack([np.cos(angles), np.sin(angles)])
+    if faces % 5 == 0:  # a repeated and an opposite face among them
+        normals[1], normals[2] = normals[0], -normals[0]
+    centre = rng.uniform(-1.0, 1.0, 2)
+    depth = rng.choice([0.05, 0.3, 1.0])
+    offsets = normals @ centre + rng.uniform(0.0, depth, faces)  # centre is in the cell
+    position = centre.copy()
+    if where == "outside":  # beyond face 0
+        position += normals[0] * (offsets[0] - normals[0] @ centre + rng.uniform(0.01, 1.0))
+        assert not np.all(normals @ position <= offsets)
+    targets = position + rng.uniform(-1.0, 1.0, (9, 2))
+    targets[0] = position  # the position itself is one target
+    got = project_into_large_cell(
+        targets, normals, offsets, None if where == "unknown" else position
+    )
+    full = project_into_cells(targets, normals, offsets)
+    assert got.shape == targets.shape
+    assert _largest_excess(got, normals, offsets).max() <= 1e-9
+    np.testing.assert_allclose(
+        np.hypot(*(got - targets).T), np.hypot(*(full - targets).T), rtol=0.0, atol=1e-9
+    )
+    np.testing.assert_allclose(got, full, rtol=0.0, atol=1e-6)  # the nearest point is unique
+
+
+def test_an_empty_large_cell_sends_every_target_to_its_least_violating_point():
+    """30 faces each 0.12 m beyond a centre in its own direction: no point is in all of
+    them, and the centre, 0.12 m outside each, is the one point that violates them least.
+    Every target gets it; BVC in such a cell (a robot inside every post's keep-out) stands
+    still there."""
+    centre = np.array([0.3, -0.2])
+    angles = np.linspace(-np.pi, np.pi, 30, endpoint=False)
+    normals = np.column_stack([np.cos(angles), np.sin(angles)])
+    offsets = normals @ centre - 0.12
+    targets = centre + np.random.default_rng(0).uniform(-2.0, 2.0, (7, 2))
+    for inside in (None, targets[0]):
+        got = project_into_large_cell(targets, normals, offsets, inside)
+        np.testing.assert_allclose(got, np.tile(centre, (7, 1)), rtol=0.0, atol=1e-9)
+        np.testing.assert_allclose(_largest_excess(got, normals, offsets), 0.12, atol=1e-9)
+    ctl = BVCController(ControllerConfig(), (5.0, 0.0, 0.0))
+    posts = [Obstacle((0.3 * np.cos(a), 0.3 * np.sin(a)), 0.02) for a in angles]
+    normals, offsets = ctl.cell(np.zeros(3), posts)
+    assert (
+        normals.shape[0] > DIRECT_FACES and _largest_excess(np.zeros((1, 2)), normals, offsets) > 0
+    )
+    result = ctl.step(np.zeros(3), posts)
+    assert np.all(np.isfinite(result.command))
+    # the centre of the posts, where the robot is: it stays there
+    np.testing.assert_allclose(result.plan_states[1, :2], 0.0, rtol=0.0, atol=1e-9)
+
+
+def test_bvc_penned_in_by_many_posts_steps_in_bounded_memory():
+    """300 posts around the robot: BVC's cell has 300 faces, whose every pair's corner
+    checked against every face allocated hundreds of MB per projection (4 GB at 1000
+    posts); through the ring it stays small. Each step ends in the cell, the right-hand
+    rule runs, and the robot stays out of every post's keep-out."""
+    import tracemalloc
+
+    ctl = BVCController(ControllerConfig(), (5.0, 0.0, 0.0))
+    angles = np.linspace(-np.pi, np.pi, 300, endpoint=False)
+    posts = [Obstacle((0.43 * np.cos(a), 0.43 * np.sin(a)), 0.02) for a in angles]
+    centres = np.array([post.position for post in posts])
+    keep_out = 0.02 + ctl.config.robot.safety_radius
+    q, stuck = np.zeros(3), 0
+    tracemalloc.start()
+    try:
+        for _ in range(6):
+            normals, offsets = ctl.cell(q, posts)
+            result = ctl.step(q, posts)
+            stuck = max(stuck, ctl._stuck)
+            assert np.all(np.isfinite(result.command))
+            assert np.all(result.command >= ctl.u_min) and np.all(result.command <= ctl.u_max)
+            q = ctl.model.step(q, result.command)
+            assert _largest_excess(q[None, :2], normals, offsets)[0] <= 1e-9
+            assert np.hypot(*(centres - q[:2]).T).min() >= keep_out - 1e-9
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert stuck >= ctl.stuck_steps  # the right-hand rule ran
+    assert peak < 100e6, f"peak {peak / 1e6:.0f} MB"

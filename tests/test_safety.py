@@ -648,24 +648,32 @@ def test_a_negative_safety_margin_is_refused():
 @given(
     st.integers(25, 60),
     st.integers(0, 2**32 - 1),
+    st.booleans(),
 )
-def test_a_cell_of_many_faces_projects_through_its_ring_as_through_every_corner(faces, seed):
+def test_a_cell_of_many_faces_projects_through_its_ring_as_through_every_corner(
+    faces, seed, outside
+):
     """Above ``DIRECT_FACES`` faces the steps are projected through the faces and vertices
-    near the robot (``bvc.cell_ring``): the same steps as through every face and every
-    pair's corner."""
+    near a point of the cell (``bvc.project_into_large_cell``): the same steps as through
+    every face and every pair's corner, with that point the robot where it is in its cell
+    (to 1e-12) and an LP's where it is outside (to 1e-9)."""
     from sqp_formation import safety
 
     rng = np.random.default_rng(seed)
     angles = rng.uniform(-np.pi, np.pi, faces)
     normals = np.column_stack([np.cos(angles), np.sin(angles)])
-    position = rng.uniform(-1.0, 1.0, 2)
-    offsets = normals @ position + rng.uniform(0.0, 0.3, faces)  # the robot is in its cell
+    centre = rng.uniform(-1.0, 1.0, 2)
+    offsets = normals @ centre + rng.uniform(0.0, 0.3, faces)  # the centre is in the cell
+    position = centre.copy()
+    if outside:  # the robot beyond face 0 (noise, or a neighbour closer than 2 r_safety)
+        position += normals[0] * (offsets[0] - normals[0] @ centre + rng.uniform(0.001, 0.1))
+    assert np.all(normals @ position <= offsets) != outside
     targets = position + rng.uniform(-0.3, 0.3, (36, 2))
     ring = safety._projected_steps(position, targets, normals, offsets, 0.1, 1.0)
     direct = safety._scaled_back(
         safety.project_into_cells(targets, normals, offsets) - position, 0.1, 1.0
     )
-    np.testing.assert_allclose(ring, direct, rtol=0.0, atol=1e-12)
+    np.testing.assert_allclose(ring, direct, rtol=0.0, atol=1e-9 if outside else 1e-12)
 
 
 def test_a_robot_penned_in_by_many_posts_steps_in_bounded_memory():
@@ -691,4 +699,38 @@ def test_a_robot_penned_in_by_many_posts_steps_in_bounded_memory():
     finally:
         tracemalloc.stop()
     assert ctl.safety.resolutions >= 1  # the right-hand rule ran
+    assert peak < 100e6, f"peak {peak / 1e6:.0f} MB"
+
+
+def test_a_robot_outside_its_cell_of_many_faces_steps_in_bounded_memory():
+    """200 posts 0.55 m around the robot (each within one step's reach: a face) and a
+    neighbour 0.78 m away, closer than 2 r_safety: the robot is 1 cm outside its own cell,
+    pinned, and the right-hand rule's 36 targets through every pair's corner allocated
+    2.3 GB. Through an LP's point of the cell and its ring it stays small, and the step
+    ends in the cell."""
+    import tracemalloc
+
+    layer = SafetyLayer(0, R_SAFETY, DT, V_MAX)
+    angles = np.linspace(-np.pi, np.pi, 200, endpoint=False)
+    centres = 0.55 * np.column_stack([np.cos(angles), np.sin(angles)])
+    keep_out = np.full(200, 0.42)
+    position, neighbour = np.zeros(2), np.array([0.78, 0.0])
+    normals, offsets = buffered_cell(position, neighbour[None], np.zeros(1), R_SAFETY)
+    walls = obstacle_halfplanes(position, centres, keep_out, V_MAX * DT)
+    normals, offsets = np.vstack([normals, walls[0]]), np.concatenate([offsets, walls[1]])
+    assert normals.shape[0] == 201 and not np.all(normals @ position <= offsets)
+    tracemalloc.start()
+    try:
+        for k in range(1, 4):
+            shared = np.stack([neighbour, neighbour])
+            messages = [PlanMessage(1, k - 1, (k - 1) * DT, np.array([0, 1]), shared)]
+            v = layer.velocity(
+                position, np.array([V_MAX, 0.0]), messages, k, None, (centres, keep_out)
+            )
+            assert np.all(np.isfinite(v)) and np.hypot(*v) <= V_MAX * (1 + 1e-12)
+            assert (normals @ (position + DT * v) - offsets).max() <= 1e-9
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert layer.resolutions == 3  # pinned every time: the right-hand rule ran
     assert peak < 100e6, f"peak {peak / 1e6:.0f} MB"

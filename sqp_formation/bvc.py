@@ -101,6 +101,12 @@ def cell_ring(point: np.ndarray, radius: float, normals: np.ndarray, offsets: np
     normals : (K, 2) the cell's face normals, pointing out of the cell
     offsets : (K,) the faces' offsets (m)
     """
+    clipped = _clip(point, radius, normals, offsets)
+    return None if clipped is None else clipped[1]
+
+
+def _clip(point, radius: float, normals: np.ndarray, offsets: np.ndarray):
+    """``cell_ring``'s clip: (the polygon's vertices (V, 2), its edges' face tags) or None."""
     x, y = float(point[0]), float(point[1])
     poly = [(x - radius, y - radius), (x + radius, y - radius)]
     poly += [(x + radius, y + radius), (x - radius, y + radius)]
@@ -126,11 +132,11 @@ def cell_ring(point: np.ndarray, radius: float, normals: np.ndarray, offsets: np
                 new.append((a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])))
                 new_tags.append(f if sa <= 0.0 else tags[i])  # leaving: along the face
         poly, tags = new, new_tags
-    return tags
+    return np.array(poly), tags
 
 
 def _clipped_arrays(poly, tags, rows, start: int):
-    """``cell_ring``'s clip of ``poly`` (vertices (x, y), the edges' ``tags``) by the faces
+    """``_clip`` of ``poly`` (vertices (x, y), the edges' ``tags``) by the faces
     ``rows[start:]`` ((normal, offset) each), one pass of numpy per face: the same
     arithmetic as the list loop, so the same bits."""
     px, py = np.array([a for a, _ in poly]), np.array([b for _, b in poly])
@@ -164,7 +170,7 @@ def _clipped_arrays(poly, tags, rows, start: int):
         new_y[i, 1] = ay + t * (py[b] - ay)
         new_tags[i, 1] = np.where(keep[i], f, tags[i])
         px, py, tags = new_x.ravel()[slots], new_y.ravel()[slots], new_tags.ravel()[slots]
-    return tags.tolist()
+    return np.column_stack([px, py]), tags.tolist()
 
 
 @lru_cache(maxsize=64)
@@ -243,12 +249,13 @@ def project_into_large_cell(
     O(K V) for the polygon's V vertices).
 
     The point c. ``inside`` where it is in the cell (normals @ inside <= offsets, exactly);
-    else the point of a small LP (``scipy.optimize.linprog``, HiGHS) on (p, s): minimise s
-    subject to normals @ p - s <= offsets and s >= -1 m, the cell's most interior point
-    (its largest inscribed circle's centre, or a point 1 m inside every face). The LP's
-    point counts as in the cell where its largest face excess is at most ``FEASIBLE``, the
-    tolerance of ``project_into_cells`` (HiGHS's own, 1e-7, matters only for cells less
-    than about 1e-7 m wide).
+    else the mean of the cell's vertices near ``inside`` where that is in the cell
+    (``_cell_point``); else the point of a small LP (``scipy.optimize.linprog``, HiGHS)
+    on (p, s): minimise s subject to normals @ p - s <= offsets and s >= -1 m, the cell's
+    most interior point (its largest inscribed circle's centre, or a point 1 m inside every
+    face). The LP's point counts as in the cell where its largest face excess is at most
+    ``FEASIBLE``, the tolerance of ``project_into_cells`` (HiGHS's own, 1e-7, matters only
+    for cells less than about 1e-7 m wide).
 
     An empty cell (the LP's point is more than ``FEASIBLE`` outside some face): every
     target gets the LP's point, which minimises the largest face excess (to HiGHS's
@@ -314,8 +321,16 @@ def project_into_large_cell(
 
 def _cell_point(normals, offsets, targets, inside) -> tuple[np.ndarray, bool]:
     """A point (2,) of the cell for ``project_into_large_cell`` and whether it is in the
-    cell (to ``FEASIBLE``): ``inside`` if it is in it, else the LP's point; where the LP
-    fails, ``inside`` (or the targets' mean) and False."""
+    cell (to ``FEASIBLE``): ``inside`` if it is in it; else the mean of the vertices of the
+    cell within the square of half-width 2 max |t - inside| around ``inside`` (``_clip``;
+    ``inside`` the targets' mean where None), if that mean is in the cell; else the LP's
+    point; where the LP fails, ``inside`` (or the targets' mean) and False.
+
+    The vertices' mean is a convex combination of points of the (convex) cell, so in it
+    up to rounding, which the exact test settles. It serves a robot a little outside its
+    cell (noise, or a BVC robot on its face by rounding) without the LP and without
+    importing ``scipy.optimize`` in the control loop.
+    """
     if inside is not None:
         inside = np.asarray(inside, dtype=float)
         if np.all(normals @ inside <= offsets):
@@ -323,6 +338,14 @@ def _cell_point(normals, offsets, targets, inside) -> tuple[np.ndarray, bool]:
         reference = inside
     else:
         reference = targets.mean(axis=0)
+    gap = targets - reference
+    radius = 2.0 * float(np.max(np.hypot(gap[:, 0], gap[:, 1])))
+    if radius > 0.0 and np.isfinite(radius):
+        clipped = _clip(reference, radius, normals, offsets)
+        if clipped is not None:
+            point = clipped[0].mean(axis=0)
+            if np.all(normals @ point <= offsets):
+                return point, True
     from scipy.optimize import linprog  # slow to import, and this path is rare
 
     # in coordinates centred on the reference: a free p is then 0 there, not at the origin

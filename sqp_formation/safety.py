@@ -209,9 +209,10 @@ def _projected_steps(position, targets, normals, offsets, dt: float, v_max: floa
     every pair's corner (``bvc.project_into_cells``), one of more faces through the faces
     and vertices near a point of the cell (``bvc.project_into_large_cell``), in memory
     O(K + G) instead of K^3 / 2 numbers per target (a robot penned in by 200 posts took
-    2.3 GB). That point is ``position`` where I am in my cell, else an LP's (I am outside
-    it under noise, or with a neighbour closer than 2 r_safety); where the cell is empty,
-    every target goes to the LP's point, which violates the faces least.
+    2.3 GB). That point is ``position`` where I am in my cell, else one near it or an
+    LP's (I am outside it under noise, or with a neighbour closer than 2 r_safety); where
+    the cell is empty, every target goes to the LP's point, which violates the faces
+    least.
     """
     if normals.shape[0] > DIRECT_FACES:
         moves = project_into_large_cell(targets, normals, offsets, position)

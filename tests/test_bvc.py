@@ -2,6 +2,7 @@
 
 import cvxpy as cp
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -195,3 +196,27 @@ def test_bvc_penned_in_by_many_posts_steps_in_bounded_memory():
         tracemalloc.stop()
     assert stuck >= ctl.stuck_steps  # the right-hand rule ran
     assert peak < 100e6, f"peak {peak / 1e6:.0f} MB"
+
+
+@pytest.mark.parametrize("beyond", [2.6e-14, 1e-6, 0.01])
+def test_a_point_a_little_outside_a_large_cell_needs_no_lp(beyond, monkeypatch):
+    """A robot a little outside its cell (a BVC robot on its face by rounding, or noise):
+    the cell's point comes from its vertices near the robot, so no LP runs (and
+    ``scipy.optimize`` is not needed in the loop), and the answers are the full
+    projection's."""
+    import scipy.optimize
+
+    def no_lp(*args, **kwargs):
+        raise AssertionError("the LP ran")
+
+    monkeypatch.setattr(scipy.optimize, "linprog", no_lp)
+    rng = np.random.default_rng(7)
+    angles = rng.uniform(-np.pi, np.pi, 40)
+    normals = np.column_stack([np.cos(angles), np.sin(angles)])
+    offsets = rng.uniform(0.05, 0.3, 40)  # the origin is in the cell
+    position = normals[0] * (offsets[0] + beyond)
+    assert not np.all(normals @ position <= offsets)
+    targets = position + rng.uniform(-0.1, 0.1, (6, 2))
+    got = project_into_large_cell(targets, normals, offsets, position)
+    full = project_into_cells(targets, normals, offsets)
+    np.testing.assert_allclose(got, full, rtol=0.0, atol=1e-9)

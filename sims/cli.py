@@ -12,6 +12,7 @@ from pathlib import Path
 
 from sims import json_out
 from sims.metrics import run_metrics, summarise_runs
+from sims.output_dirs import check_output_dir
 from sims.scenario import MAX_SEEDS, builtin_names, load_scenario
 from sqp_formation.errors import ConfigError, SqpFormationError
 
@@ -209,6 +210,10 @@ OUTPUT_FILES = (
 FIGURES = ("plot", "distance_plot", "formation_plot", "graph_plot")
 """Those written by matplotlib's ``savefig``, whose format is the file's suffix."""
 
+ANIMATION_FORMATS = ("gif", "png", "webp")
+"""The suffixes ``--animate`` writes: Pillow's animated formats (``plots.animate`` saves
+through matplotlib's ``PillowWriter``; PNG is an animated PNG)."""
+
 
 def _figure_formats() -> set[str]:
     try:
@@ -236,14 +241,18 @@ def check_output_files(args) -> None:
         path = Path(value)
         if str(value) == "" or path.is_dir():
             raise ConfigError(option, f"needs a file name, got {str(value)!r}")
+        suffix = path.suffix.lower().lstrip(".")
         if name in FIGURES:
             formats = _figure_formats() if formats is None else formats
-            suffix = path.suffix.lower().lstrip(".")
             if formats and suffix not in formats:
                 raise ConfigError(
                     option,
                     f"{path}: the suffix must be a figure format ({', '.join(sorted(formats))})",
                 )
+        if name == "animate" and suffix not in ANIMATION_FORMATS:
+            raise ConfigError(
+                option, f"{path}: the suffix must be one of {', '.join(ANIMATION_FORMATS)}"
+            )
         existed = path.exists()
         try:
             with path.open("a"):
@@ -266,13 +275,17 @@ def main(argv=None) -> int:
     except SqpFormationError as err:
         print(f"sqp-formation: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: one line, not a traceback through the solver
+        print(f"sqp-formation: {args.command} interrupted", file=sys.stderr)
+        return 130
     except BrokenPipeError:
         # the reader went away (e.g. `| head`): not an input error; stop quietly, and keep
         # Python from reporting the failed flush of stdout at exit
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
-    except OSError as err:
-        print(f"sqp-formation: error: {err.filename or ''}: {err.strerror}", file=sys.stderr)
+    except OSError as err:  # a file named on the command line that cannot be read or written
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"sqp-formation: error: {where}{err.strerror or err}", file=sys.stderr)
         return 2
 
 
@@ -652,6 +665,7 @@ def _report(args) -> int:
     from sims.report import write_report
 
     out = args.out or args.results.with_suffix("")
+    check_output_dir("out", out)
     path = write_report(args.results, out)
     print(f"wrote {path}")
     return 0

@@ -5,6 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from sims.output_dirs import check_output_dir
 from sqp_formation.errors import ConfigError
 
 
@@ -125,6 +126,7 @@ def run_tune(args) -> int:
         default_results = Path("out/tune/tune.csv")
     results = args.results or default_results
     out = args.out or results.with_suffix("")
+    check_output_dir("--out", out)  # before the trials: the report is written after them
     if not args.no_plot:
         try:
             import matplotlib  # noqa: F401

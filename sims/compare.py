@@ -86,14 +86,18 @@ def open_loop(scenario: Scenario, every: int = 8, samples: int = 6) -> list[dict
         "reference": [ReferenceController(unlayered.controller, g, i) for i, g in enumerate(goals)],
     }
     rows: list[dict] = []
-    picked = {2 + every * j for j in range(samples)}
+
+    def picked(k: int) -> bool:
+        """Step k is one of 2, 2 + every, ... (``samples`` of them; tested, not listed, so
+        a huge ``samples`` costs nothing)."""
+        return k >= 2 and (k - 2) % every == 0 and (k - 2) // every < samples
 
     class Driver(SQPController):
         """The real-time-iteration controller of the driver run, probing picked steps."""
 
         def step(self, state, obstacles=(), messages=(), k=None):
             kk = self._k if k is None else k
-            if kk in picked and self._states is not None:
+            if picked(kk) and self._states is not None:
                 rows.append(_probe(self, probes, kk, np.array(state), obstacles, messages))
             return super().step(state, obstacles, messages, k)
 

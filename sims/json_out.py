@@ -39,5 +39,10 @@ def dumps(data, indent: int | None = 2) -> str:
 
 
 def write(path: Path, data, indent: int | None = 2) -> None:
-    """Write ``data`` to ``path`` as strict JSON text and a final newline."""
-    path.write_text(dumps(data, indent) + "\n")
+    """Write ``data`` to ``path`` as strict JSON text and a final newline; an error of the
+    write names ``path`` (a full disk reports no file name of its own)."""
+    text = dumps(data, indent) + "\n"
+    try:
+        Path(path).write_text(text)
+    except OSError as err:
+        raise OSError(err.errno, err.strerror, str(path)) from None

@@ -11,6 +11,7 @@ import io
 import math
 import os
 import platform
+import signal
 import sys
 import time
 import traceback
@@ -159,18 +160,36 @@ def _one_line(err: BaseException) -> str:
     return f"{type(err).__name__}: {err}{at}".replace("\n", " ")
 
 
+MAX_JOINED_LINES = 8
+"""Physical lines one row may span (a quoted value with line breaks) before its first line
+counts as torn (``ResultsFile``)."""
+
+
 class ResultsFile:
-    """The CSV a sweep appends to; knows which trials it already holds."""
+    """The CSV a sweep appends to; knows which trials it already holds.
+
+    A row torn by a kill (the file's unfinished last line) is cut off, and a line that is
+    not a whole row of ours (an unclosed quote, another number of fields: a hand edit or a
+    copy that went wrong) is dropped with a warning on stderr, so the rows after it stay
+    readable; the trials of dropped rows run again.
+    """
 
     def __init__(self, path: Path):
         self.path = Path(path)
         self.done: dict[str, str] = {}  # trial_id -> status of its last row
-        if self.path.exists() and self.path.stat().st_size > 0:
-            self._repair_and_read()
-        else:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            with self.path.open("w", newline="") as f:
-                csv.DictWriter(f, COLUMNS).writeheader()
+        if self.path.is_dir():
+            raise ConfigError("results", f"{self.path} is a directory: give a file name")
+        try:
+            if self.path.exists() and self.path.stat().st_size > 0:
+                self._repair_and_read()
+            else:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                with self.path.open("w", newline="") as f:
+                    csv.DictWriter(f, COLUMNS).writeheader()
+        except OSError as err:  # e.g. a parent that is a file, a place that is not writable
+            raise ConfigError(
+                "results", f"{self.path}: {_why_not_writable(self.path, err)}"
+            ) from None
 
     def _repair_and_read(self) -> None:
         data = self.path.read_bytes()
@@ -189,17 +208,77 @@ class ResultsFile:
             cut = data.rfind(b"\n") + 1
             with self.path.open("r+b") as f:
                 f.truncate(cut)
-        with self.path.open(newline="", encoding="utf-8", errors="replace") as f:
-            reader = csv.DictReader(f)
-            for row in reader:
-                if row.get("status") in ("ok", "error"):
-                    self.done[row["trial_id"]] = row["status"]
+            data = data[:cut]
+        raw = data.splitlines(keepends=True)  # at \n, \r\n and \r only
+        rows, torn = _whole_rows([line.decode("utf-8", errors="replace") for line in raw[1:]])
+        if torn:
+            self._drop_lines(raw, [1 + i for i in torn])
+        for row in rows:
+            record = dict(zip(COLUMNS, row, strict=True))
+            if record["status"] in ("ok", "error"):
+                self.done[record["trial_id"]] = record["status"]
+
+    def _drop_lines(self, lines: list[bytes], torn: list[int]) -> None:
+        """Rewrite the file without the lines ``torn`` (0-based, the header is line 0; the
+        other lines byte for byte), through a temporary file beside it (a kill leaves the
+        old file or the new one)."""
+        dropped = set(torn)
+        temporary = self.path.with_name(f".{self.path.name}.repair")
+        temporary.write_bytes(b"".join(line for i, line in enumerate(lines) if i not in dropped))
+        os.replace(temporary, self.path)
+        shown = ", ".join(str(i + 1) for i in torn[:5]) + (", ..." if len(torn) > 5 else "")
+        print(
+            f"sqp-formation: warning: results: dropped {len(torn)} line(s) of {self.path} "
+            f"that are not whole rows (line {shown}); their trials run again",
+            file=sys.stderr,
+        )
 
     def append(self, row: dict) -> None:
         with self.path.open("a", newline="") as f:
             csv.DictWriter(f, COLUMNS).writerow({k: _cell(row.get(k)) for k in COLUMNS})
             f.flush()
         self.done[row["trial_id"]] = row["status"]
+
+
+def _why_not_writable(path: Path, err: OSError) -> str:
+    """What keeps ``path`` from being written: a parent that is a file, else the OS's
+    reason (``err``)."""
+    for parent in reversed(path.parents):
+        if parent.exists() and not parent.is_dir():
+            return f"{parent} is a file, not a directory"
+    return err.strerror or str(err)
+
+
+def _whole_rows(lines: list[str]) -> tuple[list[list[str]], list[int]]:
+    """The rows (each ``len(COLUMNS)`` fields) of the results' ``lines`` after the header,
+    and the indices of the lines that are not part of a whole row.
+
+    A row is one line, or up to ``MAX_JOINED_LINES`` when a quoted value holds line
+    breaks. A line that starts no whole row (an unclosed quote, a wrong number of fields)
+    is torn, and reading goes on at the next line: an unclosed quote must not swallow the
+    rows after it, as a plain CSV reader lets it.
+    """
+    rows, torn = [], []
+    i = 0
+    while i < len(lines):
+        for j in range(i + 1, min(i + MAX_JOINED_LINES, len(lines)) + 1):
+            try:
+                parsed = list(csv.reader(lines[i:j], strict=True))
+            except csv.Error:  # an open quote: the row may go on in the next line
+                continue
+            if len(parsed) == 1 and len(parsed[0]) == len(COLUMNS):
+                rows.append(parsed[0])
+                i = j
+                break
+            if len(parsed) != 1 or not parsed[0]:
+                break
+        else:
+            j = None
+        if j is None or i < j:  # no whole row starts at line i
+            if lines[i].strip():
+                torn.append(i)
+            i += 1
+    return rows, torn
 
 
 def _cell(value) -> str:
@@ -276,8 +355,34 @@ def _local_rows(trials: list[Trial], workers: int) -> Iterator[dict]:
         for trial in trials:
             yield run_trial(trial)
         return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=_ignore_interrupt)
+    try:
         yield from _as_finished(pool.submit, trials, workers)
+    except BaseException:  # Ctrl-C, or the reader stopped: do not wait for running trials
+        _stop_workers(pool)
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+
+
+def _ignore_interrupt() -> None:
+    """In a worker: Ctrl-C is the sweep's own process's to handle. A terminal's Ctrl-C
+    reaches the whole process group; a worker that died of it would print its traceback
+    and could be taken for a failed trial (a broken pool), which a resume does not rerun.
+    The sweep's process stops the workers instead (``_stop_workers``), and the trials they
+    were running are not recorded, so a resume runs them."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """Terminate ``pool``'s worker processes now (``terminate_workers`` from Python 3.14;
+    before it the executor keeps them in ``_processes``)."""
+    terminate = getattr(pool, "terminate_workers", None)
+    if terminate is not None:
+        terminate()
+        return
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        process.terminate()
 
 
 def _as_finished(
@@ -319,8 +424,10 @@ def _dask_rows(trials: list[Trial], address: str) -> Iterator[dict]:
         return
     try:
         client = Client(address, timeout="10s")
-    except (OSError, TimeoutError, ValueError) as err:
-        raise ConfigError("scheduler", f"cannot reach {address}: {err}") from None
+    except Exception as err:  # whatever answers there is not a Dask scheduler we can use
+        raise ConfigError(
+            "scheduler", f"cannot reach a Dask scheduler at {address}: {_one_line(err)}"
+        ) from None
     with client:
         workers = max(1, sum(client.nthreads().values()))
         yield from _as_finished(

@@ -30,6 +30,7 @@ import numpy as np
 from sims import json_out
 from sims.metrics import CONSTRAINT_CLASSES
 from sims.noise import LEVELS
+from sims.scenario import MAX_SEEDS
 from sims.sweep_spec import Grid, Sweep, load_trial_scenario, parse_settings
 from sqp_formation.errors import ConfigError
 
@@ -111,8 +112,8 @@ def tune_sweep(
         raise ConfigError("scenario", "give at least one scenario")
     if not vary:
         raise ConfigError("--vary", "give at least one --vary KEY=V1,V2,...")
-    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
-        raise ConfigError("--seeds", f"must be an integer >= 1, got {seeds!r}")
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= MAX_SEEDS:
+        raise ConfigError("--seeds", f"must be an integer 1..{MAX_SEEDS}, got {seeds!r}")
     if first_seed < 0:
         raise ConfigError("--first-seed", f"must be >= 0, got {first_seed}")
     noise = tuple(dict.fromkeys(noise))

@@ -1,0 +1,220 @@
+"""Ctrl-C, output paths and damaged results files, through the installed console script.
+
+A terminal's Ctrl-C sends SIGINT to the whole process group (the command and its worker
+processes); each test here does the same to a command started in its own session, so the
+signal reaches nothing else.
+"""
+
+import csv
+import json
+import os
+import signal
+import socket
+import subprocess
+import threading
+import time
+
+import pytest
+
+from sims.sweep import COLUMNS, ResultsFile
+from tests.test_cli import EXE
+
+
+def cli(*args, cwd=None, timeout=300):
+    return subprocess.run([EXE, *args], capture_output=True, text=True, cwd=cwd, timeout=timeout)
+
+
+def interrupted(args, after_s: float, cwd, ready=None) -> subprocess.CompletedProcess:
+    """``args`` run in a session of their own, SIGINT to its process group after
+    ``after_s`` seconds (and once ``ready()`` holds, polled for up to 120 s); the process
+    group is killed if it is still there 60 s later."""
+    process = subprocess.Popen(
+        [EXE, *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=cwd,
+        start_new_session=True,
+    )
+    try:
+        time.sleep(after_s)
+        deadline = time.monotonic() + 120.0
+        while ready is not None and not ready() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert process.poll() is None, "finished before the interrupt: make it longer"
+        os.killpg(process.pid, signal.SIGINT)
+        out, err = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.communicate()
+    return subprocess.CompletedProcess(process.args, process.returncode, out, err)
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["run", "circle", "--robots", "16", "--seeds", "3"],
+        ["run", "circle", "--robots", "32", "--workers", "2"],
+        ["compare", "swap4", "--samples", "30"],
+        ["bench", "swap4", "--horizon", "20", "--repeats", "20"],
+    ],
+    ids=["run", "run-workers", "compare", "bench"],
+)
+def test_ctrl_c_stops_a_command_with_one_line_and_status_130(args, tmp_path):
+    out = interrupted(args, 3.0, tmp_path)
+    assert out.returncode == 130, out.stderr
+    assert out.stderr.strip().splitlines() == [f"sqp-formation: {args[0]} interrupted"]
+
+
+def test_ctrl_c_stops_a_parallel_sweep_at_once_and_a_resume_runs_the_rest(tmp_path):
+    """The workers ignore the signal and are stopped by the sweep's own process: no
+    worker's traceback, no trial recorded as failed because its worker died, and the
+    trials that were running are run by the resume."""
+    grid = ["--scenarios", "swap2", "--methods", "full,exp2", "--horizons", "10"]
+    args = ["sweep", *grid, "--seeds", "100", "--workers", "2", "--no-progress"]
+    results = tmp_path / "r.csv"
+
+    def some_rows() -> bool:  # interrupted mid-sweep, whatever the machine's speed
+        return results.exists() and results.read_bytes().count(b"\n") >= 4
+
+    out = interrupted([*args, "--results", "r.csv"], 0.0, tmp_path, ready=some_rows)
+    assert out.returncode == 130, out.stderr
+    assert out.stderr.strip().splitlines() == [
+        "sqp-formation: sweep interrupted; finished trials are in r.csv, "
+        "run the same command again to resume"
+    ]
+    with results.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert 0 < len(rows) < 200 and all(r["status"] == "ok" for r in rows)
+    again = cli(*args, "--results", "r.csv", cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    assert f"{len(rows)} already done, {200 - len(rows)} run now (0 failed)" in again.stdout
+
+
+def _row(trial_id: str) -> list[str]:
+    values = {"trial_id": trial_id, "scenario": "swap2", "status": "ok"}
+    return [values.get(column, "") for column in COLUMNS]
+
+
+def test_a_line_that_is_not_a_whole_row_is_dropped_and_the_rows_after_it_are_kept(tmp_path, capsys):
+    """An unclosed quote used to swallow every row after it (a plain CSV reader reads
+    them as one value), so they were run again at every resume; now the line alone goes,
+    with a warning, and the other lines stay byte for byte."""
+    path = tmp_path / "r.csv"
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(COLUMNS)
+        writer.writerow(_row("a"))
+    good = path.read_bytes()
+    with path.open("a", newline="") as f:
+        f.write('b,swap2,"torn\r\n')  # an unclosed quote, then two whole rows
+        writer = csv.writer(f)
+        writer.writerow(_row("c"))
+        writer.writerow(_row("d"))
+    results = ResultsFile(path)
+    assert sorted(results.done) == ["a", "c", "d"]
+    assert "dropped 1 line(s)" in capsys.readouterr().err
+    with path.open(newline="") as f:
+        assert [r["trial_id"] for r in csv.DictReader(f)] == ["a", "c", "d"]
+    assert path.read_bytes().startswith(good)
+    assert sorted(ResultsFile(path).done) == ["a", "c", "d"]  # nothing more to drop
+
+
+def test_a_row_whose_quoted_value_holds_a_line_break_is_one_row(tmp_path):
+    path = tmp_path / "r.csv"
+    row = _row("a")
+    row[COLUMNS.index("error")] = "two\nlines"
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(COLUMNS)
+        writer.writerow(row)
+        writer.writerow(_row("b"))
+    before = path.read_bytes()
+    assert sorted(ResultsFile(path).done) == ["a", "b"]
+    assert path.read_bytes() == before
+
+
+SWEEP = ["sweep", "--scenarios", "swap2", "--methods", "full", "--horizons", "5", "--seeds", "1"]
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["run", "swap2", "--animate", "x.txt"], "animate: x.txt: the suffix must be one of"),
+        (
+            [*SWEEP, "--results", "afile/s.csv"],
+            "results: afile/s.csv: afile is a file, not a directory",
+        ),
+        (
+            [*SWEEP, "--results", "adir"],
+            "results: adir is a directory: give a file name",
+        ),
+        (["report", "r.csv", "--out", "afile/sub"], "out: afile is a file, not a directory"),
+        (["run", "swap2", "--json", "/dev/full"], "/dev/full: No space left on device"),
+        (["tune", "swap2", "--vary", "solver.eps_rel=1e-3", "--seeds", "100000"], "--seeds"),
+        (
+            ["tune", "swap2", "--vary", "solver.eps_rel=1e-3", "--out", "afile"],
+            "--out: afile is a file, not a directory",
+        ),
+    ],
+    ids=["animate", "results-under-file", "results-dir", "report-out", "full-disk", "seeds", "out"],
+)
+def test_an_output_that_cannot_be_written_is_one_line_naming_it(args, expected, tmp_path):
+    (tmp_path / "afile").write_text("")
+    (tmp_path / "adir").mkdir()
+    with (tmp_path / "r.csv").open("w", newline="") as f:
+        csv.writer(f).writerow(COLUMNS)
+    out = cli(*args, cwd=tmp_path)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and expected in lines[0], out.stderr
+
+
+def test_a_huge_sample_count_compares_every_sampled_step_the_run_has(tmp_path):
+    """The sampled steps are tested, not listed (a set of 1e9 of them ran out of memory):
+    swap2 (28 steps) sampled every 20 steps from step 2 has steps 2 and 22."""
+    args = ("compare", "swap2", "--samples", "1000000000", "--every", "20", "--json", "c.json")
+    out = cli(*args, cwd=tmp_path, timeout=120)
+    assert out.returncode == 0, out.stderr
+    rows = json.loads((tmp_path / "c.json").read_text())["open_loop"]
+    assert sorted({row["step"] for row in rows}) == [2, 22]
+
+
+def test_a_scheduler_address_where_something_else_answers_is_one_line(tmp_path):
+    """A server on 127.0.0.1 that answers with garbage: its reply was read as a Dask frame
+    length (3 EiB), a MemoryError traceback."""
+    pytest.importorskip("distributed")
+    server = socket.create_server(("127.0.0.1", 0))
+    port = server.getsockname()[1]
+    stop = threading.Event()
+
+    def answer():
+        server.settimeout(0.2)
+        while not stop.is_set():
+            try:
+                conn, _ = server.accept()
+            except TimeoutError:
+                continue
+            with conn:
+                conn.sendall(b"HTTP/1.1 400 Bad Request\r\n\r\n" * 4)
+
+    thread = threading.Thread(target=answer, daemon=True)
+    thread.start()
+    try:
+        out = cli(
+            "sweep",
+            *("--scenarios", "swap2", "--methods", "full", "--horizons", "5", "--seeds", "1"),
+            *("--scheduler", f"tcp://127.0.0.1:{port}", "--no-progress", "--results", "j.csv"),
+            cwd=tmp_path,
+            timeout=120,
+        )
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        server.close()
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(
+        f"sqp-formation: error: scheduler: cannot reach a Dask scheduler at tcp://127.0.0.1:{port}"
+    ), out.stderr

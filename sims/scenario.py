@@ -78,7 +78,8 @@ _TOP_KEYS = {
 
 @dataclass(frozen=True)
 class RobotSpec:
-    """Start and goal state of one robot, each (x, y, theta) in m, m, rad."""
+    """Start and goal state of one robot, each (x, y, theta) in m, m, rad ((x, y) for the
+    single integrator)."""
 
     start: tuple[float, ...]
     goal: tuple[float, ...]
@@ -115,6 +116,12 @@ class Scenario:
         ``solver.eps_rel``, ``formation.damping``, ``relaxation.robot.l1_weight``, or an
         MPC field at the top (``horizon``, ``v_max``). VALUE is read as a TOML value, or as a
         string when it is not one (``solver.origin=robot``). Errors name ``--set KEY``.
+
+        ``model="single_integrator"`` on a scenario of (x, y, theta) starts and goals (every
+        built-in one) drops the headings: the single integrator's state is (x, y), and a
+        heading means nothing to it (``_states_for_model``). Obstacles, the map, a formation
+        and its events are positions and apply unchanged. The other way, ``model="polar"``
+        on (x, y) states, is refused: a heading would have to be invented.
         """
         c = self.controller
         for text in assignments:
@@ -130,7 +137,8 @@ class Scenario:
                 c = _assign(c, key.split("."), value)
             except ConfigError as err:
                 raise ConfigError(f"--set {key}", err.problem) from None
-        return replace(self, controller=c)
+        robots = _states_for_model(self.robots, c.mpc.model)
+        return replace(self, controller=c, robots=robots)
 
     def with_overrides(self, horizon=None, **avoidance) -> "Scenario":
         """The same scenario with another horizon and/or ``AvoidanceConfig`` fields.
@@ -151,6 +159,38 @@ class Scenario:
         except ConfigError as err:
             raise ConfigError(f"controller.avoidance.{err.field}", err.problem) from None
         return replace(self, controller=c)
+
+
+def _states_for_model(robots: tuple[RobotSpec, ...], model: str) -> tuple[RobotSpec, ...]:
+    """``robots`` with starts and goals of the dimension ``model`` steps: (x, y, theta) for
+    ``"polar"``, (x, y) for ``"single_integrator"``.
+
+    Parameters
+    ----------
+    robots : the scenario's robots, each start and goal (x, y) or (x, y, theta)
+    model : ``MPCConfig.model``
+
+    Returns
+    -------
+    The same tuple when the dimension fits; (x, y, theta) states cut to (x, y) for the
+    single integrator (the heading is no part of its state).
+
+    Raises
+    ------
+    ConfigError
+        naming ``--set model`` for the polar model on (x, y) states (no heading to start or
+        end with).
+    """
+    nx = 3 if model == "polar" else 2
+    if all(len(r.start) == nx and len(r.goal) == nx for r in robots):
+        return robots
+    if nx == 2:
+        return tuple(RobotSpec(r.start[:2], r.goal[:2]) for r in robots)
+    raise ConfigError(
+        "--set model",
+        f"{model!r} needs (x, y, theta) starts and goals, the scenario's are (x, y): "
+        "give each robot a heading in the scenario file",
+    )
 
 
 def builtin_names() -> list[str]:

@@ -26,9 +26,11 @@ seed draws the starts and goals as well as the noise). ``loss`` and ``delay``
 semantics on its virtual clock (``run --async``: random phases, time-stamped plans, the
 faults on the robot-to-robot links, seeded by the trial's seed).
 
-Trials that several grids share run once. Every error names the field
-(``grid[1].methods``, ``grid[0].set.relaxation.robot.l1_weight``) and is raised before
-any trial runs.
+Trials that several grids share run once. A grid lists at most ``MAX_TRIALS`` trials,
+and so do the grids together. Every error names the field (``grid[1].methods``,
+``grid[0].set.relaxation.robot.l1_weight``, ``grid[0].horizons``) and is raised before any
+trial runs: each scenario's configuration is built with every method and horizon of its
+grid, and each ``set`` value applied, as a trial builds it.
 """
 
 import itertools
@@ -41,9 +43,16 @@ from pathlib import Path
 from sims.noise import LEVELS
 from sims.scenario import MAX_SEEDS, builtin_names
 from sqp_formation.errors import ConfigError
+from sqp_formation.messages import MAX_HORIZON
 from sqp_formation.validation import read_text
 
 SWEEP_DIR = Path(__file__).parent / "sweeps"
+MAX_TRIALS = 1_000_000
+"""Most trials a grid lists, and the grids of a sweep together (before shared trials
+merge). The trials are listed in memory before the first starts: a million take about 2.5 s
+and 300 MB, and at a second or more each they are 12 days of CPU time, a large cluster's
+work. A product of axes each within its own limit goes far beyond that (3e8 trials: a
+MemoryError after a minute), so such a grid is refused before anything runs."""
 
 #: method name -> what it means; ``expR`` and ``uniformS`` take any R >= 2, S >= 1
 METHODS = {
@@ -210,6 +219,14 @@ class Grid:
     loss: tuple[float, ...] = (0.0,)
     delay: tuple[float, ...] = (0.0,)  # ms
 
+    @property
+    def size(self) -> int:
+        """How many trials the grid lists (``len(self.trials())``, without listing them)."""
+        runs = sum(len(self.horizons) if parse_method(m).has_horizon else 1 for m in self.methods)
+        settings = math.prod(len(values) for _, values in self.settings)
+        faults = len(self.loss) * len(self.delay)
+        return len(self.scenarios) * runs * settings * faults * len(self.noise) * self.seeds
+
     def setting_combinations(self) -> list[tuple[tuple[str, str], ...]]:
         """Every combination of the ``set`` axis, as ``Trial.settings``."""
         keys = [k for k, _ in self.settings]
@@ -250,6 +267,17 @@ class Sweep:
     name: str
     grids: tuple[Grid, ...]
 
+    def __post_init__(self):
+        for i, grid in enumerate(self.grids):
+            _check_size(grid, f"grid[{i}]")
+        total = sum(grid.size for grid in self.grids)
+        if total > MAX_TRIALS:
+            raise ConfigError(
+                "grid",
+                f"the {len(self.grids)} grids list {total} trials together, at most "
+                f"{MAX_TRIALS}: split the sweep",
+            )
+
     def trials(self) -> list[Trial]:
         """Every distinct trial, in grid order (the order they are started)."""
         seen: dict[Trial, None] = {}
@@ -257,6 +285,17 @@ class Sweep:
             for trial in grid.trials():
                 seen.setdefault(trial, None)
         return list(seen)
+
+
+def _check_size(grid: Grid, where: str) -> None:
+    """A ConfigError naming ``where`` if ``grid`` lists more than ``MAX_TRIALS`` trials."""
+    size = grid.size
+    if size > MAX_TRIALS:
+        raise ConfigError(
+            where,
+            f"{size} trials (scenarios x methods and horizons x set values x loss x delay x "
+            f"noise x seeds), at most {MAX_TRIALS}: split it or give fewer values",
+        )
 
 
 def builtin_sweeps() -> list[str]:
@@ -308,6 +347,7 @@ def parse_grid(table: dict, where: str = "grid") -> Grid:
             raise ConfigError(f"{where}.{key}", "missing")
     scenarios = _list(table, "scenarios", str, where)
     known = set(builtin_names())
+    loaded = []
     for s in scenarios:
         generated = _CIRCLE.match(s) or _RANDOM.match(s)
         if s not in known and not Path(s).is_file() and not generated:
@@ -317,11 +357,10 @@ def parse_grid(table: dict, where: str = "grid") -> Grid:
                 "for M robots on the circle, randomM for random transitions of M robots, "
                 "or a file)",
             )
-        if generated or Path(s).is_file():
-            try:  # a file or a robot count it cannot make fails here, before any trial runs
-                load_trial_scenario(s)
-            except ConfigError as err:
-                raise ConfigError(f"{where}.scenarios", f"{s}: {err}") from None
+        try:  # a file or a robot count it cannot make fails here, before any trial runs
+            loaded.append(load_trial_scenario(s))
+        except ConfigError as err:
+            raise ConfigError(f"{where}.scenarios", f"{s}: {err}") from None
     methods = _list(table, "methods", str, where)
     for m in methods:
         parse_method(m, f"{where}.methods")
@@ -331,6 +370,13 @@ def parse_grid(table: dict, where: str = "grid") -> Grid:
     horizons = _list(table, "horizons", int, where) if "horizons" in table else (0,)
     if needs_horizon and any(n < 1 for n in horizons):
         raise ConfigError(f"{where}.horizons", f"each must be >= 1, got {list(horizons)}")
+    if needs_horizon and any(n > MAX_HORIZON for n in horizons):
+        raise ConfigError(
+            f"{where}.horizons",
+            f"each must be <= {MAX_HORIZON} (a message's prediction indices are u16), "
+            f"got {list(horizons)}",
+        )
+    _check_methods(loaded, scenarios, methods, horizons, where)
     noise = _list(table, "noise", int, where)
     if any(level not in LEVELS for level in noise):
         raise ConfigError(f"{where}.noise", f"each must be one of {list(LEVELS)}, got {noise}")
@@ -338,10 +384,40 @@ def parse_grid(table: dict, where: str = "grid") -> Grid:
     if seeds > MAX_SEEDS:
         raise ConfigError(f"{where}.seeds", f"at most {MAX_SEEDS}, got {seeds}")
     first = _integer(table, "first_seed", where, minimum=0) if "first_seed" in table else 0
-    settings = parse_settings(table["set"], scenarios, f"{where}.set") if "set" in table else ()
+    settings = (
+        parse_settings(table["set"], scenarios, f"{where}.set", loaded=loaded)
+        if "set" in table
+        else ()
+    )
     loss = _faults(table, "loss", where, upper=1.0) if "loss" in table else (0.0,)
     delay = _faults(table, "delay", where) if "delay" in table else (0.0,)
-    return Grid(scenarios, methods, horizons, noise, seeds, first, settings, loss, delay)
+    grid = Grid(scenarios, methods, horizons, noise, seeds, first, settings, loss, delay)
+    _check_size(grid, where)
+    return grid
+
+
+def _check_methods(loaded, scenarios, methods, horizons, where: str) -> None:
+    """Build each scenario's configuration with every method and horizon of the grid, as a
+    trial does (``Scenario.with_overrides``), so what a trial would refuse is refused here,
+    naming ``where.horizons`` (or ``where.methods``)."""
+    for name, scenario in zip(scenarios, loaded, strict=True):
+        for m in methods:
+            method = parse_method(m)
+            if not method.has_horizon:
+                continue
+            for horizon in horizons:
+                try:
+                    scenario.with_overrides(
+                        horizon=horizon,
+                        sharing=method.sharing,
+                        rate=method.rate,
+                        stride=method.stride,
+                    )
+                except ConfigError as err:
+                    field = "horizons" if err.field.endswith("horizon") else "methods"
+                    raise ConfigError(
+                        f"{where}.{field}", f"{name}, {m}, N = {horizon}: {err}"
+                    ) from None
 
 
 def _faults(table: dict, key: str, where: str, upper: float | None = None) -> tuple:
@@ -358,7 +434,9 @@ def _faults(table: dict, key: str, where: str, upper: float | None = None) -> tu
     return tuple(dict.fromkeys(float(v) for v in values))
 
 
-def parse_settings(table, scenarios, where: str = "set", separator: str = ".") -> tuple:
+def parse_settings(
+    table, scenarios, where: str = "set", separator: str = ".", loaded=None
+) -> tuple:
     """Validate a settings axis ``{KEY: [values]}`` against every scenario it applies to.
 
     Each value is applied alone with ``Scenario.with_settings`` to each scenario, so an
@@ -370,6 +448,7 @@ def parse_settings(table, scenarios, where: str = "set", separator: str = ".") -
     scenarios : the grid's scenarios (names or files)
     where : the field's name in errors
     separator : between ``where`` and the key in errors (``"."``, or ``" "`` for a flag)
+    loaded : the scenarios as loaded (``load_trial_scenario``), or None to load them here
 
     Returns
     -------
@@ -377,7 +456,8 @@ def parse_settings(table, scenarios, where: str = "set", separator: str = ".") -
     """
     if not isinstance(table, dict) or not table:
         raise ConfigError(where, f"expected a table of KEY = [values], got {table!r}")
-    loaded = [load_trial_scenario(s) for s in scenarios]
+    if loaded is None:
+        loaded = [load_trial_scenario(s) for s in scenarios]
     out = []
     for key in sorted(table):
         field = f"{where}{separator}{key}"

@@ -16,6 +16,24 @@ MAX_DT = 10.0
 """Longest control period accepted (s)."""
 C_INT_MAX = 2**31 - 1
 """Largest iteration count or interval the solvers take (a C int)."""
+MAX_SPEED = 100.0
+"""Largest ``v_max`` accepted (m/s): above any robot this controller drives (ground robots
+and small indoor quadrotors move at a few m/s, racing quadrotors at tens of m/s). A speed
+near the float range (1e308) overflows the QP's bounds and every step falls back; a value
+this large is a slip of units."""
+MIN_SPEED_FLOOR = 1e-9
+"""Smallest ``speed_floor`` accepted (m/s): the linearisation's own zero speed
+(``linearize.gauss_newton.velocity_directions``). The direction terms of a stage at rest
+are scaled by 1 / ``speed_floor``: at 0 that divides by zero (NaN in the QP, every step
+falls back and the robots never move), and below 1e-9 m/s the scale outgrows what OSQP can
+factorise (at 1e-12 399 of swap2's 400 steps fall back)."""
+MAX_SLOTS = 1024
+"""Most QP slots of one class (``max_obstacles``, ``avoidance.max_neighbours``,
+``formation.max_neighbours``). Each slot is a block of rows at every predicted step (N x
+slots rows, plus a slack per row when soft) allocated at setup, filled or not: 1024 holds
+every obstacle of the largest ``random`` scenario (1000) and every neighbour of a swarm
+four times the largest we run (256 robots). swap2 at N = 20 with 1024 obstacle slots runs
+in 2.4 s and 150 MB; 10000 slots took 33 s and 3.5 GB, 1e8 cannot be allocated."""
 MODES = ("hard", "soft")
 CONSTRAINT_CLASSES = ("obstacle", "map", "robot", "formation")
 
@@ -32,9 +50,10 @@ class MPCConfig:
     state_weight, terminal_weight : diagonals of Q, Q_f on the goal error (eq. 4.6)
     input_weight : diagonal of R on (v, phi, omega), eq. 4.6
     effort_weight : diagonal of R_eff on Delta u (eq. 4.9), u_0 against the last input
-    v_max : speed bound (m/s), eq. 4.8d
+    v_max : speed bound (m/s), eq. 4.8d; at most ``MAX_SPEED``
     omega_max : yaw-rate bound (rad/s), eq. 4.8d; phi is free
-    speed_floor : linearisation speed (m/s) below which the direction phi is held
+    speed_floor : linearisation speed (m/s) below which the direction phi is held; at least
+        ``MIN_SPEED_FLOOR``
     map_bounds : ((x_min, x_max), (y_min, y_max)) in m (eq. 4.8c), or None for none
     """
 
@@ -59,8 +78,17 @@ class MPCConfig:
         for name in ("state_weight", "terminal_weight", "input_weight", "effort_weight"):
             object.__setattr__(self, name, vector(name, getattr(self, name), 3, nonneg=True))
         positive("v_max", self.v_max)
+        if self.v_max > MAX_SPEED:
+            raise ConfigError(
+                "v_max", f"must be <= {MAX_SPEED:g} m/s (a robot's top speed), got {self.v_max!r}"
+            )
         positive("omega_max", self.omega_max)
-        positive("speed_floor", self.speed_floor, allow_zero=True)
+        if not finite_number("speed_floor", self.speed_floor) >= MIN_SPEED_FLOOR:
+            raise ConfigError(
+                "speed_floor",
+                f"must be >= {MIN_SPEED_FLOOR:g} m/s (the direction terms at rest scale by "
+                f"1 / speed_floor), got {self.speed_floor!r}",
+            )
         if self.map_bounds is not None:
             bounds = []
             for axis, pair in zip("xy", self.map_bounds, strict=False):
@@ -291,7 +319,8 @@ class AvoidanceConfig:
     mode : ``"buffered"``, ``"one_sided"``, ``"priority"`` or ``"off"``
     interpolate : fill the steps between a neighbour's samples (else skip them, the thesis)
     communication_radius : neighbours farther than this (m) are not constrained
-    max_neighbours : neighbour slots per predicted step in the QP (the nearest fill them)
+    max_neighbours : neighbour slots per predicted step in the QP (the nearest fill them),
+        at most ``MAX_SLOTS``
     right_hand_bias : buffered mode: rotation of the separating line (rad)
     give_way : rows against a higher id cost ``l1_weight / give_way``
     safety_layer : keep the applied command's first step in the buffered Voronoi cell
@@ -333,7 +362,7 @@ class AvoidanceConfig:
         if not isinstance(self.interpolate, bool):
             raise ConfigError("interpolate", f"expected true or false, got {self.interpolate!r}")
         positive("communication_radius", self.communication_radius)
-        integer("max_neighbours", self.max_neighbours, minimum=0)
+        integer("max_neighbours", self.max_neighbours, minimum=0, maximum=MAX_SLOTS)
         finite_number("right_hand_bias", self.right_hand_bias)
         positive("give_way", self.give_way)
         positive("safety_margin", self.safety_margin, allow_zero=True)
@@ -370,7 +399,8 @@ class FormationConfig:
     heading_weight : S1 on the wrapped (theta_i - theta_j)^2 (per rad^2)
     damping : proximal weight (per m^2 and step) on the change of planned positions
     band : |d_ij - d_bar_ij| <= band (m) as constraints, or None for the cost alone
-    max_neighbours : formation-neighbour slots in the QP; 0 disables formation terms
+    max_neighbours : formation-neighbour slots in the QP, at most ``MAX_SLOTS``; 0 disables
+        formation terms
     """
 
     weight: float = 3000.0
@@ -385,7 +415,7 @@ class FormationConfig:
         positive("damping", self.damping, allow_zero=True)
         if self.band is not None:
             positive("band", self.band)
-        integer("max_neighbours", self.max_neighbours, minimum=0)
+        integer("max_neighbours", self.max_neighbours, minimum=0, maximum=MAX_SLOTS)
 
 
 @dataclass(frozen=True)
@@ -401,7 +431,8 @@ class ControllerConfig:
     sqp : real-time iteration or converged SQP
     avoidance : sharing and reciprocal avoidance
     formation : formation cost
-    max_obstacles : obstacle slots in the QP (the nearest obstacles fill them)
+    max_obstacles : obstacle slots in the QP (the nearest obstacles fill them), at most
+        ``MAX_SLOTS``
     """
 
     mpc: MPCConfig = field(default_factory=MPCConfig)
@@ -420,7 +451,7 @@ class ControllerConfig:
         return self.robot.safety_radius + self.avoidance.safety_margin
 
     def __post_init__(self):
-        integer("max_obstacles", self.max_obstacles, minimum=0)
+        integer("max_obstacles", self.max_obstacles, minimum=0, maximum=MAX_SLOTS)
         for name, kind in (
             ("avoidance", AvoidanceConfig),
             ("formation", FormationConfig),

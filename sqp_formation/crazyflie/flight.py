@@ -55,6 +55,11 @@ log = logging.getLogger(__name__)
 
 FIRMWARE_LEVEL_AFTER = 0.5  # s without a setpoint: the firmware levels out
 FIRMWARE_MOTORS_OFF_AFTER = 2.0  # s without a setpoint: motors off
+MAX_HEIGHT = 3.0
+"""Highest flight height accepted (m): the Crazyflie flies indoors, where its positioning
+(Flow deck, Lighthouse, motion capture) works, and an indoor arena's ceiling is a few
+metres up. A larger ``height`` is a slip of units (1e9, or centimetres given as metres) that
+the take-off would fly into the ceiling; a taller hall raises this constant."""
 
 
 class Plant(Protocol):
@@ -103,7 +108,7 @@ class FlightConfig:
 
     Attributes
     ----------
-    height : flight height (m)
+    height : flight height (m), at most ``MAX_HEIGHT``
     takeoff_duration, land_duration : of the high-level take-off and landing (s)
     land_settle : wait after the landing's duration before the links close (which stops
         the motors): the land command reaches a drone one radio latency after it is sent,
@@ -157,6 +162,11 @@ class FlightConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ConfigError(name, f"must be a positive number, got {value!r}")
+        if self.height > MAX_HEIGHT:
+            raise ConfigError(
+                "height",
+                f"must be <= {MAX_HEIGHT:g} m (an indoor arena's ceiling), got {self.height!r}",
+            )
         for name in ("keep_clear", "lag", "settle", "land_settle", "velocity_gain"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):

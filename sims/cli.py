@@ -289,8 +289,18 @@ def main(argv=None) -> int:
         return 2
 
 
+def _set_keys(args) -> set[str]:
+    """The keys of the ``--set KEY=VALUE`` options given."""
+    return {item.split("=", 1)[0].strip() for item in getattr(args, "set", None) or ()}
+
+
 def _check_exclusive(args) -> None:
     """Options that contradict each other, instead of one of them silently winning."""
+    keys = _set_keys(args)
+    if getattr(args, "horizon", None) is not None and "horizon" in keys:
+        raise ConfigError("horizon", "--horizon and --set horizon contradict each other")
+    if getattr(args, "solver", None) is not None and "solver.backend" in keys:
+        raise ConfigError("solver", "--solver and --set solver.backend contradict each other")
     if args.no_avoidance and args.avoidance is not None:
         raise ConfigError("avoidance", "--avoidance and --no-avoidance contradict each other")
     controller = getattr(args, "controller", "qp")
@@ -575,7 +585,11 @@ def _bench_settings(args) -> list:
     """``bench``'s scenarios: every ``--robots`` count at every ``--horizon`` (20 with
     ``--robots``, else 20 and 40)."""
     settings = []
-    horizons = args.horizon or ([20] if args.robots else [20, 40])
+    _check_exclusive(args)
+    if "horizon" in _set_keys(args):  # the one --set gives
+        horizons = [None]
+    else:
+        horizons = args.horizon or ([20] if args.robots else [20, 40])
     args.horizon = None  # applied per setting below
     for m in args.robots or [None]:
         base = _load(args, robots=m)
@@ -632,6 +646,8 @@ def _sweep(args) -> int:
         raise ConfigError("sweep", "give a sweep file (or full / quick) or grid flags")
     if args.workers is not None and args.workers < 1:
         raise ConfigError("workers", f"must be >= 1, got {args.workers}")
+    if args.workers is not None and args.scheduler is not None:
+        raise ConfigError("workers", "--workers and --scheduler contradict each other")
     if args.scheduler is not None and "://" not in args.scheduler:
         raise ConfigError(
             "scheduler", f"expected an address like tcp://HOST:PORT, got {args.scheduler!r}"

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from sims import json_out
+from sims.scenario import MAX_SEEDS
 from sqp_formation.errors import ConfigError
 from sqp_formation.runtime.faults import FaultConfig
 
@@ -498,6 +499,22 @@ def _parse_events(items: list[str], field: str, scenario) -> list[tuple[float, i
     return sorted(out)
 
 
+def _check_kill_order(kills, restarts) -> None:
+    """Each robot's kills and restarts ((T, ID) each) alternate, a kill first: a restart
+    of a robot that is running, or a kill of one already dead (it would do nothing), is a
+    ``ConfigError`` naming the option."""
+    events = sorted([(t, 0, r) for t, r in kills] + [(t, 1, r) for t, r in restarts])
+    dead: set[int] = set()
+    for t, restart, robot in events:
+        if restart and robot not in dead:
+            raise ConfigError("restart", f"robot {robot} is not killed before {t:g} s")
+        if not restart and robot in dead:
+            raise ConfigError(
+                "kill", f"robot {robot} is killed again at {t:g} s without a restart between"
+            )
+        (dead.discard if restart else dead.add)(robot)
+
+
 def _free_port() -> int:
     import socket
 
@@ -527,9 +544,7 @@ def _launch(args) -> int:
     _fail_every(args)
     kills = _parse_events(args.kill, "kill", scenario)
     restarts = _parse_events(args.restart, "restart", scenario)
-    for t, robot in restarts:
-        if not any(k == robot and tk < t for tk, k in kills):
-            raise ConfigError("restart", f"robot {robot} is not killed before {t:g} s")
+    _check_kill_order(kills, restarts)
     if args.port is not None and not 0 < args.port < 65536:
         raise ConfigError("port", f"must be a TCP port 1..65535, got {args.port}")
     M = len(scenario.robots)
@@ -672,6 +687,9 @@ def _launch(args) -> int:
     wall_time = time.perf_counter() - wall
     if failure is not None and not world_json.exists():
         tmp.cleanup()
+        if failure == "interrupted":
+            print("sqp-formation: launch interrupted", file=sys.stderr)
+            return 130
         print(f"sqp-formation: error: launch: {failure}", file=sys.stderr)
         return status
     world_metrics = json.loads(world_json.read_text())
@@ -692,6 +710,9 @@ def _launch(args) -> int:
     print_runtime(metrics)
     if args.json:
         json_out.write(args.json, metrics)
+    if failure == "interrupted":  # Ctrl-C, as every command ends on it
+        print("sqp-formation: launch interrupted", file=sys.stderr)
+        return 130
     if failure is not None:
         print(f"sqp-formation: error: launch: {failure}", file=sys.stderr)
         return 1
@@ -856,8 +877,8 @@ def _faults(args) -> int:
             raise ConfigError("delay", f"must be >= 0 ms, got {delay:g}")
     if not args.jitter >= 0:
         raise ConfigError("jitter", f"must be >= 0 ms, got {args.jitter:g}")
-    if args.seeds < 1:
-        raise ConfigError("seeds", f"must be >= 1, got {args.seeds}")
+    if not 1 <= args.seeds <= MAX_SEEDS:
+        raise ConfigError("seeds", f"must be 1..{MAX_SEEDS}, got {args.seeds}")
     if args.workers < 1:
         raise ConfigError("workers", f"must be >= 1, got {args.workers}")
     jobs = [

@@ -92,6 +92,8 @@ def run_tune(args) -> int:
         raise ConfigError("--tolerance", f"must be >= 0 mm, got {args.tolerance}")
     if args.workers is not None and args.workers < 1:
         raise ConfigError("--workers", f"must be >= 1, got {args.workers}")
+    if args.workers is not None and args.scheduler is not None:
+        raise ConfigError("--workers", "--workers and --scheduler contradict each other")
     if args.scheduler is not None and "://" not in args.scheduler:
         raise ConfigError(
             "--scheduler", f"expected an address like tcp://HOST:PORT, got {args.scheduler!r}"

@@ -473,9 +473,10 @@ class World:
         path : file to write
         """
         log = self.log()
-        np.savez_compressed(
-            path, times=log.times, states=log.states, commands=log.commands, goals=log.goals
-        )
+        with open(path, "wb") as f:  # a file object: numpy adds no ".npz" to the name given
+            np.savez_compressed(
+                f, times=log.times, states=log.states, commands=log.commands, goals=log.goals
+            )
 
     def metrics(self) -> dict:
         """The keys of ``sqp-formation run`` from the true states, plus the world's own.

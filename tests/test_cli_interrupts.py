@@ -218,3 +218,37 @@ def test_a_scheduler_address_where_something_else_answers_is_one_line(tmp_path):
     assert len(lines) == 1 and lines[0].startswith(
         f"sqp-formation: error: scheduler: cannot reach a Dask scheduler at tcp://127.0.0.1:{port}"
     ), out.stderr
+
+
+WORKERS_AND_SCHEDULER = ["--workers", "2", "--scheduler", "tcp://127.0.0.1:1"]
+
+
+@pytest.mark.parametrize(
+    "args, field",
+    [
+        (["run", "swap2", "--set", "horizon=5", "--horizon", "10"], "horizon"),
+        (["bench", "swap2", "--set", "horizon=5", "--horizon", "10"], "horizon"),
+        (["run", "swap2", "--set", 'solver.backend="piqp"', "--solver", "osqp"], "solver"),
+        ([*SWEEP, *WORKERS_AND_SCHEDULER], "workers"),
+        (["tune", "swap2", "--vary", "solver.eps_rel=1e-3", *WORKERS_AND_SCHEDULER], "--workers"),
+        (["faults", "--scenarios", "swap2", "--seeds", "100000000"], "seeds"),
+    ],
+    ids=["run-horizon", "bench-horizon", "solver", "sweep-workers", "tune-workers", "faults"],
+)
+def test_options_that_contradict_each_other_or_too_many_seeds_are_one_line(args, field, tmp_path):
+    """Options that contradict each other are refused rather than one silently winning
+    (``--set horizon`` lost to ``--horizon``); ``faults --seeds`` has the seeds cap."""
+    out = cli(*args, cwd=tmp_path)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"sqp-formation: error: {field}:"), out.stderr
+
+
+def test_bench_with_set_horizon_times_that_horizon(tmp_path):
+    """Without ``--horizon``, ``bench``'s default horizons (20 and 40) used to override
+    ``--set horizon`` silently."""
+    args = ("bench", "swap2", "--set", "horizon=7", "--repeats", "1", "--json", "b.json")
+    out = cli(*args, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    rows = json.loads((tmp_path / "b.json").read_text())["results"]
+    assert [row["horizon"] for row in rows] == [7]

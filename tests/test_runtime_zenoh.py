@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 zenoh = pytest.importorskip("zenoh")
@@ -95,12 +96,15 @@ def test_two_transports_exchange_latest_only_and_close():
 
 
 def test_launch_swap2_over_zenoh_reaches_and_leaves_no_process(tmp_path):
-    path, trace = tmp_path / "m.json", tmp_path / "t.npz"
+    path, trace = tmp_path / "m.json", tmp_path / "t.trace"  # written as named, any suffix
     code, out, err = _run(["launch", "swap2", "--json", str(path), "--trace", str(trace)])
     assert code == 0, err
     m = json.loads(path.read_text())
     assert m["reached"] and m["collisions"] == 0
-    assert trace.exists()  # handed to the world, which writes the true trajectory
+    # handed to the world, which writes the true trajectory (numpy's .npz format)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "t.trace"]
+    with np.load(trace) as recorded:
+        assert {"times", "states", "commands", "goals"} <= set(recorded.files)
     assert m["processes"] == 3 and len(m["pids"]) == 3
     assert all(_gone(pid) for pid in m["pids"])
     for key in (
@@ -145,6 +149,8 @@ def test_injected_controller_exceptions_over_zenoh_are_failed_steps_not_crashes(
         (["--kill", "9@1"], "kill"),
         (["--kill", "1@x"], "kill"),
         (["--restart", "1@3"], "restart"),
+        (["--kill", "1@2", "--kill", "1@3"], "kill"),
+        (["--kill", "1@2", "--restart", "1@3", "--restart", "1@4"], "restart"),
         (["--fail-every", "-1"], "fail-every"),
         (["--noise", "9"], "noise"),
     ],
@@ -197,7 +203,7 @@ def test_a_signal_stops_every_process_of_a_launch(sig):
         p.send_signal(sig)
         out, err = p.communicate(timeout=30)
         assert p.returncode != 0, f"the run ended before the signal:\n{out}\n{err}"
-        assert "interrupted" in err
+        assert p.returncode == 130 and "sqp-formation: launch interrupted" in err, err
     finally:
         if p.poll() is None:
             p.kill()

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from sims import json_out
+from sims.interrupts import interrupted
 from sims.metrics import run_metrics, summarise_runs
 from sims.output_dirs import check_output_dir
 from sims.scenario import MAX_SEEDS, builtin_names, load_scenario
@@ -276,8 +277,7 @@ def main(argv=None) -> int:
         print(f"sqp-formation: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # Ctrl-C: one line, not a traceback through the solver
-        print(f"sqp-formation: {args.command} interrupted", file=sys.stderr)
-        return 130
+        return interrupted(f"sqp-formation: {args.command} interrupted")
     except BrokenPipeError:
         # the reader went away (e.g. `| head`): not an input error; stop quietly, and keep
         # Python from reporting the failed flush of stdout at exit
@@ -609,8 +609,7 @@ def _bench_against(args) -> int:
     try:
         result = bench_against.compare(args.against, argv, rounds, args.scenario)
     except KeyboardInterrupt:
-        print("sqp-formation: bench --against interrupted; nothing written", file=sys.stderr)
-        return 130
+        return interrupted("sqp-formation: bench --against interrupted; nothing written")
     print(bench_against.table(result))
     if args.json:
         json_out.write(args.json, result)
@@ -663,12 +662,10 @@ def _sweep(args) -> int:
             progress=not args.no_progress,
         )
     except KeyboardInterrupt:
-        print(
+        return interrupted(
             f"sqp-formation: sweep interrupted; finished trials are in {results}, "
-            "run the same command again to resume",
-            file=sys.stderr,
+            "run the same command again to resume"
         )
-        return 130
     print(
         f"sweep {sweep.name}: {outcome.total} trials, {outcome.skipped} already done, "
         f"{outcome.ran} run now ({outcome.failed} failed) in {outcome.wall_time_s:.1f} s "

@@ -2,9 +2,9 @@
 its report (``sims.tune``)."""
 
 import argparse
-import sys
 from pathlib import Path
 
+from sims.interrupts import interrupted
 from sims.output_dirs import check_output_dir
 from sqp_formation.errors import ConfigError
 
@@ -145,12 +145,10 @@ def run_tune(args) -> int:
             progress=not args.no_progress,
         )
     except KeyboardInterrupt:
-        print(
+        return interrupted(
             f"sqp-formation: tune interrupted; finished trials are in {results}, "
-            "run the same command again to resume",
-            file=sys.stderr,
+            "run the same command again to resume"
         )
-        return 130
     report = build_report(sweep, load_rows(results), tolerance)
     path = write_report(report, out, results, plot=not args.no_plot)
     print(

@@ -585,7 +585,7 @@ def _bench_settings(args) -> list:
     """``bench``'s scenarios: every ``--robots`` count at every ``--horizon`` (20 with
     ``--robots``, else 20 and 40)."""
     settings = []
-    _check_exclusive(args)
+    _check_exclusive(args)  # here: --horizon is taken out of args below, before _load's check
     if "horizon" in _set_keys(args):  # the one --set gives
         horizons = [None]
     else:

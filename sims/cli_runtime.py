@@ -9,10 +9,12 @@ clock). ``register`` adds them to the ``sqp-formation`` parser of ``sims.cli``.
 import argparse
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
 from sims import json_out
+from sims.interrupts import interrupted
 from sims.scenario import MAX_SEEDS
 from sqp_formation.errors import ConfigError
 from sqp_formation.runtime.faults import FaultConfig
@@ -527,7 +529,6 @@ def _launch(args) -> int:
     """``sqp-formation launch SCENARIO``: the world and one agent process per robot."""
     import os
     import subprocess
-    import sys
     import tempfile
 
     from sims import cli
@@ -687,11 +688,7 @@ def _launch(args) -> int:
     wall_time = time.perf_counter() - wall
     if failure is not None and not world_json.exists():
         tmp.cleanup()
-        if failure == "interrupted":
-            print("sqp-formation: launch interrupted", file=sys.stderr)
-            return 130
-        print(f"sqp-formation: error: launch: {failure}", file=sys.stderr)
-        return status
+        return _launch_end(failure, status)
     world_metrics = json.loads(world_json.read_text())
     records = [json.loads(f.read_text()) for f in stats_files if f.exists()]
     tmp.cleanup()
@@ -710,13 +707,18 @@ def _launch(args) -> int:
     print_runtime(metrics)
     if args.json:
         json_out.write(args.json, metrics)
-    if failure == "interrupted":  # Ctrl-C, as every command ends on it
-        print("sqp-formation: launch interrupted", file=sys.stderr)
-        return 130
-    if failure is not None:
-        print(f"sqp-formation: error: launch: {failure}", file=sys.stderr)
-        return 1
-    return 0
+    return _launch_end(failure, 1)
+
+
+def _launch_end(failure: str | None, status: int) -> int:
+    """A launch's exit status: 0 without a ``failure``; Ctrl-C (``"interrupted"``) as every
+    command ends on it; else the failure on one line and ``status``."""
+    if failure is None:
+        return 0
+    if failure == "interrupted":
+        return interrupted("sqp-formation: launch interrupted")
+    print(f"sqp-formation: error: launch: {failure}", file=sys.stderr)
+    return status
 
 
 def _tail(folder: Path, name: str) -> str:

@@ -1,8 +1,15 @@
-"""Output directories a command writes into, checked before anything runs."""
+"""Output directories a command writes into, checked before anything runs, and what keeps
+a path from being made."""
 
 from pathlib import Path
 
 from sqp_formation.errors import ConfigError
+
+
+def file_in_the_way(path: Path) -> Path | None:
+    """The nearest of ``path``'s parents that exists and is a file (so nothing can be made
+    below it), or None."""
+    return next((p for p in path.parents if p.exists() and not p.is_dir()), None)
 
 
 def check_output_dir(option: str, path: Path) -> None:
@@ -16,9 +23,9 @@ def check_output_dir(option: str, path: Path) -> None:
     option : the command-line option that names the directory
     path : the directory (made with its parents if missing)
     """
-    for place in (path, *path.parents):
-        if place.exists() and not place.is_dir():
-            raise ConfigError(option, f"{place} is a file, not a directory")
+    blocker = path if path.exists() and not path.is_dir() else file_in_the_way(path)
+    if blocker is not None:
+        raise ConfigError(option, f"{blocker} is a file, not a directory")
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as err:

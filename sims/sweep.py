@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from sims.metrics import CLASS_KEYS, CONSTRAINT_CLASSES
+from sims.output_dirs import file_in_the_way
 from sims.sweep_spec import Sweep, Trial, load_trial_scenario, parse_method
 from sqp_formation.errors import ConfigError
 
@@ -187,9 +188,9 @@ class ResultsFile:
                 with self.path.open("w", newline="") as f:
                     csv.DictWriter(f, COLUMNS).writeheader()
         except OSError as err:  # e.g. a parent that is a file, a place that is not writable
-            raise ConfigError(
-                "results", f"{self.path}: {_why_not_writable(self.path, err)}"
-            ) from None
+            blocker = file_in_the_way(self.path)
+            why = f"{blocker} is a file, not a directory" if blocker else err.strerror or err
+            raise ConfigError("results", f"{self.path}: {why}") from None
 
     def _repair_and_read(self) -> None:
         data = self.path.read_bytes()
@@ -238,15 +239,6 @@ class ResultsFile:
             csv.DictWriter(f, COLUMNS).writerow({k: _cell(row.get(k)) for k in COLUMNS})
             f.flush()
         self.done[row["trial_id"]] = row["status"]
-
-
-def _why_not_writable(path: Path, err: OSError) -> str:
-    """What keeps ``path`` from being written: a parent that is a file, else the OS's
-    reason (``err``)."""
-    for parent in reversed(path.parents):
-        if parent.exists() and not parent.is_dir():
-            return f"{parent} is a file, not a directory"
-    return err.strerror or str(err)
 
 
 def _whole_rows(lines: list[str]) -> tuple[list[list[str]], list[int]]:

@@ -391,9 +391,7 @@ def parse_grid(table: dict, where: str = "grid") -> Grid:
     )
     loss = _faults(table, "loss", where, upper=1.0) if "loss" in table else (0.0,)
     delay = _faults(table, "delay", where) if "delay" in table else (0.0,)
-    grid = Grid(scenarios, methods, horizons, noise, seeds, first, settings, loss, delay)
-    _check_size(grid, where)
-    return grid
+    return Grid(scenarios, methods, horizons, noise, seeds, first, settings, loss, delay)
 
 
 def _check_methods(loaded, scenarios, methods, horizons, where: str) -> None:

@@ -218,12 +218,30 @@ def project_into_cell(
     inside : (2,) a point that may be in the cell (m), e.g. the robot's position, or None;
         used for K > ``DIRECT_FACES`` only (``project_into_large_cell``)
     """
-    K = normals.shape[0]
-    if K == 0:
+    if normals.shape[0] == 0:
         return goal.copy()
-    if K > DIRECT_FACES:
-        return project_into_large_cell(goal[None], normals, offsets, inside)[0]
-    return project_into_cells(goal[None], normals, offsets)[0]
+    return project_into(goal[None], normals, offsets, inside)[0]
+
+
+def project_into(
+    targets: np.ndarray, normals: np.ndarray, offsets: np.ndarray, inside: np.ndarray | None = None
+) -> np.ndarray:
+    """Closest points (G, 2) to ``targets`` (G, 2) in the cell {p : normals @ p <= offsets},
+    K >= 1 faces: through every face and every pair's corner (``project_into_cells``) up
+    to ``DIRECT_FACES`` faces, through the faces near a point of the cell above
+    (``project_into_large_cell``, the same answers in memory O(K + G)).
+
+    Parameters
+    ----------
+    targets : (G, 2) the points to project (m)
+    normals : (K, 2) the cell's face normals, pointing out of the cell
+    offsets : (K,) the faces' offsets (m)
+    inside : (2,) a point that may be in the cell (m), e.g. the robot's position, or None;
+        used above ``DIRECT_FACES`` faces only
+    """
+    if normals.shape[0] > DIRECT_FACES:
+        return project_into_large_cell(targets, normals, offsets, inside)
+    return project_into_cells(targets, normals, offsets)
 
 
 def project_into_large_cell(
@@ -402,9 +420,7 @@ def _nearest_candidates(goals, normals, offsets, corners, fallback) -> np.ndarra
     return out
 
 
-def project_into_cells(
-    goals: np.ndarray, normals: np.ndarray, offsets: np.ndarray, corners=None
-) -> np.ndarray:
+def project_into_cells(goals: np.ndarray, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """Closest points (G, 2) to ``goals`` (G, 2) in one cell {p : normals @ p <= offsets},
     normals (K, 2), K >= 1.
 
@@ -419,12 +435,9 @@ def project_into_cells(
     goals : (G, 2) the points to project (m)
     normals : (K, 2) the cell's face normals, pointing out of the cell
     offsets : (K,) the faces' offsets (m): the cell is normals @ p <= offsets
-    corners : (P, 2) the vertex candidates, if known to include the cell's vertices
-        (``cell_ring``); None: every pair's (``cell_corners``)
     """
     K = normals.shape[0]
-    if corners is None:
-        corners = cell_corners(normals, offsets)  # one cell for every goal
+    corners = cell_corners(normals, offsets)  # one cell for every goal
     along = (normals[None] @ goals[:, :, None])[..., 0]  # normals @ goal, (G, K)
     # per goal: the goal, its projections on each face's line, the cell's corners
     points = np.empty((goals.shape[0], 1 + K + corners.shape[0], 2))

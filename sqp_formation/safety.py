@@ -4,7 +4,7 @@ Every robot within reach of me in one period (both of us at v_max) adds the half
 its buffered Voronoi cell boundary, n . p <= n . (p_i + p_j) / 2 - r_safety with
 n = (p_j - p_i) / ||p_j - p_i||, taken from our positions at this step. If the applied
 command's next position p_i + dt w_0 leaves that cell, it is replaced by the cell's point
-nearest to it (``bvc.project_into_cells``), scaled back towards p_i to at most v_max dt
+nearest to it (``bvc.project_into``), scaled back towards p_i to at most v_max dt
 (the cell is convex and holds p_i, so the scaled point stays in it). The robot's plan is
 rolled out again from the new first input, so the message it shares says where the
 applied command takes it.
@@ -88,7 +88,7 @@ from bisect import bisect_right
 import numpy as np
 
 from linearize import circle_halfplanes
-from sqp_formation.bvc import DIRECT_FACES, project_into_cells, project_into_large_cell
+from sqp_formation.bvc import project_into
 from sqp_formation.messages import PlanMessage, layout_groups, sample_positions, shared_batch
 
 
@@ -205,19 +205,12 @@ def _projected_steps(position, targets, normals, offsets, dt: float, v_max: floa
     """The velocities (G, 2) of the steps from ``position`` to ``targets`` (G, 2) projected
     into the cell, each scaled back to at most v_max dt.
 
-    A cell of up to ``bvc.DIRECT_FACES`` faces is projected into through every face and
-    every pair's corner (``bvc.project_into_cells``), one of more faces through the faces
-    and vertices near a point of the cell (``bvc.project_into_large_cell``), in memory
-    O(K + G) instead of K^3 / 2 numbers per target (a robot penned in by 200 posts took
-    2.3 GB). That point is ``position`` where I am in my cell, else one near it or an
-    LP's (I am outside it under noise, or with a neighbour closer than 2 r_safety); where
-    the cell is empty, every target goes to the LP's point, which violates the faces
-    least.
+    ``bvc.project_into``: a cell of more than ``bvc.DIRECT_FACES`` faces through the faces
+    and vertices near ``position`` where I am in my cell, else near another point of it
+    (I am outside it under noise, or with a neighbour closer than 2 r_safety); where the
+    cell is empty, every target goes to the point that violates the faces least.
     """
-    if normals.shape[0] > DIRECT_FACES:
-        moves = project_into_large_cell(targets, normals, offsets, position)
-    else:
-        moves = project_into_cells(targets, normals, offsets)
+    moves = project_into(targets, normals, offsets, position)
     return _scaled_back(moves - position, dt, v_max)
 
 

@@ -658,6 +658,7 @@ def test_a_cell_of_many_faces_projects_through_its_ring_as_through_every_corner(
     every face and every pair's corner, with that point the robot where it is in its cell
     (to 1e-12) and an LP's where it is outside (to 1e-9)."""
     from sqp_formation import safety
+    from sqp_formation.bvc import project_into_cells
 
     rng = np.random.default_rng(seed)
     angles = rng.uniform(-np.pi, np.pi, faces)
@@ -670,9 +671,7 @@ def test_a_cell_of_many_faces_projects_through_its_ring_as_through_every_corner(
     assert np.all(normals @ position <= offsets) != outside
     targets = position + rng.uniform(-0.3, 0.3, (36, 2))
     ring = safety._projected_steps(position, targets, normals, offsets, 0.1, 1.0)
-    direct = safety._scaled_back(
-        safety.project_into_cells(targets, normals, offsets) - position, 0.1, 1.0
-    )
+    direct = safety._scaled_back(project_into_cells(targets, normals, offsets) - position, 0.1, 1.0)
     np.testing.assert_allclose(ring, direct, rtol=0.0, atol=1e-9 if outside else 1e-12)
 
 

@@ -509,7 +509,7 @@ class BVCController(ControllerBase):
         p = np.asarray(state, dtype=float)[:2]
         rs = self.config.robot.safety_radius
         normals, offsets = [], []
-        radius2 = self.config.avoidance.communication_radius**2
+        radius2 = self.config.avoidance.communication_radius_squared
         for m in messages:
             if m.sender == self.robot_id:
                 continue
@@ -555,7 +555,8 @@ class BVCController(ControllerBase):
         """
         t_start = time.perf_counter()
         state = self._check_state(state)
-        k = self._k if k is None else int(k)
+        k = self._step_index(k)
+        obstacles, messages = self._received(obstacles, messages)
         dt, v_max = self.config.mpc.dt, self.config.mpc.v_max
         p, g = state[:2], self.goal[:2]
         normals, offsets = self.cell(state, obstacles, messages)

@@ -5,6 +5,7 @@ Defaults are the thesis's Table 5.1 where it has one; errors name the field
 """
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 
 from sqp_formation.errors import ConfigError
@@ -34,6 +35,11 @@ slots rows, plus a slack per row when soft) allocated at setup, filled or not: 1
 every obstacle of the largest ``random`` scenario (1000) and every neighbour of a swarm
 four times the largest we run (256 robots). swap2 at N = 20 with 1024 obstacle slots runs
 in 2.4 s and 150 MB; 10000 slots took 33 s and 3.5 GB, 1e8 cannot be allocated."""
+MIN_GIVE_WAY = 1e-2
+"""Smallest ``avoidance.give_way`` accepted: rows against a higher id then cost at most
+100 times the relaxation's weights (a premium; the default 3 is a discount). Below, the
+price outgrows what OSQP solves: a robot 1 m from a higher id, 4 steps, solved at 1e-2,
+3 of 4 fallbacks (max_iter) at 1e-3, 4 of 4 (non_convex) at 1e-300."""
 MODES = ("hard", "soft")
 CONSTRAINT_CLASSES = ("obstacle", "map", "robot", "formation")
 
@@ -90,14 +96,17 @@ class MPCConfig:
                 f"1 / speed_floor), got {self.speed_floor!r}",
             )
         if self.map_bounds is not None:
+            given = self.map_bounds
+            if isinstance(given, str) or not isinstance(given, Sequence) or len(given) != 2:
+                raise ConfigError(
+                    "map_bounds", f"expected ((x_min, x_max), (y_min, y_max)), got {given!r}"
+                )
             bounds = []
-            for axis, pair in zip("xy", self.map_bounds, strict=False):
+            for axis, pair in zip("xy", self.map_bounds, strict=True):
                 lo, hi = vector(f"map_bounds.{axis}", pair, 2)
                 if not lo < hi:
                     raise ConfigError(f"map_bounds.{axis}", f"need min < max, got {[lo, hi]}")
                 bounds.append((lo, hi))
-            if len(bounds) != 2:
-                raise ConfigError("map_bounds", "expected ((x_min, x_max), (y_min, y_max))")
             object.__setattr__(self, "map_bounds", tuple(bounds))
 
 
@@ -364,7 +373,12 @@ class AvoidanceConfig:
         positive("communication_radius", self.communication_radius)
         integer("max_neighbours", self.max_neighbours, minimum=0, maximum=MAX_SLOTS)
         finite_number("right_hand_bias", self.right_hand_bias)
-        positive("give_way", self.give_way)
+        if not positive("give_way", self.give_way) >= MIN_GIVE_WAY:
+            raise ConfigError(
+                "give_way",
+                f"must be >= {MIN_GIVE_WAY:g} (rows against a higher id cost "
+                f"l1_weight / give_way), got {self.give_way!r}",
+            )
         positive("safety_margin", self.safety_margin, allow_zero=True)
         if abs(self.right_hand_bias) >= math.pi / 2:
             raise ConfigError(
@@ -387,6 +401,15 @@ class AvoidanceConfig:
     def slots(self) -> int:
         """Neighbour slots in the QP (0 when avoidance is off)."""
         return 0 if self.mode == "off" else self.max_neighbours
+
+    @property
+    def communication_radius_squared(self) -> float:
+        """``communication_radius`` squared (m^2); inf for a radius whose square is past
+        the float range (above about 1.3e154 m: every robot is within reach)."""
+        try:
+            return self.communication_radius**2  # ``**``, not ``*``: the bits closed loops had
+        except OverflowError:  # a Python float's ``**`` raises where ``*`` would give inf
+            return math.inf
 
 
 @dataclass(frozen=True)

@@ -43,7 +43,7 @@ from sqp_formation.messages import PlanMessage
 from sqp_formation.mpc_qp import MPCQuadraticProgram
 from sqp_formation.neighbours import NeighbourPlans
 from sqp_formation.obstacles import Obstacle
-from sqp_formation.osqp_backend import OSQPBackend, QPSolution
+from sqp_formation.osqp_backend import OSQPBackend, QPSolution, check_solution
 from sqp_formation.problem import StepInputs, gather
 from sqp_formation.results import StepResult
 from sqp_formation.safety import SafetyLayer
@@ -153,6 +153,9 @@ class SQPController(ControllerBase, Operations):
         self.terms = self.driver.terms()
         self.qp = MPCQuadraticProgram(config, self.nx, self.nu, declare_all(self.terms, self.polar))
         self.backend = (backend or _native_backend(config.solver.backend))(self.qp, config.solver)
+        # our back-ends check their answers themselves (``osqp_backend.check_solution``),
+        # in the coordinates they solved in; a custom one's answer is checked here
+        self._check_answers = backend is not None
         # configuration constants read every step (some are properties that build objects)
         self._policy = config.avoidance.policy
         self._v_max = mpc.v_max
@@ -208,7 +211,8 @@ class SQPController(ControllerBase, Operations):
         t_start = time.perf_counter()
         self._clock = [0.0, 0.0, 0.0]
         state = self._check_state(state)
-        k = self._k if k is None else int(k)
+        k = self._step_index(k)
+        obstacles, messages = self._received(obstacles, messages)
         gathered = gather(self, state, obstacles, messages, k)
         xbar, wbar = self.start_point(state)
         drive = self.driver.drive(self, state, gathered, xbar, wbar)
@@ -299,7 +303,8 @@ class SQPController(ControllerBase, Operations):
         """The first convex subproblem ``step`` would solve now (for inspection and tests);
         ``state``, ``obstacles``, ``messages`` and ``k`` as in ``step``."""
         state = self._check_state(state)
-        k = self._k if k is None else int(k)
+        k = self._step_index(k)
+        obstacles, messages = self._received(obstacles, messages)
         xbar, wbar = self.start_point(state)
         return self.convexify(state, xbar, wbar, gather(self, state, obstacles, messages, k))
 
@@ -489,6 +494,8 @@ class SQPController(ControllerBase, Operations):
         qp = self.qp
         if not self._robot_origin:
             result = self.backend.solve(warm[0], warm[1], hessian_changed=qp.has_gauss_newton)
+            if self._check_answers:
+                result = self._accepted(result)
             if (
                 result.status is not SolveStatus.RESIDUAL_CHECK_FAILED
                 or qp.data_size() <= self._centred_beyond
@@ -512,7 +519,34 @@ class SQPController(ControllerBase, Operations):
             result = self.backend.solve(
                 warm[0] - offset, warm[1], hessian_changed=qp.has_gauss_newton
             )
+            if self._check_answers:
+                result = self._accepted(result)
         return replace(result, x=result.x + offset)
+
+    def _accepted(self, result) -> QPSolution:
+        """A custom back-end's answer through our own acceptance check
+        (``osqp_backend.check_solution``, in the coordinates of the QP as written now): a
+        primal or dual vector of the wrong shape, a non-finite or huge entry or a large
+        residual is a failed solve whatever status it reports; an unknown status is
+        ``UNSOLVED``. An answer that is not a ``QPSolution`` raises (a solver error)."""
+        qp = self.qp
+        status = result.status if isinstance(result.status, SolveStatus) else SolveStatus.UNSOLVED
+        x = np.asarray(result.x, dtype=float) if result.x is not None else None
+        if x is None or x.shape != (qp.n,):
+            x = np.full(qp.n, np.nan)
+        y = np.asarray(result.y, dtype=float) if result.y is not None else np.zeros(qp.m)
+        if y.shape != (qp.m,):
+            y = np.full(qp.m, np.nan)
+        return check_solution(
+            qp,
+            self.config.solver,
+            x,
+            y,
+            status,
+            int(result.iterations),
+            float(result.solver_time),
+            float(result.solve_time),
+        )
 
     def _rollout(self, state: np.ndarray, w: np.ndarray) -> np.ndarray:
         """States (N+1, nx) of internal inputs w (N, nu) flown from ``state`` (the internal

@@ -6,17 +6,21 @@ neighbours, the checks on states and commands, the braking fallback and the mess
 A subclass calls ``_setup`` first and extends ``reset``.
 """
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
 from linearize import WorldVelocityKinematics
 from sqp_formation.config import ControllerConfig
 from sqp_formation.errors import ConfigError, DimensionError
-from sqp_formation.messages import PlanMessage, SharingPolicy, make_message
+from sqp_formation.messages import MessageBatch, PlanMessage, SharingPolicy, make_message
 from sqp_formation.model import input_bounds, make_model
 from sqp_formation.neighbours import NeighbourPlans, gather_neighbours
-from sqp_formation.validation import all_finite
+from sqp_formation.obstacles import Obstacle
+from sqp_formation.validation import all_finite, finite_number, integer
+
+MAX_STEP = 2**32 - 1
+"""Largest control step k (a message's ``step`` is a u32)."""
 
 
 class ControllerBase:
@@ -85,10 +89,7 @@ class ControllerBase:
         ----------
         goal : (nx,) goal state q_goal: (x, y, theta) in m, m, rad, or (x, y)
         """
-        goal = np.asarray(goal, dtype=float)
-        if goal.shape != (self.nx,) or not np.all(np.isfinite(goal)):
-            raise DimensionError(f"goal: expected {self.nx} finite numbers, got {goal!r}")
-        self.goal = goal
+        self.goal = self._vector("goal", goal)
 
     def set_formation(self, neighbours: dict[int, float]) -> None:
         """Set the formation neighbours.
@@ -110,7 +111,9 @@ class ControllerBase:
         for j, d in neighbours.items():
             if int(j) == self.robot_id:
                 raise ConfigError("formation", f"robot {j} cannot be its own neighbour")
-            if not (np.isfinite(d) and d > 0):
+            if isinstance(d, np.floating | np.integer):
+                d = d.item()
+            if not finite_number(f"formation[{j}]", d) > 0:
                 raise ConfigError("formation", f"desired distance to robot {j} must be positive")
         self._formation = {int(j): float(d) for j, d in neighbours.items()}
 
@@ -122,10 +125,61 @@ class ControllerBase:
     def _check_state(self, state) -> np.ndarray:
         """``state`` as a float array (nx,), or a DimensionError if it is not nx finite
         numbers."""
-        state = np.asarray(state, dtype=float)
-        if state.shape != (self.nx,) or not all_finite(state):
-            raise DimensionError(f"state: expected {self.nx} finite numbers, got {state!r}")
-        return state
+        return self._vector("state", state)
+
+    def _vector(self, name: str, value) -> np.ndarray:
+        """``value`` as a float array (nx,), or a DimensionError naming ``name`` if it is
+        not nx finite numbers."""
+        try:
+            array = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise DimensionError(
+                f"{name}: expected {self.nx} finite numbers, got {value!r}"
+            ) from None
+        if array.shape != (self.nx,) or not all_finite(array):
+            raise DimensionError(f"{name}: expected {self.nx} finite numbers, got {array!r}")
+        return array
+
+    def _step_index(self, k) -> int:
+        """The control step ``k`` as an int in 0..``MAX_STEP`` (the controller's own count
+        when None), or a ConfigError naming ``k``."""
+        if k is None:
+            return self._k
+        if isinstance(k, np.integer):
+            k = int(k)
+        return integer("k", k, 0, MAX_STEP)
+
+    @staticmethod
+    def _received(obstacles, messages) -> tuple[Sequence[Obstacle], Sequence[PlanMessage]]:
+        """A step's ``obstacles`` and ``messages`` as sequences, read once: an iterator
+        (a generator) is materialised here, so every part of the step sees all of it.
+
+        Raises
+        ------
+        ConfigError : either is not an iterable of ``Obstacle`` / ``PlanMessage`` objects
+            (naming ``obstacles``, ``messages`` or ``messages[i]``; the obstacles' entries
+            are checked by ``obstacles.obstacle_arrays``)
+        """
+        if isinstance(obstacles, Obstacle | str) or not isinstance(obstacles, Iterable):
+            raise ConfigError(
+                "obstacles", f"expected a list of Obstacle objects, got {type(obstacles).__name__}"
+            )
+        if not isinstance(obstacles, Sequence):
+            obstacles = tuple(obstacles)
+        if isinstance(messages, MessageBatch):  # stacked from PlanMessage objects
+            return obstacles, messages
+        if isinstance(messages, PlanMessage | str) or not isinstance(messages, Iterable):
+            raise ConfigError(
+                "messages", f"expected a list of PlanMessage objects, got {type(messages).__name__}"
+            )
+        if not isinstance(messages, Sequence):
+            messages = tuple(messages)
+        for i, m in enumerate(messages):
+            if not isinstance(m, PlanMessage):
+                raise ConfigError(
+                    f"messages[{i}]", f"expected a PlanMessage, got {type(m).__name__}"
+                )
+        return obstacles, messages
 
     def _nearest(self, state, centres, radii) -> np.ndarray:
         """Indices of the obstacles given a slot: all, or the nearest ``max_obstacles``."""

@@ -90,7 +90,7 @@ def gather_neighbours(
     NeighbourPlans at my prediction times k+1..k+N.
     """
     N = horizon
-    r2 = config.communication_radius**2
+    r2 = config.communication_radius_squared
     x, y = float(my_position[0]), float(my_position[1])
     near = []
     batch = shared_batch(messages) if config.slots else None

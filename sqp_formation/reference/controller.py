@@ -107,7 +107,8 @@ class ReferenceController(ControllerBase):
         k : control step (default: the controller's own count)
         """
         state = self._check_state(state)
-        k = self._k if k is None else int(k)
+        k = self._step_index(k)
+        obstacles, messages = self._received(obstacles, messages)
         X0, _ = self._initial_guess(state)
         return self._problem(gather(self, state, obstacles, messages, k), X0)
 
@@ -134,7 +135,8 @@ class ReferenceController(ControllerBase):
         """
         t_start = time.perf_counter()
         state = self._check_state(state)
-        k = self._k if k is None else int(k)
+        k = self._step_index(k)
+        obstacles, messages = self._received(obstacles, messages)
         gathered = gather(self, state, obstacles, messages, k)
         X0, U0 = self._initial_guess(state)
         problem = self._problem(gathered, X0)

@@ -7,9 +7,11 @@ the optimum when the plan ends at rest; NUMERICAL_ERROR instead when ``accept_st
 is False) and PRIMAL_INFEASIBLE if it does not; a solution whose largest violation of the
 NLP's constraints (dynamics, rows with their slacks, bounds) exceeds
 ``SolverConfig.residual_tolerance`` is RESIDUAL_CHECK_FAILED; a non-finite or huge one is
-NUMERICAL_ERROR. The BLAS libraries run with ``blas_threads`` threads during the solve
-(``threadpoolctl``; restored after): SLSQP's dense linear algebra on a few hundred rows
-is many times slower with competing BLAS threads on a small machine.
+NUMERICAL_ERROR, and so is a solver that raises ValueError, FloatingPointError or
+LinAlgError; one that raises anything else is SOLVER_ERROR (a failed solve, not a crashed
+loop). The BLAS libraries run with ``blas_threads`` threads during the solve
+(``threadpoolctl``; restored after): SLSQP's dense linear algebra on a few hundred rows is
+many times slower with competing BLAS threads on a small machine.
 """
 
 import time
@@ -139,6 +141,8 @@ def solve_nlp(
             )
     except (ValueError, FloatingPointError, np.linalg.LinAlgError):
         return NLPSolution(SolveStatus.NUMERICAL_ERROR, None, 0, time.perf_counter() - t0)
+    except Exception:  # a solver that raises is a failed solve, not a crashed loop
+        return NLPSolution(SolveStatus.SOLVER_ERROR, None, 0, time.perf_counter() - t0)
     elapsed = time.perf_counter() - t0
     z = np.asarray(res.x, dtype=float)
     iterations = int(getattr(res, "nit", 0) or 0)

@@ -4,8 +4,10 @@ Every period ΔT, on its own clock and at its own phase, the agent takes the lat
 state and the latest plan of each neighbour, steps the controller and publishes the command
 and its plan. Plans are aligned by their time stamps (``align.retime``), plans older than
 ``max_message_age`` are dropped and a neighbour silent for longer is kept as an inflated
-obstacle at its last known position (``align.silent_obstacle``). An exception inside the
-controller is a failed step: the previous plan, shifted, is flown. A step that overruns its
+obstacle at its last known position (``align.silent_obstacle``); a plan stamped more than
+``FUTURE_STAMP_PERIODS`` periods after my clock is refused. An exception inside the
+controller, or a measured state that is not nx finite numbers, is a failed step: the
+previous plan, shifted, is flown. A step that overruns its
 period is a deadline miss; in ``run`` a timer then publishes the previous plan's next input,
 so a period never goes without a command.
 """
@@ -30,6 +32,12 @@ from sqp_formation.runtime.wire import CommandMessage, StateMessage, topic
 log = logging.getLogger(__name__)
 
 HOLD_AFTER_PERIODS = 1.5  # a neighbour's plan is overdue this many periods after the last
+
+FUTURE_STAMP_PERIODS = 1.0
+"""A neighbour's plan stamped more than this many periods after my clock's time is refused
+(logged, not used, not kept): with agreeing clocks a plan is stamped at its sender's tick,
+before it is read, so it is a wrong clock (or a stamp in other units). Kept, it would
+freeze that neighbour: its later, correct plans are older than it and never replace it."""
 
 SOLVER_TIME_FRACTION = 0.5
 """Share of the control period an agent's QP solver may take by default
@@ -118,7 +126,8 @@ class AgentStats:
     ----------
     steps : controller steps taken
     deadline_misses : steps that ended after their period
-    failed_steps : steps whose controller raised
+    failed_steps : steps whose controller raised, or whose measured state was not nx
+        finite numbers
     fallbacks : steps the controller itself answered with its fallback
     plans_sent : plan messages published
     stale_dropped : neighbour plans found older than ``max_message_age`` (per step)
@@ -237,6 +246,8 @@ class Agent:
         self._neighbour_radius = 2 * c.robot_keep_out - c.robot.safety_radius
         self._v_max = c.mpc.v_max
         self._nu = int(getattr(controller, "nu", 3))
+        self._model = make_model(c)
+        self._nx = int(getattr(controller, "nx", self._model.nx))
         self._state_key = topic(swarm, "state", robot)
         self._cmd_key = topic(swarm, "cmd", robot)
         self._plan_key = topic(swarm, "plan", robot)
@@ -251,7 +262,6 @@ class Agent:
         self._lock = threading.Lock()
         self.last_state: np.ndarray | None = None
         self._last_command: np.ndarray | None = None
-        self._model = make_model(c)
         # the trap rules need a controller with a goal and formation neighbours to change
         goal = getattr(controller, "goal", None)
         self._goal = None if goal is None else np.array(goal, dtype=float)
@@ -291,7 +301,9 @@ class Agent:
 
     def gather(self, now: float, k: int) -> tuple[list[PlanMessage], list[Obstacle]]:
         """Fresh neighbour plans (retimed to my step ``k`` at ``now``), and as obstacles
-        the silent neighbours and the coasting stops of those whose plan is overdue."""
+        the silent neighbours and the coasting stops of those whose plan is overdue. A plan
+        stamped more than ``FUTURE_STAMP_PERIODS`` periods after ``now`` is refused."""
+        ahead = FUTURE_STAMP_PERIODS * self.config.period
         for j, key in self._plan_keys.items():
             got = self.transport.latest(key)
             if got is None:
@@ -300,6 +312,17 @@ class Agent:
                 message = PlanMessage.from_bytes(got[0])
             except ValueError as err:
                 log.warning("robot %d: bad plan on %s: %s", self.robot, key, err)
+                continue
+            if message.time > now + ahead:
+                log.warning(
+                    "robot %d: plan on %s stamped %.6g s, more than %g s after my clock's %.6g s:"
+                    " refused",
+                    self.robot,
+                    key,
+                    message.time,
+                    ahead,
+                    now,
+                )
                 continue
             old = self.heard.get(j)
             if old is None or message.time > old.stamp:
@@ -318,9 +341,13 @@ class Agent:
             age = now - n.stamp
             if age <= limit:
                 held = hold if hold is not None and now - n.delivered > overdue else None
-                aligned = retime(
-                    n.message, now, k, self._dt, self._horizon, self._interpolate, held, True
-                )
+                try:
+                    aligned = retime(
+                        n.message, now, k, self._dt, self._horizon, self._interpolate, held, True
+                    )
+                except (ValueError, FloatingPointError) as err:  # a plan I cannot use
+                    log.warning("robot %d: plan of robot %d not retimed: %s", self.robot, j, err)
+                    aligned = None
                 if aligned is not None:
                     fresh.append(aligned)
                     self.stats.message_ages.append(age)
@@ -359,12 +386,15 @@ class Agent:
             log.warning("robot %d: bad state: %s", self.robot, err)
             return None
         state = measured.state
+        unusable = self._unusable(state)
+        if self._origin is None:
+            self._origin = now
+        if unusable is not None:
+            return self._failed_measurement(self.tick_index(now), now, unusable)
         lag = now - measured.stamp
         last = self._last_command
         if self.config.predict_state and last is not None and 0 < lag < self.config.period:
             state = replace(self._model, dt=lag).step(state, last)
-        if self._origin is None:
-            self._origin = now
         self.last_state = state
         k = self.tick_index(now)
         stale = self.stats.stale_dropped
@@ -383,6 +413,8 @@ class Agent:
                 raise FloatingPointError("non-finite command")
             states = np.asarray(result.plan_states, dtype=float)
             inputs = np.asarray(result.plan_inputs, dtype=float)
+            if not (np.all(np.isfinite(states)) and np.all(np.isfinite(inputs))):
+                raise FloatingPointError("non-finite plan")
             if result.fallback is not None:
                 self.stats.fallbacks += 1
             message = result.message
@@ -404,6 +436,40 @@ class Agent:
         self._publish_command(command, now)
         self.transport.publish(self._plan_key, stamped.to_bytes())
         self.stats.plans_sent += 1
+        return command
+
+    def _unusable(self, state: np.ndarray) -> str | None:
+        """What is wrong with a measured ``state``, or None when it is nx finite numbers."""
+        if state.shape != (self._nx,):
+            return f"measured state: expected {self._nx} numbers, got {state.size}"
+        if not np.all(np.isfinite(state)):
+            return f"measured state: expected finite numbers, got {state.tolist()}"
+        return None
+
+    def _failed_measurement(self, k: int, now: float, problem: str) -> np.ndarray:
+        """A failed step at ``k`` for an unusable measured state (``problem``): the
+        controller is not stepped, the last plan shifted is flown and shared (its start not
+        replaced by the measurement); with no plan, a plan holding the last usable state;
+        with neither, a zero command and no plan (my position is not known)."""
+        t0 = time.perf_counter()
+        self.stats.failed_steps += 1
+        self.stats.failures.append(f"step {k}: {problem}")
+        log.warning("robot %d step %d failed: %s", self.robot, k, problem)
+        with self._lock:
+            known = self._last_plan is not None or self.last_state is not None
+        if known:
+            command, states, inputs = self._shifted(k, None)
+            with self._lock:
+                self._last_plan = (k, states, inputs)
+        else:
+            command = np.zeros(self._nu)
+        self.stats.step_times.append(time.perf_counter() - t0)
+        self.stats.steps += 1
+        self._publish_command(command, now)
+        if known:
+            message = make_message(self._policy, self.robot, k, now, states, self._horizon)
+            self.transport.publish(self._plan_key, message.to_bytes())
+            self.stats.plans_sent += 1
         return command
 
     def _listening(self, now: float) -> bool:
@@ -458,14 +524,18 @@ class Agent:
                     "robot %d: %s", self.robot, "gives way" if target is not None else "goes on"
                 )
 
-    def _shifted(self, k: int, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The last plan shifted to step ``k``: command, states (N+1, nx), inputs (N, nu);
-        braking (zeros) once it is used up or when there is none."""
+    def _shifted(
+        self, k: int, state: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The last plan shifted to step ``k``, started at ``state`` (its own start when
+        None): command, states (N+1, nx), inputs (N, nu); braking (zeros) once it is used
+        up or when there is none (holding ``state``, or the last usable state)."""
         N = self._horizon
         with self._lock:
             last = self._last_plan
         if last is None:
-            states = np.repeat(np.asarray(state, dtype=float)[None], N + 1, axis=0)
+            held = self.last_state if state is None else state
+            states = np.repeat(np.asarray(held, dtype=float)[None], N + 1, axis=0)
             return np.zeros(self._nu), states, np.zeros((N, self._nu))
         k0, states0, inputs0 = last
         s = max(k - k0, 0)
@@ -474,7 +544,8 @@ class Agent:
             inputs[: N - s] = inputs0[s:]
         idx = np.minimum(np.arange(N + 1) + s, N)
         states = states0[idx].copy()
-        states[0, : len(state)] = state
+        if state is not None:
+            states[0, : len(state)] = state
         command = inputs[0].copy()
         return command, states, inputs
 

@@ -66,12 +66,15 @@ def retime(
     -------
     PlanMessage with ``step`` = k, ``time`` = the original stamp, ``indices`` my rows and
     ``states`` (K', nx) the sender's plan at my times t_k + n dt; None when no sample falls
-    on my horizon (a plan that old is stale anyway). A position-only plan (one sample) is
+    on my horizon (a plan that old is stale anyway, or one stamped after my horizon's
+    end, ``hold`` or not). A position-only plan (one sample) is
     returned with ``step`` = k and its state unchanged: it is held over the horizon.
     """
     offset = (now - message.time) / dt  # my step k is the sender's fractional index offset
     idx = message.indices.astype(float)
     if hold is not None and message.packages > 1 and (force or now - message.time > hold):
+        if horizon + offset < idx[0]:  # stamped after my horizon's end: nothing to hold
+            return None
         rows = np.arange(horizon + 1, dtype=np.int64)
         p = np.minimum(rows + offset, max(hold, 0.0) / dt)
         states = _sample(idx, np.asarray(message.states), np.minimum(p, idx[-1]))
@@ -80,12 +83,14 @@ def retime(
         rows = np.zeros(1, dtype=np.int64)
         states = np.asarray(message.states)
     else:
+        # my rows, clipped to -1..N+1 before the cast: a stamp far off (1e300, or in
+        # nanoseconds) puts them beyond int64, and -1 or N+1 is off my horizon all the same
         if interpolate:
-            first = int(np.ceil(idx[0] - offset - 1e-9))
-            last = int(np.floor(idx[-1] - offset + 1e-9))
-            rows = np.arange(max(first, 0), min(last, horizon) + 1, dtype=np.int64)
+            first = int(min(max(np.ceil(idx[0] - offset - 1e-9), 0.0), horizon + 1.0))
+            last = int(min(max(np.floor(idx[-1] - offset + 1e-9), -1.0), float(horizon)))
+            rows = np.arange(first, last + 1, dtype=np.int64)
         else:
-            rows = np.unique(np.rint(idx - offset).astype(np.int64))
+            rows = np.unique(np.clip(np.rint(idx - offset), -1, horizon + 1).astype(np.int64))
             rows = rows[(rows >= 0) & (rows <= horizon)]
         if rows.size == 0:
             return None

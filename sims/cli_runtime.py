@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from sims import json_out
-from sims.interrupts import interrupted
+from sims.interrupts import interrupted, worker_pool
 from sims.scenario import MAX_SEEDS
 from sqp_formation.errors import ConfigError
 from sqp_formation.runtime.faults import FaultConfig
@@ -859,8 +859,6 @@ def fault_markdown(cells: list[dict]) -> str:
 
 def _faults(args) -> int:
     """``sqp-formation faults``: the fault table from the in-process transport."""
-    from concurrent.futures import ProcessPoolExecutor
-
     from sims.scenario import load_scenario
     from sims.world import check_runtime_scenario
 
@@ -894,8 +892,9 @@ def _faults(args) -> int:
     if args.workers == 1:
         rows = [fault_trial(*job) for job in jobs]
     else:
-        with ProcessPoolExecutor(args.workers) as pool:
-            rows = list(pool.map(fault_trial, *zip(*jobs, strict=True)))
+        with worker_pool(args.workers) as pool:  # not pool.map: see worker_pool
+            futures = [pool.submit(fault_trial, *job) for job in jobs]
+            rows = [future.result() for future in futures]
     cells = fault_table(rows)
     text = fault_markdown(cells)
     print(text, end="")

@@ -1,7 +1,14 @@
-"""How a command ends on Ctrl-C: one line on stderr and exit status 130."""
+"""How a command ends on Ctrl-C: one line on stderr and exit status 130, and worker
+processes that leave the signal to the command's own process."""
 
 import signal
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from concurrent.futures import ProcessPoolExecutor
 
 
 def interrupted(message: str) -> int:
@@ -18,3 +25,79 @@ def interrupted(message: str) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     print(message, file=sys.stderr)
     return 130
+
+
+@contextmanager
+def held_interrupts() -> Iterator[None]:
+    """Hold SIGINT (block it in this thread) while child processes start.
+
+    A child inherits the blocked signal across fork and exec, so a Ctrl-C that reaches the
+    process group while a child starts (a spawned interpreter's imports take tenths of a
+    second) waits in it until ``ignore_interrupts`` drops it, instead of printing a
+    traceback from inside an import. A press meanwhile is delivered to this process when
+    the block ends, as the ``KeyboardInterrupt`` it would have been.
+    """
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def ignore_interrupts() -> None:
+    """In a worker process: leave Ctrl-C to the process that started it.
+
+    A terminal's Ctrl-C reaches the whole process group; a worker that died of it would
+    print its traceback, and a pool would take its death for a failed task. The worker
+    ignores SIGINT, and unblocks it: a press held since its start (``held_interrupts``)
+    is dropped.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+@contextmanager
+def worker_pool(workers: int) -> Iterator["ProcessPoolExecutor"]:
+    """A pool of ``workers`` processes whose workers leave Ctrl-C to this process.
+
+    On leaving the block by an exception (Ctrl-C included) the workers are terminated at
+    once and the tasks not started are cancelled: the pool does not wait for the running
+    ones, whose results nobody will read. On a normal exit it waits for them.
+
+    Collect results with ``submit`` and ``result``, not ``map``: ``map``'s iterator cancels
+    its futures as it is closed, and Python 3.11's pool then fails to mark them broken
+    (an ``InvalidStateError`` traceback from its manager thread).
+    """
+    from concurrent.futures import ProcessPoolExecutor  # not at import: the CLI's start-up
+
+    class HeldPool(ProcessPoolExecutor):
+        """Workers started with Ctrl-C held (``submit`` may start one)."""
+
+        def submit(self, fn, /, *args, **kwargs):
+            with held_interrupts():
+                return super().submit(fn, *args, **kwargs)
+
+    import multiprocessing
+    from multiprocessing import resource_tracker
+
+    if multiprocessing.get_start_method() != "fork":  # as in sims.parallel
+        resource_tracker.ensure_running()
+    pool = HeldPool(max_workers=workers, initializer=ignore_interrupts)
+    try:
+        yield pool
+    except BaseException:
+        stop_workers(pool)
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+
+
+def stop_workers(pool: "ProcessPoolExecutor") -> None:
+    """Terminate ``pool``'s worker processes now (``terminate_workers`` from Python 3.14;
+    before it the executor keeps them in ``_processes``)."""
+    terminate = getattr(pool, "terminate_workers", None)
+    if terminate is not None:
+        terminate()
+        return
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        process.terminate()

@@ -37,14 +37,15 @@ import functools
 import inspect
 import multiprocessing
 import pickle
-import signal
 import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from multiprocessing import resource_tracker
 
 import numpy as np
 
+from sims.interrupts import held_interrupts, ignore_interrupts
 from sqp_formation.messages import MessageBatch
 from sqp_formation.validation import integer
 
@@ -218,6 +219,8 @@ class WorkerControllers(ControllerGroup):
         self._owner = np.zeros(len(goals), dtype=int)  # robot id -> index of its worker
         self._stand_ins = [RemoteController(self, i) for i in range(len(goals))]
         context = multiprocessing.get_context("spawn")
+        # started before Ctrl-C is held below: starting it unblocks SIGINT in this thread
+        resource_tracker.ensure_running()
         groups = np.array_split(np.arange(len(goals)), min(workers, len(goals)))
         try:
             for w, robots in enumerate(groups):
@@ -229,9 +232,10 @@ class WorkerControllers(ControllerGroup):
                     name=f"sqp-formation-worker-{w}",
                     daemon=True,
                 )
-                process.start()
+                with held_interrupts():  # a Ctrl-C now waits until the worker is known
+                    process.start()
+                    self._workers.append(_Worker(w, first, last, process, conn, pending=True))
                 child.close()
-                self._workers.append(_Worker(w, first, last, process, conn, pending=True))
                 self._owner[first : last + 1] = w
             for worker in self._workers:
                 self._receive(worker, "building its controllers")
@@ -369,7 +373,7 @@ def controller_group(config, goals: np.ndarray, factory: Callable, workers: int 
 def _serve(conn, config, goals: np.ndarray, first: int, factory: Callable) -> None:
     """A worker's life: build the controllers of robots ``first``.. (one per row of
     ``goals``), then answer requests until asked to close or the simulator is gone."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the simulator's to handle
+    ignore_interrupts()  # Ctrl-C is the simulator's to handle
     try:
         try:
             controllers = [factory(config, goal, first + j) for j, goal in enumerate(goals)]

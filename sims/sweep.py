@@ -11,17 +11,17 @@ import io
 import math
 import os
 import platform
-import signal
 import sys
 import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from sims.interrupts import worker_pool
 from sims.metrics import CLASS_KEYS, CONSTRAINT_CLASSES
 from sims.output_dirs import file_in_the_way
 from sims.sweep_spec import Sweep, Trial, load_trial_scenario, parse_method
@@ -198,7 +198,11 @@ class ResultsFile:
         first_line = data.split(b"\n", 1)[0]  # a row torn mid-character must not count
         try:
             header = next(csv.reader(io.StringIO(first_line.decode("utf-8"))), [])
-        except (UnicodeDecodeError, csv.Error):
+        except UnicodeDecodeError:
+            raise ConfigError(
+                "results", f"{self.path} is not UTF-8 text (not a results file of ours)"
+            ) from None
+        except csv.Error:
             header = []
         if tuple(header) != COLUMNS or b"\n" not in data:  # no complete header of ours
             raise ConfigError(
@@ -341,40 +345,20 @@ def run_sweep(
 
 
 def _local_rows(trials: list[Trial], workers: int) -> Iterator[dict]:
+    """The rows of ``trials`` as they finish, run by ``workers`` local processes.
+
+    On Ctrl-C (or a reader that stops) the workers are terminated at once: the trials they
+    were running are not recorded, so a resume runs them, and none is taken for a failed
+    trial because its worker died (``sims.interrupts.worker_pool``).
+    """
     if not trials:
         return
     if workers == 1:  # in this process: simplest to debug and profile
         for trial in trials:
             yield run_trial(trial)
         return
-    pool = ProcessPoolExecutor(max_workers=workers, initializer=_ignore_interrupt)
-    try:
+    with worker_pool(workers) as pool:
         yield from _as_finished(pool.submit, trials, workers)
-    except BaseException:  # Ctrl-C, or the reader stopped: do not wait for running trials
-        _stop_workers(pool)
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown()
-
-
-def _ignore_interrupt() -> None:
-    """In a worker: Ctrl-C is the sweep's own process's to handle. A terminal's Ctrl-C
-    reaches the whole process group; a worker that died of it would print its traceback
-    and could be taken for a failed trial (a broken pool), which a resume does not rerun.
-    The sweep's process stops the workers instead (``_stop_workers``), and the trials they
-    were running are not recorded, so a resume runs them."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-def _stop_workers(pool: ProcessPoolExecutor) -> None:
-    """Terminate ``pool``'s worker processes now (``terminate_workers`` from Python 3.14;
-    before it the executor keeps them in ``_processes``)."""
-    terminate = getattr(pool, "terminate_workers", None)
-    if terminate is not None:
-        terminate()
-        return
-    for process in list((getattr(pool, "_processes", None) or {}).values()):
-        process.terminate()
 
 
 def _as_finished(

@@ -8,14 +8,13 @@ import sys
 import pytest
 
 from sims.bench_against import ROOT, step_minima, without_options
+from tests import processes
 
 
 def _cli(*args, cwd, tmpdir):
     exe = os.path.join(os.path.dirname(sys.executable), "sqp-formation")
     env = {**os.environ, "TMPDIR": str(tmpdir), "OMP_NUM_THREADS": "1"}
-    return subprocess.run(
-        [exe, *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=600
-    )
+    return processes.run([exe, *args], cwd=cwd, env=env, timeout=600)
 
 
 def _in_a_checkout() -> bool:
@@ -51,7 +50,7 @@ def test_against_head_runs_both_and_leaves_nothing_behind(tmp_path):
     assert out.returncode == 0, out.stderr
     result = json.loads((tmp_path / "a.json").read_text())
     head = subprocess.run(
-        ["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True
+        ["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=30
     ).stdout.strip()
     assert result["against"] == head and result["rounds"] == 2
     (setting,) = result["settings"]

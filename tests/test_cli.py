@@ -8,11 +8,13 @@ from pathlib import Path
 
 import pytest
 
+from tests import processes
+
 EXE = shutil.which("sqp-formation") or str(Path(sys.executable).with_name("sqp-formation"))
 
 
 def cli(*args, cwd=None):
-    return subprocess.run([EXE, *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+    return processes.run([EXE, *args], cwd=cwd, timeout=300)
 
 
 def error_line(out) -> str:
@@ -400,15 +402,12 @@ def test_compare_prints_both_tables_and_writes_json_and_figure(tmp_path):
 
 def test_a_reader_that_stops_early_is_not_an_error():
     # `sqp-formation run ... | head -1`: the pipe closes before the rest is written
-    proc = subprocess.Popen(
-        [EXE, "run", "swap2", "--seeds", "3"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    first = proc.stdout.readline()
-    proc.stdout.close()
-    err = proc.stderr.read()
-    assert proc.wait(timeout=300) == 0
+    argv = [EXE, "run", "swap2", "--seeds", "3"]
+    pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
+    with processes.started(argv, **pipes) as proc:
+        first = proc.stdout.readline()
+        proc.stdout.close()
+        err = proc.stderr.read()
+        assert proc.wait(timeout=300) == 0
     assert first.startswith("swap2")
     assert err == ""

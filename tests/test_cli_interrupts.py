@@ -21,18 +21,21 @@ import time
 import pytest
 
 from sims.sweep import COLUMNS, ResultsFile
+from tests import processes
+from tests.processes import group_members
 from tests.test_cli import EXE
 
 
 def cli(*args, cwd=None, timeout=300):
-    return subprocess.run([EXE, *args], capture_output=True, text=True, cwd=cwd, timeout=timeout)
+    return processes.run([EXE, *args], cwd=cwd, timeout=timeout)
 
 
 def interrupted(args, after_s: float, cwd, ready=None, presses=1) -> subprocess.CompletedProcess:
     """``args`` run in a session of their own, SIGINT to its process group after
     ``after_s`` seconds (and once ``ready()`` holds, polled for up to 120 s), ``presses``
-    times 20 ms apart, and again after 20 s and 40 s if it still runs; the process group
-    is killed if it is still there 60 s after the presses."""
+    times 20 ms apart, and again after 20 s and 40 s if it still runs. The group is killed
+    at the end; the result's ``left`` lists its processes (the command's workers) still
+    alive 5 s after the command exited."""
     process = subprocess.Popen(
         [EXE, *args],
         stdout=subprocess.PIPE,
@@ -60,10 +63,15 @@ def interrupted(args, after_s: float, cwd, ready=None, presses=1) -> subprocess.
         else:
             out, err = process.communicate(timeout=20)
     finally:
-        if process.poll() is None:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.communicate()
-    return subprocess.CompletedProcess(process.args, process.returncode, out, err)
+        left = None
+        if process.poll() is not None:  # a worker may take a moment to see its parent gone
+            end = time.monotonic() + 5.0
+            while (left := group_members(process.pid)) and time.monotonic() < end:
+                time.sleep(0.05)
+        processes.kill_group(process)
+    done = subprocess.CompletedProcess(process.args, process.returncode, out, err)
+    done.left = left  # the command's processes still alive after it exited (its workers)
+    return done
 
 
 @pytest.mark.parametrize(
@@ -73,8 +81,9 @@ def interrupted(args, after_s: float, cwd, ready=None, presses=1) -> subprocess.
         ["run", "circle", "--robots", "32", "--workers", "2"],
         ["compare", "swap4", "--samples", "30"],
         ["bench", "swap4", "--horizon", "20", "--repeats", "20"],
+        ["faults", "--scenarios", "swap2", "--seeds", "40", "--workers", "2"],
     ],
-    ids=["run", "run-workers", "compare", "bench"],
+    ids=["run", "run-workers", "compare", "bench", "faults-workers"],
 )
 @pytest.mark.parametrize("presses", [1, 2])
 def test_ctrl_c_stops_a_command_with_one_line_and_status_130(args, presses, tmp_path):
@@ -83,6 +92,7 @@ def test_ctrl_c_stops_a_command_with_one_line_and_status_130(args, presses, tmp_
     out = interrupted(args, 3.0, tmp_path, presses=presses)
     assert out.returncode == 130, out.stderr
     assert out.stderr.strip().splitlines() == [f"sqp-formation: {args[0]} interrupted"]
+    assert out.left == [], "a worker outlived the command"
 
 
 def test_ctrl_c_stops_a_parallel_sweep_at_once_and_a_resume_runs_the_rest(tmp_path):
@@ -99,6 +109,7 @@ def test_ctrl_c_stops_a_parallel_sweep_at_once_and_a_resume_runs_the_rest(tmp_pa
 
     out = interrupted([*args, "--results", "r.csv"], 0.0, tmp_path, ready=some_rows, presses=2)
     assert out.returncode == 130, out.stderr
+    assert out.left == [], "a worker outlived the sweep"
     assert out.stderr.strip().splitlines() == [
         "sqp-formation: sweep interrupted; finished trials are in r.csv, "
         "run the same command again to resume"

@@ -5,6 +5,7 @@ import json
 import socket
 import subprocess
 import sys
+from contextlib import ExitStack
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,7 @@ pytest.importorskip("cflib")
 pytest.importorskip("zenoh")
 
 from sims.virtual_crazyflie import VirtualDroneSpec, VirtualSwarm
+from tests import processes
 from tests.test_crazyflie_fly import swarm_file
 from tests.test_crazyflie_virtual import free_udp_ports
 
@@ -41,24 +43,21 @@ def test_swap2_flown_by_two_agent_processes_through_the_bridge(tmp_path):
     fly += ["--listen", f"tcp/127.0.0.1:{hub}", "--cache", str(tmp_path / "cache")]
     fly += ["--json", str(out), "--start-timeout", "40"]
     procs = []
-    with VirtualSwarm([VirtualDroneSpec(p) for p in ports]) as vs:
-        try:
-            plant = subprocess.Popen(fly, cwd=ROOT, stdout=subprocess.PIPE, text=True)
-            procs.append(plant)
-            assert "pre-flight passed" in plant.stdout.readline()  # its Zenoh hub is up
-            for i in range(2):
-                agent = [*cli, "agent", "--id", str(i), "swap2", "--swarm", "cft"]
-                agent += ["--connect", f"tcp/127.0.0.1:{hub}"]
-                agent += ["--listen", f"tcp/127.0.0.1:{listen[i]}"]
-                procs.append(subprocess.Popen(agent, cwd=ROOT, stdout=subprocess.DEVNULL))
-            stdout = plant.communicate(timeout=80)[0]
-            for p in procs[1:]:
-                p.wait(timeout=20)
-        finally:
-            for p in procs:
-                if p.poll() is None:
-                    p.kill()
-                    p.wait(timeout=5)
+    with VirtualSwarm([VirtualDroneSpec(p) for p in ports]) as vs, ExitStack() as stack:
+        plant = stack.enter_context(
+            processes.started(fly, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        )
+        procs.append(plant)
+        assert "pre-flight passed" in plant.stdout.readline()  # its Zenoh hub is up
+        for i in range(2):
+            agent = [*cli, "agent", "--id", str(i), "swap2", "--swarm", "cft"]
+            agent += ["--connect", f"tcp/127.0.0.1:{hub}"]
+            agent += ["--listen", f"tcp/127.0.0.1:{listen[i]}"]
+            started = processes.started(agent, cwd=ROOT, stdout=subprocess.DEVNULL)
+            procs.append(stack.enter_context(started))
+        stdout = plant.communicate(timeout=80)[0]
+        for p in procs[1:]:
+            p.wait(timeout=20)
         virtual = vs.summary()
     print(stdout)
     assert plant.returncode == 0

@@ -2,7 +2,6 @@
 virtual Crazyflies served here, over cflib's ``udp://`` driver (issue 17)."""
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -13,6 +12,7 @@ pytest.importorskip("cflib")
 
 from sims.scenario import load_scenario
 from sims.virtual_crazyflie import DroneFaults, VirtualDroneSpec, VirtualSwarm
+from tests import processes
 from tests.test_crazyflie_virtual import free_udp_ports
 
 pytestmark = pytest.mark.timeout(90)
@@ -40,7 +40,7 @@ def fly(tmp_path, scenario, path, *extra, timeout=80):
     out = tmp_path / "fly.json"
     argv = [sys.executable, "-m", "sims.cli", "fly", scenario, "--crazyflies", str(path)]
     argv += ["--json", str(out), "--cache", str(tmp_path / "cache"), *extra]
-    done = subprocess.run(argv, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+    done = processes.run(argv, timeout=timeout, cwd=ROOT)
     return done, (json.loads(out.read_text()) if out.exists() else None)
 
 

@@ -19,6 +19,7 @@ pytest.importorskip("cflib")
 from sims.virtual_crazyflie import DroneFaults, VirtualDroneSpec, VirtualSwarm
 from sqp_formation.crazyflie.cflib_adapter import CrazyflieSwarm
 from sqp_formation.crazyflie.flight import Flight, FlightConfig, RecordingController
+from tests import processes
 from tests.test_crazyflie_fly import swarm_file
 from tests.test_crazyflie_virtual import entries_for, free_udp_ports, wait_for
 
@@ -29,9 +30,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def start_fly(tmp_path, path, *extra):
     argv = [sys.executable, "-m", "sims.cli", "fly", "narrow_passage", "--crazyflies", str(path)]
     argv += ["--cache", str(tmp_path / "cache"), *extra]
-    return subprocess.Popen(
-        argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
+    pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
+    return processes.started(argv, cwd=ROOT, **pipes)
 
 
 def interrupt_mid_flight(tmp_path, *extra, signals=1):
@@ -41,32 +41,30 @@ def interrupt_mid_flight(tmp_path, *extra, signals=1):
     ports = free_udp_ports(2)
     path = swarm_file(tmp_path, "narrow_passage", ports)
     vs = VirtualSwarm([VirtualDroneSpec(p) for p in ports]).start()
-    proc = start_fly(tmp_path, path, *extra)
     try:
-        flying = wait_for(
-            lambda: all(d.first_velocity is not None for d in vs.drones), timeout=40.0
-        )
-        assert flying, proc.stderr.read() if proc.poll() is not None else "no setpoint"
-        time.sleep(1.0)
-        sent = []
-        for _ in range(signals):
-            sent.append(time.monotonic())
-            proc.send_signal(signal.SIGINT)
-            time.sleep(0.3)
-        try:
-            code = proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:  # say where it hangs: fly dumps its threads on USR1
-            proc.send_signal(signal.SIGUSR1)
+        with start_fly(tmp_path, path, *extra) as proc:
+            flying = wait_for(
+                lambda: all(d.first_velocity is not None for d in vs.drones), timeout=40.0
+            )
+            assert flying, proc.stderr.read() if proc.poll() is not None else "no setpoint"
             time.sleep(1.0)
-            proc.kill()
-            pytest.fail(f"fly did not exit 15 s after SIGINT:\n{proc.communicate()[1][-6000:]}")
-        exited = time.monotonic() - sent[0]
-        wait_for(lambda: all(d.mode in ("landed", "locked") for d in vs.drones), timeout=10.0)
-        return sent, vs, code, exited, proc.stdout.read() + proc.stderr.read()
+            sent = []
+            for _ in range(signals):
+                sent.append(time.monotonic())
+                proc.send_signal(signal.SIGINT)
+                time.sleep(0.3)
+            try:
+                code = proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:  # say where it hangs: fly dumps its threads on USR1
+                proc.send_signal(signal.SIGUSR1)
+                time.sleep(1.0)
+                proc.kill()
+                stderr = proc.communicate()[1][-6000:]
+                pytest.fail(f"fly did not exit 15 s after SIGINT:\n{stderr}")
+            exited = time.monotonic() - sent[0]
+            wait_for(lambda: all(d.mode in ("landed", "locked") for d in vs.drones), timeout=10.0)
+            return sent, vs, code, exited, proc.stdout.read() + proc.stderr.read()
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=5)
         vs.close()
 
 
@@ -113,13 +111,8 @@ def test_preflight_refuses_naming_the_drone_and_nothing_takes_off(tmp_path, faul
     path = swarm_file(tmp_path, "narrow_passage", ports)
     specs = [VirtualDroneSpec(ports[0]), VirtualDroneSpec(ports[1], faults=faults)]
     with VirtualSwarm(specs) as vs:
-        proc = start_fly(tmp_path, path)
-        try:
+        with start_fly(tmp_path, path) as proc:
             _, stderr = proc.communicate(timeout=40)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(timeout=5)
         events = [k for d in vs.drones for _, k in d.events]
     assert proc.returncode == 2
     lines = stderr.strip().splitlines()
@@ -179,13 +172,8 @@ def fly_narrow_passage(tmp_path, faults):
     path = swarm_file(tmp_path, "narrow_passage", ports)
     specs = [VirtualDroneSpec(p, faults=f) for p, f in zip(ports, faults, strict=True)]
     with VirtualSwarm(specs) as vs:
-        proc = start_fly(tmp_path, path)
-        try:
+        with start_fly(tmp_path, path) as proc:
             stdout, _ = proc.communicate(timeout=50)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(timeout=5)
         return proc.returncode, stdout, vs.summary()
 
 

@@ -28,6 +28,7 @@ from sqp_formation.crazyflie.swarm_file import (
 )
 from sqp_formation.crazyflie.units import yaw_to_theta
 from sqp_formation.errors import ConfigError
+from tests import processes
 
 pytestmark = pytest.mark.timeout(60)
 ROOT = Path(__file__).resolve().parents[1]
@@ -216,13 +217,7 @@ def test_bad_swarm_files_name_the_field(robots, match):
 
 
 def run_cli(*argv, timeout=60):
-    return subprocess.run(
-        [sys.executable, "-m", "sims.cli", *argv],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=ROOT,
-    )
+    return processes.run([sys.executable, "-m", "sims.cli", *argv], timeout=timeout, cwd=ROOT)
 
 
 @pytest.mark.parametrize(
@@ -281,8 +276,7 @@ def test_virtual_crazyflie_command_serves_answers_and_reports_on_sigint(tmp_path
     report = tmp_path / "virtual.json"
     argv = [sys.executable, "-m", "sims.cli", "virtual-crazyflie", "--count", "2"]
     argv += ["--port", str(base), "--json", str(report), "--battery", "1@3.5"]
-    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, text=True)
-    try:
+    with processes.started(argv, cwd=ROOT, stdout=subprocess.PIPE, text=True) as proc:
         assert "serving 2 virtual Crazyflies" in proc.stdout.readline()
         plant = CrazyflieSwarm(entries_for([base, base + 1]), cache_dir=tmp_path / "cache")
         try:
@@ -294,10 +288,6 @@ def test_virtual_crazyflie_command_serves_answers_and_reports_on_sigint(tmp_path
             plant.close(timeout=3.0)
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=10) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=5)
     drones = json.loads(report.read_text())["drones"]
     assert [d["port"] for d in drones] == [base, base + 1]
     assert drones[1]["battery_v"] == pytest.approx(3.5)

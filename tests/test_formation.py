@@ -10,6 +10,7 @@ from sims.metrics import run_metrics
 from sims.scenario import load_scenario, parse_scenario
 from sims.simulator import simulate
 from sqp_formation import ConfigError
+from tests import processes
 
 coord = st.floats(-5, 5, allow_nan=False)
 
@@ -117,7 +118,6 @@ def test_bad_formations_name_the_field(formation, pattern):
 
 
 def test_bad_formation_file_is_one_line_exit_2(tmp_path):
-    import subprocess
     import sys
     from pathlib import Path
 
@@ -128,7 +128,7 @@ def test_bad_formation_file_is_one_line_exit_2(tmp_path):
     path = tmp_path / "f.toml"
     path.write_text(text)
     exe = str(Path(sys.executable).with_name("sqp-formation"))
-    out = subprocess.run([exe, "run", str(path)], capture_output=True, text=True, timeout=60)
+    out = processes.run([exe, "run", str(path)], timeout=60)
     assert out.returncode == 2
     assert out.stderr.strip().count("\n") == 0 and "formation.scale" in out.stderr
 

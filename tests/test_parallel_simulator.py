@@ -4,6 +4,7 @@ run bit for bit, bad ``workers`` refused, a worker's failure an error and never 
 import multiprocessing
 import os
 import pickle
+import signal
 from dataclasses import fields, is_dataclass, replace
 
 import numpy as np
@@ -209,3 +210,19 @@ def test_a_worker_that_dies_is_an_error_not_a_hang():
 def _our_workers() -> list:
     """The simulator's worker processes still alive."""
     return [p for p in multiprocessing.active_children() if p.name.startswith("sqp-formation")]
+
+
+def test_a_ctrl_c_while_the_workers_start_does_not_kill_them(monkeypatch):
+    """A terminal's Ctrl-C reaches the workers too, also while their interpreter still
+    imports (before they can ignore it): it is held until they do, so they live and run
+    (before, each died with a KeyboardInterrupt traceback from inside an import)."""
+    start = multiprocessing.context.SpawnProcess.start
+
+    def start_then_ctrl_c(self):
+        start(self)
+        os.kill(self.pid, signal.SIGINT)
+
+    monkeypatch.setattr(multiprocessing.context.SpawnProcess, "start", start_then_ctrl_c)
+    log = simulate(load_scenario("swap2"), workers=2)
+    assert log.reached_step is not None
+    assert not _our_workers()

@@ -1,6 +1,5 @@
 """QP back-ends through qpsolvers: the same answers as native OSQP."""
 
-import subprocess
 import sys
 from pathlib import Path
 
@@ -12,6 +11,7 @@ from sims.scenario import load_scenario
 from sims.simulator import simulate
 from sqp_formation import ConfigError
 from sqp_formation.qpsolvers_backend import check_solver_name, installed_solvers
+from tests import processes
 
 
 def tight(scenario, backend):
@@ -42,9 +42,7 @@ def test_unknown_solver_is_an_error_listing_the_installed_ones():
     with pytest.raises(ConfigError, match=r"^solver: .*'nope'.*installed: .*clarabel"):
         check_solver_name("nope")
     exe = str(Path(sys.executable).with_name("sqp-formation"))
-    out = subprocess.run(
-        [exe, "run", "obstacle", "--solver", "nope"], capture_output=True, text=True, timeout=60
-    )
+    out = processes.run([exe, "run", "obstacle", "--solver", "nope"], timeout=60)
     assert out.returncode == 2
     assert len(out.stderr.strip().splitlines()) == 1 and "installed:" in out.stderr
 

@@ -2,7 +2,6 @@
 stamps, stale drop, silent neighbours as obstacles, faults, failed steps, deadline misses."""
 
 import shutil
-import subprocess
 import sys
 import threading
 import time
@@ -19,6 +18,7 @@ from sqp_formation.runtime.align import retime
 from sqp_formation.runtime.faults import FaultConfig
 from sqp_formation.runtime.transport import Inbox, InProcessNetwork, key_matches
 from sqp_formation.runtime.wire import CommandMessage, StateMessage, topic
+from tests import processes
 
 EXE = shutil.which("sqp-formation") or str(Path(sys.executable).with_name("sqp-formation"))
 
@@ -358,9 +358,7 @@ def test_a_deadline_miss_flies_the_previous_plan_shifted():
     ],
 )
 def test_run_async_bad_input_is_one_line_exit_2(extra, field):
-    out = subprocess.run(
-        [EXE, "run", "swap2", "--async", *extra], capture_output=True, text=True, timeout=120
-    )
+    out = processes.run([EXE, "run", "swap2", "--async", *extra], timeout=120)
     assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and field in lines[0], out.stderr
@@ -377,12 +375,8 @@ def test_run_async_cli_prints_the_runtime_keys(tmp_path):
     import json
 
     path = tmp_path / "m.json"
-    out = subprocess.run(
-        [EXE, "run", "swap2", "--async", "--loss", "0.1", "--delay", "50", "--json", str(path)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    argv = [EXE, "run", "swap2", "--async", "--loss", "0.1", "--delay", "50"]
+    out = processes.run([*argv, "--json", str(path)], timeout=300)
     assert out.returncode == 0, out.stderr
     m = json.loads(path.read_text())
     for key in (

@@ -21,6 +21,7 @@ zenoh = pytest.importorskip("zenoh")
 
 from sqp_formation.runtime.wire import topic  # noqa: E402
 from sqp_formation.runtime.zenoh_transport import ZenohTransport, control_key  # noqa: E402
+from tests import processes  # noqa: E402
 
 EXE = shutil.which("sqp-formation") or str(Path(sys.executable).with_name("sqp-formation"))
 
@@ -39,29 +40,9 @@ def _gone(pid: int) -> bool:
     return False
 
 
-def _children_of(pid: int) -> list[int]:
-    """Pids whose parent is ``pid`` (from /proc)."""
-    out = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                out.append(int(entry.name))
-    return out
-
-
 def _run(args, timeout=240):
-    p = subprocess.Popen([EXE, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        out, err = p.communicate(timeout=timeout)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.communicate()
-    return p.returncode, out, err
+    done = processes.run([EXE, *args], timeout=timeout)
+    return done.returncode, done.stdout, done.stderr
 
 
 def test_two_transports_exchange_latest_only_and_close():
@@ -184,19 +165,24 @@ def test_a_signal_stops_every_process_of_a_launch(sig):
         "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
         "os.execv(sys.argv[1], sys.argv[1:])"
     )
-    p = subprocess.Popen(
-        [sys.executable, "-c", ignore_then_exec, EXE, "launch", "swap4", "--set", "mpc.v_max=0.4"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    argv = [
+        sys.executable,
+        "-c",
+        ignore_then_exec,
+        EXE,
+        "launch",
+        "swap4",
+        "--set",
+        "mpc.v_max=0.4",
+    ]
     children: list[int] = []
-    try:
+    pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
+    with processes.started(argv, **pipes) as p:
         # wait until the world and the four agents run (their processes exist), then
         # until the run has started (the launcher prints nothing before the end)
         deadline = time.monotonic() + 120
         while len(children) < 5 and time.monotonic() < deadline:
-            children = _children_of(p.pid)
+            children = processes.children_of(p.pid)
             time.sleep(0.2)
         assert len(children) == 5, "the launcher did not start 5 processes"
         time.sleep(8.0)  # mid-run (starting takes a few seconds on a loaded machine)
@@ -204,14 +190,11 @@ def test_a_signal_stops_every_process_of_a_launch(sig):
         out, err = p.communicate(timeout=30)
         assert p.returncode != 0, f"the run ended before the signal:\n{out}\n{err}"
         assert p.returncode == 130 and "sqp-formation: launch interrupted" in err, err
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.communicate()
-    end = time.monotonic() + 5
-    while not all(_gone(c) for c in children) and time.monotonic() < end:
-        time.sleep(0.05)
-    assert all(_gone(c) for c in children), "a child outlived the launcher"
+        # checked before leaving the block, whose clean-up would kill what is left
+        end = time.monotonic() + 5
+        while not all(_gone(c) for c in children) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert all(_gone(c) for c in children), "a child outlived the launcher"
 
 
 @pytest.mark.slow
@@ -231,31 +214,15 @@ def test_stop_message_ends_a_standalone_agent():
     """An agent run alone waits for its peers; a SIGTERM ends it cleanly (status 0)."""
     port = _free_port()
     hub = ZenohTransport("hub", listen=[f"tcp/127.0.0.1:{port}"])
-    p = subprocess.Popen(
-        [
-            EXE,
-            "agent",
-            "--id",
-            "0",
-            "swap2",
-            "--connect",
-            f"tcp/127.0.0.1:{port}",
-            "--swarm",
-            "solo",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    argv = [EXE, "agent", "--id", "0", "swap2", "--connect", f"tcp/127.0.0.1:{port}"]
+    pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
     try:
-        assert hub.wait_peers(1, timeout=60)
-        hub.publish(control_key("solo", "stop"), b"stop")
-        time.sleep(0.5)
-        p.send_signal(signal.SIGTERM)
-        p.communicate(timeout=10)
-        assert p.returncode == 0
+        with processes.started([*argv, "--swarm", "solo"], **pipes) as p:
+            assert hub.wait_peers(1, timeout=60)
+            hub.publish(control_key("solo", "stop"), b"stop")
+            time.sleep(0.5)
+            p.send_signal(signal.SIGTERM)
+            p.communicate(timeout=10)
+            assert p.returncode == 0
     finally:
-        if p.poll() is None:
-            p.kill()
-            p.communicate()
         hub.close()

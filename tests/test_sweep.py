@@ -1,8 +1,6 @@
 """Sweep harness: grid files, parallel runs, resume after a kill, failures, Dask."""
 
 import csv
-import os
-import signal
 import subprocess
 import sys
 import time
@@ -16,6 +14,7 @@ from sims.cli import main
 from sims.sweep import COLUMNS, ResultsFile, run_sweep
 from sims.sweep_spec import Trial, load_sweep, parse_method, parse_sweep
 from sqp_formation.errors import ConfigError
+from tests import processes
 
 SMALL = {
     "name": "small",
@@ -175,7 +174,8 @@ def test_torn_last_row_is_dropped_and_rerun(tmp_path):
 def test_results_file_with_other_columns_is_refused_and_left_as_it_was(tmp_path, content):
     path = tmp_path / "r.csv"
     path.write_bytes(content)
-    with pytest.raises(ConfigError, match="results"):
+    why = "is not UTF-8 text" if content.startswith(b"\xff") else "has other columns"
+    with pytest.raises(ConfigError, match=f"^results: {path} {why}"):
         ResultsFile(path)
     assert path.read_bytes() == content
 
@@ -217,20 +217,14 @@ def test_killed_sweep_resumes_without_redoing_trials(tmp_path):
     )
     results = tmp_path / "r.csv"
     cmd = [sys.executable, "-m", "sims.cli", "sweep", str(sweep_file), "--results", str(results)]
-    proc = subprocess.Popen(
-        [*cmd, "--workers", "2"],
-        start_new_session=True,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and (not results.exists() or len(_rows(results)) < 4):
-        time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    with processes.started([*cmd, "--workers", "2"], **quiet):
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and (not results.exists() or len(_rows(results)) < 4):
+            time.sleep(0.05)
     before = _rows(results)
     assert 4 <= len(before) < 24, "the sweep should have been killed part-way"
-    done = subprocess.run([*cmd, "--workers", "2"], capture_output=True, text=True, check=True)
+    done = processes.run([*cmd, "--workers", "2"], timeout=600, check=True)
     after = _rows(results)
     assert f"{len(before)} already done, {24 - len(before)} run now" in done.stdout
     assert after[: len(before)] == before  # what was written stays as it was

@@ -3,8 +3,6 @@ resuming after a kill."""
 
 import csv
 import json
-import os
-import signal
 import subprocess
 import sys
 import time
@@ -21,6 +19,7 @@ from sims.tune import (
     tune_sweep,
 )
 from sqp_formation.errors import ConfigError
+from tests import processes
 
 
 def _rows(path) -> list[dict]:
@@ -180,19 +179,13 @@ def test_killed_tune_resumes_without_redoing_trials(tmp_path):
     cmd = [sys.executable, "-m", "sims.cli", "tune", "swap2", "--no-plot", "--no-progress"]
     cmd += ["--vary", "relaxation.robot.l1_weight=200,2000,20000", "--seeds", "6"]
     cmd += ["--noise", "1", "--results", str(results), "--workers", "2"]
-    proc = subprocess.Popen(
-        cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
-    try:
+    with processes.started(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL):
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and (not results.exists() or len(_rows(results)) < 3):
             time.sleep(0.05)
-    finally:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
     before = _rows(results)
     assert 3 <= len(before) < 18, "the tune should have been killed part-way"
-    done = subprocess.run(cmd, capture_output=True, text=True, check=True, timeout=600)
+    done = processes.run(cmd, timeout=600, check=True)
     after = _rows(results)
     assert f"{len(before)} already done, {18 - len(before)} run now" in done.stdout
     assert after[: len(before)] == before

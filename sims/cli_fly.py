@@ -19,6 +19,7 @@ import numpy as np
 
 from sims import json_out
 from sims.cli_runtime import count, seconds, swarm_name
+from sims.output_dirs import check_output_dir
 from sqp_formation.errors import ConfigError
 
 DEFAULT_CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "sqp-formation"
@@ -157,8 +158,10 @@ def _fly(args) -> int:
     if args.connect_timeout is None or not args.connect_timeout > 0:
         raise ConfigError("connect-timeout", f"must be > 0 s, got {args.connect_timeout}")
     duration = scenario.duration if args.duration is None else args.duration
-    if not duration > 0:
-        raise ConfigError("duration", f"must be > 0 s, got {duration}")
+    if not (math.isfinite(duration) and duration > 0):
+        raise ConfigError("duration", f"must be a finite number > 0 (s), got {duration}")
+    cache = args.cache or DEFAULT_CACHE / "cflib"
+    check_output_dir("cache", cache)  # a typo found before any drone is connected
     try:
         from sqp_formation.crazyflie.cflib_adapter import CrazyflieSwarm
     except ImportError as err:
@@ -175,7 +178,7 @@ def _fly(args) -> int:
     starts = np.array([r.start for r in scenario.robots], dtype=float)
     goals = np.array([r.goal for r in scenario.robots], dtype=float)
     bridge = _bridge_transport(args) if args.bridge else None
-    plant = CrazyflieSwarm(entries, cache_dir=args.cache or DEFAULT_CACHE / "cflib")
+    plant = CrazyflieSwarm(entries, cache_dir=cache)
     flight = flog = None
     try:
         plant.connect(args.connect_timeout)

@@ -8,6 +8,7 @@ statistics helpers see only the rows they are given (completed or reached trials
 
 import csv
 import io
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -109,7 +110,10 @@ def _parse(text: str | None, kind: type) -> Any:
         if lowered not in ("true", "false"):
             raise ValueError(f"expected True or False, got {text!r}")
         return lowered == "true"
-    return kind(text)
+    value = kind(text)
+    if kind is float and not math.isfinite(value):  # a sweep writes a missing value as empty
+        raise ValueError(f"expected a finite number, got {text!r}")
+    return value
 
 
 def _typed_row(raw: dict[str | None, Any], line: int) -> Row:

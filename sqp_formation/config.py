@@ -35,6 +35,13 @@ slots rows, plus a slack per row when soft) allocated at setup, filled or not: 1
 every obstacle of the largest ``random`` scenario (1000) and every neighbour of a swarm
 four times the largest we run (256 robots). swap2 at N = 20 with 1024 obstacle slots runs
 in 2.4 s and 150 MB; 10000 slots took 33 s and 3.5 GB, 1e8 cannot be allocated."""
+MAX_SLOT_ROWS = 2**20
+"""Most slot rows of one QP: N x (``max_obstacles`` + ``avoidance.max_neighbours`` +
+``formation.max_neighbours``). Each class is within ``MAX_SLOTS``, but a long horizon
+multiplies them: a QP costs about 1.8 kB and a few microseconds per step for each slot row
+(swap2: N = 512 with 1028 slots, 0.53 million rows, 1.0 GB and 2.5 s per step; N = 2000,
+2.1 million, 3.7 GB and 6 s per step), so the limit is about 2 GB and seconds per step, far
+above any scenario we run (random's 1000 obstacles at N = 40: 40 000 rows)."""
 MIN_GIVE_WAY = 1e-2
 """Smallest ``avoidance.give_way`` accepted: rows against a higher id then cost at most
 100 times the relaxation's weights (a premium; the default 3 is a discount). Below, the
@@ -486,3 +493,13 @@ class ControllerConfig:
         ):
             if not isinstance(getattr(self, name), kind):
                 raise ConfigError(name, f"expected {kind.__name__}")
+        obstacles, robots = self.max_obstacles, self.avoidance.slots
+        formation, horizon = self.formation.max_neighbours, self.mpc.horizon
+        if horizon * (obstacles + robots + formation) > MAX_SLOT_ROWS:
+            raise ConfigError(
+                "horizon",
+                f"{horizon} steps x {obstacles + robots + formation} slots (max_obstacles "
+                f"{obstacles} + avoidance.max_neighbours {robots} + formation.max_neighbours "
+                f"{formation}) is {horizon * (obstacles + robots + formation)} slot rows, at "
+                f"most {MAX_SLOT_ROWS} (config.MAX_SLOT_ROWS)",
+            )

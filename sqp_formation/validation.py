@@ -73,10 +73,12 @@ def choice(field: str, value, options: Sequence[str]) -> str:
 
 def read_text(field: str, path: Path) -> str:
     """The UTF-8 text of the input file ``path``, or a ConfigError naming ``field`` when it
-    is not UTF-8 (a binary or a Latin-1 file given by mistake). OSError propagates."""
+    is not UTF-8 (a binary or a Latin-1 file given by mistake) or cannot be read."""
     try:
         return Path(path).read_text(encoding="utf-8")
     except UnicodeDecodeError as err:
         raise ConfigError(
             field, f"{path}: not UTF-8 text (byte {err.start}: {err.object[err.start]:#04x})"
         ) from None
+    except OSError as err:  # unreadable: permissions, a device, a file gone meanwhile
+        raise ConfigError(field, f"cannot read {path}: {err.strerror or err}") from None

@@ -411,3 +411,12 @@ def test_a_reader_that_stops_early_is_not_an_error():
         assert proc.wait(timeout=300) == 0
     assert first.startswith("swap2")
     assert err == ""
+
+
+def test_an_input_file_that_cannot_be_read_is_one_line_naming_the_option():
+    """/proc/self/mem exists and is a file, but reading it fails (EIO), as a device or a
+    file without permission would: before, the line named no option ('error: : ...')."""
+    assert error_line(cli("run", "/proc/self/mem")) == (
+        "sqp-formation: error: scenario: cannot read /proc/self/mem: Input/output error"
+    )
+    assert "sweep: cannot read /proc/self/mem" in error_line(cli("sweep", "/proc/self/mem"))

@@ -9,6 +9,7 @@ import pytest
 from sims.scenario import RobotSpec, load_scenario, parse_scenario
 from sims.sweep_spec import MAX_TRIALS, builtin_sweeps, load_sweep, parse_sweep
 from sqp_formation.config import (
+    MAX_SLOT_ROWS,
     MAX_SLOTS,
     MAX_SPEED,
     MIN_SPEED_FLOOR,
@@ -191,6 +192,23 @@ def test_single_integrator_on_a_builtin_scenario_runs_from_the_cli(command):
     assert "Traceback" not in out.stderr
 
 
+def test_a_horizon_times_the_slots_above_max_slot_rows_is_refused():
+    """Each class is within MAX_SLOTS, but N multiplies them (N = 2000 with 1024 obstacle
+    slots: 3.7 GB and 6 s per step; N = 65535 cannot be allocated)."""
+    scenario = load_scenario("swap2")  # 4 neighbour slots, no formation slots
+    at_limit = scenario.with_settings(["max_obstacles=1020", "horizon=1024"]).controller
+    assert at_limit.mpc.horizon * (at_limit.max_obstacles + 4) == MAX_SLOT_ROWS
+    with pytest.raises(
+        ConfigError, match=rf"^--set horizon: 1025 steps x 1024 slots .* at most {MAX_SLOT_ROWS}"
+    ):
+        scenario.with_settings(["max_obstacles=1020", "horizon=1025"])
+
+
+def test_a_horizon_of_65535_with_1024_obstacle_slots_is_one_line_exit_2():
+    line = error_line(cli("run", "swap2", "--set", "horizon=65535", "--set", "max_obstacles=1024"))
+    assert "--set max_obstacles: 65535 steps x 1028 slots" in line
+
+
 # -- flight height ----------------------------------------------------------------------
 def test_a_flight_height_above_max_height_is_refused_naming_height():
     assert FlightConfig(height=MAX_HEIGHT).height == MAX_HEIGHT
@@ -207,6 +225,20 @@ def test_fly_with_a_height_of_1e9_is_one_line_exit_2():
     assert error_line(out).endswith(
         "height: must be <= 3 m (an indoor arena's ceiling), got 1000000000.0"
     )
+
+
+@pytest.mark.parametrize("kind", ["duration", "cache"])
+def test_fly_refuses_an_endless_flight_and_a_cache_through_a_file(tmp_path, kind):
+    """Both found before any link opens (``--connect-timeout 1`` to drones nobody serves)."""
+    swarm = ROOT / "sims" / "crazyflies" / "virtual4.yaml"
+    (tmp_path / "afile").write_text("")
+    extra = {"duration": ["--duration", "inf"], "cache": ["--cache", str(tmp_path / "afile/c")]}
+    out = cli("fly", "swap4", "--crazyflies", str(swarm), "--connect-timeout", "1", *extra[kind])
+    expected = {
+        "duration": "duration: must be a finite number > 0 (s), got inf",
+        "cache": f"cache: {tmp_path / 'afile'} is a file, not a directory",
+    }
+    assert error_line(out).endswith(expected[kind])
 
 
 # -- speed floor and speed bound --------------------------------------------------------

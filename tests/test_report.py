@@ -304,6 +304,8 @@ def test_a_method_that_never_reached_keeps_its_place_in_the_caption(tmp_path):
         ("bad:horizon=twenty", "results_csv.horizon", "line 2"),
         ("bad:reached=yes", "results_csv.reached", "True or False"),
         ("bad:status=done", "results_csv.status", "'ok' or 'error'"),
+        ("bad:travel_time_s=nan", "results_csv.travel_time_s", "line 2: expected a finite"),
+        ("bad:step_time_mean_ms=-inf", "results_csv.step_time_mean_ms", "finite number"),
     ],
 )
 def test_bad_input_raises_config_error_naming_the_field(tmp_path, content, field, match):

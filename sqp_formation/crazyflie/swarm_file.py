@@ -77,10 +77,7 @@ def load_swarm_file(path, robots: int | None = None) -> tuple[CrazyflieEntry, ..
         raise ConfigError(
             "crazyflies", "reading a swarm file needs PyYAML: pip install sqp-formation[crazyflie]"
         ) from None
-    try:
-        text = read_text("crazyflies", path)
-    except OSError as err:
-        raise ConfigError("crazyflies", f"cannot read {path}: {err.strerror}") from None
+    text = read_text("crazyflies", path)
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as err:

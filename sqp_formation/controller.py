@@ -57,6 +57,8 @@ _LINEARISE, _WRITE, _BACKEND = range(3)
 _ZERO = np.array(0.0)
 _ONE = np.array(1.0)
 _TINY_SPEED = np.array(1e-12)
+# a world-coordinate answer with these statuses is solved again centred on the robot
+_CENTRED_AGAIN = (SolveStatus.RESIDUAL_CHECK_FAILED, SolveStatus.NUMERICAL_ERROR)
 
 
 def _native_backend(name: str):
@@ -485,9 +487,12 @@ class SQPController(ControllerBase, Operations):
         data, and in world coordinates that size grows with the distance of the robot,
         its neighbours and obstacles from the origin: once the largest finite bound
         exceeds ``(residual_tolerance - eps_abs) / eps_rel`` (9 m at the defaults) a QP
-        OSQP calls solved can fail our residual check for no other reason. Then a
-        world-coordinate solve that fails the check is solved once more centred on the
-        robot (the same QP); its times and iterations are added to the first's. Under
+        OSQP calls solved can fail our residual check for no other reason; and a robot
+        more than ``max_abs_value`` (1e5 m) from the origin (map coordinates such as UTM)
+        has a solution our check rejects as huge. Then a world-coordinate solve that fails
+        the check (``RESIDUAL_CHECK_FAILED`` or ``NUMERICAL_ERROR``) is solved once more
+        centred on the robot (the same QP); its times and iterations are added to the
+        first's. Under
         ``solver.time_limit`` each of the two solves has that limit (with ``"osqp+piqp"``
         its OSQP part: a PIQP solve after it is not limited).
         """
@@ -496,10 +501,7 @@ class SQPController(ControllerBase, Operations):
             result = self.backend.solve(warm[0], warm[1], hessian_changed=qp.has_gauss_newton)
             if self._check_answers:
                 result = self._accepted(result)
-            if (
-                result.status is not SolveStatus.RESIDUAL_CHECK_FAILED
-                or qp.data_size() <= self._centred_beyond
-            ):
+            if result.status not in _CENTRED_AGAIN or qp.data_size() <= self._centred_beyond:
                 return result
             self.centred_retries += 1
             again = self._solve_centred(state, warm)

@@ -19,7 +19,9 @@ What goes to PIQP: every status but ``SOLVED`` from OSQP (``MAX_ITER``,
 ``SOLVED_INACCURATE`` at the limit, an infeasibility verdict, a failed residual check,
 ...), except ``TIME_LIMIT`` and ``INTERRUPTED``, which end the solve as they are. PIQP's
 solution is used when our acceptance test passes it; else OSQP's answer stands (usable
-or not: the controller then takes its fallback), with PIQP's time and iterations added.
+or not: the controller then takes its fallback), with PIQP's time and iterations added,
+and with PIQP's status where it is an infeasibility verdict (an interior point's verdict
+on the QP, where OSQP's status after its cap only says it stopped).
 A PIQP that raises is a failed PIQP solve, not a crashed step, unless it raises
 ``DimensionError`` (the QP's structure no longer matches the set-up): that propagates,
 and the controller reports a solver error.
@@ -42,6 +44,7 @@ from sqp_formation.osqp_backend import OSQPBackend, QPSolution
 from sqp_formation.status import SolveStatus
 
 _KEEP = (SolveStatus.SOLVED, SolveStatus.TIME_LIMIT, SolveStatus.INTERRUPTED)
+_VERDICTS = (SolveStatus.PRIMAL_INFEASIBLE, SolveStatus.DUAL_INFEASIBLE)
 
 
 class HandoverBackend:
@@ -116,6 +119,8 @@ class HandoverBackend:
             "solve_time": first.solve_time + second.solve_time,
         }
         if not second.status.usable:
+            if second.status in _VERDICTS:  # PIQP's infeasibility verdict, not OSQP's cap
+                total["status"] = second.status
             return dataclasses.replace(first, **total)
         self.piqp_answers += 1
         return dataclasses.replace(second, **total)

@@ -11,6 +11,7 @@ import pytest
 from sims.metrics import run_metrics
 from sims.scenario import load_scenario
 from sims.simulator import simulate
+from sqp_formation import ControllerConfig, Obstacle, SQPController
 from sqp_formation.config import SolverConfig
 from sqp_formation.errors import ConfigError, DimensionError
 from sqp_formation.handover_backend import HandoverBackend
@@ -194,3 +195,24 @@ def test_swap4_flies_with_the_handover_like_with_osqp():
     assert o["collisions"] == h["collisions"] == 0
     path = o["mean_path_length_m"]
     assert abs(h["mean_path_length_m"] - path) <= 0.02 * path
+
+
+def test_an_infeasible_qp_is_reported_infeasible_after_the_handover():
+    """A robot inside a hard obstacle: OSQP stops at its cap (max_iter_reached), PIQP's
+    interior point finds the QP infeasible, and that verdict is the step's status and
+    counted in infeasible_qps, as with either solver alone (before: max_iter_reached, 0)."""
+    replace = dataclasses.replace
+    base = ControllerConfig()
+    hard = replace(base.relaxation.obstacle, mode="hard")
+    statuses = {}
+    for backend in ("osqp", "piqp", "osqp+piqp"):
+        cfg = replace(
+            base,
+            solver=replace(base.solver, backend=backend),
+            relaxation=replace(base.relaxation, obstacle=hard),
+        )
+        result = SQPController(cfg, (4.0, 0.0, 0.0)).step(np.zeros(3), [Obstacle((0.1, 0.0), 0.4)])
+        assert result.fallback is not None
+        statuses[backend] = (result.status, result.infeasible_qps)
+    assert statuses["osqp+piqp"] == (SolveStatus.PRIMAL_INFEASIBLE, 1), statuses
+    assert statuses["piqp"] == statuses["osqp+piqp"]

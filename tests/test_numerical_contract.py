@@ -313,3 +313,20 @@ def test_bad_containers_and_values_are_one_line_errors_naming_the_field():
     assert ctl.plan is None and formed.formation == {}
     formed.set_formation({1: np.float32(1.5), 2: 2})
     assert formed.formation == {1: 1.5, 2: 2.0}
+
+
+def test_a_robot_in_map_coordinates_far_from_the_origin_is_solved_centred():
+    """UTM-like coordinates (450 km east, 5400 km north) with the default world origin:
+    every solution is past max_abs_value (1e5), so each step is solved again centred on
+    the robot (before, every step fell back and the robot never moved)."""
+    offset = np.array([4.5e5, 5.4e6, 0.0])
+    ctl = SQPController(ControllerConfig(), offset + GOAL)
+    x, dt = offset.copy(), ctl.config.mpc.dt
+    for k in range(40):
+        result = ctl.step(x, (), (), k=k)
+        assert result.fallback is None, (k, result.status)
+        _finite_result(ctl, result)
+        v, phi, omega = result.command
+        x = x + dt * np.array([v * np.cos(x[2] + phi), v * np.sin(x[2] + phi), omega])
+    assert np.linalg.norm(x[:2] - offset[:2] - GOAL[:2]) < 0.05
+    assert ctl.centred_retries == 40

@@ -7,6 +7,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import TYPE_CHECKING
 
+from sqp_formation import sigint
+
 if TYPE_CHECKING:
     from concurrent.futures import ProcessPoolExecutor
 
@@ -27,9 +29,9 @@ def interrupted(message: str) -> int:
     return 130
 
 
-@contextmanager
-def held_interrupts() -> Iterator[None]:
-    """Hold SIGINT (block it in this thread) while child processes start.
+def held_interrupts():
+    """Hold SIGINT (block it in this thread) while child processes start
+    (``sqp_formation.sigint.held``).
 
     A child inherits the blocked signal across fork and exec, so a Ctrl-C that reaches the
     process group while a child starts (a spawned interpreter's imports take tenths of a
@@ -37,11 +39,7 @@ def held_interrupts() -> Iterator[None]:
     traceback from inside an import. A press meanwhile is delivered to this process when
     the block ends, as the ``KeyboardInterrupt`` it would have been.
     """
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+    return sigint.held()
 
 
 def ignore_interrupts() -> None:

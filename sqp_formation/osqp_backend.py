@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import osqp
 
-from sqp_formation import _compiled
+from sqp_formation import _compiled, sigint
 from sqp_formation.config import SolverConfig
 from sqp_formation.errors import DimensionError
 from sqp_formation.mpc_qp import INF, MPCQuadraticProgram
@@ -192,19 +192,23 @@ class OSQPBackend:
     def _run(self):
         """One OSQP solve from its current state: (x, y, info).
 
-        OSQP catches SIGINT while it solves (its own handler replaces Python's for the
-        duration) and stops with status "interrupted": the Ctrl-C is then lost to the
-        program. It is raised again here, once OSQP has put Python's handler back, so the
-        program's own handler (or KeyboardInterrupt) sees it; the solve itself is a failed
-        one (``SolveStatus.INTERRUPTED``).
+        OSQP replaces Python's SIGINT handler with its own while it solves, which stops the
+        solve with status "interrupted" (printing a line), and puts Python's back after; a
+        Ctrl-C that lands after its last check of the flag is lost. So SIGINT is blocked in
+        this thread for the solve (milliseconds): a press waits, and reaches the program's
+        own handler (or KeyboardInterrupt) as the block ends. One that OSQP still catches
+        (delivered to another thread of the process) is raised again once OSQP has put
+        Python's handler back; the solve itself is then a failed one
+        (``SolveStatus.INTERRUPTED``).
         """
-        if self._ext is None:
-            res = self._solver.solve(raise_error=False)
-            x, y, info = res.x, res.y, res.info
-        else:
-            self._ext.solve()
-            solution = self._ext.solution
-            x, y, info = solution.x, solution.y, self._ext.info
+        with sigint.held():
+            if self._ext is None:
+                res = self._solver.solve(raise_error=False)
+                x, y, info = res.x, res.y, res.info
+            else:
+                self._ext.solve()
+                solution = self._ext.solution
+                x, y, info = solution.x, solution.y, self._ext.info
         if info.status_val == _INTERRUPTED:
             signal.raise_signal(signal.SIGINT)
         return x, y, info

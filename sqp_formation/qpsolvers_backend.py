@@ -33,6 +33,22 @@ tens of seconds, or never return (Clarabel's own limit is 200 iterations). A sol
 listed gets neither; ``"osqp"`` is always the native back-end."""
 
 
+def _interrupt_within(err: BaseException) -> bool:
+    """Whether ``err`` was raised because of a KeyboardInterrupt (in its chain of causes).
+
+    qpsolvers' Clarabel wrapper turns any exception of the solver's set-up, Ctrl-C
+    included, into a ``ProblemError``; most of a from-scratch Clarabel solve is that set-up,
+    so without this a Ctrl-C during it would be a failed solve and the program would go on.
+    """
+    seen = set()
+    while err is not None and id(err) not in seen:
+        if isinstance(err, KeyboardInterrupt):
+            return True
+        seen.add(id(err))
+        err = err.__cause__ or err.__context__
+    return False
+
+
 def piqp_installed() -> bool:
     """Whether PIQP (the ``[solvers]`` extra) can be imported."""
     return importlib.util.find_spec("piqp") is not None
@@ -119,7 +135,9 @@ class QpsolversBackend:
         t0 = time.perf_counter()
         try:
             solution = self._qpsolvers.solve_problem(problem, solver=self.name, **self._options)
-        except Exception:  # a back-end failure is a status, not a crash
+        except Exception as err:  # a back-end failure is a status, not a crash
+            if _interrupt_within(err):
+                raise KeyboardInterrupt from None
             solution = None
         wall = time.perf_counter() - t0
         if solution is None or not solution.found or solution.x is None:

@@ -2,11 +2,10 @@
 
 A terminal's Ctrl-C sends SIGINT to the whole process group (the command and its worker
 processes); each test here does the same to a command started in its own session, so the
-signal reaches nothing else. A command still running 20 s after the presses gets one more:
-`compare` has now and then gone on after one (1 run in about 10 under the full suite; the
-suspect is OSQP's own SIGINT handler, which loses a signal that arrives after its last
-check in a solve), and a user presses again then too; what the tests check is that the
-end is one line and exit status 130 whatever the number of presses.
+signal reaches nothing else. One press must stop the command: a command still running 60 s
+after the presses fails the test. (It did happen, to `compare` after about one press in
+four: qpsolvers' Clarabel wrapper turned the KeyboardInterrupt into an error of the
+solve, and OSQP's own SIGINT handler lost a press that came after its last check.)
 """
 
 import csv
@@ -33,9 +32,9 @@ def cli(*args, cwd=None, timeout=300):
 def interrupted(args, after_s: float, cwd, ready=None, presses=1) -> subprocess.CompletedProcess:
     """``args`` run in a session of their own, SIGINT to its process group after
     ``after_s`` seconds (and once ``ready()`` holds, polled for up to 120 s), ``presses``
-    times 20 ms apart, and again after 20 s and 40 s if it still runs. The group is killed
-    at the end; the result's ``left`` lists its processes (the command's workers) still
-    alive 5 s after the command exited."""
+    times 20 ms apart; the command must then exit within 60 s. The group is killed at the
+    end; the result's ``left`` lists its processes (the command's workers) still alive 5 s
+    after the command exited."""
     process = subprocess.Popen(
         [EXE, *args],
         stdout=subprocess.PIPE,
@@ -54,14 +53,10 @@ def interrupted(args, after_s: float, cwd, ready=None, presses=1) -> subprocess.
             if press:
                 time.sleep(0.02)
             os.killpg(process.pid, signal.SIGINT)
-        for _ in range(2):  # a press a C solver swallowed (see the module doc): once more
-            try:
-                out, err = process.communicate(timeout=20)
-                break
-            except subprocess.TimeoutExpired:
-                os.killpg(process.pid, signal.SIGINT)
-        else:
-            out, err = process.communicate(timeout=20)
+        try:
+            out, err = process.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"{args[0]} went on for 60 s after {presses} Ctrl-C")
     finally:
         left = None
         if process.poll() is not None:  # a worker may take a moment to see its parent gone
@@ -93,6 +88,7 @@ def test_ctrl_c_stops_a_command_with_one_line_and_status_130(args, presses, tmp_
     assert out.returncode == 130, out.stderr
     assert out.stderr.strip().splitlines() == [f"sqp-formation: {args[0]} interrupted"]
     assert out.left == [], "a worker outlived the command"
+    assert "Solver interrupted" not in out.stdout  # OSQP's own handler never saw the press
 
 
 def test_ctrl_c_stops_a_parallel_sweep_at_once_and_a_resume_runs_the_rest(tmp_path):

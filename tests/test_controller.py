@@ -698,6 +698,31 @@ def test_a_ctrl_c_that_osqp_catches_mid_solve_reaches_the_program():
     assert np.isfinite(result.command).all()
 
 
+def test_a_held_ctrl_c_reaches_the_handler_as_the_block_ends():
+    """``sigint.held`` (around every OSQP solve): a press meanwhile waits, OSQP's own handler
+    never sees it, and the program's handler gets it once; the mask is restored."""
+    import signal
+    import threading
+
+    from sqp_formation import sigint
+
+    seen = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: seen.append(signum))
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, ())
+    try:
+        with sigint.held():
+            assert signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, ())
+            signal.pthread_kill(threading.get_ident(), signal.SIGINT)
+            ctl = SQPController(ControllerConfig(), (4.0, 0.0, 0.0))
+            result = ctl.step(np.zeros(3), [Obstacle((2.0, 0.05), 0.5)])
+            assert seen == [] and result.fallback is None  # solved, not "interrupted"
+        assert seen == [signal.SIGINT]
+        assert signal.pthread_sigmask(signal.SIG_BLOCK, ()) == before
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        signal.pthread_sigmask(signal.SIG_SETMASK, before)
+
+
 @pytest.mark.parametrize("passes", [0, 2, 10])
 def test_the_scaling_passes_reach_osqp(passes):
     config = load_scenario("obstacle").controller

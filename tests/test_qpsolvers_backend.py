@@ -109,3 +109,26 @@ def test_the_solvers_with_limits_stop_at_the_time_limit(obstacle_qp, solver):
         np.zeros(obstacle_qp.n), None, True
     )
     assert result.status is not SolveStatus.SOLVED
+
+
+def test_a_ctrl_c_during_clarabels_set_up_is_a_keyboard_interrupt(monkeypatch):
+    """qpsolvers' Clarabel wrapper turns whatever its set-up raises, Ctrl-C included, into
+    a ProblemError; the back-end raises the KeyboardInterrupt again instead of calling it a
+    failed solve (before, `compare` went on after about one press in four)."""
+    import clarabel
+
+    from sqp_formation import SQPController
+
+    scenario = load_scenario("swap4").with_solver("clarabel")
+    robot = scenario.robots[0]
+    ctl = SQPController(scenario.controller, np.array(robot.goal), 0)
+    assert ctl.step(np.array(robot.start), [], [], k=0).fallback is None
+
+    def pressed(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(clarabel, "DefaultSolver", pressed)
+    with pytest.raises(KeyboardInterrupt):
+        ctl.step(np.array(robot.start), [], [], k=1)
+    monkeypatch.setattr(clarabel, "DefaultSolver", lambda *a, **k: 1 / 0)  # any other error
+    assert ctl.step(np.array(robot.start), [], [], k=2).fallback is not None

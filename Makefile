@@ -18,6 +18,7 @@ test: $(BIN)/sqp-formation
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/pytest -q
+	$(BIN)/pytest -q -m slow  # the long experiments plain pytest leaves out (about 1 min)
 
 bench: $(BIN)/sqp-formation
 	mkdir -p out/bench

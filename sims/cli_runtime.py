@@ -380,6 +380,13 @@ def _agent(args) -> int:
         )
         transport.subscribe(start_key)
         transport.subscribe(stop_key)
+
+        def watch():  # the stop message ends the agent whenever it comes, even before start
+            while not stop.wait(0.02):
+                if transport.latest(stop_key) is not None:
+                    stop.set()
+
+        threading.Thread(target=watch, daemon=True).start()
         agent = make_agent(
             scenario,
             robot,
@@ -411,13 +418,6 @@ def _agent(args) -> int:
         t0 = float(json.loads(got[0])["t0"])
         obstacles = scenario.obstacles
         agent.obstacles = lambda t: _obstacles_at(obstacles, t - t0)
-
-        def watch():
-            while not stop.wait(0.02):
-                if transport.latest(stop_key) is not None:
-                    stop.set()
-
-        threading.Thread(target=watch, daemon=True).start()
         agent.run(until=t0 + scenario.duration + 5.0, stop=stop)
     finally:
         stop.set()

@@ -13,9 +13,6 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
 MAX_LINES = 250
-# Written concurrently by the runtime (issue 16) and Crazyflie (issue 17) work: a link to them
-# is not checked until they exist.
-PENDING = {ROOT / "docs" / "runtime.md", ROOT / "docs" / "crazyflie.md"}
 FENCE = re.compile(r"^```(?P<lang>\S*)\n(?P<body>.*?)^```$", re.MULTILINE | re.DOTALL)
 LINK = re.compile(r"!?\[[^\]]*\]\((?P<target>[^)\s]+)\)")
 HEADING = re.compile(r"^#{1,6} +(?P<text>.+?) *#*$", re.MULTILINE)
@@ -202,8 +199,7 @@ def test_relative_links_lead_to_files_and_headings(document):
         if not path.is_relative_to(ROOT):
             continue  # outside the repository (the thesis beside the checkout): not ours
         if not path.exists():
-            if path not in PENDING:
-                broken.append(f"{target}: no such file")
+            broken.append(f"{target}: no such file")
             continue
         if anchor and path.suffix == ".md" and anchor not in _anchors(path):
             broken.append(f"{target}: no heading with anchor #{anchor}")

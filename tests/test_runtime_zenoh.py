@@ -48,8 +48,9 @@ def _run(args, timeout=240):
 def test_two_transports_exchange_latest_only_and_close():
     port = _free_port()
     hub = ZenohTransport("a", listen=[f"tcp/127.0.0.1:{port}"])
-    other = ZenohTransport("b", connect=[f"tcp/127.0.0.1:{port}"])
+    other = None
     try:
+        other = ZenohTransport("b", connect=[f"tcp/127.0.0.1:{port}"])
         key = topic("t", "plan", 1)
         hub.subscribe(key)
         hub.declare_alive("sqp/t/alive/a")
@@ -72,7 +73,8 @@ def test_two_transports_exchange_latest_only_and_close():
             time.sleep(0.02)
         assert "sqp/t/alive/a" not in other.alive()
     finally:
-        other.close()
+        if other is not None:
+            other.close()
         hub.close()
 
 
@@ -211,7 +213,8 @@ def test_launch_swap4_kill_and_restart_over_zenoh(tmp_path):
 
 
 def test_stop_message_ends_a_standalone_agent():
-    """An agent run alone waits for its peers; a SIGTERM ends it cleanly (status 0)."""
+    """An agent run alone waits for its peers; the swarm's stop message ends it then
+    (status 0), and so does a SIGTERM."""
     port = _free_port()
     hub = ZenohTransport("hub", listen=[f"tcp/127.0.0.1:{port}"])
     argv = [EXE, "agent", "--id", "0", "swap2", "--connect", f"tcp/127.0.0.1:{port}"]
@@ -219,8 +222,20 @@ def test_stop_message_ends_a_standalone_agent():
     try:
         with processes.started([*argv, "--swarm", "solo"], **pipes) as p:
             assert hub.wait_peers(1, timeout=60)
-            hub.publish(control_key("solo", "stop"), b"stop")
-            time.sleep(0.5)
+            # connected is not yet subscribed: published until it is read (or 10 s); before,
+            # only a signal ended an agent waiting for its peers
+            end = time.monotonic() + 10
+            while p.poll() is None and time.monotonic() < end:
+                hub.publish(control_key("solo", "stop"), b"stop")
+                time.sleep(0.1)
+            p.communicate(timeout=10)
+            assert p.returncode == 0
+        end = time.monotonic() + 10
+        while hub.peers() and time.monotonic() < end:  # the first one's session has gone
+            time.sleep(0.05)
+        with processes.started([*argv, "--swarm", "solo2"], **pipes) as p:
+            assert hub.wait_peers(1, timeout=60)
+            time.sleep(0.5)  # its handlers are installed before it connects; a margin more
             p.send_signal(signal.SIGTERM)
             p.communicate(timeout=10)
             assert p.returncode == 0

@@ -5,10 +5,12 @@ busy machine; a Ctrl-C then would end in a traceback from the middle of an impor
 ``sims.cli.main`` can catch it. Here it ends as it does later: one line, exit status 130.
 
 SIGINT is blocked while the CLI is imported, so the threads that the libraries start then
-(OpenBLAS's pool, at numpy's import) inherit the block and never take a Ctrl-C: the
-terminal's SIGINT always goes to the main thread. That thread holds it while OSQP solves
+(OpenBLAS's pool, at numpy's import) inherit the block and never take a Ctrl-C. In the
+commands that start no thread of their own (run, compare, bench, sweep, tune, report) the
+terminal's SIGINT then goes to the main thread, which holds it while OSQP solves
 (``sqp_formation.sigint.held``); a press taken by another thread would meet OSQP's own
-handler, which loses one that comes after its last check in a solve.
+handler, which loses one that comes after its last check in a solve. (Not
+``sigint.held`` itself: importing ``sqp_formation`` imports numpy.)
 """
 
 import signal

@@ -29,26 +29,16 @@ def interrupted(message: str) -> int:
     return 130
 
 
-def held_interrupts():
-    """Hold SIGINT (block it in this thread) while child processes start
-    (``sqp_formation.sigint.held``).
-
-    A child inherits the blocked signal across fork and exec, so a Ctrl-C that reaches the
-    process group while a child starts (a spawned interpreter's imports take tenths of a
-    second) waits in it until ``ignore_interrupts`` drops it, instead of printing a
-    traceback from inside an import. A press meanwhile is delivered to this process when
-    the block ends, as the ``KeyboardInterrupt`` it would have been.
-    """
-    return sigint.held()
-
-
 def ignore_interrupts() -> None:
     """In a worker process: leave Ctrl-C to the process that started it.
 
     A terminal's Ctrl-C reaches the whole process group; a worker that died of it would
-    print its traceback, and a pool would take its death for a failed task. The worker
-    ignores SIGINT, and unblocks it: a press held since its start (``held_interrupts``)
-    is dropped.
+    print its traceback, and a pool would take its death for a failed task. A worker is
+    started with SIGINT held (``sqp_formation.sigint.held`` in the starting thread: a forked
+    or spawned child inherits the blocked signal across fork and exec, so a press during
+    its start, a spawned interpreter's imports, waits). Here it ignores SIGINT and unblocks
+    it, which drops a press held since. (A forkserver's children inherit the server's mask
+    instead: held only if the server itself was started within the block.)
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
@@ -72,14 +62,14 @@ def worker_pool(workers: int) -> Iterator["ProcessPoolExecutor"]:
         """Workers started with Ctrl-C held (``submit`` may start one)."""
 
         def submit(self, fn, /, *args, **kwargs):
-            with held_interrupts():
+            with sigint.held():  # see ignore_interrupts
                 return super().submit(fn, *args, **kwargs)
 
-    import multiprocessing
     from multiprocessing import resource_tracker
 
-    if multiprocessing.get_start_method() != "fork":  # as in sims.parallel
-        resource_tracker.ensure_running()
+    # started before Ctrl-C is held (starting it unblocks SIGINT in its caller), whatever
+    # the start method, whose default must not be fixed here
+    resource_tracker.ensure_running()
     pool = HeldPool(max_workers=workers, initializer=ignore_interrupts)
     try:
         yield pool

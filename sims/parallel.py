@@ -45,7 +45,8 @@ from multiprocessing import resource_tracker
 
 import numpy as np
 
-from sims.interrupts import held_interrupts, ignore_interrupts
+from sims.interrupts import ignore_interrupts
+from sqp_formation import sigint
 from sqp_formation.messages import MessageBatch
 from sqp_formation.validation import integer
 
@@ -232,7 +233,7 @@ class WorkerControllers(ControllerGroup):
                     name=f"sqp-formation-worker-{w}",
                     daemon=True,
                 )
-                with held_interrupts():  # a Ctrl-C now waits until the worker is known
+                with sigint.held():  # a Ctrl-C waits until the worker is known and deaf
                     process.start()
                     self._workers.append(_Worker(w, first, last, process, conn, pending=True))
                 child.close()

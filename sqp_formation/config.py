@@ -36,12 +36,13 @@ every obstacle of the largest ``random`` scenario (1000) and every neighbour of 
 four times the largest we run (256 robots). swap2 at N = 20 with 1024 obstacle slots runs
 in 2.4 s and 150 MB; 10000 slots took 33 s and 3.5 GB, 1e8 cannot be allocated."""
 MAX_SLOT_ROWS = 2**20
-"""Most slot rows of one QP: N x (``max_obstacles`` + ``avoidance.max_neighbours`` +
-``formation.max_neighbours``). Each class is within ``MAX_SLOTS``, but a long horizon
-multiplies them: a QP costs about 1.8 kB and a few microseconds per step for each slot row
-(swap2: N = 512 with 1028 slots, 0.53 million rows, 1.0 GB and 2.5 s per step; N = 2000,
-2.1 million, 3.7 GB and 6 s per step), so the limit is about 2 GB and seconds per step, far
-above any scenario we run (random's 1000 obstacles at N = 40: 40 000 rows)."""
+"""Most slot rows of one QP: N x (``max_obstacles`` + ``avoidance.max_neighbours``, 0 with
+avoidance off, + ``formation.max_neighbours``). Each class is within ``MAX_SLOTS``, but a
+long horizon multiplies them: a QP costs about 1.8 kB and a few microseconds per step for
+each slot row (swap2: N = 512 with 1028 slots, 0.53 million rows, 1.0 GB and 2.5 s per
+step; N = 2000, 2.1 million, 3.7 GB and 6 s per step), so the limit is about 2 GB and
+seconds per step, far above any scenario we run (random's 1000 obstacles at N = 40: 40 000
+rows)."""
 MIN_GIVE_WAY = 1e-2
 """Smallest ``avoidance.give_way`` accepted: rows against a higher id then cost at most
 100 times the relaxation's weights (a premium; the default 3 is a discount). Below, the
@@ -413,8 +414,8 @@ class AvoidanceConfig:
     def communication_radius_squared(self) -> float:
         """``communication_radius`` squared (m^2); inf for a radius whose square is past
         the float range (above about 1.3e154 m: every robot is within reach)."""
-        try:
-            return self.communication_radius**2  # ``**``, not ``*``: the bits closed loops had
+        try:  # ``**``, not ``*``: the bits closed loops had; float: an int's square is exact
+            return float(self.communication_radius) ** 2
         except OverflowError:  # a Python float's ``**`` raises where ``*`` would give inf
             return math.inf
 
@@ -499,7 +500,7 @@ class ControllerConfig:
             raise ConfigError(
                 "horizon",
                 f"{horizon} steps x {obstacles + robots + formation} slots (max_obstacles "
-                f"{obstacles} + avoidance.max_neighbours {robots} + formation.max_neighbours "
-                f"{formation}) is {horizon * (obstacles + robots + formation)} slot rows, at "
-                f"most {MAX_SLOT_ROWS} (config.MAX_SLOT_ROWS)",
+                f"{obstacles} + avoidance's {robots} + formation.max_neighbours {formation}) "
+                f"is {horizon * (obstacles + robots + formation)} slot rows, at most "
+                f"{MAX_SLOT_ROWS} (config.MAX_SLOT_ROWS)",
             )

@@ -490,11 +490,11 @@ class SQPController(ControllerBase, Operations):
         OSQP calls solved can fail our residual check for no other reason; and a robot
         more than ``max_abs_value`` (1e5 m) from the origin (map coordinates such as UTM)
         has a solution our check rejects as huge. Then a world-coordinate solve that fails
-        the check (``RESIDUAL_CHECK_FAILED`` or ``NUMERICAL_ERROR``) is solved once more
-        centred on the robot (the same QP); its times and iterations are added to the
-        first's. Under
-        ``solver.time_limit`` each of the two solves has that limit (with ``"osqp+piqp"``
-        its OSQP part: a PIQP solve after it is not limited).
+        the check (``RESIDUAL_CHECK_FAILED``, or ``NUMERICAL_ERROR``: huge or non-finite)
+        is solved once more centred on the robot (the same QP); its times and iterations
+        are added to the first's. Under ``solver.time_limit`` each of the two solves has
+        that limit (with ``"osqp+piqp"`` its OSQP part: a PIQP solve after it is not
+        limited).
         """
         qp = self.qp
         if not self._robot_origin:

@@ -114,7 +114,7 @@ class ControllerBase:
             if isinstance(d, np.floating | np.integer):
                 d = d.item()
             if not finite_number(f"formation[{j}]", d) > 0:
-                raise ConfigError("formation", f"desired distance to robot {j} must be positive")
+                raise ConfigError(f"formation[{j}]", f"desired distance must be positive, got {d}")
         self._formation = {int(j): float(d) for j, d in neighbours.items()}
 
     @property

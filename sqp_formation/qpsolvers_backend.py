@@ -40,12 +40,15 @@ def _interrupt_within(err: BaseException) -> bool:
     included, into a ``ProblemError``; most of a from-scratch Clarabel solve is that set-up,
     so without this a Ctrl-C during it would be a failed solve and the program would go on.
     """
-    seen = set()
-    while err is not None and id(err) not in seen:
+    seen, todo = set(), [err]
+    while todo:
+        err = todo.pop()
+        if err is None or id(err) in seen:
+            continue
         if isinstance(err, KeyboardInterrupt):
             return True
         seen.add(id(err))
-        err = err.__cause__ or err.__context__
+        todo += [err.__cause__, err.__context__]
     return False
 
 

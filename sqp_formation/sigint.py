@@ -10,7 +10,9 @@ _SIGINT = {signal.SIGINT}
 @contextmanager
 def held() -> Iterator[None]:
     """Block SIGINT in this thread for the block; a press meanwhile waits, and reaches the
-    program's handler (or ``KeyboardInterrupt``) as the block ends.
+    program's handler (or ``KeyboardInterrupt``) as the block ends, unless another thread
+    of the process that does not block SIGINT takes it first (the kernel gives a process's
+    signal to any such thread).
 
     The mask is read before it is changed: ``signal.pthread_sigmask`` runs the Python
     handlers of signals already caught (a press that another thread of the process took,

@@ -50,10 +50,11 @@ def descendants_of(pid: int) -> list[int]:
 
 def kill_group(proc: subprocess.Popen) -> None:
     """SIGKILL to every process left in the group ``proc`` leads and, while ``proc`` runs,
-    to its descendants in other sessions; then reap ``proc``.
+    to its descendants in other sessions (as found a moment before); then reap ``proc``.
 
-    The group's id is ``proc``'s pid; Linux gives no new process that id while any member
-    of the group lives, so the signal cannot reach an unrelated process.
+    The group's id is ``proc``'s pid; Linux gives no new process that id while ``proc`` or
+    any member of its group lives. Once both are gone, a new process could in principle get
+    the id before this runs; the kill then finds it only if it leads a group of that id.
     """
     below = descendants_of(proc.pid) if proc.poll() is None else []
     try:
@@ -101,7 +102,7 @@ def run(
             out, err = proc.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:
             kill_group(proc)
-            proc.communicate()
+            proc.communicate(timeout=30)  # the group is gone: its pipes close
             raise
     done = subprocess.CompletedProcess(list(argv), proc.returncode, out, err)
     if check:

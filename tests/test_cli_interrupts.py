@@ -16,6 +16,7 @@ import socket
 import subprocess
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -290,3 +291,24 @@ def test_ctrl_c_while_the_command_starts_is_one_line_and_status_130(tmp_path):
         ["sqp-formation: interrupted while starting"],
         ["sqp-formation: run interrupted"],  # a machine that imports it all in 0.15 s
     )
+
+
+def test_the_threads_a_command_starts_as_it_imports_do_not_take_a_ctrl_c(tmp_path):
+    """The console script imports the CLI with SIGINT blocked, so the threads started then
+    (OpenBLAS's pool, on a machine of more than one core) inherit the block and the
+    terminal's Ctrl-C goes to the main thread, which holds it while OSQP solves (before,
+    such a thread took it and met OSQP's handler: 'Solver interrupted')."""
+    argv = [EXE, "bench", "swap4", "--horizon", "20", "--repeats", "20"]
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "cwd": tmp_path}
+    with processes.started(argv, **quiet) as process:
+        time.sleep(3.0)  # imported and stepping (the run takes several seconds)
+        assert process.poll() is None, "finished before the check: make it longer"
+        tasks = Path(f"/proc/{process.pid}/task")
+        blocked = {}
+        for task in tasks.iterdir():
+            fields = dict(
+                line.split(":\t", 1) for line in (task / "status").read_text().splitlines()
+            )
+            blocked[int(task.name)] = int(fields["SigBlk"], 16) & (1 << (signal.SIGINT - 1))
+    del blocked[process.pid]  # the main thread: blocked only while OSQP solves
+    assert all(blocked.values()), blocked

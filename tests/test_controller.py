@@ -698,29 +698,48 @@ def test_a_ctrl_c_that_osqp_catches_mid_solve_reaches_the_program():
     assert np.isfinite(result.command).all()
 
 
-def test_a_held_ctrl_c_reaches_the_handler_as_the_block_ends():
-    """``sigint.held`` (around every OSQP solve): a press meanwhile waits, OSQP's own handler
-    never sees it, and the program's handler gets it once; the mask is restored."""
+class _MaskSpy:
+    """Stands in for OSQP (``OSQPBackend._ext`` or ``_solver``): records this thread's
+    signal mask when a solve starts, sends itself a Ctrl-C, then solves."""
+
+    def __init__(self, solver):
+        self._solver, self.masks = solver, []
+
+    def solve(self, *args, **kwargs):
+        import signal
+        import threading
+
+        self.masks.append(signal.pthread_sigmask(signal.SIG_BLOCK, ()))
+        signal.pthread_kill(threading.get_ident(), signal.SIGINT)
+        return self._solver.solve(*args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self._solver, name)
+
+
+def test_osqp_solves_with_ctrl_c_held_and_the_press_reaches_the_program_after():
+    """OSQP's own SIGINT handler loses a press that lands after its last check, so every
+    solve runs with SIGINT blocked in its thread (``sqp_formation.sigint.held``): the press
+    meanwhile reaches the program's handler once, after the solve, which ends solved."""
     import signal
-    import threading
 
-    from sqp_formation import sigint
-
+    ctl = SQPController(ControllerConfig(), (4.0, 0.0, 0.0))
+    backend = ctl.backend
+    name = "_ext" if backend._ext is not None else "_solver"
+    spy = _MaskSpy(getattr(backend, name))
+    setattr(backend, name, spy)
     seen = []
     previous = signal.signal(signal.SIGINT, lambda signum, frame: seen.append(signum))
     before = signal.pthread_sigmask(signal.SIG_BLOCK, ())
     try:
-        with sigint.held():
-            assert signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, ())
-            signal.pthread_kill(threading.get_ident(), signal.SIGINT)
-            ctl = SQPController(ControllerConfig(), (4.0, 0.0, 0.0))
-            result = ctl.step(np.zeros(3), [Obstacle((2.0, 0.05), 0.5)])
-            assert seen == [] and result.fallback is None  # solved, not "interrupted"
-        assert seen == [signal.SIGINT]
-        assert signal.pthread_sigmask(signal.SIG_BLOCK, ()) == before
+        result = ctl.step(np.zeros(3), [Obstacle((2.0, 0.05), 0.5)])
     finally:
         signal.signal(signal.SIGINT, previous)
-        signal.pthread_sigmask(signal.SIG_SETMASK, before)
+        restored = signal.pthread_sigmask(signal.SIG_SETMASK, before)
+    assert spy.masks and all(signal.SIGINT in mask for mask in spy.masks)
+    assert seen == [signal.SIGINT] * len(spy.masks)  # each press once, none lost
+    assert result.fallback is None  # solved, not "interrupted"
+    assert restored == before  # the mask is as it was
 
 
 @pytest.mark.parametrize("passes", [0, 2, 10])

@@ -45,7 +45,7 @@ def _config(**avoidance) -> ControllerConfig:
 
 
 # -- F1: a communication radius past sqrt(float max) ------------------------------------
-@pytest.mark.parametrize("radius", [1e154, 1.5e154, 1e200, 1.7e308])
+@pytest.mark.parametrize("radius", [1e154, 1.5e154, 1e200, 1.7e308, 10**200])
 def test_a_huge_communication_radius_reaches_everyone_without_overflow(radius):
     cfg = _config(communication_radius=radius)
     ctl = SQPController(cfg, GOAL)
@@ -57,7 +57,7 @@ def test_a_huge_communication_radius_reaches_everyone_without_overflow(radius):
     normals, _ = bvc.cell(np.zeros(3), (), [_neighbour(), far])
     assert normals.shape == (2, 2)
     _finite_result(bvc, bvc.step(np.zeros(3), (), [_neighbour()], k=1))
-    expected = radius**2 if radius < 1.3e154 else math.inf
+    expected = float(radius) ** 2 if radius < 1.3e154 else math.inf  # an int's too
     assert cfg.avoidance.communication_radius_squared == expected
 
 

@@ -588,6 +588,7 @@ class Agent:
                     self.step_once(next_tick)
                 finally:
                     timer.cancel()
+                    timer.join()  # a cancelled timer wakes and ends at once: none outlives me
                 done = self.transport.now()
                 if done > next_tick + period:
                     self.stats.deadline_misses += 1

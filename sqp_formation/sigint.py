@@ -1,27 +1,33 @@
 """Ctrl-C (SIGINT) held back while something must not be interrupted."""
 
 import signal
-from collections.abc import Iterator
-from contextlib import contextmanager
 
 _SIGINT = {signal.SIGINT}
+_NONE = ()
 
 
-@contextmanager
-def held() -> Iterator[None]:
-    """Block SIGINT in this thread for the block; a press meanwhile waits, and reaches the
-    program's handler (or ``KeyboardInterrupt``) as the block ends, unless another thread
-    of the process that does not block SIGINT takes it first (the kernel gives a process's
-    signal to any such thread).
+class held:  # lower case: used as ``with sigint.held():``, like a function
+    """Block SIGINT in this thread for a ``with`` block; a press meanwhile waits, and
+    reaches the program's handler (or ``KeyboardInterrupt``) as the block ends, unless
+    another thread of the process that does not block SIGINT takes it first (the kernel
+    gives a process's signal to any such thread).
 
     The mask is read before it is changed: ``signal.pthread_sigmask`` runs the Python
     handlers of signals already caught (a press that another thread of the process took,
     say) once it has changed the mask, so a ``KeyboardInterrupt`` raised by the blocking
-    call itself would otherwise leave SIGINT blocked for good.
+    call itself would otherwise leave SIGINT blocked for good. A class, not a generator
+    context manager: around every OSQP solve, 2.9 against 3.9 µs.
     """
-    before = signal.pthread_sigmask(signal.SIG_BLOCK, ())  # reads; may raise, changes nothing
-    try:
-        signal.pthread_sigmask(signal.SIG_BLOCK, _SIGINT)
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, before)
+
+    __slots__ = ("_before",)
+
+    def __enter__(self) -> None:
+        self._before = signal.pthread_sigmask(signal.SIG_BLOCK, _NONE)  # reads; may raise
+        try:
+            signal.pthread_sigmask(signal.SIG_BLOCK, _SIGINT)
+        except BaseException:  # a press caught before: raised once SIGINT was blocked
+            signal.pthread_sigmask(signal.SIG_SETMASK, self._before)
+            raise
+
+    def __exit__(self, *exc) -> None:
+        signal.pthread_sigmask(signal.SIG_SETMASK, self._before)

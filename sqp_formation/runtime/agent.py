@@ -420,22 +420,42 @@ class Agent:
             message = result.message
             self.stats.solver_times.append(float(result.solver_time))
         except Exception as err:  # a failed step, not a dead agent
-            self.stats.failed_steps += 1
-            self.stats.failures.append(f"step {k}: {type(err).__name__}: {err}")
-            log.warning("robot %d step %d failed: %s: %s", self.robot, k, type(err).__name__, err)
+            self._failed(k, f"{type(err).__name__}: {err}")
             command, states, inputs = self._shifted(k, state)
             message = None
-        elapsed = time.perf_counter() - t0
-        self.stats.step_times.append(elapsed)
+        return self._finish(k, now, t0, command, (states, inputs), message)
+
+    def _failed(self, k: int, problem: str) -> None:
+        """Count and log a failed step at ``k``."""
+        self.stats.failed_steps += 1
+        self.stats.failures.append(f"step {k}: {problem}")
+        log.warning("robot %d step %d failed: %s", self.robot, k, problem)
+
+    def _finish(
+        self,
+        k: int,
+        now: float,
+        t0: float,
+        command: np.ndarray,
+        plan: tuple[np.ndarray, np.ndarray] | None,
+        message: PlanMessage | None,
+    ) -> np.ndarray:
+        """End step ``k`` begun at ``t0`` (``perf_counter``): count it, keep ``plan``
+        (states (N+1, nx), inputs (N, nu)), publish ``command`` and the plan's message
+        (``message``, or one made from the plan's states); ``plan`` None: no plan, none
+        shared."""
+        self.stats.step_times.append(time.perf_counter() - t0)
         self.stats.steps += 1
-        with self._lock:
-            self._last_plan = (k, states, inputs)
-        if message is None:
-            message = make_message(self._policy, self.robot, k, now, states, self._horizon)
-        stamped = PlanMessage(self.robot, k, now, message.indices, message.states)
+        if plan is not None:
+            with self._lock:
+                self._last_plan = (k, *plan)
+            if message is None:
+                message = make_message(self._policy, self.robot, k, now, plan[0], self._horizon)
+            stamped = PlanMessage(self.robot, k, now, message.indices, message.states)
         self._publish_command(command, now)
-        self.transport.publish(self._plan_key, stamped.to_bytes())
-        self.stats.plans_sent += 1
+        if plan is not None:
+            self.transport.publish(self._plan_key, stamped.to_bytes())
+            self.stats.plans_sent += 1
         return command
 
     def _unusable(self, state: np.ndarray) -> str | None:
@@ -452,25 +472,13 @@ class Agent:
         replaced by the measurement); with no plan, a plan holding the last usable state;
         with neither, a zero command and no plan (my position is not known)."""
         t0 = time.perf_counter()
-        self.stats.failed_steps += 1
-        self.stats.failures.append(f"step {k}: {problem}")
-        log.warning("robot %d step %d failed: %s", self.robot, k, problem)
+        self._failed(k, problem)
         with self._lock:
             known = self._last_plan is not None or self.last_state is not None
-        if known:
-            command, states, inputs = self._shifted(k, None)
-            with self._lock:
-                self._last_plan = (k, states, inputs)
-        else:
-            command = np.zeros(self._nu)
-        self.stats.step_times.append(time.perf_counter() - t0)
-        self.stats.steps += 1
-        self._publish_command(command, now)
-        if known:
-            message = make_message(self._policy, self.robot, k, now, states, self._horizon)
-            self.transport.publish(self._plan_key, message.to_bytes())
-            self.stats.plans_sent += 1
-        return command
+        if not known:
+            return self._finish(k, now, t0, np.zeros(self._nu), None, None)
+        command, states, inputs = self._shifted(k, None)
+        return self._finish(k, now, t0, command, (states, inputs), None)
 
     def _listening(self, now: float) -> bool:
         """Whether I still hold still at the start: a neighbour not yet heard, within

@@ -160,14 +160,14 @@ def _fly(args) -> int:
     duration = scenario.duration if args.duration is None else args.duration
     if not (math.isfinite(duration) and duration > 0):
         raise ConfigError("duration", f"must be a finite number > 0 (s), got {duration}")
-    cache = args.cache or DEFAULT_CACHE / "cflib"
-    check_output_dir("cache", cache)  # a typo found before any drone is connected
     try:
         from sqp_formation.crazyflie.cflib_adapter import CrazyflieSwarm
     except ImportError as err:
         raise ConfigError(
             "crazyflie", f"flying needs cflib ({err}): pip install 'sqp-formation[crazyflie]'"
         ) from None
+    cache = args.cache or DEFAULT_CACHE / "cflib"
+    check_output_dir("cache", cache)  # a typo found before any drone is connected
 
     from sims.world import runtime_config
 

@@ -353,6 +353,7 @@ def _agent(args) -> int:
 
     from sims import cli
     from sims.world import agent_record, check_runtime_scenario, make_agent
+    from sqp_formation import sigint
     from sqp_formation.runtime import zenoh_transport as zt
 
     scenario = cli._load(args, robots=args.robots)
@@ -386,7 +387,7 @@ def _agent(args) -> int:
                 if transport.latest(stop_key) is not None:
                     stop.set()
 
-        threading.Thread(target=watch, daemon=True).start()
+        sigint.start_deaf(threading.Thread(target=watch, daemon=True))
         agent = make_agent(
             scenario,
             robot,
@@ -552,7 +553,8 @@ def _launch(args) -> int:
     hub = f"tcp/127.0.0.1:{args.port or _free_port()}"
     swarm = f"launch{os.getpid()}"
     timeout = 60.0 + 3.0 * M
-    base = [sys.executable, "-m", "sims.cli"]
+    # the console script's path: its libraries' threads are started with SIGINT blocked
+    base = [sys.executable, "-m", "sims.console"]
     common = [*_scenario_argv(args), "--swarm", swarm, "--connect", hub]
     tmp = tempfile.TemporaryDirectory(prefix="sqp-launch-")
     folder = Path(tmp.name)

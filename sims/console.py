@@ -5,15 +5,18 @@ busy machine; a Ctrl-C then would end in a traceback from the middle of an impor
 ``sims.cli.main`` can catch it. Here it ends as it does later: one line, exit status 130.
 
 SIGINT is blocked while the CLI is imported, so the threads that the libraries start then
-(OpenBLAS's pool, at numpy's import) inherit the block and never take a Ctrl-C. In the
-commands that start no thread of their own (run, compare, bench, sweep, tune, report) the
-terminal's SIGINT then goes to the main thread, which holds it while OSQP solves
-(``sqp_formation.sigint.held``); a press taken by another thread would meet OSQP's own
-handler, which loses one that comes after its last check in a solve. (Not
-``sigint.held`` itself: importing ``sqp_formation`` imports numpy.)
+(OpenBLAS's pool, at numpy's import) inherit the block and never take a Ctrl-C; the threads
+the commands start later (Zenoh's, cflib's, the agents' timers) are started with it blocked
+too (``sqp_formation.sigint``). The terminal's SIGINT then goes to the main thread, which
+holds it while OSQP solves (``sqp_formation.sigint.held``); a press taken by another
+thread would meet OSQP's own handler, which loses one that comes after its last check in
+a solve. (Not ``sigint.held`` itself: importing ``sqp_formation`` imports numpy.)
+``python -m sims.console`` takes the same path (``launch`` starts its world and agents so);
+``python -m sims.cli`` does not.
 """
 
 import signal
+import sys
 
 
 def main() -> int:
@@ -29,3 +32,7 @@ def main() -> int:
 
         return interrupted("sqp-formation: interrupted while starting")
     return run()
+
+
+if __name__ == "__main__":  # ``python -m sims.console``: how ``launch`` starts its processes
+    sys.exit(main())

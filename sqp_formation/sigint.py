@@ -1,6 +1,16 @@
-"""Ctrl-C (SIGINT) held back while something must not be interrupted."""
+"""Ctrl-C (SIGINT) held back while something must not be interrupted, and threads that
+never take it.
+
+The kernel gives a process's SIGINT to any of its threads that does not block it, and a
+thread starts with the signal mask of the thread that starts it. OSQP replaces the SIGINT
+handler while it solves and loses a press that comes after its last check of its flag; so
+the thread that solves holds SIGINT for the solve (``held``), and every other thread of the
+process must block it for good (``start_deaf``, or a library's threads started within
+``held``): a press then waits for the main thread.
+"""
 
 import signal
+import threading
 
 _SIGINT = {signal.SIGINT}
 _NONE = ()
@@ -31,3 +41,11 @@ class held:  # lower case: used as ``with sigint.held():``, like a function
 
     def __exit__(self, *exc) -> None:
         signal.pthread_sigmask(signal.SIG_SETMASK, self._before)
+
+
+def start_deaf(thread: threading.Thread) -> threading.Thread:
+    """Start ``thread`` with SIGINT blocked in it for good (and in the threads it starts),
+    so that a Ctrl-C never lands in it; returns ``thread``."""
+    with held():
+        thread.start()
+    return thread

@@ -293,6 +293,28 @@ def test_ctrl_c_while_the_command_starts_is_one_line_and_status_130(tmp_path):
     )
 
 
+def threads_taking_sigint(pid: int) -> list[str]:
+    """The threads of process ``pid`` but its main one that do not block SIGINT (so that
+    the kernel may give them a Ctrl-C), as ``"pid/tid name"``, from /proc; none when the
+    process is gone. (The main thread blocks it only while OSQP solves.)"""
+    found = []
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return found
+    for task in tasks:
+        if int(task.name) == pid:
+            continue
+        try:
+            lines = (task / "status").read_text().splitlines()
+        except OSError:  # ended meanwhile
+            continue
+        fields = dict(line.split(":\t", 1) for line in lines if ":\t" in line)
+        if not int(fields["SigBlk"], 16) & (1 << (signal.SIGINT - 1)):
+            found.append(f"{pid}/{task.name} {fields['Name']}")
+    return found
+
+
 def test_the_threads_a_command_starts_as_it_imports_do_not_take_a_ctrl_c(tmp_path):
     """The console script imports the CLI with SIGINT blocked, so the threads started then
     (OpenBLAS's pool, on a machine of more than one core) inherit the block and the
@@ -303,12 +325,4 @@ def test_the_threads_a_command_starts_as_it_imports_do_not_take_a_ctrl_c(tmp_pat
     with processes.started(argv, **quiet) as process:
         time.sleep(3.0)  # imported and stepping (the run takes several seconds)
         assert process.poll() is None, "finished before the check: make it longer"
-        tasks = Path(f"/proc/{process.pid}/task")
-        blocked = {}
-        for task in tasks.iterdir():
-            fields = dict(
-                line.split(":\t", 1) for line in (task / "status").read_text().splitlines()
-            )
-            blocked[int(task.name)] = int(fields["SigBlk"], 16) & (1 << (signal.SIGINT - 1))
-    del blocked[process.pid]  # the main thread: blocked only while OSQP solves
-    assert all(blocked.values()), blocked
+        assert threads_taking_sigint(process.pid) == []

@@ -2,7 +2,9 @@
 virtual Crazyflies served here, over cflib's ``udp://`` driver (issue 17)."""
 
 import json
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +15,7 @@ pytest.importorskip("cflib")
 from sims.scenario import load_scenario
 from sims.virtual_crazyflie import DroneFaults, VirtualDroneSpec, VirtualSwarm
 from tests import processes
+from tests.test_cli_interrupts import threads_taking_sigint
 from tests.test_crazyflie_virtual import free_udp_ports
 
 pytestmark = pytest.mark.timeout(90)
@@ -37,18 +40,29 @@ def swarm_file(tmp_path, scenario: str, ports) -> Path:
 
 
 def fly(tmp_path, scenario, path, *extra, timeout=80):
+    """``fly`` as the console script runs it (``python -m sims.console``): its result, its
+    metrics (None when none were written) and the threads of it, sampled from /proc every
+    0.1 s, that do not block SIGINT but its main one."""
     out = tmp_path / "fly.json"
-    argv = [sys.executable, "-m", "sims.cli", "fly", scenario, "--crazyflies", str(path)]
+    argv = [sys.executable, "-m", "sims.console", "fly", scenario, "--crazyflies", str(path)]
     argv += ["--json", str(out), "--cache", str(tmp_path / "cache"), *extra]
-    done = processes.run(argv, timeout=timeout, cwd=ROOT)
-    return done, (json.loads(out.read_text()) if out.exists() else None)
+    pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
+    taking: set[str] = set()
+    with processes.started(argv, cwd=ROOT, **pipes) as proc:
+        end = time.monotonic() + timeout
+        while proc.poll() is None and time.monotonic() < end:
+            taking.update(threads_taking_sigint(proc.pid))
+            time.sleep(0.1)
+        stdout, stderr = proc.communicate(timeout=max(end - time.monotonic(), 1.0))
+    done = subprocess.CompletedProcess(argv, proc.returncode, stdout, stderr)
+    return done, (json.loads(out.read_text()) if out.exists() else None), sorted(taking)
 
 
 def test_swap4_flies_end_to_end_against_four_virtual_crazyflies(tmp_path):
     ports = free_udp_ports(4)
     path = swarm_file(tmp_path, "swap4", ports)
     with VirtualSwarm([VirtualDroneSpec(p, (0.5 * i, 0.0)) for i, p in enumerate(ports)]) as vs:
-        done, metrics = fly(tmp_path, "swap4", path, "--plot", str(tmp_path / "tracks.png"))
+        done, metrics, taking = fly(tmp_path, "swap4", path, "--plot", str(tmp_path / "tracks.png"))
         virtual = vs.summary()
         distances = vs.min_distances()
     assert done.returncode == 0, done.stderr
@@ -73,6 +87,9 @@ def test_swap4_flies_end_to_end_against_four_virtual_crazyflies(tmp_path):
     final = np.array([d["position_m"][:2] for d in virtual])
     assert np.linalg.norm(final - goals, axis=1).max() < 0.2
     assert (tmp_path / "tracks.png").stat().st_size > 0
+    # cflib's threads and the flight's block SIGINT: a Ctrl-C goes to the main thread,
+    # never to OSQP's handler while an agent solves there
+    assert taking == []
 
 
 def test_a_dropped_link_is_left_to_the_firmware_and_the_others_keep_clear_and_land(tmp_path):
@@ -85,7 +102,7 @@ def test_a_dropped_link_is_left_to_the_firmware_and_the_others_keep_clear_and_la
         for i, p in enumerate(ports)
     ]
     with VirtualSwarm(specs) as vs:
-        done, metrics = fly(tmp_path, "swap4", path)
+        done, metrics, _ = fly(tmp_path, "swap4", path)
         virtual = vs.summary()
         dropped = vs.drones[2].first_event("link_dropped")
         after = vs.min_distances(after=dropped)

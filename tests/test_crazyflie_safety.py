@@ -28,7 +28,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def start_fly(tmp_path, path, *extra):
-    argv = [sys.executable, "-m", "sims.cli", "fly", "narrow_passage", "--crazyflies", str(path)]
+    """``fly narrow_passage`` as the console script runs it (``python -m sims.console``:
+    no thread but the main one takes the Ctrl-C these tests send)."""
+    argv = [sys.executable, "-m", "sims.console", "fly", "narrow_passage"]
+    argv += ["--crazyflies", str(path)]
     argv += ["--cache", str(tmp_path / "cache"), *extra]
     pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
     return processes.started(argv, cwd=ROOT, **pipes)

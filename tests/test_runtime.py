@@ -1,7 +1,9 @@
 """The asynchronous runtime on the in-process transport (virtual clock): alignment by time
 stamps, stale drop, silent neighbours as obstacles, faults, failed steps, deadline misses."""
 
+import logging
 import shutil
+import signal
 import sys
 import threading
 import time
@@ -118,6 +120,42 @@ def test_stale_plans_are_dropped_and_a_silent_neighbour_is_an_inflated_obstacle(
     other.publish(topic("t", "plan", 1), _line_plan(1, 0, -1.0, 0.2, [0]).to_bytes())
     agent.gather(1.5, 7)
     assert agent.heard[1].stamp == 0.0
+
+
+def test_a_step_that_starts_late_uses_a_plan_stamped_after_its_scheduled_time():
+    """The future-stamp check compares a plan's stamp with my clock as I read the plans,
+    not with the step's scheduled time: a step scheduled at 0.4 s that starts at 1.0 s (a
+    loaded machine) reads a correct plan stamped at 1.0 s, and uses it (before, refused)."""
+    scenario, net, agent, other = _agent_with_neighbour()
+    cfg = scenario.controller
+    net.advance(1.0)
+    plan = _line_plan(1, 5, 1.0, cfg.mpc.dt, np.arange(cfg.mpc.horizon + 1))
+    other.publish(topic("t", "plan", 1), plan.to_bytes())
+    fresh, silent = agent.gather(0.4, 2)
+    assert agent.heard[1].stamp == 1.0
+    assert len(fresh) == 1 and not silent
+
+
+def test_future_stamped_plans_are_logged_when_their_refusal_starts_and_ends(caplog):
+    """Refused at every step while they last, they are logged once as the refusals start
+    and once as they end, with the count (before: a line every period)."""
+    scenario, net, agent, other = _agent_with_neighbour()
+    cfg = scenario.controller
+    dt, rows = cfg.mpc.dt, np.arange(cfg.mpc.horizon + 1)
+    key = topic("t", "plan", 1)
+    ahead = [100.0] * 5 + [0.0] * 3 + [100.0] * 2  # seconds the stamps are ahead of my clock
+    with caplog.at_level(logging.WARNING, logger="sqp_formation.runtime.agent"):
+        for k, offset in enumerate(ahead):
+            t = 0.2 * k
+            net.advance(t)
+            other.publish(key, _line_plan(1, k, t + offset, dt, rows).to_bytes())
+            agent.gather(t, k)
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 3, lines
+    assert "sqp/t/plan/1 stamped 100 s" in lines[0] and "refused" in lines[0]
+    assert "plans of robot 1 accepted again after 5 of my steps" in lines[1]
+    assert "sqp/t/plan/1 stamped 101.6 s" in lines[2]
+    assert agent.heard[1].stamp == pytest.approx(1.4)  # the last plan not from the future
 
 
 def test_a_silent_neighbour_keeps_the_safety_margin():
@@ -328,11 +366,22 @@ class _Recording:
 
 
 def test_a_deadline_miss_flies_the_previous_plan_shifted():
+    """The overrun is flown on the previous plan's next input, published by the deadline
+    timer's thread; that thread blocks SIGINT (a Ctrl-C it took would meet OSQP's handler
+    while the main thread solves)."""
     scenario = load_scenario("swap2")
     net = InProcessNetwork(clock=time.monotonic)
     ep = _Recording(net.endpoint("agent/0"))
     ctl = _Slow(make_controller(scenario, 0), slow_call=3, sleep=0.33)
     agent = Agent(ctl, ep, 0, "t", [1], AgentConfig(period=0.2))
+    masks = []
+    fallback = agent._deadline_fallback
+
+    def recording_fallback(k):
+        masks.append(signal.pthread_sigmask(signal.SIG_BLOCK, ()))
+        fallback(k)
+
+    agent._deadline_fallback = recording_fallback
     plant = net.endpoint("world")
     start = np.array(scenario.robots[0].start)
     plant.publish(topic("t", "state", 0), StateMessage(0, time.monotonic(), start).to_bytes())
@@ -343,6 +392,7 @@ def test_a_deadline_miss_flies_the_previous_plan_shifted():
     overrun = [c for c in ep.commands if c.stamp > agent.tick_time(k_prev + 1) + 0.19]
     overrun = [c for c in overrun if c.stamp < agent.tick_time(k_prev + 1) + 0.33]
     assert overrun, "no command was published during the overrun"
+    assert masks and all(signal.SIGINT in mask for mask in masks)
     shifted = before.plan_inputs[2]
     np.testing.assert_allclose(overrun[0].command, shifted)
     assert np.array_equal(ep.commands[-1].command, np.zeros(3))  # stop on the way out

@@ -22,6 +22,7 @@ zenoh = pytest.importorskip("zenoh")
 from sqp_formation.runtime.wire import topic  # noqa: E402
 from sqp_formation.runtime.zenoh_transport import ZenohTransport, control_key  # noqa: E402
 from tests import processes  # noqa: E402
+from tests.test_cli_interrupts import threads_taking_sigint  # noqa: E402
 
 EXE = shutil.which("sqp-formation") or str(Path(sys.executable).with_name("sqp-formation"))
 
@@ -103,6 +104,33 @@ def test_launch_swap2_over_zenoh_reaches_and_leaves_no_process(tmp_path):
     assert m["messages_delivered"] > 0 and m["realised_loss"] == 0.0
     assert m["message_age_ms"]["max"] < 1000.0
     assert "deadline misses" in out
+
+
+def test_no_thread_of_a_launch_but_the_main_ones_takes_a_ctrl_c(tmp_path):
+    """Sampled from /proc every 0.1 s while ``launch swap2`` runs: every thread of the
+    launcher, the world and the agents but each process's main thread blocks SIGINT, so
+    that no Ctrl-C meets OSQP's handler while an agent solves in its main thread. Before,
+    the agents' and the world's Zenoh threads (and one thread per subscriber), the agents'
+    deadline timers and stop watcher, and the children's OpenBLAS threads (``python -m
+    sims.cli`` does not import the CLI with SIGINT blocked) took it."""
+    path = tmp_path / "m.json"
+    argv = [EXE, "launch", "swap2", "--json", str(path)]
+    pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
+    taking: set[str] = set()
+    most = 0  # processes seen at once
+    with processes.started(argv, **pipes) as p:
+        end = time.monotonic() + 240
+        while p.poll() is None and time.monotonic() < end:
+            pids = [p.pid, *processes.descendants_of(p.pid)]
+            most = max(most, len(pids))
+            for pid in pids:
+                taking.update(threads_taking_sigint(pid))
+            time.sleep(0.1)
+        _, err = p.communicate(timeout=30)
+    assert p.returncode == 0, err
+    assert json.loads(path.read_text())["reached"]
+    assert most == 4  # the launcher, the world and two agents
+    assert sorted(taking) == []
 
 
 def test_launch_with_loss_over_zenoh_counts_the_drops(tmp_path):

@@ -7,6 +7,11 @@ per drone (``stateEstimate.x/y/z``, ``stateEstimate.yaw`` in degrees and
 100 ms) and sends what ``sqp_formation.crazyflie.flight`` decides: velocity-world setpoints
 (m/s, yaw rate in degrees/s), notify-setpoint-stop, high-level take-off, land and stop. It
 implements the plant interface ``flight.Plant``; it makes no decision itself.
+
+cflib's threads (each drone's packet handler, its link driver's, its latency pings) and
+the adapter's own are started with SIGINT blocked (``sqp_formation.sigint``): the drones
+are built within ``sigint.held`` and connected and closed from threads started deaf, so a
+Ctrl-C goes to the main thread, never to OSQP's handler while it solves there.
 """
 
 import logging
@@ -20,6 +25,7 @@ import cflib.crtp
 from cflib.crazyflie.log import LogConfig
 from cflib.crazyflie.swarm import CachedCfFactory, Swarm
 
+from sqp_formation import sigint
 from sqp_formation.crazyflie.errors import ConnectError
 from sqp_formation.crazyflie.swarm_file import CrazyflieEntry
 
@@ -148,16 +154,17 @@ class CrazyflieSwarm:
         cache_dir: str | Path | None = None,
         log_period_ms: int = 20,
     ):
-        init_drivers()
         self.entries = list(entries)
         self.names = [e.name for e in self.entries]
         self.log_period_ms = int(log_period_ms)
         cache = None if cache_dir is None else str(cache_dir)
         if cache is not None:
             Path(cache).mkdir(parents=True, exist_ok=True)
-        factory = CachedCfFactory(rw_cache=cache)
-        scfs = {e.uri: factory.construct(e.uri) for e in self.entries}
-        self._swarm = Swarm(list(scfs), factory=_Prebuilt(scfs))
+        with sigint.held():  # a Crazyflie starts its packet handler's thread as it is built
+            init_drivers()
+            factory = CachedCfFactory(rw_cache=cache)
+            scfs = {e.uri: factory.construct(e.uri) for e in self.entries}
+            self._swarm = Swarm(list(scfs), factory=_Prebuilt(scfs))
         self.links = [DroneLink(e, scfs[e.uri]) for e in self.entries]
         self._connected: list[bool] = [False] * len(self.entries)
 
@@ -180,7 +187,8 @@ class CrazyflieSwarm:
         runner = threading.Thread(
             target=self._swarm.parallel, args=(open_one,), name="cf-connect", daemon=True
         )
-        runner.start()  # its per-drone threads inherit daemon, so a silent peer cannot hang us
+        # its per-drone threads inherit daemon (a silent peer cannot hang us) and the block
+        sigint.start_deaf(runner)
         deadline = time.monotonic() + timeout
         runner.join(timeout)
         while time.monotonic() < deadline and not all(
@@ -322,8 +330,7 @@ class CrazyflieSwarm:
                     log.warning("%s: closing the link failed: %s", link.entry.name, err)
 
             t = threading.Thread(target=close_one, name=f"cf-close-{link.entry.name}", daemon=True)
-            t.start()
-            threads.append(t)
+            threads.append(sigint.start_deaf(t))
         deadline = time.monotonic() + timeout
         for t in threads:
             t.join(max(deadline - time.monotonic(), 0.0))

@@ -10,7 +10,9 @@ command as a velocity-world setpoint at ``setpoint_rate`` (so the firmware's 500
 watchdog never fires), and it is the one that sends land or stop when asked. A signal
 only sets a request and wakes it (from a watcher thread: the main thread's signal
 handler only records the signal, see ``Flight.signals``), so a Ctrl-C reaches every
-drone within a setpoint period at most, whatever the main thread is doing.
+drone within a setpoint period at most, whatever the main thread is doing. Every thread but
+the main one blocks SIGINT (``sqp_formation.sigint.start_deaf``): a Ctrl-C taken by another
+thread while an agent's OSQP solves in the main thread would meet OSQP's handler instead.
 
 Safety rules.
 
@@ -41,6 +43,7 @@ from typing import Protocol
 
 import numpy as np
 
+from sqp_formation import sigint
 from sqp_formation.crazyflie.errors import PreflightError
 from sqp_formation.crazyflie.units import (
     command_to_world_velocity,
@@ -389,8 +392,7 @@ class Flight:
             while os.read(read_fd, 64):  # end of file when ``signals`` ends
                 self._take_signals()
 
-        watcher = threading.Thread(target=watch, name="cf-signals", daemon=True)
-        watcher.start()
+        watcher = sigint.start_deaf(threading.Thread(target=watch, name="cf-signals", daemon=True))
         old = {s: signal.signal(s, self._record_signal) for s in wanted}
         try:
             yield
@@ -443,8 +445,8 @@ class Flight:
     # -- the commander thread -----------------------------------------------------------
     def start_commander(self) -> None:
         """Start the thread that sends every in-flight packet."""
-        self._thread = threading.Thread(target=self._commander, name="cf-commander", daemon=True)
-        self._thread.start()
+        thread = threading.Thread(target=self._commander, name="cf-commander", daemon=True)
+        self._thread = sigint.start_deaf(thread)
 
     def stop_commander(self) -> None:
         """End the commander thread (after the landing)."""
@@ -863,7 +865,7 @@ class Flight:
                 time.sleep(0.02)
             asked.set()
 
-        threading.Thread(target=watch, name="cf-bridge-watch", daemon=True).start()
+        sigint.start_deaf(threading.Thread(target=watch, name="cf-bridge-watch", daemon=True))
         try:
             if not transport.wait_alive(wanted, timeout=timeout, stop=asked):
                 missing = sorted(k.rsplit("/", 1)[-1] for k in wanted - transport.alive())

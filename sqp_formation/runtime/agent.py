@@ -21,6 +21,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from sqp_formation import sigint
 from sqp_formation.errors import ConfigError
 from sqp_formation.messages import PlanMessage, make_message
 from sqp_formation.model import make_model
@@ -34,10 +35,11 @@ log = logging.getLogger(__name__)
 HOLD_AFTER_PERIODS = 1.5  # a neighbour's plan is overdue this many periods after the last
 
 FUTURE_STAMP_PERIODS = 1.0
-"""A neighbour's plan stamped more than this many periods after my clock's time is refused
-(logged, not used, not kept): with agreeing clocks a plan is stamped at its sender's tick,
-before it is read, so it is a wrong clock (or a stamp in other units). Kept, it would
-freeze that neighbour: its later, correct plans are older than it and never replace it."""
+"""A neighbour's plan stamped more than this many periods after my clock's time as I read
+it is refused (not used, not kept; logged when a neighbour's refusals start and when they
+end): with agreeing clocks a plan is stamped at its sender's tick, before it is read, so it
+is a wrong clock (or a stamp in other units). Kept, it would freeze that neighbour: its
+later, correct plans are older than it and never replace it."""
 
 SOLVER_TIME_FRACTION = 0.5
 """Share of the control period an agent's QP solver may take by default
@@ -256,6 +258,7 @@ class Agent:
         for key in self._plan_keys.values():
             transport.subscribe(key)
         self.heard: dict[int, Neighbour] = {}
+        self._refusing: dict[int, int] = {}  # neighbour -> my steps its plan was refused at
         self.stats = AgentStats()
         self._last_plan: tuple[int, np.ndarray, np.ndarray] | None = None  # k, states, inputs
         self._origin: float | None = None  # time of my step 0 (s)
@@ -302,7 +305,9 @@ class Agent:
     def gather(self, now: float, k: int) -> tuple[list[PlanMessage], list[Obstacle]]:
         """Fresh neighbour plans (retimed to my step ``k`` at ``now``), and as obstacles
         the silent neighbours and the coasting stops of those whose plan is overdue. A plan
-        stamped more than ``FUTURE_STAMP_PERIODS`` periods after ``now`` is refused."""
+        stamped more than ``FUTURE_STAMP_PERIODS`` periods after my clock as it is read
+        (``transport.now()``: later than ``now``, the step's scheduled time, in a step that
+        started late) is refused."""
         ahead = FUTURE_STAMP_PERIODS * self.config.period
         for j, key in self._plan_keys.items():
             got = self.transport.latest(key)
@@ -313,17 +318,11 @@ class Agent:
             except ValueError as err:
                 log.warning("robot %d: bad plan on %s: %s", self.robot, key, err)
                 continue
-            if message.time > now + ahead:
-                log.warning(
-                    "robot %d: plan on %s stamped %.6g s, more than %g s after my clock's %.6g s:"
-                    " refused",
-                    self.robot,
-                    key,
-                    message.time,
-                    ahead,
-                    now,
-                )
+            clock = self.transport.now()
+            if message.time > clock + ahead:
+                self._refuse(j, key, message.time, clock, ahead)
                 continue
+            self._refusals_end(j)
             old = self.heard.get(j)
             if old is None or message.time > old.stamp:
                 self.heard[j] = Neighbour(message, message.time, got[1])
@@ -370,6 +369,32 @@ class Agent:
                 )
             )
         return fresh, silent
+
+    def _refuse(self, j: int, key: str, stamp: float, clock: float, ahead: float) -> None:
+        """Count neighbour ``j``'s plan (on ``key``, stamped ``stamp``) refused at my
+        clock's ``clock`` (s); the first refusal of a run of them is logged."""
+        if j not in self._refusing:
+            log.warning(
+                "robot %d: plan on %s stamped %.6g s, more than %g s after my clock's %.6g s:"
+                " refused, and its next ones until one is not",
+                self.robot,
+                key,
+                stamp,
+                ahead,
+                clock,
+            )
+        self._refusing[j] = self._refusing.get(j, 0) + 1
+
+    def _refusals_end(self, j: int) -> None:
+        """Neighbour ``j``'s plan is not from the future: log the end of its refusals."""
+        refused = self._refusing.pop(j, 0)
+        if refused:
+            log.warning(
+                "robot %d: plans of robot %d accepted again after %d of my steps refused them",
+                self.robot,
+                j,
+                refused,
+            )
 
     def step_once(self, now: float | None = None) -> np.ndarray | None:
         """Read, step, publish at time ``now`` (s; the transport's clock by default).
@@ -591,7 +616,7 @@ class Agent:
                     args=(k_before + 1,),
                 )
                 timer.daemon = True
-                timer.start()
+                sigint.start_deaf(timer)  # a Ctrl-C is the main thread's (sigint)
                 try:
                     self.step_once(next_tick)
                 finally:

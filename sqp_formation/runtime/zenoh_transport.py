@@ -9,6 +9,12 @@ control messages travel on ``sqp/<swarm>/ctl/<name>`` (``start``: the run's t0; 
 
 An open session with a Python callback keeps its process alive: ``close`` (idempotent)
 must run in ``finally``; the class is a context manager.
+
+Every call into zenoh is made with SIGINT held (``sigint.held``): the threads zenoh starts
+then (its runtimes' workers when the session opens, one thread per Python callback when a
+subscriber is declared, more as links come up) inherit the block, so a Ctrl-C never lands
+in one of them while OSQP solves in the main thread (``sqp_formation.sigint``). A press
+during the opening (at most ``connect_timeout``) waits for it.
 """
 
 import json
@@ -19,6 +25,7 @@ from collections.abc import Callable, Iterable
 
 import zenoh
 
+from sqp_formation import sigint
 from sqp_formation.errors import ConfigError
 from sqp_formation.runtime.faults import FaultConfig
 from sqp_formation.runtime.transport import Inbox
@@ -126,7 +133,8 @@ class ZenohTransport:
         self._alive_sub = None
         self._closed = False
         try:
-            self.session = zenoh.open(make_config(listen, connect, connect_timeout))
+            with sigint.held():
+                self.session = zenoh.open(make_config(listen, connect, connect_timeout))
         except zenoh.ZError as err:
             where = ", ".join(connect) if connect else ", ".join(listen)
             reason = str(err).split(" at ")[0].splitlines()[0]
@@ -136,13 +144,14 @@ class ZenohTransport:
     # -- Transport ---------------------------------------------------------------------
     def publish(self, key: str, payload: bytes) -> None:
         """Send ``payload`` on ``key`` (a publisher per key, declared on first use)."""
-        with self._lock:
-            if self._closed:
-                return
-            pub = self._publishers.get(key)
-            if pub is None:
-                pub = self._publishers[key] = self.session.declare_publisher(key)
-        pub.put(bytes(payload))
+        with sigint.held():
+            with self._lock:
+                if self._closed:
+                    return
+                pub = self._publishers.get(key)
+                if pub is None:
+                    pub = self._publishers[key] = self.session.declare_publisher(key)
+            pub.put(bytes(payload))
 
     def latest(self, key: str) -> tuple[bytes, float] | None:
         """The latest payload delivered on ``key`` and its delivery time (s), or None."""
@@ -150,7 +159,7 @@ class ZenohTransport:
 
     def subscribe(self, key_expr: str) -> None:
         """Receive every key matching ``key_expr``, keeping the latest per key."""
-        with self._lock:
+        with sigint.held(), self._lock:
             if self._closed:
                 return
             self._subscribers.append(self.session.declare_subscriber(key_expr, self._on_sample))
@@ -165,11 +174,11 @@ class ZenohTransport:
     # -- liveliness and mesh -----------------------------------------------------------
     def declare_alive(self, key: str) -> None:
         """Declare the liveliness token ``key`` (gone when this session closes or dies)."""
-        with self._lock:
+        with sigint.held(), self._lock:
             self._tokens.append(self.session.liveliness().declare_token(key))
 
     def _watch(self) -> None:
-        with self._lock:
+        with sigint.held(), self._lock:
             if self._alive_sub is None and not self._closed:
                 self._alive_sub = self.session.liveliness().declare_subscriber(
                     "sqp/**", self._on_alive, history=True
@@ -204,7 +213,7 @@ class ZenohTransport:
 
     def peers(self) -> int:
         """Number of Zenoh peers this session is directly connected to."""
-        with self._lock:
+        with sigint.held(), self._lock:
             if self._closed:
                 return 0
             return len(list(self.session.info.peers_zid()))
@@ -223,20 +232,22 @@ class ZenohTransport:
 
     # -- shutdown ----------------------------------------------------------------------
     def close(self) -> None:
-        """Undeclare everything and close the session; idempotent."""
-        with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-            entities = [*self._tokens, *self._subscribers, *self._publishers.values()]
-            if self._alive_sub is not None:
-                entities.append(self._alive_sub)
-        for e in entities:
-            try:
-                e.undeclare()
-            except Exception:  # the session may be failing already; close it anyway
-                pass
-        self.session.close()
+        """Undeclare everything and close the session; idempotent. A Ctrl-C meanwhile
+        waits until the session is closed."""
+        with sigint.held():
+            with self._lock:
+                if self._closed:
+                    return
+                self._closed = True
+                entities = [*self._tokens, *self._subscribers, *self._publishers.values()]
+                if self._alive_sub is not None:
+                    entities.append(self._alive_sub)
+            for e in entities:
+                try:
+                    e.undeclare()
+                except Exception:  # the session may be failing already; close it anyway
+                    pass
+            self.session.close()
 
     def __enter__(self) -> "ZenohTransport":
         return self

@@ -9,18 +9,30 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sims import json_out
 from sims.interrupts import interrupted
 from sims.metrics import run_metrics, summarise_runs
-from sims.output_dirs import check_output_dir
+from sims.output_dirs import check_output_dir, output_dir, output_file
 from sims.scenario import MAX_SEEDS, builtin_names, load_scenario
 from sqp_formation.errors import ConfigError, SqpFormationError
 
+if TYPE_CHECKING:
+    from sims.run_log import RunLog
+
 
 class _Parser(argparse.ArgumentParser):
+    """Errors in one line; the output paths of every command (``OUTPUT_PATHS``) checked as
+    given, before ``Path`` normalises them."""
+
     def error(self, message):  # one line, exit status 2
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+    def add_argument(self, *names, **kwargs):
+        if kwargs.get("type") is Path:  # also the options other modules register
+            kwargs["type"] = next((OUTPUT_PATHS[n] for n in names if n in OUTPUT_PATHS), Path)
+        return super().add_argument(*names, **kwargs)
 
 
 def _int_list(text: str) -> list[int]:
@@ -208,6 +220,15 @@ OUTPUT_FILES = (
 )
 """The options that name a file a command writes (when it has them)."""
 
+OUTPUT_PATHS = {
+    **{f"--{name.replace('_', '-')}": output_file for name in OUTPUT_FILES},
+    "--results": output_file,  # sweep's and tune's CSV
+    "--out": output_dir,  # report's and tune's directory
+    "--cache": output_dir,  # fly's cflib cache
+}
+"""The argparse type of each output path option declared ``type=Path``: refuses an empty
+name, and a file name that ends in ``/`` (``sims.output_dirs.output_file``)."""
+
 FIGURES = ("plot", "distance_plot", "formation_plot", "graph_plot")
 """Those written by matplotlib's ``savefig``, whose format is the file's suffix."""
 
@@ -333,9 +354,6 @@ def _load(args, robots=None, horizon=None, instance=None):
 
 
 def _run(args) -> int:
-    from sims.noise import ProcessNoise
-    from sims.simulator import simulate
-
     if not 1 <= args.seeds <= MAX_SEEDS:
         raise ConfigError("seeds", f"must be 1..{MAX_SEEDS}, got {args.seeds}")
     if args.workers < 1:
@@ -346,33 +364,30 @@ def _run(args) -> int:
     else:
         scenarios = [_load(args, robots=args.robots)] * len(seeds)
     factory = _controller_factory(args.controller)
-    runs, first_log = [], None
-    logs = []
-    for seed, scenario in zip(seeds, scenarios, strict=True):
-        noise = ProcessNoise(args.noise, seed)
-        started = time.perf_counter()
-        log = simulate(scenario, controller_factory=factory, noise=noise, workers=args.workers)
-        wall = time.perf_counter() - started
-        metrics = run_metrics(log, scenario.controller.mpc.input_weight)
-        simulated = log.times[-1] if len(log.times) > 1 else None
-        metrics["workers"] = args.workers
-        metrics["wall_time_s"] = wall  # the simulation alone (no loading, metrics, plots)
-        metrics["wall_per_simulated_s"] = None if simulated is None else wall / simulated
-        metrics["controller"] = args.controller
-        if args.controller != "qp":  # its own solver: SLSQP, or the BVC projection
-            metrics["solver"] = {"reference": "slsqp", "bvc": "projection"}[args.controller]
-        runs.append(metrics)
-        logs.append(log)
-        first_log = first_log or log
-        _print_run(metrics, seeded=args.seeds > 1)
+    # with --seeds and --json the file holds every finished seed, as a sweep's CSV does
+    each_seed = args.json is not None and args.seeds > 1 and json_out.rewritable(args.json)
+    runs, logs, written = [], [], 0
+    try:
+        for seed, scenario in zip(seeds, scenarios, strict=True):
+            log, metrics = _seed_run(args, scenario, seed, factory)
+            logs.append(log)
+            runs.append(metrics)
+            if each_seed:  # a press during the write waits for its end
+                json_out.rewrite(args.json, _seeds_record(runs, args.seeds))
+                written = len(runs)
+            _print_run(metrics, seeded=args.seeds > 1)
+    except KeyboardInterrupt:
+        if not each_seed:
+            raise
+        where = f"in {args.json}" if written else f"{args.json} not written"
+        return interrupted(
+            f"sqp-formation: run interrupted; {written} of {args.seeds} seeds finished, {where}"
+        )
+    first_log = logs[0]
     if args.seeds > 1:
-        summary = summarise_runs(runs)
-        _print_summary(summary)
-        output = {"runs": runs, "summary": summary}
-    else:
-        output = runs[0]
-    if args.json:
-        json_out.write(args.json, output)
+        _print_summary(summarise_runs(runs))
+    if args.json and not each_seed:
+        json_out.write(args.json, _seeds_record(runs, args.seeds) if args.seeds > 1 else runs[0])
     if first_log.formation:
         from sims import formation_plots
 
@@ -406,6 +421,36 @@ def _run(args) -> int:
         if args.animate:
             plots.animate(first_log, str(args.animate))
     return 0
+
+
+def _seed_run(args, scenario, seed: int, factory) -> tuple["RunLog", dict]:
+    """``run``'s closed loop with the noise of ``seed``: its ``RunLog`` and its metrics
+    (``run_metrics`` and the command's own: workers, wall time in s, controller)."""
+    from sims.noise import ProcessNoise
+    from sims.simulator import simulate
+
+    noise = ProcessNoise(args.noise, seed)
+    started = time.perf_counter()
+    log = simulate(scenario, controller_factory=factory, noise=noise, workers=args.workers)
+    wall = time.perf_counter() - started
+    metrics = run_metrics(log, scenario.controller.mpc.input_weight)
+    simulated = log.times[-1] if len(log.times) > 1 else None
+    metrics["workers"] = args.workers
+    metrics["wall_time_s"] = wall  # the simulation alone (no loading, metrics, plots)
+    metrics["wall_per_simulated_s"] = None if simulated is None else wall / simulated
+    metrics["controller"] = args.controller
+    if args.controller != "qp":  # its own solver: SLSQP, or the BVC projection
+        metrics["solver"] = {"reference": "slsqp", "bvc": "projection"}[args.controller]
+    return log, metrics
+
+
+def _seeds_record(runs: list[dict], seeds: int) -> dict:
+    """``run --seeds``'s JSON: the runs finished and their summary, and while fewer than
+    ``seeds`` are (interrupted, or still running) ``partial``: how many of how many."""
+    record = {"runs": runs, "summary": summarise_runs(runs)}
+    if len(runs) < seeds:
+        record["partial"] = {"seeds_finished": len(runs), "seeds": seeds}
+    return record
 
 
 def _controller_factory(name: str):
@@ -619,7 +664,7 @@ def _bench_against(args) -> int:
 
 
 def _sweep(args) -> int:
-    from sims.sweep import run_sweep
+    from sims.sweep import check_runner, run_sweep
     from sims.sweep_spec import load_sweep, parse_sweep
 
     flags = {
@@ -643,14 +688,7 @@ def _sweep(args) -> int:
         sweep = parse_sweep({"name": "sweep", "grid": [grid]})
     else:
         raise ConfigError("sweep", "give a sweep file (or full / quick) or grid flags")
-    if args.workers is not None and args.workers < 1:
-        raise ConfigError("workers", f"must be >= 1, got {args.workers}")
-    if args.workers is not None and args.scheduler is not None:
-        raise ConfigError("workers", "--workers and --scheduler contradict each other")
-    if args.scheduler is not None and "://" not in args.scheduler:
-        raise ConfigError(
-            "scheduler", f"expected an address like tcp://HOST:PORT, got {args.scheduler!r}"
-        )
+    check_runner(args.workers, args.scheduler)
     results = args.results or Path("out/sweeps") / f"{sweep.name}.csv"
     try:
         outcome = run_sweep(

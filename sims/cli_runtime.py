@@ -859,6 +859,24 @@ def fault_markdown(cells: list[dict]) -> str:
     return head + "\n".join(lines) + "\n"
 
 
+def _faults_record(rows: list[dict], runs: int) -> dict:
+    """``faults``'s JSON: the table's cells and the runs finished, and while fewer than
+    ``runs`` are (interrupted, or still running) ``partial``: how many of how many."""
+    record = {"cells": fault_table(rows), "runs": rows}
+    if len(rows) < runs:
+        record["partial"] = {"runs_finished": len(rows), "runs": runs}
+    return record
+
+
+def _collect(results, rows: list[dict], runs: int, path: Path | None) -> None:
+    """Append each of ``results`` (the runs' metrics, in order) to ``rows``; with ``path``,
+    rewrite it after each (``json_out.rewrite``: whole at every moment)."""
+    for row in results:
+        rows.append(row)
+        if path is not None:
+            json_out.rewrite(path, _faults_record(rows, runs))
+
+
 def _faults(args) -> int:
     """``sqp-formation faults``: the fault table from the in-process transport."""
     from sims.scenario import load_scenario
@@ -890,19 +908,32 @@ def _faults(args) -> int:
         for delay in delays
         for seed in range(args.seeds)
     ]
+    # with --json the file holds every finished run, as run --seeds's does
+    each_run = args.json is not None and len(jobs) > 1 and json_out.rewritable(args.json)
     wall = time.perf_counter()
-    if args.workers == 1:
-        rows = [fault_trial(*job) for job in jobs]
-    else:
-        with worker_pool(args.workers) as pool:  # not pool.map: see worker_pool
-            futures = [pool.submit(fault_trial, *job) for job in jobs]
-            rows = [future.result() for future in futures]
+    rows: list[dict] = []
+    try:
+        if args.workers == 1:
+            results = (fault_trial(*job) for job in jobs)
+            _collect(results, rows, len(jobs), args.json if each_run else None)
+        else:
+            with worker_pool(args.workers) as pool:  # not pool.map: see worker_pool
+                futures = [pool.submit(fault_trial, *job) for job in jobs]
+                results = (future.result() for future in futures)
+                _collect(results, rows, len(jobs), args.json if each_run else None)
+    except KeyboardInterrupt:
+        if not each_run:
+            raise
+        where = f"in {args.json}" if rows else f"{args.json} not written"
+        return interrupted(
+            f"sqp-formation: faults interrupted; {len(rows)} of {len(jobs)} runs finished, {where}"
+        )
     cells = fault_table(rows)
     text = fault_markdown(cells)
     print(text, end="")
     print(f"{len(rows)} runs in {time.perf_counter() - wall:.0f} s")
-    if args.json:
-        json_out.write(args.json, {"cells": cells, "runs": rows})
+    if args.json and not each_run:
+        json_out.write(args.json, _faults_record(rows, len(jobs)))
     if args.markdown:
         args.markdown.write_text(text)
     return 0

@@ -76,7 +76,7 @@ def run_tune(args) -> int:
     args : the parsed ``tune`` arguments
     """
     from sims.report_rows import load_rows
-    from sims.sweep import run_sweep
+    from sims.sweep import check_runner, run_sweep
     from sims.tune import (
         DEFAULT_TOLERANCE_MM,
         build_report,
@@ -90,14 +90,7 @@ def run_tune(args) -> int:
     tolerance = DEFAULT_TOLERANCE_MM if args.tolerance is None else args.tolerance
     if not tolerance >= 0:
         raise ConfigError("--tolerance", f"must be >= 0 mm, got {args.tolerance}")
-    if args.workers is not None and args.workers < 1:
-        raise ConfigError("--workers", f"must be >= 1, got {args.workers}")
-    if args.workers is not None and args.scheduler is not None:
-        raise ConfigError("--workers", "--workers and --scheduler contradict each other")
-    if args.scheduler is not None and "://" not in args.scheduler:
-        raise ConfigError(
-            "--scheduler", f"expected an address like tcp://HOST:PORT, got {args.scheduler!r}"
-        )
+    check_runner(args.workers, args.scheduler, prefix="--")
     if args.sweep is not None:
         from sims.sweep_spec import load_sweep
 

@@ -10,9 +10,13 @@ earlier revisions, with the bare tokens, still read with ``json.loads``.
 
 import json
 import math
+import os
+import stat
 from pathlib import Path
 
 import numpy as np
+
+from sqp_formation import sigint
 
 
 def finite_or_null(value):
@@ -46,3 +50,28 @@ def write(path: Path, data, indent: int | None = 2) -> None:
         Path(path).write_text(text)
     except OSError as err:
         raise OSError(err.errno, err.strerror, str(path)) from None
+
+
+def rewritable(path: Path) -> bool:
+    """Whether ``path`` can be written again and again, each time one whole document: it
+    is missing or a regular file (a link is followed), not a pipe such as ``/dev/stdout``
+    read by another program."""
+    try:
+        return stat.S_ISREG(os.stat(path).st_mode)
+    except FileNotFoundError:
+        return True
+
+
+def rewrite(path: Path, data, indent: int | None = 2) -> None:
+    """``write`` to a file beside ``path``, then renamed over it, with Ctrl-C held
+    (``sqp_formation.sigint.held``): a file rewritten as results come in is always one
+    whole document, the old or the new, even if the process is killed meanwhile (the
+    rename is atomic), and a press raises ``KeyboardInterrupt`` once it is done."""
+    path = Path(os.path.realpath(path))  # a link keeps pointing at the file
+    partial = path.with_name(f".{path.name}.partial")
+    with sigint.held():
+        write(partial, data, indent)
+        try:
+            os.replace(partial, path)
+        except OSError as err:
+            raise OSError(err.errno, err.strerror, str(path)) from None

@@ -1,6 +1,8 @@
 """Output directories a command writes into, checked before anything runs, and what keeps
-a path from being made."""
+a path from being made; the command-line types of output paths."""
 
+import argparse
+import os
 from pathlib import Path
 
 from sqp_formation.errors import ConfigError
@@ -30,3 +32,25 @@ def check_output_dir(option: str, path: Path) -> None:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ConfigError(option, f"{path}: cannot be made ({err.strerror or err})") from None
+
+
+def output_file(text: str) -> Path:
+    """``type=`` of an option that names a file a command writes, e.g. ``--json``.
+
+    ``Path`` would read ``''`` as ``.`` and drop a final ``/`` (``x.json/`` as
+    ``x.json``): a text whose last part is empty, ``.`` or ``..`` names no file and is
+    refused with ``argparse.ArgumentTypeError``, which argparse reports naming the option.
+    """
+    if os.path.basename(text) in ("", ".", ".."):
+        shown = "an empty name" if not text else f"{text!r} (names a directory)"
+        raise argparse.ArgumentTypeError(f"needs a file name, got {shown}")
+    return Path(text)
+
+
+def output_dir(text: str) -> Path:
+    """``type=`` of an option that names a directory a command writes into, e.g.
+    ``--out``: an empty text (which ``Path`` reads as ``.``) is refused as in
+    ``output_file``; give ``.`` for the current directory."""
+    if not text:
+        raise argparse.ArgumentTypeError("needs a directory, got an empty name (give . for here)")
+    return Path(text)

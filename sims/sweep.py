@@ -310,6 +310,26 @@ def pending_trials(sweep: Sweep, results: ResultsFile, retry_failed: bool = Fals
     return [todo[i] for i in order]
 
 
+def check_runner(workers: int | None, scheduler: str | None, prefix: str = "") -> None:
+    """Refuse, as a ``ConfigError`` naming the option, ``workers`` below 1, ``workers``
+    with ``scheduler`` and a ``scheduler`` that is no address (``run_sweep``'s arguments).
+
+    Parameters
+    ----------
+    workers, scheduler : the ``--workers`` and ``--scheduler`` options (None: not given)
+    prefix : put before the option's name in the error: ``"--"`` where a command names
+        its options so (``tune``), ``""`` elsewhere (``sweep``)
+    """
+    if workers is not None and workers < 1:
+        raise ConfigError(f"{prefix}workers", f"must be >= 1, got {workers}")
+    if workers is not None and scheduler is not None:
+        raise ConfigError(f"{prefix}workers", "--workers and --scheduler contradict each other")
+    if scheduler is not None and "://" not in scheduler:
+        raise ConfigError(
+            f"{prefix}scheduler", f"expected an address like tcp://HOST:PORT, got {scheduler!r}"
+        )
+
+
 def run_sweep(
     sweep: Sweep,
     results_path: Path,

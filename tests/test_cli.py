@@ -114,7 +114,6 @@ def test_bad_option_is_one_line_exit_2():
     [
         (["run", "single", "--horizon", "5", "--json", "{tmp}/missing/m.json"], "json"),
         (["run", "single", "--horizon", "5", "--plot", "{tmp}/a.txt"], "plot"),
-        (["run", "single", "--horizon", "5", "--plot", ""], "plot"),
         (["compare", "single", "--horizon", "5", "--plot", "{tmp}/c.xyz"], "plot"),
         (["agent", "--id", "0", "swap2", "--stats", "/proc/x.json"], "stats"),
         (["world", "swap2", "--trace", "{tmp}/missing/w.npz"], "trace"),
@@ -123,7 +122,8 @@ def test_bad_option_is_one_line_exit_2():
 )
 def test_an_output_file_that_cannot_be_written_is_refused_before_the_run(tmp_path, args, option):
     """A flight or a world with its agents must not end by losing its results to a typo in a
-    path (the agent used to hang on an unwritable --stats; world and fly wrote last)."""
+    path (the agent used to hang on an unwritable --stats; world and fly wrote last). An
+    empty name or one ending in ``/``: tests/test_cli_paths.py."""
     out = cli(*[a.replace("{tmp}", str(tmp_path)) for a in args], cwd=tmp_path)
     line = error_line(out)
     assert line.startswith(f"sqp-formation: error: {option}:"), out.stderr

@@ -75,3 +75,23 @@ def test_write_ends_with_a_newline(tmp_path):
     path = tmp_path / "out.json"
     json_out.write(path, {"a": math.nan})
     assert path.read_text() == '{\n  "a": null\n}\n'
+
+
+def test_rewrite_replaces_the_whole_file_and_keeps_a_link(tmp_path):
+    """``rewrite`` writes beside the file and renames over it: the file is one document at
+    every moment, no temporary file is left, and a link to the file stays a link."""
+    target = tmp_path / "runs.json"
+    link = tmp_path / "latest.json"
+    target.write_text("{}\n")
+    link.symlink_to(target)
+    for n in range(3):
+        json_out.rewrite(link, {"runs": list(range(n))})
+        assert _strict(target.read_text()) == {"runs": list(range(n))}
+    assert link.is_symlink()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["latest.json", "runs.json"]
+
+
+def test_rewrite_of_an_unwritable_place_names_the_file(tmp_path):
+    missing = tmp_path / "missing" / "runs.json"
+    with pytest.raises(OSError, match=r"runs\.json"):
+        json_out.rewrite(missing, {"runs": []})

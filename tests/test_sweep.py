@@ -289,6 +289,53 @@ def test_unreachable_scheduler_is_a_one_line_error(tmp_path, capsys):
     assert "scheduler" in capsys.readouterr().err
 
 
+RUNNER_ERRORS = [
+    ((0, None), "workers: must be >= 1, got 0"),
+    ((2, "tcp://127.0.0.1:1"), "workers: --workers and --scheduler contradict each other"),
+    (
+        (None, "127.0.0.1:1"),
+        "scheduler: expected an address like tcp://HOST:PORT, got '127.0.0.1:1'",
+    ),
+]
+
+
+@pytest.mark.parametrize("prefix", ["", "--"])
+def test_check_runner_refuses_bad_workers_and_scheduler_naming_the_option(prefix):
+    from sims.sweep import check_runner
+
+    for workers, scheduler in [(None, None), (2, None), (None, "tcp://127.0.0.1:8786")]:
+        check_runner(workers, scheduler, prefix=prefix)
+    for (workers, scheduler), message in RUNNER_ERRORS:
+        with pytest.raises(ConfigError) as err:
+            check_runner(workers, scheduler, prefix=prefix)
+        assert str(err.value) == prefix + message
+
+
+@pytest.mark.parametrize(
+    "argv, prefix",
+    [
+        (["sweep", "--scenarios", "swap2", "--methods", "full", "--horizons", "10"], ""),
+        (["tune", "swap2", "--vary", "solver.eps_rel=1e-3"], "--"),
+    ],
+    ids=["sweep", "tune"],
+)
+def test_sweep_and_tune_check_workers_and_scheduler_by_the_one_check(
+    argv, prefix, tmp_path, capsys, monkeypatch
+):
+    """One check for both commands (they had a copy each), in their own option style."""
+    seen = []
+
+    def check(workers, scheduler, prefix=""):
+        seen.append((workers, scheduler, prefix))
+        raise ConfigError("checked", "by sims.sweep.check_runner")
+
+    monkeypatch.setattr(sweep_mod, "check_runner", check)
+    assert main([*argv, "--workers", "3", "--results", str(tmp_path / "r.csv")]) == 2
+    assert seen == [(3, None, prefix)]
+    assert capsys.readouterr().err == "sqp-formation: error: checked: by sims.sweep.check_runner\n"
+    assert list(tmp_path.iterdir()) == []  # before anything is written
+
+
 # -- the settings axis (issue 19) ------------------------------------------------------------
 SET_GRID = {
     "scenarios": ["swap2"],

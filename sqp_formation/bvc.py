@@ -394,29 +394,45 @@ def _largest_excess(points: np.ndarray, normals: np.ndarray, offsets: np.ndarray
     return out
 
 
+def _candidates(
+    goals: np.ndarray, normals: np.ndarray, offsets: np.ndarray, corners: np.ndarray
+) -> np.ndarray:
+    """The points (G, 1 + K + P, 2) a goal's nearest point of the cell is among: per goal
+    of ``goals`` (G, 2), the goal itself, its feet on the K face lines (``normals`` (K, 2),
+    ``offsets`` (K,)) and the P ``corners`` (P, 2), in that order (m)."""
+    K = normals.shape[0]
+    along = (normals[None] @ goals[:, :, None])[..., 0]  # normals @ goal, (G, K)
+    points = np.empty((goals.shape[0], 1 + K + corners.shape[0], 2))
+    points[:, 0] = goals
+    points[:, 1 : 1 + K] = goals[:, None] - (along - offsets)[:, :, None] * normals
+    points[:, 1 + K :] = corners
+    return points
+
+
+def _nearest_feasible(goals: np.ndarray, points: np.ndarray, feasible: np.ndarray):
+    """Per goal of ``goals`` (G, 2): the index of its nearest feasible candidate among
+    ``points`` (G, C, 2) (``feasible`` (G, C)), the first of equals, and the distances
+    (G, C) (m), inf where infeasible (all inf: index 0)."""
+    away = points - goals[:, None]
+    # np.linalg.norm(away, axis=2), without its dispatch; infeasible points never nearest
+    distance = np.where(feasible, np.sqrt(np.add.reduce(away * away, axis=2)), np.inf)
+    return distance.argmin(axis=1), distance
+
+
 def _nearest_candidates(goals, normals, offsets, corners, fallback) -> np.ndarray:
     """``project_into_cells`` of ``goals`` (G, 2) with the vertex candidates ``corners``
     (P, 2) already known to be feasible, the faces checked in blocks (``_largest_excess``);
     ``fallback`` (2,) for a goal none of whose candidates is feasible."""
     G, K = goals.shape[0], normals.shape[0]
-    along = (normals[None] @ goals[:, :, None])[..., 0]  # normals @ goal, (G, K)
-    feet = goals[:, None] - (along - offsets)[:, :, None] * normals  # on each face's line
-    # per goal: the goal, its feet, the corners (the order of project_into_cells's candidates)
-    distance = np.empty((G, 1 + K + corners.shape[0]))
-    distance[:, 0] = np.where(_largest_excess(goals, normals, offsets) <= FEASIBLE, 0.0, np.inf)
-    away = feet - goals[:, None]
-    feasible = (_largest_excess(feet.reshape(-1, 2), normals, offsets) <= FEASIBLE).reshape(G, K)
-    distance[:, 1 : 1 + K] = np.where(feasible, np.sqrt(np.add.reduce(away * away, axis=2)), np.inf)
-    away = corners[None] - goals[:, None]
-    distance[:, 1 + K :] = np.sqrt(np.add.reduce(away * away, axis=2))
-    pick = distance.argmin(axis=1)
-    out = np.empty((G, 2))
-    goal, foot = pick == 0, (pick >= 1) & (pick <= K)
-    corner = pick > K
-    out[goal] = goals[goal]
-    out[foot] = feet[foot, pick[foot] - 1]
-    out[corner] = corners[pick[corner] - 1 - K]
-    out[~np.isfinite(distance[np.arange(G), pick])] = fallback
+    points = _candidates(goals, normals, offsets, corners)
+    feasible = np.ones(points.shape[:2], dtype=bool)
+    # the goals and their feet; the corners are feasible
+    excess = _largest_excess(points[:, : 1 + K].reshape(-1, 2), normals, offsets)
+    feasible[:, : 1 + K] = (excess <= FEASIBLE).reshape(G, 1 + K)
+    pick, distance = _nearest_feasible(goals, points, feasible)
+    rows = np.arange(G)
+    out = points[rows, pick]
+    out[~np.isfinite(distance[rows, pick])] = fallback
     return out
 
 
@@ -436,20 +452,11 @@ def project_into_cells(goals: np.ndarray, normals: np.ndarray, offsets: np.ndarr
     normals : (K, 2) the cell's face normals, pointing out of the cell
     offsets : (K,) the faces' offsets (m): the cell is normals @ p <= offsets
     """
-    K = normals.shape[0]
-    corners = cell_corners(normals, offsets)  # one cell for every goal
-    along = (normals[None] @ goals[:, :, None])[..., 0]  # normals @ goal, (G, K)
-    # per goal: the goal, its projections on each face's line, the cell's corners
-    points = np.empty((goals.shape[0], 1 + K + corners.shape[0], 2))
-    points[:, 0] = goals
-    points[:, 1 : 1 + K] = goals[:, None] - (along - offsets)[:, :, None] * normals
-    points[:, 1 + K :] = corners
+    points = _candidates(goals, normals, offsets, cell_corners(normals, offsets))
     excess = (points @ normals.T - offsets).max(axis=2)
-    feasible = excess <= 1e-9
-    away = points - goals[:, None]
-    # np.linalg.norm(away, axis=2), without its dispatch; infeasible points never nearest
-    distance = np.where(feasible, np.sqrt(np.add.reduce(away * away, axis=2)), np.inf)
-    pick = np.where(feasible.any(axis=1), distance.argmin(axis=1), excess.argmin(axis=1))
+    feasible = excess <= FEASIBLE
+    nearest, _ = _nearest_feasible(goals, points, feasible)
+    pick = np.where(feasible.any(axis=1), nearest, excess.argmin(axis=1))
     return points[np.arange(pick.size), pick]
 
 

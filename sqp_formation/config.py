@@ -8,9 +8,11 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 
+import numpy as np
+
 from sqp_formation.errors import ConfigError
 from sqp_formation.messages import MAX_HORIZON, SharingPolicy
-from sqp_formation.validation import choice, finite_number, integer, positive, vector
+from sqp_formation.validation import choice, finite_number, integer, positive, shown, vector
 
 MODELS = ("polar", "single_integrator")
 MAX_DT = 10.0
@@ -48,6 +50,26 @@ MIN_GIVE_WAY = 1e-2
 100 times the relaxation's weights (a premium; the default 3 is a discount). Below, the
 price outgrows what OSQP solves: a robot 1 m from a higher id, 4 steps, solved at 1e-2,
 3 of 4 fallbacks (max_iter) at 1e-3, 4 of 4 (non_convex) at 1e-300."""
+OSQP_INFINITY = 1e30
+"""OSQP's infinity (its ``OSQP_INFTY``; ``mpc_qp.INF``): it reads a bound at or beyond it as
+infinite, and refuses, printing an error, an update whose lower bound exceeds the upper
+one, as a one-sided row's lower bound past it does."""
+MAX_WEIGHT = 1e29
+"""Largest cost weight or slack price accepted: the largest power of ten w whose entry 2 w
+on the QP's Hessian diagonal (a state, terminal, L2, damping or formation weight) stays
+below ``OSQP_INFINITY``; an infinite price is a constraint (``Relaxation.mode = "hard"``).
+Below it a weight can still be too large for OSQP, depending on the ratios of the weights,
+so what fails there is a reported fallback, not a refusal (docs/configuration.md, "Value
+limits")."""
+MAX_LENGTH = 1e29
+"""Longest radius or distance accepted (m: ``RobotGeometry.radius``, ``safety_distance``,
+``AvoidanceConfig.safety_margin``, an ``Obstacle``'s radius): the largest power of ten L
+whose longest keep-out, 2 (radius + safety_distance + safety_margin) <= 6 L against a robot,
+stays below ``OSQP_INFINITY`` with room for the robot's position along the row, to which a
+half-plane's bound adds it. Past the infinity a neighbour or an obstacle within the keep-out
+makes a row whose lower bound exceeds its upper one, which OSQP refuses."""
+_WEIGHT = "config.MAX_WEIGHT, below OSQP's infinity"
+_LENGTH = "config.MAX_LENGTH, keep-outs below OSQP's infinity"
 MODES = ("hard", "soft")
 CONSTRAINT_CLASSES = ("obstacle", "map", "robot", "formation")
 
@@ -63,7 +85,8 @@ class MPCConfig:
     model : ``"polar"`` (eq. 4.5) or ``"single_integrator"`` (eq. 4.1)
     state_weight, terminal_weight : diagonals of Q, Q_f on the goal error (eq. 4.6)
     input_weight : diagonal of R on (v, phi, omega), eq. 4.6
-    effort_weight : diagonal of R_eff on Delta u (eq. 4.9), u_0 against the last input
+    effort_weight : diagonal of R_eff on Delta u (eq. 4.9), u_0 against the last input;
+        every weight's entries at most ``MAX_WEIGHT``
     v_max : speed bound (m/s), eq. 4.8d; at most ``MAX_SPEED``
     omega_max : yaw-rate bound (rad/s), eq. 4.8d; phi is free
     speed_floor : linearisation speed (m/s) below which the direction phi is held; at least
@@ -90,7 +113,8 @@ class MPCConfig:
         integer("horizon", self.horizon, minimum=1, maximum=MAX_HORIZON)
         choice("model", self.model, MODELS)
         for name in ("state_weight", "terminal_weight", "input_weight", "effort_weight"):
-            object.__setattr__(self, name, vector(name, getattr(self, name), 3, nonneg=True))
+            weights = vector(name, getattr(self, name), 3, True, MAX_WEIGHT, _WEIGHT)
+            object.__setattr__(self, name, weights)
         positive("v_max", self.v_max)
         if self.v_max > MAX_SPEED:
             raise ConfigError(
@@ -105,12 +129,15 @@ class MPCConfig:
             )
         if self.map_bounds is not None:
             given = self.map_bounds
+            if isinstance(given, np.ndarray) and given.ndim == 2:
+                given = list(given)  # rows, each checked as a pair below
             if isinstance(given, str) or not isinstance(given, Sequence) or len(given) != 2:
                 raise ConfigError(
-                    "map_bounds", f"expected ((x_min, x_max), (y_min, y_max)), got {given!r}"
+                    "map_bounds",
+                    f"expected ((x_min, x_max), (y_min, y_max)), got {shown(self.map_bounds)}",
                 )
             bounds = []
-            for axis, pair in zip("xy", self.map_bounds, strict=True):
+            for axis, pair in zip("xy", given, strict=True):
                 lo, hi = vector(f"map_bounds.{axis}", pair, 2)
                 if not lo < hi:
                     raise ConfigError(f"map_bounds.{axis}", f"need min < max, got {[lo, hi]}")
@@ -125,15 +152,16 @@ class RobotGeometry:
     Attributes
     ----------
     radius : r_robot, the body's radius (m)
-    safety_distance : d_safety (m), the margin of eqs. 4.11a–4.13
+    safety_distance : d_safety (m), the margin of eqs. 4.11a–4.13; both at most
+        ``MAX_LENGTH``
     """
 
     radius: float = 0.08
     safety_distance: float = 0.32
 
     def __post_init__(self):
-        positive("radius", self.radius)
-        positive("safety_distance", self.safety_distance, allow_zero=True)
+        positive("radius", self.radius, maximum=MAX_LENGTH, why=_LENGTH)
+        positive("safety_distance", self.safety_distance, True, MAX_LENGTH, _LENGTH)
 
     @property
     def safety_radius(self) -> float:
@@ -149,7 +177,7 @@ class Relaxation:
     ----------
     mode : ``"hard"`` or ``"soft"`` (a slack s >= 0 costing l1_weight s + l2_weight s^2)
     l1_weight : cost per m of slack
-    l2_weight : cost per m^2 of slack
+    l2_weight : cost per m^2 of slack; both at most ``MAX_WEIGHT``
     """
 
     mode: str = "soft"
@@ -158,8 +186,8 @@ class Relaxation:
 
     def __post_init__(self):
         choice("mode", self.mode, MODES)
-        positive("l1_weight", self.l1_weight, allow_zero=True)
-        positive("l2_weight", self.l2_weight, allow_zero=True)
+        positive("l1_weight", self.l1_weight, True, MAX_WEIGHT, _WEIGHT)
+        positive("l2_weight", self.l2_weight, True, MAX_WEIGHT, _WEIGHT)
 
     @property
     def soft(self) -> bool:
@@ -292,7 +320,7 @@ class SQPConfig:
     hold_check_radius : the hold check applies within this distance (m) of the goal only
         (inf: everywhere)
     rest_damping : real-time iteration: weight per (m/s)^2 on velocity changes at stages
-        below ``speed_floor``; 0 turns it off
+        below ``speed_floor``; 0 turns it off; at most ``MAX_WEIGHT``
     """
 
     mode: str = "rti"
@@ -317,7 +345,7 @@ class SQPConfig:
         radius = self.hold_check_radius
         if isinstance(radius, bool) or not isinstance(radius, int | float) or not radius > 0:
             raise ConfigError("hold_check_radius", f"must be positive (or inf), got {radius!r}")
-        positive("rest_damping", self.rest_damping, allow_zero=True)
+        positive("rest_damping", self.rest_damping, True, MAX_WEIGHT, _WEIGHT)
 
 
 AVOIDANCE_MODES = ("buffered", "one_sided", "priority", "off")
@@ -352,7 +380,8 @@ class AvoidanceConfig:
     safety_margin : extra clearance (m) between robots beyond 2 r_safety, for process
         noise: the QP's robot rows, the reference's and the safety layer's cell keep robots
         2 (r_safety + ``safety_margin``) apart (``ControllerConfig.robot_keep_out``); the
-        obstacles' keep-out and the metrics keep r_safety (0: the layer of the guarantee)
+        obstacles' keep-out and the metrics keep r_safety (0: the layer of the guarantee);
+        at most ``MAX_LENGTH``
     """
 
     sharing: str = "exponential"
@@ -387,7 +416,7 @@ class AvoidanceConfig:
                 f"must be >= {MIN_GIVE_WAY:g} (rows against a higher id cost "
                 f"l1_weight / give_way), got {self.give_way!r}",
             )
-        positive("safety_margin", self.safety_margin, allow_zero=True)
+        positive("safety_margin", self.safety_margin, True, MAX_LENGTH, _LENGTH)
         if abs(self.right_hand_bias) >= math.pi / 2:
             raise ConfigError(
                 "right_hand_bias", f"must be within (-pi/2, pi/2), got {self.right_hand_bias}"
@@ -428,7 +457,8 @@ class FormationConfig:
     ----------
     weight : S0 on (||q_i - q_j|| - d_bar_ij)^2 per neighbour and step (per m^2)
     heading_weight : S1 on the wrapped (theta_i - theta_j)^2 (per rad^2)
-    damping : proximal weight (per m^2 and step) on the change of planned positions
+    damping : proximal weight (per m^2 and step) on the change of planned positions; the
+        three weights at most ``MAX_WEIGHT``
     band : |d_ij - d_bar_ij| <= band (m) as constraints, or None for the cost alone
     max_neighbours : formation-neighbour slots in the QP, at most ``MAX_SLOTS``; 0 disables
         formation terms
@@ -441,9 +471,8 @@ class FormationConfig:
     max_neighbours: int = 0
 
     def __post_init__(self):
-        positive("weight", self.weight, allow_zero=True)
-        positive("heading_weight", self.heading_weight, allow_zero=True)
-        positive("damping", self.damping, allow_zero=True)
+        for name in ("weight", "heading_weight", "damping"):
+            positive(name, getattr(self, name), True, MAX_WEIGHT, _WEIGHT)
         if self.band is not None:
             positive("band", self.band)
         integer("max_neighbours", self.max_neighbours, minimum=0, maximum=MAX_SLOTS)

@@ -17,7 +17,7 @@ from sqp_formation.messages import MessageBatch, PlanMessage, SharingPolicy, mak
 from sqp_formation.model import input_bounds, make_model
 from sqp_formation.neighbours import NeighbourPlans, gather_neighbours
 from sqp_formation.obstacles import Obstacle
-from sqp_formation.validation import all_finite, finite_number, integer
+from sqp_formation.validation import all_finite, finite_number, integer, real_array, shown
 
 MAX_STEP = 2**32 - 1
 """Largest control step k (a message's ``step`` is a u32)."""
@@ -129,15 +129,18 @@ class ControllerBase:
 
     def _vector(self, name: str, value) -> np.ndarray:
         """``value`` as a float array (nx,), or a DimensionError naming ``name`` if it is
-        not nx finite numbers."""
-        try:
-            array = np.asarray(value, dtype=float)
-        except (TypeError, ValueError):
+        not nx finite real numbers (Python's or numpy's integers and floats; a bool, a
+        complex number or a string is refused, not converted)."""
+        array = real_array(value)
+        if array is None:
             raise DimensionError(
-                f"{name}: expected {self.nx} finite numbers, got {value!r}"
-            ) from None
+                f"{name}: expected {self.nx} finite real numbers, got {shown(value)}"
+            )
+        array = np.asarray(array, dtype=float)
         if array.shape != (self.nx,) or not all_finite(array):
-            raise DimensionError(f"{name}: expected {self.nx} finite numbers, got {array!r}")
+            raise DimensionError(
+                f"{name}: expected {self.nx} finite real numbers, got {shown(array)}"
+            )
         return array
 
     def _step_index(self, k) -> int:

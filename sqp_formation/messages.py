@@ -37,7 +37,14 @@ from functools import cached_property, lru_cache
 import numpy as np
 
 from sqp_formation.errors import ConfigError, DimensionError, SqpFormationError
-from sqp_formation.validation import all_finite, choice, finite_number, integer
+from sqp_formation.validation import (
+    all_finite,
+    choice,
+    finite_number,
+    integer,
+    real_array,
+    shown,
+)
 
 SHARING_KINDS = ("position", "full", "exponential", "uniform")
 
@@ -153,7 +160,9 @@ class PlanMessage:
             raise DimensionError(f"step: must be <= {_MAX_U32}, got {self.step}")
         object.__setattr__(self, "time", finite_number("time", self.time))
 
-        indices = np.asarray(self.indices)
+        indices = real_array(self.indices)
+        if indices is None:  # a bool, a string, ...: refused, not converted
+            raise DimensionError(f"indices: expected integers, got {shown(self.indices)}")
         if indices.ndim != 1 or not 1 <= indices.size <= _MAX_U16:
             raise DimensionError(
                 f"indices: expected a 1-D array of 1 to {_MAX_U16} entries, "
@@ -166,9 +175,9 @@ class PlanMessage:
             raise DimensionError(
                 f"indices: need strictly increasing values in 0..{_MAX_U16}, got {indices.tolist()}"
             )
-        states = np.asarray(self.states)
-        if states.dtype.kind not in "iuf":
-            raise DimensionError(f"states: expected numbers, got dtype {states.dtype}")
+        states = real_array(self.states)
+        if states is None:  # a bool, a complex number, a string, ...: refused, not converted
+            raise DimensionError(f"states: expected real numbers, got {shown(self.states)}")
         states = states.astype(np.float64)
         if states.ndim != 2 or states.shape[0] != indices.size or not 2 <= states.shape[1]:
             raise DimensionError(

@@ -4,8 +4,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sqp_formation.config import MAX_LENGTH
 from sqp_formation.errors import ConfigError
-from sqp_formation.validation import positive, vector
+from sqp_formation.validation import positive, real_number, vector
 
 
 @dataclass(frozen=True)
@@ -15,9 +16,12 @@ class Obstacle:
     Attributes
     ----------
     position : (x, y) of the centre now (m)
-    radius : r_obstacle (m)
+    radius : r_obstacle (m), at most ``config.MAX_LENGTH``
     velocity : (vx, vy) (m/s); the controller predicts the centre over its horizon at this
         constant velocity (the thesis froze moving obstacles at every step)
+
+    Each is given as Python or numpy real numbers (a pair as a sequence or a 1-D array) and
+    kept as floats.
     """
 
     position: tuple[float, float]
@@ -27,7 +31,9 @@ class Obstacle:
     def __post_init__(self):
         object.__setattr__(self, "position", vector("position", self.position, 2))
         object.__setattr__(self, "velocity", vector("velocity", self.velocity, 2))
-        positive("radius", self.radius)
+        radius = real_number("radius", self.radius)
+        why = "config.MAX_LENGTH, keep-outs below OSQP's infinity"
+        object.__setattr__(self, "radius", positive("radius", radius, maximum=MAX_LENGTH, why=why))
 
     def at(self, dt: float) -> "Obstacle":
         """The same obstacle ``dt`` seconds later (s), moved at its constant velocity."""

@@ -3,7 +3,9 @@
 OSQP returns a solution vector whatever its status (finite garbage on an infeasible
 problem), so a solution is used only when the status says solved *and* its constraint
 residual, recomputed here, is small. Status numbers differ between OSQP releases; they are
-compared through the named constants of ``osqp.SolverStatus`` only.
+compared through the named constants of ``osqp.SolverStatus`` only. A QP with a bound OSQP
+refuses (l > u in a row: a lower bound past OSQP's infinity) or a NaN bound is not sent: the
+solve is a ``NUMERICAL_ERROR`` at once, and OSQP prints nothing.
 """
 
 import math
@@ -94,6 +96,7 @@ class OSQPBackend:
         self.settings = settings
         self._nnz_P, self._nnz_A = qp.P.nnz, qp.A.nnz
         self._zeros_m = np.zeros(qp.m)
+        self._ordered = np.empty(qp.m, dtype=bool)  # l <= u, row by row (``_refused``)
         self._solver = osqp.OSQP()
         self._solver.setup(
             P=qp.P,
@@ -135,6 +138,9 @@ class OSQPBackend:
         qp = self.qp
         if qp.A.data.shape != (self._nnz_A,) or qp.P.data.shape != (self._nnz_P,):
             raise DimensionError("QP value buffers no longer match the pattern given to setup")
+        if self._refused(qp):  # not sent: a failed solve, without OSQP's printed error
+            status = SolveStatus.NUMERICAL_ERROR
+            return check_solution(qp, self.settings, None, None, status, 0, 0.0, 0.0)
         warm_y = self._zeros_m if warm_y is None else warm_y
         ext = self._ext
         t0 = time.perf_counter()
@@ -188,6 +194,13 @@ class OSQPBackend:
             wall,
             float(run_time),
         )
+
+    def _refused(self, qp: MPCQuadraticProgram) -> bool:
+        """Whether a bound of ``qp`` is one OSQP must not be sent: a row with l > u, which
+        its update refuses (printing an error, and then solving the previous QP again), as
+        a lower bound past its infinity gives; or a NaN bound, which it would take."""
+        ordered = np.less_equal(qp.l, qp.u, out=self._ordered)
+        return np.count_nonzero(ordered) != qp.m
 
     def _run(self):
         """One OSQP solve from its current state: (x, y, info).

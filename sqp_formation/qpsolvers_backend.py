@@ -33,6 +33,52 @@ tens of seconds, or never return (Clarabel's own limit is 200 iterations). A sol
 listed gets neither; ``"osqp"`` is always the native back-end."""
 
 
+_CLARABEL_STATUS = {
+    "Solved": SolveStatus.SOLVED,
+    "AlmostSolved": SolveStatus.SOLVED_INACCURATE,
+    "PrimalInfeasible": SolveStatus.PRIMAL_INFEASIBLE,
+    "AlmostPrimalInfeasible": SolveStatus.PRIMAL_INFEASIBLE,
+    "DualInfeasible": SolveStatus.DUAL_INFEASIBLE,
+    "AlmostDualInfeasible": SolveStatus.DUAL_INFEASIBLE,
+    "MaxIterations": SolveStatus.MAX_ITER,
+    "MaxTime": SolveStatus.TIME_LIMIT,
+    "NumericalError": SolveStatus.NUMERICAL_ERROR,
+    "InsufficientProgress": SolveStatus.NUMERICAL_ERROR,
+}
+"""Clarabel's ``SolverStatus`` names -> SolveStatus (``Unsolved``, ``CallbackTerminated``
+and any other name: ``UNSOLVED``); the "almost" statuses as OSQP's inaccurate ones."""
+
+_SCS_STATUS = {
+    1: SolveStatus.SOLVED,
+    2: SolveStatus.SOLVED_INACCURATE,
+    -1: SolveStatus.DUAL_INFEASIBLE,  # unbounded
+    -2: SolveStatus.PRIMAL_INFEASIBLE,
+    -6: SolveStatus.DUAL_INFEASIBLE,  # unbounded, inaccurate
+    -7: SolveStatus.PRIMAL_INFEASIBLE,  # infeasible, inaccurate
+}
+"""SCS's ``status_val`` -> SolveStatus (the others: ``UNSOLVED``)."""
+
+
+def solution_status(solver: str, solution) -> SolveStatus:
+    """The status of a ``qpsolvers.Solution`` from ``solver``: its own verdict where it
+    reports one (Clarabel's ``SolverStatus``, SCS's ``status_val``), else ``SOLVED`` when
+    qpsolvers found a solution and ``UNSOLVED`` when not.
+
+    Parameters
+    ----------
+    solver : the qpsolvers name of the solver
+    solution : its ``qpsolvers.Solution``, or None (it raised)
+    """
+    if solution is None:
+        return SolveStatus.UNSOLVED
+    extras = getattr(solution, "extras", None) or {}
+    if solver == "clarabel" and "status" in extras:
+        return _CLARABEL_STATUS.get(str(extras["status"]), SolveStatus.UNSOLVED)
+    if solver == "scs" and "status_val" in extras:
+        return _SCS_STATUS.get(int(extras["status_val"]), SolveStatus.UNSOLVED)
+    return SolveStatus.SOLVED if solution.found else SolveStatus.UNSOLVED
+
+
 def _interrupt_within(err: BaseException) -> bool:
     """Whether ``err`` was raised because of a KeyboardInterrupt (in its chain of causes).
 
@@ -143,8 +189,9 @@ class QpsolversBackend:
                 raise KeyboardInterrupt from None
             solution = None
         wall = time.perf_counter() - t0
-        if solution is None or not solution.found or solution.x is None:
-            status, x = SolveStatus.UNSOLVED, np.full(self.qp.n, np.nan)
+        status = solution_status(self.name, solution)
+        if not status.usable or solution.x is None:
+            x = np.full(self.qp.n, np.nan)
         else:
-            status, x = SolveStatus.SOLVED, np.asarray(solution.x, dtype=float)
+            x = np.asarray(solution.x, dtype=float)
         return check_solution(self.qp, self.settings, x, np.zeros(self.qp.m), status, 0, wall, wall)

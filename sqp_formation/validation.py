@@ -28,13 +28,35 @@ def finite_number(field: str, value) -> float:
     return value
 
 
-def positive(field: str, value, allow_zero: bool = False) -> float:
-    """Return ``value`` as a float > 0 (>= 0 with ``allow_zero``), or raise ConfigError
-    naming ``field``."""
+def real_number(field: str, value) -> float:
+    """Return ``value`` as a finite float, or raise ConfigError naming ``field``:
+    ``finite_number`` that also takes numpy's integer and float scalars (``np.float32``,
+    ``np.int64``; not ``np.bool_``)."""
+    if isinstance(value, np.integer | np.floating):
+        value = value.item()
+    return finite_number(field, value)
+
+
+def positive(
+    field: str, value, allow_zero: bool = False, maximum: float | None = None, why: str = ""
+) -> float:
+    """Return ``value`` as a float > 0 (>= 0 with ``allow_zero``) and, when ``maximum`` is
+    given, at most ``maximum`` (``at_most``, saying ``why``), or raise ConfigError naming
+    ``field``."""
     value = finite_number(field, value)
     if value < 0.0 or (value == 0.0 and not allow_zero):
         bound = "non-negative" if allow_zero else "positive"
         raise ConfigError(field, f"must be {bound}, got {value!r}")
+    if maximum is not None:
+        at_most(field, value, maximum, why)
+    return value
+
+
+def at_most(field: str, value: float, bound: float, why: str) -> float:
+    """Return ``value`` if it is at most ``bound``, else raise ConfigError naming ``field``
+    and saying ``why`` (e.g. ``"config.MAX_WEIGHT"``)."""
+    if value > bound:
+        raise ConfigError(field, f"must be <= {bound:g} ({why}), got {value!r}")
     return value
 
 
@@ -50,17 +72,73 @@ def integer(field: str, value, minimum: int | None = None, maximum: int | None =
     return int(value)
 
 
-def vector(field: str, value, length: int, nonneg: bool = False) -> tuple[float, ...]:
-    """Return ``value``, a sequence of ``length`` finite numbers (each >= 0 with ``nonneg``),
-    as a tuple of floats, or raise ConfigError naming ``field`` (or ``field[i]``)."""
+def vector(
+    field: str,
+    value,
+    length: int,
+    nonneg: bool = False,
+    maximum: float | None = None,
+    why: str = "",
+) -> tuple[float, ...]:
+    """Return ``value``, a sequence or 1-D numpy array of ``length`` finite real numbers
+    (Python's or numpy's; each >= 0 with ``nonneg``, each at most ``maximum`` when given,
+    saying ``why``), as a tuple of floats, or raise ConfigError naming ``field`` (or
+    ``field[i]``)."""
+    if isinstance(value, np.ndarray) and value.ndim == 1:
+        value = list(value)  # numpy scalars, checked one by one below
     if isinstance(value, str) or not isinstance(value, Sequence):
-        raise ConfigError(field, f"expected a list of {length} numbers, got {value!r}")
+        raise ConfigError(field, f"expected a list of {length} numbers, got {shown(value)}")
     if len(value) != length:
         raise ConfigError(field, f"expected {length} numbers, got {len(value)}")
-    out = tuple(finite_number(f"{field}[{i}]", v) for i, v in enumerate(value))
+    out = tuple(real_number(f"{field}[{i}]", v) for i, v in enumerate(value))
     if nonneg and any(v < 0 for v in out):
         raise ConfigError(field, f"entries must be non-negative, got {list(out)}")
+    if maximum is not None:
+        for i, v in enumerate(out):
+            at_most(f"{field}[{i}]", v, maximum, why)
     return out
+
+
+def shown(value, width: int = 80) -> str:
+    """The repr of ``value`` on one line (a numpy array's repr spans lines), at most
+    ``width`` characters, for an error message."""
+    text = " ".join(repr(value).split())
+    return text if len(text) <= width else text[: width - 3] + "..."
+
+
+def real_array(value) -> np.ndarray | None:
+    """``value`` as a numpy array of an integer or float dtype, or None when it holds
+    anything else: a bool, a complex number, a string or another object is refused, never
+    converted (numpy turns ``True`` into 1, ``"1"`` into 1.0 and drops an imaginary part).
+
+    A float64 array is returned as it is (no copy).
+    """
+    if isinstance(value, np.ndarray):
+        return value if value.dtype.kind in "iuf" else None
+    try:
+        array = np.asarray(value)
+    except (TypeError, ValueError):  # ragged nesting
+        return None
+    if array.dtype.kind not in "iuf" or (array.ndim and _holds_bool(value)):
+        return None
+    return array
+
+
+_BOOLS = (bool, np.bool_)
+_NESTED = (list, tuple, np.ndarray)
+
+
+def _holds_bool(values) -> bool:
+    """Whether the (nested) list or tuple ``values`` holds a bool, which numpy would have
+    promoted to the integer or float dtype of its neighbours."""
+    for v in values:
+        if isinstance(v, _BOOLS):
+            return True
+        if isinstance(v, _NESTED) and (
+            v.dtype.kind == "b" if isinstance(v, np.ndarray) else _holds_bool(v)
+        ):
+            return True
+    return False
 
 
 def choice(field: str, value, options: Sequence[str]) -> str:

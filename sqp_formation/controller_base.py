@@ -19,6 +19,8 @@ from sqp_formation.neighbours import NeighbourPlans, gather_neighbours
 from sqp_formation.obstacles import Obstacle
 from sqp_formation.validation import all_finite, finite_number, integer, real_array, shown
 
+MAX_ROBOT_ID = 2**16 - 1
+"""Largest robot id (a message's ``sender`` is a u16)."""
 MAX_STEP = 2**32 - 1
 """Largest control step k (a message's ``step`` is a u32)."""
 
@@ -99,8 +101,8 @@ class ControllerBase:
 
         Parameters
         ----------
-        neighbours : sender id -> desired distance d_bar_ij (m); {} for none; at most
-            ``formation.max_neighbours`` entries
+        neighbours : sender id (an int 0 .. ``MAX_ROBOT_ID``) -> desired distance d_bar_ij
+            (m); {} for none; at most ``formation.max_neighbours`` entries
         """
         F = self.config.formation.max_neighbours
         if len(neighbours) > F:
@@ -108,14 +110,20 @@ class ControllerBase:
                 "formation.max_neighbours",
                 f"{len(neighbours)} formation neighbours but only {F} slots",
             )
+        formation = {}
         for j, d in neighbours.items():
-            if int(j) == self.robot_id:
+            if isinstance(j, np.integer):
+                j = j.item()
+            # a robot id, as a message's sender is (u16): "1" or 1.9 is no id
+            j = integer(f"formation[{j!r}]", j, minimum=0, maximum=MAX_ROBOT_ID)
+            if j == self.robot_id:
                 raise ConfigError("formation", f"robot {j} cannot be its own neighbour")
             if isinstance(d, np.floating | np.integer):
                 d = d.item()
             if not finite_number(f"formation[{j}]", d) > 0:
                 raise ConfigError(f"formation[{j}]", f"desired distance must be positive, got {d}")
-        self._formation = {int(j): float(d) for j, d in neighbours.items()}
+            formation[j] = float(d)
+        self._formation = formation
 
     @property
     def formation(self) -> dict[int, float]:

@@ -231,3 +231,18 @@ def test_the_qpsolvers_statuses_map_to_ours():
     assert solution_status("highs", solution(True)) is SolveStatus.SOLVED
     assert solution_status("highs", solution(False)) is SolveStatus.UNSOLVED
     assert solution_status("clarabel", None) is SolveStatus.UNSOLVED
+
+
+@pytest.mark.parametrize("robot", ["1", 1.9, 1.0, True, -1, 2**16, None])
+def test_a_formation_neighbour_that_is_no_robot_id_is_refused(robot):
+    """Formation neighbours are robot ids (a message's sender, a u16): "1" and 1.9 were
+    taken as robot 1."""
+    config = ControllerConfig(formation=FormationConfig(max_neighbours=2))
+    ctl = SQPController(config, goal=(1.0, 0.0, 0.0), robot_id=0)
+    with pytest.raises(ConfigError, match=r"^formation\[") as caught:
+        ctl.set_formation({robot: 1.0})
+    assert "\n" not in str(caught.value)
+    assert ctl.formation == {}
+    ctl.set_formation({np.int64(1): 1.0, 65535: 2.0})
+    assert ctl.formation == {1: 1.0, 65535: 2.0}
+    assert all(type(j) is int for j in ctl.formation)

@@ -364,29 +364,28 @@ def _run(args) -> int:
     else:
         scenarios = [_load(args, robots=args.robots)] * len(seeds)
     factory = _controller_factory(args.controller)
-    # with --seeds and --json the file holds every finished seed, as a sweep's CSV does
+    # with --seeds and --json the file holds the finished seeds, as a sweep's CSV does
     each_seed = args.json is not None and args.seeds > 1 and json_out.rewritable(args.json)
-    runs, logs, written = [], [], 0
+    runs_file = json_out.RunsFile(args.json, args.seeds, _seeds_record) if each_seed else None
+    runs, logs = [], []
     try:
         for seed, scenario in zip(seeds, scenarios, strict=True):
             log, metrics = _seed_run(args, scenario, seed, factory)
             logs.append(log)
             runs.append(metrics)
-            if each_seed:  # a press during the write waits for its end
-                json_out.rewrite(args.json, _seeds_record(runs, args.seeds))
-                written = len(runs)
+            if runs_file is not None:
+                runs_file.add(metrics)
             _print_run(metrics, seeded=args.seeds > 1)
     except KeyboardInterrupt:
-        if not each_seed:
+        if runs_file is None:
             raise
-        where = f"in {args.json}" if written else f"{args.json} not written"
-        return interrupted(
-            f"sqp-formation: run interrupted; {written} of {args.seeds} seeds finished, {where}"
-        )
+        return runs_file.interrupted("run", "seeds")
     first_log = logs[0]
     if args.seeds > 1:
         _print_summary(summarise_runs(runs))
-    if args.json and not each_seed:
+    if runs_file is not None:
+        runs_file.write()
+    elif args.json:
         json_out.write(args.json, _seeds_record(runs, args.seeds) if args.seeds > 1 else runs[0])
     if first_log.formation:
         from sims import formation_plots

@@ -7,6 +7,7 @@ clock). ``register`` adds them to the ``sqp-formation`` parser of ``sims.cli``.
 """
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -868,15 +869,6 @@ def _faults_record(rows: list[dict], runs: int) -> dict:
     return record
 
 
-def _collect(results, rows: list[dict], runs: int, path: Path | None) -> None:
-    """Append each of ``results`` (the runs' metrics, in order) to ``rows``; with ``path``,
-    rewrite it after each (``json_out.rewrite``: whole at every moment)."""
-    for row in results:
-        rows.append(row)
-        if path is not None:
-            json_out.rewrite(path, _faults_record(rows, runs))
-
-
 def _faults(args) -> int:
     """``sqp-formation faults``: the fault table from the in-process transport."""
     from sims.scenario import load_scenario
@@ -908,31 +900,34 @@ def _faults(args) -> int:
         for delay in delays
         for seed in range(args.seeds)
     ]
-    # with --json the file holds every finished run, as run --seeds's does
+    # with --json the file holds the finished runs, as run --seeds's does
     each_run = args.json is not None and len(jobs) > 1 and json_out.rewritable(args.json)
+    runs_file = json_out.RunsFile(args.json, len(jobs), _faults_record) if each_run else None
     wall = time.perf_counter()
     rows: list[dict] = []
     try:
-        if args.workers == 1:
-            results = (fault_trial(*job) for job in jobs)
-            _collect(results, rows, len(jobs), args.json if each_run else None)
-        else:
-            with worker_pool(args.workers) as pool:  # not pool.map: see worker_pool
+        with contextlib.ExitStack() as stack:  # the pool, if any, ends before the message
+            if args.workers == 1:
+                results = (fault_trial(*job) for job in jobs)
+            else:
+                pool = stack.enter_context(worker_pool(args.workers))  # not map: worker_pool
                 futures = [pool.submit(fault_trial, *job) for job in jobs]
                 results = (future.result() for future in futures)
-                _collect(results, rows, len(jobs), args.json if each_run else None)
+            for row in results:
+                rows.append(row)
+                if runs_file is not None:
+                    runs_file.add(row)
     except KeyboardInterrupt:
-        if not each_run:
+        if runs_file is None:
             raise
-        where = f"in {args.json}" if rows else f"{args.json} not written"
-        return interrupted(
-            f"sqp-formation: faults interrupted; {len(rows)} of {len(jobs)} runs finished, {where}"
-        )
+        return runs_file.interrupted("faults", "runs")
     cells = fault_table(rows)
     text = fault_markdown(cells)
     print(text, end="")
     print(f"{len(rows)} runs in {time.perf_counter() - wall:.0f} s")
-    if args.json and not each_run:
+    if runs_file is not None:
+        runs_file.write()
+    elif args.json:
         json_out.write(args.json, _faults_record(rows, len(jobs)))
     if args.markdown:
         args.markdown.write_text(text)

@@ -7,11 +7,13 @@ as given (``sims.cli.OUTPUT_PATHS``).
 """
 
 import json
+import subprocess
 
 import pytest
 
 from sims.cli import main
-from tests.test_cli import _refuse_constant, cli, error_line
+from tests import processes
+from tests.test_cli import EXE, _refuse_constant, cli, error_line
 from tests.test_cli_interrupts import interrupted
 from tests.test_report import _rows, _write
 
@@ -160,3 +162,21 @@ def test_faults_interrupted_keeps_the_finished_runs_in_its_json(tmp_path, worker
     ]
     assert record["partial"] == {"runs_finished": done, "runs": 200}
     assert [cell["runs"] for cell in record["cells"]] == [done]
+
+
+def test_json_to_stdout_sent_to_a_file_is_written_once_into_that_file(tmp_path):
+    """``--json /dev/stdout > out.txt``: /dev/stdout resolves to out.txt, and renaming a
+    rewritten record over it deleted the shell's file (the printed lines lost, the record
+    in a new file named 'out.txt (deleted)'). It is written once, at the end, after the
+    printed lines."""
+    out_path = tmp_path / "out.txt"
+    with out_path.open("w") as out:
+        argv = [EXE, "run", "swap2", "--seeds", "2", "--json", "/dev/stdout"]
+        with processes.started(argv, stdout=out, stderr=subprocess.PIPE, cwd=tmp_path) as proc:
+            _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.txt"]
+    text = out_path.read_text()
+    assert text.count("swap2 seed ") == 2
+    record = json.loads(text[text.index("\n{") :], parse_constant=_refuse_constant)
+    assert record["summary"]["runs"] == 2 and "partial" not in record

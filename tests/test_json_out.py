@@ -1,7 +1,11 @@
 """The command line's JSON files are strict JSON: a number that is not finite is null."""
 
+import itertools
 import json
 import math
+import os
+import stat
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -77,18 +81,60 @@ def test_write_ends_with_a_newline(tmp_path):
     assert path.read_text() == '{\n  "a": null\n}\n'
 
 
-def test_rewrite_replaces_the_whole_file_and_keeps_a_link(tmp_path):
-    """``rewrite`` writes beside the file and renames over it: the file is one document at
-    every moment, no temporary file is left, and a link to the file stays a link."""
+def test_rewrite_replaces_the_whole_file_and_keeps_a_link(tmp_path, monkeypatch):
+    """``rewrite`` writes beside the file and renames over it: at the rename the file still
+    holds the old whole document and the new one is whole beside it; no temporary file is
+    left, the file keeps its permissions, and a link to the file stays a link."""
     target = tmp_path / "runs.json"
     link = tmp_path / "latest.json"
     target.write_text("{}\n")
+    target.chmod(0o640)
     link.symlink_to(target)
+    renames = []
+    replace = os.replace
+
+    def checked(src, dst):
+        renames.append((_strict(Path(dst).read_text()), _strict(Path(src).read_text())))
+        replace(src, dst)
+
+    monkeypatch.setattr(json_out.os, "replace", checked)
     for n in range(3):
         json_out.rewrite(link, {"runs": list(range(n))})
         assert _strict(target.read_text()) == {"runs": list(range(n))}
-    assert link.is_symlink()
+    docs = [{}, {"runs": []}, {"runs": [0]}, {"runs": [0, 1]}]
+    assert renames == list(itertools.pairwise(docs))
+    assert link.is_symlink() and stat.S_IMODE(target.stat().st_mode) == 0o640
     assert sorted(p.name for p in tmp_path.iterdir()) == ["latest.json", "runs.json"]
+
+
+def test_only_a_file_reached_without_dev_or_proc_is_rewritable(tmp_path):
+    """/dev/stdout sent to a file by the shell resolves to that file; renaming over it
+    deleted the shell's file and lost the output, so a path through /dev or /proc is
+    written once instead."""
+    regular = tmp_path / "r.json"
+    regular.write_text("{}")
+    (tmp_path / "link.json").symlink_to(regular)
+    (tmp_path / "out.json").symlink_to("/dev/stdout")
+    assert json_out.rewritable(regular) and json_out.rewritable(tmp_path / "link.json")
+    assert json_out.rewritable(tmp_path / "missing.json")
+    assert not json_out.rewritable(Path("/dev/stdout"))
+    assert not json_out.rewritable(Path("/proc/self/fd/1"))
+    assert not json_out.rewritable(tmp_path / "out.json")
+
+
+def test_runs_file_writes_the_first_run_then_when_due_and_all_at_the_end(tmp_path, monkeypatch):
+    path = tmp_path / "r.json"
+    record = lambda runs, total: {"runs": list(runs), "of": total}  # noqa: E731
+    monkeypatch.setattr(json_out, "REWRITE_EVERY", 1e9)  # after the first, none falls due
+    runs = json_out.RunsFile(path, 3, record)
+    runs.write()
+    assert not path.exists() and runs.written == 0  # nothing to write yet
+    runs.add("a")
+    assert _strict(path.read_text()) == {"runs": ["a"], "of": 3} and runs.written == 1
+    runs.add("b")
+    assert _strict(path.read_text())["runs"] == ["a"] and runs.written == 1
+    runs.write()
+    assert _strict(path.read_text())["runs"] == ["a", "b"] and runs.written == 2
 
 
 def test_rewrite_of_an_unwritable_place_names_the_file(tmp_path):

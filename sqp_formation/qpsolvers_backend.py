@@ -6,12 +6,15 @@ solver sets itself up anew, without warm start. The solution then goes through t
 acceptance test as OSQP's (``osqp_backend.check_solution``).
 """
 
+import contextlib
 import importlib.util
+import signal
 import time
 
 import numpy as np
 import scipy.sparse as sp
 
+from sqp_formation import sigint
 from sqp_formation.config import SolverConfig
 from sqp_formation.errors import ConfigError
 from sqp_formation.mpc_qp import INF, MPCQuadraticProgram
@@ -49,6 +52,7 @@ _CLARABEL_STATUS = {
 and any other name: ``UNSOLVED``); the "almost" statuses as OSQP's inaccurate ones."""
 
 _SCS_STATUS = {
+    -5: SolveStatus.INTERRUPTED,  # its SIGINT handler took a Ctrl-C
     1: SolveStatus.SOLVED,
     2: SolveStatus.SOLVED_INACCURATE,
     -1: SolveStatus.DUAL_INFEASIBLE,  # unbounded
@@ -109,7 +113,10 @@ def installed_solvers() -> list[str]:
     (both are the ``[solvers]`` extra)."""
     names = {"osqp", *PIQP_BACKENDS} if piqp_installed() else {"osqp"}
     try:
-        import qpsolvers
+        # qpsolvers imports every solver it finds; threads they start then inherit the
+        # block and never take a Ctrl-C (sqp_formation.sigint)
+        with sigint.held():
+            import qpsolvers
     except ImportError:
         return sorted(names)
     return sorted(names | set(qpsolvers.available_solvers))
@@ -181,15 +188,23 @@ class QpsolversBackend:
         The ``check_solution`` result, as ``OSQPBackend.solve`` returns it.
         """
         problem = self._problem()
+        # a solver bounded by our limits solves with SIGINT held, as OSQP does: SCS's own
+        # handler would take a press and end the solve "interrupted", which qpsolvers
+        # returns as no solution; held, the press reaches Python as the solve ends. An
+        # unbounded solver is left interruptible.
+        hold = sigint.held() if self.name in LIMIT_OPTIONS else contextlib.nullcontext()
         t0 = time.perf_counter()
         try:
-            solution = self._qpsolvers.solve_problem(problem, solver=self.name, **self._options)
+            with hold:
+                solution = self._qpsolvers.solve_problem(problem, solver=self.name, **self._options)
         except Exception as err:  # a back-end failure is a status, not a crash
             if _interrupt_within(err):
                 raise KeyboardInterrupt from None
             solution = None
         wall = time.perf_counter() - t0
         status = solution_status(self.name, solution)
+        if status is SolveStatus.INTERRUPTED:  # a press its own handler took: the program's
+            signal.raise_signal(signal.SIGINT)
         if not status.usable or solution.x is None:
             x = np.full(self.qp.n, np.nan)
         else:

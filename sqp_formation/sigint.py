@@ -25,8 +25,8 @@ class held:  # lower case: used as ``with sigint.held():``, like a function
     The mask is read before it is changed: ``signal.pthread_sigmask`` runs the Python
     handlers of signals already caught (a press that another thread of the process took,
     say) once it has changed the mask, so a ``KeyboardInterrupt`` raised by the blocking
-    call itself would otherwise leave SIGINT blocked for good. A class, not a generator
-    context manager: around every OSQP solve, 2.9 against 3.9 µs.
+    call itself would otherwise leave SIGINT blocked for good. A class with slots, not a
+    generator context manager, because it wraps every OSQP solve (docs/benchmarks.md).
     """
 
     __slots__ = ("_before",)

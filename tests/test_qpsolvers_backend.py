@@ -132,3 +132,72 @@ def test_a_ctrl_c_during_clarabels_set_up_is_a_keyboard_interrupt(monkeypatch):
         ctl.step(np.array(robot.start), [], [], k=1)
     monkeypatch.setattr(clarabel, "DefaultSolver", lambda *a, **k: 1 / 0)  # any other error
     assert ctl.step(np.array(robot.start), [], [], k=2).fallback is not None
+
+
+@pytest.mark.parametrize("solver", ["scs", "highs", "clarabel"])
+def test_a_bounded_solver_solves_with_ctrl_c_held_in_its_thread(obstacle_qp, solver, monkeypatch):
+    """SCS's own SIGINT handler took a press in a solve and returned "interrupted", which
+    qpsolvers gives as no solution: a failed step, the press lost (7 of 40 reached Python in
+    a loop of steps). With SIGINT held for the solve, the press waits for its end (40 of
+    40); the solvers without our limits stay interruptible."""
+    import signal
+
+    import qpsolvers
+
+    from sqp_formation.qpsolvers_backend import QpsolversBackend
+
+    masks = []
+    solve = qpsolvers.solve_problem
+
+    def spy(*args, **kwargs):
+        masks.append(signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, ()))
+        return solve(*args, **kwargs)
+
+    monkeypatch.setattr(qpsolvers, "solve_problem", spy)
+    backend = QpsolversBackend(obstacle_qp, obstacle_qp.config.solver, solver)
+    backend.solve(np.zeros(obstacle_qp.n), None, True)
+    assert masks == [True]
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, ())  # released
+
+
+def test_an_scs_solve_its_handler_interrupted_raises_the_ctrl_c_again(obstacle_qp, monkeypatch):
+    """SCS's status -5 is its SIGINT handler's: the press is the program's, raised again."""
+    import qpsolvers
+
+    from sqp_formation.qpsolvers_backend import QpsolversBackend
+
+    def interrupted(problem, solver, **options):
+        solution = qpsolvers.Solution(problem)
+        solution.found, solution.x = False, np.zeros(obstacle_qp.n)
+        solution.extras = {"status_val": -5}
+        return solution
+
+    monkeypatch.setattr(qpsolvers, "solve_problem", interrupted)
+    backend = QpsolversBackend(obstacle_qp, obstacle_qp.config.solver, "scs")
+    with pytest.raises(KeyboardInterrupt):
+        backend.solve(np.zeros(obstacle_qp.n), None, True)
+
+
+def test_importing_qpsolvers_leaves_no_thread_that_takes_a_ctrl_c():
+    """qpsolvers imports every solver it finds, and one of them starts a thread: started
+    with SIGINT open, it took presses meant for the solving thread. Run in a fresh process
+    that blocks SIGINT while it imports numpy, as the console script does."""
+    code = (
+        "import os, signal\n"
+        "signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})\n"
+        "import numpy\n"
+        "from sqp_formation.qpsolvers_backend import installed_solvers\n"
+        "signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})\n"
+        "installed_solvers()\n"
+        "main = os.getpid()\n"
+        "for t in os.listdir('/proc/self/task'):\n"
+        "    if int(t) == main:\n"
+        "        continue\n"
+        "    status = open(f'/proc/self/task/{t}/status').read()\n"
+        "    mask = [x for x in status.splitlines() if x.startswith('SigBlk')][0]\n"
+        "    print(t, int(mask.split()[1], 16) & 2 == 2)\n"
+    )
+    out = processes.run([sys.executable, "-c", code], timeout=60)
+    assert out.returncode == 0, out.stderr
+    rows = out.stdout.split()
+    assert rows and all(blocked == "True" for blocked in rows[1::2]), out.stdout

@@ -616,12 +616,15 @@ class Agent:
                     args=(k_before + 1,),
                 )
                 timer.daemon = True
-                sigint.start_deaf(timer)  # a Ctrl-C is the main thread's (sigint)
                 try:
+                    # deaf: a Ctrl-C is the main thread's (sigint); within the try, so that
+                    # a press raised as it starts still cancels it
+                    sigint.start_deaf(timer)
                     self.step_once(next_tick)
                 finally:
                     timer.cancel()
-                    timer.join()  # a cancelled timer wakes and ends at once: none outlives me
+                    if timer.ident is not None:  # started: a cancelled timer ends at once
+                        timer.join()  # none outlives me
                 done = self.transport.now()
                 if done > next_tick + period:
                     self.stats.deadline_misses += 1

@@ -55,12 +55,12 @@ OSQP_INFINITY = 1e30
 infinite, and refuses, printing an error, an update whose lower bound exceeds the upper
 one, as a one-sided row's lower bound past it does."""
 MAX_WEIGHT = 1e29
-"""Largest cost weight or slack price accepted: the largest power of ten w whose entry 2 w
-on the QP's Hessian diagonal (a state, terminal, L2, damping or formation weight) stays
-below ``OSQP_INFINITY``; an infinite price is a constraint (``Relaxation.mode = "hard"``).
-Below it a weight can still be too large for OSQP, depending on the ratios of the weights,
-so what fails there is a reported fallback, not a refusal (docs/configuration.md, "Value
-limits")."""
+"""Largest cost weight or slack price accepted: a sanity cap, not a solver limit. OSQP's
+infinity bounds only l and u, not the weights' entries in P and q; a weight past 1e29 is no
+cost anyone means, and most weights make every step fall back long before it (where
+depends on the weight and on the scenario; docs/configuration.md, "Value limits"), which
+is reported as fallbacks, not refused. An infinite price is a constraint
+(``Relaxation.mode = "hard"``)."""
 MAX_LENGTH = 1e29
 """Longest radius or distance accepted (m: ``RobotGeometry.radius``, ``safety_distance``,
 ``AvoidanceConfig.safety_margin``, an ``Obstacle``'s radius): the largest power of ten L
@@ -68,7 +68,7 @@ whose longest keep-out, 2 (radius + safety_distance + safety_margin) <= 6 L agai
 stays below ``OSQP_INFINITY`` with room for the robot's position along the row, to which a
 half-plane's bound adds it. Past the infinity a neighbour or an obstacle within the keep-out
 makes a row whose lower bound exceeds its upper one, which OSQP refuses."""
-_WEIGHT = "config.MAX_WEIGHT, below OSQP's infinity"
+_WEIGHT = "config.MAX_WEIGHT, a sanity cap"
 _LENGTH = "config.MAX_LENGTH, keep-outs below OSQP's infinity"
 MODES = ("hard", "soft")
 CONSTRAINT_CLASSES = ("obstacle", "map", "robot", "formation")

@@ -4,7 +4,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sqp_formation.config import MAX_LENGTH
+from sqp_formation.config import _LENGTH, MAX_LENGTH
 from sqp_formation.errors import ConfigError
 from sqp_formation.validation import positive, real_number, vector
 
@@ -32,8 +32,8 @@ class Obstacle:
         object.__setattr__(self, "position", vector("position", self.position, 2))
         object.__setattr__(self, "velocity", vector("velocity", self.velocity, 2))
         radius = real_number("radius", self.radius)
-        why = "config.MAX_LENGTH, keep-outs below OSQP's infinity"
-        object.__setattr__(self, "radius", positive("radius", radius, maximum=MAX_LENGTH, why=why))
+        radius = positive("radius", radius, maximum=MAX_LENGTH, why=_LENGTH)
+        object.__setattr__(self, "radius", radius)
 
     def at(self, dt: float) -> "Obstacle":
         """The same obstacle ``dt`` seconds later (s), moved at its constant velocity."""

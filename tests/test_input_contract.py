@@ -73,13 +73,28 @@ def re_escape(text: str) -> str:
     return text.replace("[", r"\[").replace("]", r"\]")
 
 
-def test_the_limits_sit_below_osqps_infinity():
-    """2 w on the Hessian's diagonal and a robot's keep-out of 6 lengths stay below the
-    infinity OSQP uses, which is the QP's own."""
+def test_at_the_length_limit_every_keep_out_is_a_finite_bound_below_osqps_infinity():
+    """Every length at MAX_LENGTH, a neighbour and an obstacle inside the keep-outs: the
+    rows' bounds stay finite and below the infinity OSQP uses (the QP's own), so no
+    keep-out is read as no constraint, and the step's command is finite and in bounds."""
     infinity = float(osqp.OSQP().constant("OSQP_INFTY"))
     assert config_module.OSQP_INFINITY == infinity == INF
-    assert 2 * config_module.MAX_WEIGHT < infinity <= 20 * config_module.MAX_WEIGHT
-    assert 6 * config_module.MAX_LENGTH < infinity <= 60 * config_module.MAX_LENGTH
+    big = config_module.MAX_LENGTH
+    base = ControllerConfig()
+    cfg = replace(
+        base,
+        robot=RobotGeometry(radius=big, safety_distance=big),
+        avoidance=replace(base.avoidance, safety_margin=big),
+    )
+    ctl = SQPController(cfg, GOAL)
+    result = ctl.step(np.zeros(3), [Obstacle((0.5, 0.0), big)], [_neighbour((0.3, 0.0))], k=0)
+    _finite(ctl, result)
+    qp = ctl.qp
+    bounded = (qp.l > -infinity) | (qp.u < infinity)
+    assert np.all(np.isfinite(qp.l) | (qp.l == -np.inf)) and np.all(qp.l <= qp.u)
+    assert np.abs(qp.l[qp.l > -infinity]).max() >= 2 * big  # the keep-outs are in
+    assert np.all(np.abs(qp.l[bounded & (qp.l > -infinity)]) < infinity)
+    assert np.all(np.abs(qp.u[bounded & (qp.u < infinity)]) < infinity)
 
 
 # -- OSQP prints nothing -------------------------------------------------------------------

@@ -376,6 +376,8 @@ def _run(args) -> int:
             if runs_file is not None:
                 runs_file.add(metrics)
             _print_run(metrics, seeded=args.seeds > 1)
+        if runs_file is not None:  # every seed, before anything else can be interrupted
+            runs_file.write()
     except KeyboardInterrupt:
         if runs_file is None:
             raise
@@ -383,9 +385,7 @@ def _run(args) -> int:
     first_log = logs[0]
     if args.seeds > 1:
         _print_summary(summarise_runs(runs))
-    if runs_file is not None:
-        runs_file.write()
-    elif args.json:
+    if runs_file is None and args.json:
         json_out.write(args.json, _seeds_record(runs, args.seeds) if args.seeds > 1 else runs[0])
     if first_log.formation:
         from sims import formation_plots

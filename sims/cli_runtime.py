@@ -917,6 +917,8 @@ def _faults(args) -> int:
                 rows.append(row)
                 if runs_file is not None:
                     runs_file.add(row)
+        if runs_file is not None:  # every run, before anything else can be interrupted
+            runs_file.write()
     except KeyboardInterrupt:
         if runs_file is None:
             raise
@@ -925,9 +927,7 @@ def _faults(args) -> int:
     text = fault_markdown(cells)
     print(text, end="")
     print(f"{len(rows)} runs in {time.perf_counter() - wall:.0f} s")
-    if runs_file is not None:
-        runs_file.write()
-    elif args.json:
+    if runs_file is None and args.json:
         json_out.write(args.json, _faults_record(rows, len(jobs)))
     if args.markdown:
         args.markdown.write_text(text)

@@ -50,66 +50,70 @@ def write(path: Path, data, indent: int | None = 2) -> None:
     """Write ``data`` to ``path`` as strict JSON text and a final newline; an error of the
     write names ``path`` (a full disk reports no file name of its own).
 
-    A path through ``/dev`` or ``/proc`` (``/dev/stdout``) is appended to, after this
-    process's own output is flushed: opened to be written anew, ``/dev/stdout`` sent to a
-    file by the shell would truncate that file and lose what the command printed."""
+    A path that names this process's standard output or error (``/dev/stdout``, whatever
+    the shell sent it to) is written through that stream, after what the command printed
+    and before what it prints next: opened anew, it would truncate a file the shell sent
+    stdout to, and the stream's own later writes, at their old offset, would overwrite it.
+    """
     text = dumps(data, indent) + "\n"
     try:
-        if _special(path) is not False:
-            sys.stdout.flush()
-            with open(path, "a") as out:
-                out.write(text)
+        stream = _standard_stream(path)
+        if stream is not None:
+            stream.write(text)
+            stream.flush()
         else:
             Path(path).write_text(text)
     except OSError as err:
         raise OSError(err.errno, err.strerror, str(path)) from None
 
 
-_SPECIAL = ("/dev/", "/proc/")
-"""Where a path names a device or a process's file (``/dev/stdout``, ``/proc/self/fd/1``),
-not a directory entry that a rename may replace or an open may truncate."""
-
-
-def _special(path: Path) -> bool | None:
-    """Whether ``path``, or a link on the way to what it names, is under ``/dev`` or
-    ``/proc`` (None: more than 40 links, the kernel's own limit)."""
-    current = os.path.abspath(path)
-    for _ in range(40):
-        if current.startswith(_SPECIAL):
-            return True
-        if not os.path.islink(current):
-            return False
-        target = os.readlink(current)
-        current = os.path.abspath(os.path.join(os.path.dirname(current), target))
+def _standard_stream(path: Path):
+    """``sys.stdout`` or ``sys.stderr`` if ``path`` names the same file as file descriptor
+    1 or 2 (device and inode), else None."""
+    try:
+        named = os.stat(path)
+    except OSError:
+        return None
+    for stream, fd in ((sys.stdout, 1), (sys.stderr, 2)):
+        try:
+            open_file = os.fstat(fd)
+        except OSError:
+            continue
+        if (named.st_dev, named.st_ino) == (open_file.st_dev, open_file.st_ino):
+            return stream
     return None
 
 
 def rewritable(path: Path) -> bool:
     """Whether ``path`` can be rewritten by ``rewrite``: it is missing or a regular file,
-    reached through links none of which passes through ``/dev`` or ``/proc``. Not
-    ``/dev/stdout``, even when the shell sent it to a file: renaming over the file it
-    resolves to would leave the shell's file deleted and the output lost."""
-    if _special(path) is not False:
-        return False
+    in a directory this process may write to, and it is not this process's standard
+    output or error. Not ``/dev/stdout`` sent to a file by the shell: renaming over that
+    file would leave the shell writing to a deleted one, and the output lost."""
+    target = os.path.realpath(path)
+    if not os.access(os.path.dirname(target) or ".", os.W_OK):
+        return False  # the file beside it cannot be made: written once, at the end
     try:
-        return stat.S_ISREG(os.stat(path).st_mode)
+        return stat.S_ISREG(os.stat(target).st_mode) and _standard_stream(target) is None
     except FileNotFoundError:
         return True
 
 
 def rewrite(path: Path, data, indent: int | None = 2) -> None:
-    """``write`` to a file beside ``path`` (of this process's own name), then renamed over
-    it, with Ctrl-C held (``sqp_formation.sigint.held``): a file rewritten as results come
-    in is always one whole document, the old or the new, even if the process is killed
-    meanwhile (the rename is atomic), and a press raises ``KeyboardInterrupt`` once it is
-    done. The file keeps its permissions; ``path`` must be ``rewritable``."""
+    """Write ``data`` as ``write`` does to a file beside ``path``, then rename it over
+    ``path``, with Ctrl-C held (``sqp_formation.sigint.held``): a file rewritten as results
+    come in is always one whole document, the old or the new, even if the process is
+    killed meanwhile (the rename is atomic), and a press raises ``KeyboardInterrupt`` once
+    it is done. The new file is made with the old one's permissions (not its owner);
+    ``path`` must be ``rewritable``."""
     path = Path(os.path.realpath(path))  # a link keeps pointing at the file
-    partial = path.with_name(f".{path.name}.{os.getpid()}.partial")
+    partial = path.with_name(f".{path.name}.partial")
+    text = dumps(data, indent) + "\n"
+    mode = stat.S_IMODE(path.stat().st_mode) if path.exists() else 0o666  # less the umask
     with sigint.held():
         try:
-            write(partial, data, indent)
-            if path.exists():
-                os.chmod(partial, stat.S_IMODE(path.stat().st_mode))
+            fd = os.open(partial, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+            with os.fdopen(fd, "w") as out:
+                out.write(text)
             os.replace(partial, path)
         except OSError as err:
             partial.unlink(missing_ok=True)
@@ -123,9 +127,9 @@ file: after a rewrite that took t seconds, the next waits at least ``REWRITE_EVE
 
 class RunsFile:
     """The JSON file of a command whose runs finish one by one (``run --seeds``,
-    ``faults``), rewritten (``rewrite``) as they finish, so that a Ctrl-C or a kill keeps
-    the runs finished: after the first run, then no more often than ``REWRITE_EVERY`` asks,
-    and in whole by ``write`` (at the end) and ``interrupted``.
+    ``faults``), rewritten (``rewrite``) as they finish: after the first run, then no more
+    often than ``REWRITE_EVERY`` asks, and in whole by ``write`` (at the end) and
+    ``interrupted``. A Ctrl-C so keeps every finished run, a kill the runs written.
 
     Parameters
     ----------

@@ -4,7 +4,12 @@ import itertools
 import json
 import math
 import os
+import shutil
+import signal
 import stat
+import subprocess
+import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +18,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from sims import json_out
+from tests import processes
 
 
 def _strict(text: str):
@@ -107,24 +113,87 @@ def test_rewrite_replaces_the_whole_file_and_keeps_a_link(tmp_path, monkeypatch)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["latest.json", "runs.json"]
 
 
-def test_only_a_file_reached_without_dev_or_proc_is_rewritable(tmp_path):
-    """/dev/stdout sent to a file by the shell resolves to that file; renaming over it
-    deleted the shell's file and lost the output, so a path through /dev or /proc is
-    written once instead."""
+def _stdout_to(path, argv) -> subprocess.CompletedProcess:
+    """``argv`` run with its stdout sent to the file ``path`` (as ``> path`` does)."""
+    with path.open("w") as out:
+        with processes.started(argv, stdout=out, stderr=subprocess.PIPE, text=True) as proc:
+            _, err = proc.communicate(timeout=60)
+    return subprocess.CompletedProcess(argv, proc.returncode, "", err)
+
+
+def test_only_a_regular_file_that_is_not_stdout_is_rewritable(tmp_path):
+    """/dev/stdout sent to a file by the shell names that file; renaming over it deleted
+    the shell's file and lost the output, so it is written once instead. A regular file
+    anywhere else, /dev/shm included, is rewritable; a pipe is not."""
     regular = tmp_path / "r.json"
     regular.write_text("{}")
     (tmp_path / "link.json").symlink_to(regular)
-    (tmp_path / "out.json").symlink_to("/dev/stdout")
     assert json_out.rewritable(regular) and json_out.rewritable(tmp_path / "link.json")
     assert json_out.rewritable(tmp_path / "missing.json")
-    assert not json_out.rewritable(Path("/dev/stdout"))
-    assert not json_out.rewritable(Path("/proc/self/fd/1"))
-    assert not json_out.rewritable(tmp_path / "out.json")
+    out = tmp_path / "out.txt"
+    code = (
+        "import sys; from sims import json_out\n"
+        "print(json_out.rewritable('/dev/stdout'), json_out.rewritable(sys.argv[1]),"
+        " file=sys.stderr)\n"
+    )
+    done = _stdout_to(out, [sys.executable, "-c", code, str(out)])
+    assert done.stderr.split() == ["False", "False"], done.stderr  # stdout, by either name
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    assert not json_out.rewritable(fifo)
+    if Path("/dev/shm").is_dir():
+        shm = Path(tempfile.mkdtemp(dir="/dev/shm"))
+        try:
+            assert json_out.rewritable(shm / "x.json")
+            json_out.write(shm / "x.json", {"a": 1})
+            json_out.write(shm / "x.json", {"a": 2})  # written anew, not appended to
+            assert _strict((shm / "x.json").read_text()) == {"a": 2}
+        finally:
+            shutil.rmtree(shm)
+
+
+def test_write_to_stdout_goes_through_the_stream_between_what_is_printed(tmp_path):
+    """``--json /dev/stdout > out.txt``: the record lands between the lines printed before
+    and after it, and truncates nothing."""
+    code = (
+        "from sims import json_out\n"
+        "print('before')\n"
+        "json_out.write('/dev/stdout', {'a': 1})\n"
+        "print('after')\n"
+    )
+    path = tmp_path / "out.txt"
+    done = _stdout_to(path, [sys.executable, "-c", code])
+    assert done.returncode == 0, done.stderr
+    assert path.read_text() == 'before\n{\n  "a": 1\n}\nafter\n'
+
+
+def test_rewrite_and_the_runs_file_hold_ctrl_c_while_they_write(tmp_path, monkeypatch):
+    """A press during a rewrite waits for the rename, and one during RunsFile's write for
+    its count too: the file and the count the message gives always agree."""
+    held = []
+    replace = os.replace
+
+    def spy(src, dst):
+        held.append(signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, ()))
+        replace(src, dst)
+
+    def record(runs, total):
+        held.append(signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, ()))
+        return {"runs": list(runs)}
+
+    monkeypatch.setattr(json_out.os, "replace", spy)
+    json_out.rewrite(tmp_path / "a.json", {})
+    runs = json_out.RunsFile(tmp_path / "b.json", 2, record)
+    runs.add(1)
+    assert held == [True, True, True]
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, ())
 
 
 def test_runs_file_writes_the_first_run_then_when_due_and_all_at_the_end(tmp_path, monkeypatch):
     path = tmp_path / "r.json"
     record = lambda runs, total: {"runs": list(runs), "of": total}  # noqa: E731
+    clock = iter(range(1000))  # a second per reading: each write takes 1 s
+    monkeypatch.setattr(json_out.time, "monotonic", lambda: float(next(clock)))
     monkeypatch.setattr(json_out, "REWRITE_EVERY", 1e9)  # after the first, none falls due
     runs = json_out.RunsFile(path, 3, record)
     runs.write()

@@ -57,9 +57,9 @@ one, as a one-sided row's lower bound past it does."""
 MAX_WEIGHT = 1e29
 """Largest cost weight or slack price accepted: a sanity cap, not a solver limit. OSQP's
 infinity bounds only l and u, not the weights' entries in P and q; a weight past 1e29 is no
-cost anyone means, and most weights make every step fall back long before it (where
-depends on the weight and on the scenario; docs/configuration.md, "Value limits"), which
-is reported as fallbacks, not refused. An infinite price is a constraint
+cost anyone means, and many weights make steps fall back long before it (where depends
+on the weight and on the scenario; docs/configuration.md, "Value limits"), which is
+reported as fallbacks, not refused. An infinite price is a constraint
 (``Relaxation.mode = "hard"``)."""
 MAX_LENGTH = 1e29
 """Longest radius or distance accepted (m: ``RobotGeometry.radius``, ``safety_distance``,

@@ -25,6 +25,15 @@ MAX_STEP = 2**32 - 1
 """Largest control step k (a message's ``step`` is a u32)."""
 
 
+def _robot_id(field: str, value) -> int:
+    """``value`` as a robot id: an int (Python's or numpy's) 0 .. ``MAX_ROBOT_ID``, as a
+    message's sender is (a u16), or a ConfigError naming ``field``: "1", 1.9 or True is
+    no id."""
+    if isinstance(value, np.integer):
+        value = value.item()
+    return integer(field, value, minimum=0, maximum=MAX_ROBOT_ID)
+
+
 class ControllerBase:
     """Set-up, plan memory, goal, formation neighbours, checks, fallback and message.
 
@@ -47,7 +56,7 @@ class ControllerBase:
     def _setup(self, config: ControllerConfig, robot_id: int) -> None:
         """Fill in the attributes every controller has (called first by ``__init__``)."""
         self.config = config
-        self.robot_id = int(robot_id)
+        self.robot_id = _robot_id("robot_id", robot_id)
         mpc = config.mpc
         self.model = make_model(config)
         self.polar = mpc.model == "polar"
@@ -112,10 +121,7 @@ class ControllerBase:
             )
         formation = {}
         for j, d in neighbours.items():
-            if isinstance(j, np.integer):
-                j = j.item()
-            # a robot id, as a message's sender is (u16): "1" or 1.9 is no id
-            j = integer(f"formation[{j!r}]", j, minimum=0, maximum=MAX_ROBOT_ID)
+            j = _robot_id(f"formation[{j!r}]", j)
             if j == self.robot_id:
                 raise ConfigError("formation", f"robot {j} cannot be its own neighbour")
             if isinstance(d, np.floating | np.integer):

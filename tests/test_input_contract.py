@@ -261,3 +261,13 @@ def test_a_formation_neighbour_that_is_no_robot_id_is_refused(robot):
     ctl.set_formation({np.int64(1): 1.0, 65535: 2.0})
     assert ctl.formation == {1: 1.0, 65535: 2.0}
     assert all(type(j) is int for j in ctl.formation)
+
+
+@pytest.mark.parametrize("robot", ["1", 1.9, True, -1, 2**16])
+def test_a_controllers_own_id_that_is_no_robot_id_is_refused(robot):
+    """Its own id is a message's sender too: "1", 1.9 and True were taken as robot 1,
+    and 65536 failed only at the first step's message."""
+    with pytest.raises(ConfigError, match=r"^robot_id: ") as caught:
+        SQPController(ControllerConfig(), GOAL, robot_id=robot)
+    assert "\n" not in str(caught.value)
+    assert SQPController(ControllerConfig(), GOAL, robot_id=np.int64(3)).robot_id == 3

@@ -199,5 +199,5 @@ def test_importing_qpsolvers_leaves_no_thread_that_takes_a_ctrl_c():
     )
     out = processes.run([sys.executable, "-c", code], timeout=60)
     assert out.returncode == 0, out.stderr
-    rows = out.stdout.split()
-    assert rows and all(blocked == "True" for blocked in rows[1::2]), out.stdout
+    rows = out.stdout.split()  # none: no thread at all, nothing to take a press
+    assert all(blocked == "True" for blocked in rows[1::2]), out.stdout

@@ -127,7 +127,7 @@ def _interrupted_with_its_json(args: list[str], path, cwd) -> tuple[object, dict
 
 
 def test_run_seeds_interrupted_keeps_the_finished_seeds_in_its_json(tmp_path):
-    """The file is written again after every seed, as a sweep appends each trial to its
+    """The file is written as the seeds finish, as a sweep appends each trial to its
     CSV: a Ctrl-C leaves it valid with the seeds finished, marked ``partial``; a run that
     finishes writes it as it always did."""
     path = tmp_path / "r.json"

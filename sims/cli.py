@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from sims import json_out
-from sims.interrupts import interrupted
+from sims.interrupts import ReportedInterrupt, interrupted
 from sims.metrics import run_metrics, summarise_runs
 from sims.output_dirs import check_output_dir, output_dir, output_file
 from sims.scenario import MAX_SEEDS, builtin_names, load_scenario
@@ -297,6 +297,8 @@ def main(argv=None) -> int:
     except SqpFormationError as err:
         print(f"sqp-formation: error: {err}", file=sys.stderr)
         return 2
+    except ReportedInterrupt:  # its line printed where it was caught (json_out.RunsFile)
+        return 130
     except KeyboardInterrupt:  # Ctrl-C: one line, not a traceback through the solver
         return interrupted(f"sqp-formation: {args.command} interrupted")
     except BrokenPipeError:
@@ -366,26 +368,19 @@ def _run(args) -> int:
     factory = _controller_factory(args.controller)
     # with --seeds and --json the file holds the finished seeds, as a sweep's CSV does
     each_seed = args.json is not None and args.seeds > 1 and json_out.rewritable(args.json)
-    runs_file = json_out.RunsFile(args.json, args.seeds, _seeds_record) if each_seed else None
-    runs, logs = [], []
-    try:
+    kept = json_out.RunsFile(args.json if each_seed else None, args.seeds, _seeds_record)
+    logs = []
+    with kept.reporting("run", "seeds"):
         for seed, scenario in zip(seeds, scenarios, strict=True):
             log, metrics = _seed_run(args, scenario, seed, factory)
             logs.append(log)
-            runs.append(metrics)
-            if runs_file is not None:
-                runs_file.add(metrics)
+            kept.add(metrics)
             _print_run(metrics, seeded=args.seeds > 1)
-        if runs_file is not None:  # every seed, before anything else can be interrupted
-            runs_file.write()
-    except KeyboardInterrupt:
-        if runs_file is None:
-            raise
-        return runs_file.interrupted("run", "seeds")
+    runs = kept.runs
     first_log = logs[0]
     if args.seeds > 1:
         _print_summary(summarise_runs(runs))
-    if runs_file is None and args.json:
+    if not each_seed and args.json:
         json_out.write(args.json, _seeds_record(runs, args.seeds) if args.seeds > 1 else runs[0])
     if first_log.formation:
         from sims import formation_plots

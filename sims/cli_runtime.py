@@ -902,32 +902,24 @@ def _faults(args) -> int:
     ]
     # with --json the file holds the finished runs, as run --seeds's does
     each_run = args.json is not None and len(jobs) > 1 and json_out.rewritable(args.json)
-    runs_file = json_out.RunsFile(args.json, len(jobs), _faults_record) if each_run else None
+    kept = json_out.RunsFile(args.json if each_run else None, len(jobs), _faults_record)
     wall = time.perf_counter()
-    rows: list[dict] = []
-    try:
-        with contextlib.ExitStack() as stack:  # the pool, if any, ends before the message
-            if args.workers == 1:
-                results = (fault_trial(*job) for job in jobs)
-            else:
-                pool = stack.enter_context(worker_pool(args.workers))  # not map: worker_pool
-                futures = [pool.submit(fault_trial, *job) for job in jobs]
-                results = (future.result() for future in futures)
-            for row in results:
-                rows.append(row)
-                if runs_file is not None:
-                    runs_file.add(row)
-        if runs_file is not None:  # every run, before anything else can be interrupted
-            runs_file.write()
-    except KeyboardInterrupt:
-        if runs_file is None:
-            raise
-        return runs_file.interrupted("faults", "runs")
+    # the pool, if any, ends before the file's last write and the message
+    with kept.reporting("faults", "runs"), contextlib.ExitStack() as stack:
+        if args.workers == 1:
+            results = (fault_trial(*job) for job in jobs)
+        else:
+            pool = stack.enter_context(worker_pool(args.workers))  # not map: see worker_pool
+            futures = [pool.submit(fault_trial, *job) for job in jobs]
+            results = (future.result() for future in futures)
+        for row in results:
+            kept.add(row)
+    rows = kept.runs
     cells = fault_table(rows)
     text = fault_markdown(cells)
     print(text, end="")
     print(f"{len(rows)} runs in {time.perf_counter() - wall:.0f} s")
-    if runs_file is None and args.json:
+    if not each_run and args.json:
         json_out.write(args.json, _faults_record(rows, len(jobs)))
     if args.markdown:
         args.markdown.write_text(text)

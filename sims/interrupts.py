@@ -29,6 +29,11 @@ def interrupted(message: str) -> int:
     return 130
 
 
+class ReportedInterrupt(KeyboardInterrupt):
+    """A Ctrl-C whose one line ``interrupted`` has already printed (with what was kept):
+    the command line ends with status 130 and prints nothing more."""
+
+
 def ignore_interrupts() -> None:
     """In a worker process: leave Ctrl-C to the process that started it.
 

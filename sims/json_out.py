@@ -15,11 +15,13 @@ import signal
 import stat
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-from sims.interrupts import interrupted
+from sims.interrupts import ReportedInterrupt, interrupted
 from sqp_formation import sigint
 
 
@@ -126,20 +128,20 @@ file: after a rewrite that took t seconds, the next waits at least ``REWRITE_EVE
 
 
 class RunsFile:
-    """The JSON file of a command whose runs finish one by one (``run --seeds``,
-    ``faults``), rewritten (``rewrite``) as they finish: after the first run, then no more
-    often than ``REWRITE_EVERY`` asks, and in whole by ``write`` (at the end) and
-    ``interrupted``. A Ctrl-C so keeps every finished run, a kill the runs written.
+    """The runs of a command that finish one by one (``run --seeds``, ``faults``), and
+    the JSON file that holds them: rewritten (``rewrite``) as they finish, after the first
+    run, then no more often than ``REWRITE_EVERY`` asks, and in whole at the end and on a
+    Ctrl-C (``reporting``). A Ctrl-C so keeps every finished run, a kill the runs written.
 
     Parameters
     ----------
-    path : the file (``rewritable``)
+    path : the file (``rewritable``), or None: the runs are only kept (``runs``)
     total : how many runs the command will make
     record : the document of the runs finished: ``record(runs, total)``, a dict that marks
         itself partial when ``len(runs) < total``
     """
 
-    def __init__(self, path: Path, total: int, record):
+    def __init__(self, path: Path | None, total: int, record):
         self.path, self.total, self.record = path, total, record
         self.runs: list = []
         self.written = 0  # runs in the file
@@ -148,12 +150,12 @@ class RunsFile:
     def add(self, run) -> None:
         """Keep ``run`` (finished), and rewrite the file if a rewrite is due."""
         self.runs.append(run)
-        if time.monotonic() >= self._next:
+        if self.path is not None and time.monotonic() >= self._next:
             self.write()
 
     def write(self) -> None:
-        """Rewrite the file with every run kept (none kept: nothing to write)."""
-        if not self.runs:
+        """Rewrite the file with every run kept (no file, or no run kept: nothing)."""
+        if self.path is None or not self.runs:
             return
         started = time.monotonic()
         with sigint.held():  # the count changes with the file, a press or not
@@ -162,14 +164,24 @@ class RunsFile:
         done = time.monotonic()
         self._next = done + REWRITE_EVERY * (done - started)
 
-    def interrupted(self, command: str, noun: str) -> int:
-        """After a Ctrl-C: ignore further presses (``sims.interrupts.interrupted``), write
-        every run kept and say how many, e.g. ``sqp-formation: run interrupted; 2 of 5
-        seeds finished, in r.json``; returns 130."""
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        self.write()
-        where = f"in {self.path}" if self.written else f"{self.path} not written"
-        return interrupted(
-            f"sqp-formation: {command} interrupted; "
-            f"{self.written} of {self.total} {noun} finished, {where}"
-        )
+    @contextmanager
+    def reporting(self, command: str, noun: str) -> Iterator["RunsFile"]:
+        """The command's loop over its runs: the file written whole when it ends, and on a
+        Ctrl-C written too (further presses ignored) and reported in one line, e.g.
+        ``sqp-formation: run interrupted; 2 of 5 seeds finished, in r.json``, raised on
+        as ``ReportedInterrupt`` (the command line then ends with 130). Without a file a
+        Ctrl-C passes as it is."""
+        try:
+            yield self
+            self.write()  # every run, before anything after the loop can be interrupted
+        except KeyboardInterrupt:
+            if self.path is None or isinstance(sys.exc_info()[1], ReportedInterrupt):
+                raise
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            self.write()
+            where = f"in {self.path}" if self.written else f"{self.path} not written"
+            interrupted(
+                f"sqp-formation: {command} interrupted; "
+                f"{self.written} of {self.total} {noun} finished, {where}"
+            )
+            raise ReportedInterrupt from None

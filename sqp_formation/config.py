@@ -40,20 +40,17 @@ in 2.4 s and 150 MB; 10000 slots took 33 s and 3.5 GB, 1e8 cannot be allocated."
 MAX_SLOT_ROWS = 2**20
 """Most slot rows of one QP: N x (``max_obstacles`` + ``avoidance.max_neighbours``, 0 with
 avoidance off, + ``formation.max_neighbours``). Each class is within ``MAX_SLOTS``, but a
-long horizon multiplies them: a QP costs about 1.8 kB and a few microseconds per step for
-each slot row (swap2: N = 512 with 1028 slots, 0.53 million rows, 1.0 GB and 2.5 s per
-step; N = 2000, 2.1 million, 3.7 GB and 6 s per step), so the limit is about 2 GB and
-seconds per step, far above any scenario we run (random's 1000 obstacles at N = 40: 40 000
-rows)."""
+long horizon multiplies them, and each slot row costs memory and time at every step: the
+limit is about 2 GB and seconds per step, far above any scenario we run (the measured
+costs: docs/configuration.md)."""
 MIN_GIVE_WAY = 1e-2
 """Smallest ``avoidance.give_way`` accepted: rows against a higher id then cost at most
 100 times the relaxation's weights (a premium; the default 3 is a discount). Below, the
-price outgrows what OSQP solves: a robot 1 m from a higher id, 4 steps, solved at 1e-2,
-3 of 4 fallbacks (max_iter) at 1e-3, 4 of 4 (non_convex) at 1e-300."""
+price outgrows what OSQP solves (docs/configuration.md)."""
 OSQP_INFINITY = 1e30
-"""OSQP's infinity (its ``OSQP_INFTY``; ``mpc_qp.INF``): it reads a bound at or beyond it as
-infinite, and refuses, printing an error, an update whose lower bound exceeds the upper
-one, as a one-sided row's lower bound past it does."""
+"""OSQP's infinity (its ``OSQP_INFTY``; the QP's own, ``mpc_qp.INF``): it reads a bound at
+or beyond it as infinite, and refuses, printing an error, an update whose lower bound
+exceeds the upper one, as a one-sided row's lower bound past it does."""
 MAX_WEIGHT = 1e29
 """Largest cost weight or slack price accepted: a sanity cap, not a solver limit. OSQP's
 infinity bounds only l and u, not the weights' entries in P and q; a weight past 1e29 is no

@@ -29,8 +29,6 @@ def _robot_id(field: str, value) -> int:
     """``value`` as a robot id: an int (Python's or numpy's) 0 .. ``MAX_ROBOT_ID``, as a
     message's sender is (a u16), or a ConfigError naming ``field``: "1", 1.9 or True is
     no id."""
-    if isinstance(value, np.integer):
-        value = value.item()
     return integer(field, value, minimum=0, maximum=MAX_ROBOT_ID)
 
 
@@ -124,11 +122,10 @@ class ControllerBase:
             j = _robot_id(f"formation[{j!r}]", j)
             if j == self.robot_id:
                 raise ConfigError("formation", f"robot {j} cannot be its own neighbour")
-            if isinstance(d, np.floating | np.integer):
-                d = d.item()
-            if not finite_number(f"formation[{j}]", d) > 0:
+            d = finite_number(f"formation[{j}]", d)
+            if not d > 0:
                 raise ConfigError(f"formation[{j}]", f"desired distance must be positive, got {d}")
-            formation[j] = float(d)
+            formation[j] = d
         self._formation = formation
 
     @property
@@ -162,8 +159,6 @@ class ControllerBase:
         when None), or a ConfigError naming ``k``."""
         if k is None:
             return self._k
-        if isinstance(k, np.integer):
-            k = int(k)
         return integer("k", k, 0, MAX_STEP)
 
     @staticmethod

@@ -45,11 +45,6 @@ COLLINEAR_TOLERANCE = 1e-9
 points closer than this fraction of the spread coincide."""
 
 
-def _python_scalar(value):
-    """numpy scalars -> Python scalars, so the shared validators accept them."""
-    return value.item() if isinstance(value, np.generic) else value
-
-
 def _is_index(value) -> bool:
     return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
 
@@ -129,8 +124,8 @@ def template_points(shape: str, robots: int, scale: float) -> np.ndarray:
         positive finite number.
     """
     choice("formation.shape", shape, SHAPES)
-    robots = integer("robots", _python_scalar(robots), minimum=1)
-    scale = positive("formation.scale", _python_scalar(scale))
+    robots = integer("robots", robots, minimum=1)
+    scale = positive("formation.scale", scale)
     if shape in POLYGON_VERTICES:
         n = POLYGON_VERTICES[shape]
         if robots != n:
@@ -198,7 +193,7 @@ class FormationGraph:
                 raise DimensionError("robots: needed when points is None")
             robots = len(points)
         else:
-            robots = integer("robots", _python_scalar(self.robots), minimum=1)
+            robots = integer("robots", self.robots, minimum=1)
             if points is not None and len(points) != robots:
                 raise DimensionError(f"points: expected {robots} rows, got {len(points)}")
         if lengths.shape != (len(edges),):
@@ -372,7 +367,7 @@ def graph_from_edges(edges, lengths, robots: int) -> FormationGraph:
         ``formation.lengths`` for a count that does not match the edges;
         ``formation.lengths[k]`` for a length that is not a positive finite number.
     """
-    robots = integer("robots", _python_scalar(robots), minimum=1)
+    robots = integer("robots", robots, minimum=1)
     if isinstance(edges, str | bytes) or not hasattr(edges, "__iter__"):
         raise ConfigError("formation.edges", f"expected a list of [i, j] pairs, got {edges!r}")
     if isinstance(lengths, str | bytes) or not hasattr(lengths, "__iter__"):
@@ -401,7 +396,7 @@ def graph_from_edges(edges, lengths, robots: int) -> FormationGraph:
             "formation.lengths",
             f"expected {len(pairs)} lengths (one per edge), got {len(lengths)}",
         )
-    values = [positive(f"formation.lengths[{k}]", _python_scalar(d)) for k, d in enumerate(lengths)]
+    values = [positive(f"formation.lengths[{k}]", d) for k, d in enumerate(lengths)]
     edge_array = np.array(pairs, dtype=np.intp).reshape(-1, 2)
     order = np.lexsort((edge_array[:, 1], edge_array[:, 0]))
     return FormationGraph(
@@ -502,7 +497,7 @@ def place_formation(template: ArrayLike, centroid: ArrayLike, orientation: float
     """
     template = _points("template", template)
     centroid = _point("centroid", centroid)
-    orientation = finite_number("orientation", _python_scalar(orientation))
+    orientation = finite_number("orientation", orientation)
     return template @ _rotation(orientation).T + centroid
 
 
@@ -546,7 +541,7 @@ def best_placement(
     positions = _points("positions", positions)
     template = _points("template", template)
     _check_slot_count(positions, template)
-    count = integer("orientations", _python_scalar(orientations), minimum=1)
+    count = integer("orientations", orientations, minimum=1)
     if not isinstance(free_orientation, bool):
         raise ConfigError("free_orientation", f"expected true or false, got {free_orientation!r}")
     angles = 2.0 * np.pi * np.arange(count) / count if free_orientation else np.zeros(1)

@@ -22,11 +22,11 @@ import scipy.sparse as sp
 
 from linearize.gauss_newton import POLAR_GROUPS
 from sqp_formation._compiled import csc_matvec, csr_matvec
-from sqp_formation.config import ControllerConfig, Relaxation
+from sqp_formation.config import OSQP_INFINITY, ControllerConfig, Relaxation
 from sqp_formation.errors import DimensionError
 from sqp_formation.sparse_pattern import PatternBuilder
 
-INF = 1e30
+INF = OSQP_INFINITY
 """Infinite bound, OSQP's own (OSQP_INFTY): every bound is written already within +-INF,
 so the values go to the solver as they are."""
 

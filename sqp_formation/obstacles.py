@@ -6,7 +6,7 @@ import numpy as np
 
 from sqp_formation.config import _LENGTH, MAX_LENGTH
 from sqp_formation.errors import ConfigError
-from sqp_formation.validation import positive, real_number, vector
+from sqp_formation.validation import positive, vector
 
 
 @dataclass(frozen=True)
@@ -31,8 +31,7 @@ class Obstacle:
     def __post_init__(self):
         object.__setattr__(self, "position", vector("position", self.position, 2))
         object.__setattr__(self, "velocity", vector("velocity", self.velocity, 2))
-        radius = real_number("radius", self.radius)
-        radius = positive("radius", radius, maximum=MAX_LENGTH, why=_LENGTH)
+        radius = positive("radius", self.radius, maximum=MAX_LENGTH, why=_LENGTH)
         object.__setattr__(self, "radius", radius)
 
     def at(self, dt: float) -> "Obstacle":

@@ -15,26 +15,25 @@ def all_finite(values: np.ndarray) -> bool:
     return np.count_nonzero(np.isfinite(values)) == values.size
 
 
+def _python(value):
+    """numpy's integer and float scalars as Python's (``np.bool_`` is neither: refused as a
+    bool is); anything else unchanged."""
+    return value.item() if isinstance(value, np.integer | np.floating) else value
+
+
 def finite_number(field: str, value) -> float:
-    """Return ``value`` as a finite float, or raise ConfigError naming ``field``.
+    """Return ``value`` (Python's or numpy's integer or float) as a finite float, or raise
+    ConfigError naming ``field``.
 
     Booleans are rejected (``True`` is not a number here).
     """
+    value = _python(value)
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ConfigError(field, f"expected a number, got {type(value).__name__} {value!r}")
     value = float(value)
     if not math.isfinite(value):
         raise ConfigError(field, f"must be finite, got {value!r}")
     return value
-
-
-def real_number(field: str, value) -> float:
-    """Return ``value`` as a finite float, or raise ConfigError naming ``field``:
-    ``finite_number`` that also takes numpy's integer and float scalars (``np.float32``,
-    ``np.int64``; not ``np.bool_``)."""
-    if isinstance(value, np.integer | np.floating):
-        value = value.item()
-    return finite_number(field, value)
 
 
 def positive(
@@ -61,8 +60,9 @@ def at_most(field: str, value: float, bound: float, why: str) -> float:
 
 
 def integer(field: str, value, minimum: int | None = None, maximum: int | None = None) -> int:
-    """Return ``value`` as an int (not a bool), within ``minimum`` and ``maximum`` when
-    given, or raise ConfigError naming ``field``."""
+    """Return ``value`` (Python's or numpy's integer, not a bool) as an int, within
+    ``minimum`` and ``maximum`` when given, or raise ConfigError naming ``field``."""
+    value = _python(value)
     if isinstance(value, bool) or not isinstance(value, int):
         raise ConfigError(field, f"expected an integer, got {type(value).__name__} {value!r}")
     if minimum is not None and value < minimum:
@@ -90,7 +90,7 @@ def vector(
         raise ConfigError(field, f"expected a list of {length} numbers, got {shown(value)}")
     if len(value) != length:
         raise ConfigError(field, f"expected {length} numbers, got {len(value)}")
-    out = tuple(real_number(f"{field}[{i}]", v) for i, v in enumerate(value))
+    out = tuple(finite_number(f"{field}[{i}]", v) for i, v in enumerate(value))
     if nonneg and any(v < 0 for v in out):
         raise ConfigError(field, f"entries must be non-negative, got {list(out)}")
     if maximum is not None:
